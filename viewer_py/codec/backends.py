@@ -1,0 +1,109 @@
+"""Per-codec settings: which encoder, which pixel formats, which options (docs/FORMAT.md
+section 7). One place to look when a codec behaves differently.
+
+Every backend obeys the same rules so the MSB and LSB streams stay paired:
+no B-frames / hidden frames (one packet per frame), zero-latency settings, keyframes only
+where the stream encoder forces them (the encoder's own keyframe interval is disabled), the
+frame index as the timestamp of both streams.
+"""
+from __future__ import annotations
+
+import functools
+import logging
+from dataclasses import dataclass
+
+import av
+
+log = logging.getLogger(__name__)
+
+# Keyframes are forced by StreamEncoder at GOP starts (and where ranges must change); the
+# encoders' own interval is set beyond any stream so they never add one of their own.
+NO_AUTO_KEYFRAMES = 1 << 30
+
+
+@dataclass(frozen=True)
+class Backend:
+    codec: str  # "hevc" | "vp9" | "av1"
+    encoder: str  # PyAV/FFmpeg encoder name
+    decoder: str  # PyAV/FFmpeg decoder name
+    msb_pix_fmt: str  # lossless plane (the MSB canvas as luma)
+    lsb_pix_fmt: str  # 4:4:4, the three LSB channels as the three planes
+
+    def codec_strings(self, width: int, height: int) -> dict:
+        """WebCodecs codec strings for the two streams."""
+        if self.codec == "vp9":
+            # vp09.PP.LL.DD[.CC]: profile 0 (4:2:0) for MSB, profile 1 with 4:4:4 (CC=03) for LSB
+            return {"msb": "vp09.00.41.08", "lsb": "vp09.01.41.08.03"}
+        if self.codec == "av1":
+            return {"msb": "av01.0.08M.08", "lsb": "av01.1.08M.08"}
+        # HEVC: MSB is 4:0:0 and LSB 4:4:4, both need the Range Extensions profile (4).
+        return {"msb": "hev1.4.10.L186.B0", "lsb": "hev1.4.10.L186.B0"}
+
+    def options(self, lossless: bool, qp: int, fps: float) -> dict:
+        if self.encoder == "libx265":
+            params = [
+                "bframes=0", f"keyint={NO_AUTO_KEYFRAMES}", "min-keyint=1", "scenecut=0",
+                "open-gop=0", "repeat-headers=1", "rc-lookahead=0", "frame-threads=1",
+                "info=0", "log-level=error", "annexb=1", "aud=0",
+            ]
+            params.append("lossless=1" if lossless else f"qp={qp}:cbqpoffs=0:crqpoffs=0")
+            return {"preset": "ultrafast", "tune": "zerolatency", "x265-params": ":".join(params), "forced-idr": "1"}
+        if self.encoder == "hevc_nvenc":
+            opts = {"preset": "p1", "tune": "ull" if not lossless else "lossless", "zerolatency": "1",
+                    "bf": "0", "forced-idr": "1", "g": str(NO_AUTO_KEYFRAMES)}
+            if not lossless:
+                opts.update({"rc": "constqp", "qp": str(qp)})
+            return opts
+        if self.encoder == "libvpx-vp9":
+            opts = {"deadline": "realtime", "cpu-used": "8", "lag-in-frames": "0", "auto-alt-ref": "0",
+                    "row-mt": "1", "error-resilient": "0", "g": str(NO_AUTO_KEYFRAMES)}
+            if lossless:
+                opts["lossless"] = "1"
+            else:
+                # VP9's quantizer scale is 0..63; the stream's "QP" is used on that scale.
+                opts.update({"qmin": str(qp), "qmax": str(qp), "crf": str(qp), "b": "0"})
+            return opts
+        raise ValueError(f"no options for encoder {self.encoder}")
+
+
+CODECS = ("hevc", "vp9", "av1")
+
+
+@functools.lru_cache(maxsize=None)
+def nvenc_available() -> bool:
+    """hevc_nvenc is listed by FFmpeg builds that have it, but only works with an NVIDIA
+    driver present: try to open it on a tiny frame."""
+    if "hevc_nvenc" not in av.codecs_available:
+        return False
+    try:
+        ctx = av.CodecContext.create("hevc_nvenc", "w")
+        ctx.width, ctx.height, ctx.pix_fmt = 256, 256, "yuv420p"
+        from fractions import Fraction
+        ctx.time_base = Fraction(1, 30)
+        ctx.open()
+        return True
+    except Exception as e:  # noqa: BLE001 - any failure means "not usable here"
+        log.debug("hevc_nvenc not usable: %s", e)
+        return False
+
+
+def select_backend(codec: str, hardware: str = "auto") -> Backend:
+    """The backend for ``codec``. ``hardware``: "auto" (NVENC when usable), "never", "require"."""
+    if codec not in CODECS:
+        raise ValueError(f"unknown codec {codec!r}; choose one of {', '.join(CODECS)}")
+    if codec == "hevc":
+        if hardware != "never" and nvenc_available():
+            log.info("encoder: hevc_nvenc (NVIDIA hardware)")
+            # NVENC has no 4:0:0: the MSB canvas travels as the luma of a 4:4:4 frame.
+            return Backend("hevc", "hevc_nvenc", "hevc", "yuv444p", "yuv444p")
+        if hardware == "require":
+            raise RuntimeError("hevc_nvenc was required but is not usable on this machine (no NVIDIA driver?)")
+        log.info("encoder: libx265 (CPU)")
+        return Backend("hevc", "libx265", "hevc", "gray", "yuv444p")
+    if codec == "vp9":
+        # Browsers' VP9 profile 0 is the most widely decodable lossless luma carrier.
+        return Backend("vp9", "libvpx-vp9", "vp9", "yuv420p", "yuv444p")
+    raise ValueError(
+        "AV1 encoding needs a 4:4:4-capable AV1 encoder (libaom-av1); this build of PyAV only has "
+        "SVT-AV1, which is 4:2:0 only. Use --codec vp9 for browsers without HEVC."
+    )

@@ -1,0 +1,198 @@
+"""Encoding: Gaussian maps -> quantized codes -> canvases -> two video streams -> records.
+
+``StreamEncoder`` is the producer side of the SDK: feed it GaussianMaps frames, get frame
+records (bytes identical on every transport and in recording files).
+"""
+from __future__ import annotations
+
+import logging
+import time
+from fractions import Fraction
+
+import av
+import numpy as np
+
+from ..format.canvas import canvas_shapes, pack
+from ..format.maps import GaussianMaps
+from ..format.quantize import DEFAULT_RANGE_MARGIN, Ranges, compute_ranges, quantize
+from ..format.records import FrameRecord, StreamHeader
+from .backends import Backend, select_backend
+
+log = logging.getLogger(__name__)
+
+MAX_QP = 51
+
+
+class PlaneEncoder:
+    """One video stream: a canvas of uint8 planes in, one access unit per frame out."""
+
+    def __init__(self, backend: Backend, pix_fmt: str, width: int, height: int, fps: float,
+                 lossless: bool, qp: int, threads: int = 0):
+        self.pix_fmt = pix_fmt
+        self.ctx = av.CodecContext.create(backend.encoder, "w")
+        self.ctx.width, self.ctx.height, self.ctx.pix_fmt = width, height, pix_fmt
+        rate = Fraction(fps).limit_denominator(1001)
+        self.ctx.time_base = 1 / rate
+        self.ctx.framerate = rate
+        self.ctx.thread_count = threads
+        self.ctx.options = backend.options(lossless, qp, fps)
+        self.ctx.open()
+
+    def encode(self, canvas: np.ndarray, pts: int, keyframe: bool) -> list[av.Packet]:
+        """``canvas``: (H, W) luma-only or (H, W, 3) 4:4:4 channels. Missing chroma of a
+        luma-only canvas is set to 128 (neutral), which codes to almost nothing."""
+        frame = av.VideoFrame(self.ctx.width, self.ctx.height, self.pix_fmt)
+        for i, plane in enumerate(frame.planes):
+            dst = np.frombuffer(plane, np.uint8).reshape(plane.height, plane.line_size)[:, : plane.width]
+            if canvas.ndim == 2:
+                dst[:] = canvas if i == 0 else 128
+            else:
+                dst[:] = canvas[..., i]
+        frame.pts = pts
+        frame.pict_type = av.video.frame.PictureType.I if keyframe else av.video.frame.PictureType.NONE
+        return list(self.ctx.encode(frame))
+
+    def flush(self) -> list[av.Packet]:
+        return list(self.ctx.encode(None))
+
+
+class StreamEncoder:
+    """Gaussian maps -> frame records, with aligned keyframes in both streams.
+
+    Keyframes: every ``gop`` frames, and also whenever a frame leaves the keyframe's
+    quantization ranges (``range_mode="keyframe"``): ranges change only at keyframes, so
+    inter-frame prediction within a GOP sees stable codes. ``range_mode="frame"`` recomputes
+    tight ranges every frame (for measuring the difference)."""
+
+    def __init__(self, views: int, width: int, height: int, fps: float = 30.0, *, codec: str = "hevc",
+                 qp: int = 28, gop: int = 30, fold: bool = True, range_mode: str = "keyframe",
+                 hardware: str = "auto", profile: str = "", range_margin: float = DEFAULT_RANGE_MARGIN):
+        if not 0 <= qp <= MAX_QP:
+            raise ValueError(f"LSB QP must be in 0..{MAX_QP} (0 = lossless), got {qp}")
+        if gop < 1:
+            raise ValueError(f"GOP length must be >= 1, got {gop}")
+        if range_mode not in ("keyframe", "frame"):
+            raise ValueError(f"range mode must be 'keyframe' or 'frame', got {range_mode!r}")
+        if width % 2 or height % 2:
+            raise ValueError(f"tile size must be even (4:2:0 carriers), got {width}x{height}")
+        self.backend = select_backend(codec, hardware)
+        self.views, self.width, self.height, self.fps = views, width, height, fps
+        self.qp, self.gop, self.fold, self.range_mode = qp, gop, fold, range_mode
+        self.range_margin = range_margin
+        (mh, mw), (lh, lw, _) = canvas_shapes(views, height, width)
+        self.msb_encoder = PlaneEncoder(self.backend, self.backend.msb_pix_fmt, mw, mh, fps, True, 0)
+        self.lsb_encoder = PlaneEncoder(self.backend, self.backend.lsb_pix_fmt, lw, lh, fps, qp == 0, qp)
+        self.header = StreamHeader(
+            codec=self.backend.codec, views=views, tile_width=width, tile_height=height, fps=float(fps),
+            gop=gop, fold=fold, range_mode=range_mode, lsb_qp=qp, encoder=self.backend.encoder,
+            msb_pix_fmt=self.backend.msb_pix_fmt, lsb_pix_fmt=self.backend.lsb_pix_fmt,
+            codec_strings=self.backend.codec_strings(mw, mh), profile=profile,
+        )
+        self._ranges: Ranges | None = None
+        self._since_key = 0
+        self._count = 0
+        self._pending: dict[int, dict] = {}  # pts -> metadata + packets, until both streams deliver
+        self.last_codes = None  # codes of the last encoded frame (tests compare decodes to them)
+        self.forced_keyframes = 0
+
+    def _choose_ranges(self, maps: GaussianMaps) -> tuple[Ranges, bool]:
+        m = maps.mask
+        pos = maps.positions[m]
+        logs = np.log(maps.scales[m].astype(np.float64))
+        key = self._ranges is None or self._since_key >= self.gop
+        if self.range_mode == "frame":
+            return compute_ranges(pos, logs, margin=0.0), key
+        if not key and not self._ranges.contains(pos, logs):
+            key = True  # leaving the ranges mid-GOP: start a new GOP rather than clamp
+            self.forced_keyframes += 1
+        if key:
+            self._ranges = compute_ranges(pos, logs, margin=self.range_margin)
+        return self._ranges, key
+
+    def encode(self, maps: GaussianMaps, timestamp: float | None = None) -> list[bytes]:
+        """Encode one frame; return the records completed so far (normally exactly this
+        frame's, since every backend runs with zero latency)."""
+        if (maps.n_views, maps.height, maps.width) != (self.views, self.height, self.width):
+            raise ValueError(
+                f"frame {maps.frame_index}: maps are {maps.n_views} x {maps.height}x{maps.width}, "
+                f"the stream is {self.views} x {self.height}x{self.width}"
+            )
+        ranges, key = self._choose_ranges(maps)
+        m = maps.mask
+        codes = quantize(maps.positions[m], maps.scales[m], maps.rotations[m], maps.colors[m], maps.opacities[m], ranges)
+        self.last_codes = codes
+        msb, lsb = pack(codes, m, self.fold)
+        pts = self._count
+        self._count += 1
+        self._since_key = 1 if key else self._since_key + 1
+        self._pending[pts] = {
+            "index": maps.frame_index, "ts": maps.timestamp if timestamp is None else timestamp,
+            "key": key, "ranges": ranges, "cameras": maps.cameras.astype(np.float32),
+        }
+        self._collect("msb", self.msb_encoder.encode(msb, pts, key))
+        self._collect("lsb", self.lsb_encoder.encode(lsb, pts, key))
+        return self._drain()
+
+    def flush(self) -> list[bytes]:
+        self._collect("msb", self.msb_encoder.flush())
+        self._collect("lsb", self.lsb_encoder.flush())
+        out = self._drain()
+        if self._pending:
+            raise RuntimeError(f"encoder lost frames {sorted(self._pending)}: a stream produced no packet")
+        return out
+
+    def _collect(self, stream: str, packets: list[av.Packet]) -> None:
+        for p in packets:
+            meta = self._pending.get(int(p.pts))
+            if meta is None:
+                raise RuntimeError(f"{stream} encoder produced a packet for unknown pts {p.pts}")
+            if stream in meta:
+                raise RuntimeError(f"{stream} encoder produced two packets for frame pts {p.pts} (hidden frames?)")
+            if bool(p.is_keyframe) != meta["key"]:
+                raise RuntimeError(f"{stream} keyframe flag {p.is_keyframe} differs from the forced {meta['key']} at pts {p.pts}")
+            meta[stream] = bytes(p)
+
+    def _drain(self) -> list[bytes]:
+        out = []
+        for pts in sorted(self._pending):
+            meta = self._pending[pts]
+            if "msb" not in meta or "lsb" not in meta:
+                break
+            del self._pending[pts]
+            rec = FrameRecord(meta["index"], meta["ts"], meta["key"], meta["ranges"], meta["cameras"], meta["msb"], meta["lsb"])
+            out.append(rec.to_bytes())
+        return out
+
+
+def encode_sequence(frames, path, *, progress: bool = True, total: int | None = None, **encoder_kwargs):
+    """Encode an iterable of GaussianMaps into a new recording file at ``path``.
+
+    The StreamEncoder takes its shape from the first frame. Returns (header, stats)."""
+    from tqdm import tqdm
+
+    from ..format.recording import RecordingWriter
+
+    enc = writer = None
+    t0 = time.perf_counter()
+    n = 0
+    bar = tqdm(total=total, unit="frame", desc="encoding", disable=not progress)
+    try:
+        for maps in frames:
+            if enc is None:
+                enc = StreamEncoder(maps.n_views, maps.width, maps.height, **encoder_kwargs)
+                writer = RecordingWriter(path, enc.header)
+            for rec in enc.encode(maps):
+                writer.append(rec)
+            n += 1
+            bar.update(1)
+        if enc is None:
+            raise ValueError("no frames to encode")
+        for rec in enc.flush():
+            writer.append(rec)
+    finally:
+        bar.close()
+        if writer is not None:
+            writer.close()
+    secs = time.perf_counter() - t0
+    return enc.header, {"frames": n, "seconds": secs, "fps": n / secs if secs else 0.0,
+                        "forced_keyframes": enc.forced_keyframes}

@@ -1,0 +1,247 @@
+"""Stream header and frame records: one byte format for WebSocket, WebRTC and files.
+
+Mirrors web/transport/records.js (the browser's parser); docs/FORMAT.md section 5 is the
+specification and tests/test_records.py + the browser parity test check both parsers.
+
+Every record is an envelope (little-endian)::
+
+    offset size
+    0      4    magic b"T360"
+    4      1    kind: 0x48 'H' stream header, 0x46 'F' frame
+    5      1    format version (1)
+    6      2    reserved, 0
+    8      4    payload length in bytes
+    12     4    CRC-32 (zlib/IEEE) of the payload
+    16     ...  payload
+
+Header payload: UTF-8 JSON (see StreamHeader). Frame payload::
+
+    0   u32  frame index
+    4   u32  flags (bit 0: keyframe)
+    8   f64  capture timestamp, seconds
+    16  u16  number of views N
+    18  u16  reserved, 0
+    20  f32 x8  ranges: pos_min xyz, pos_max xyz, log_scale_min, log_scale_max
+    52  f32 x 9N cameras (per view: quat wxyz cam->world, centre xyz, fov x, fov y)
+    ..  u32  MSB access-unit length, u32 LSB access-unit length
+    ..  MSB access unit, LSB access unit
+"""
+from __future__ import annotations
+
+import json
+import struct
+import zlib
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from .quantize import Ranges
+
+MAGIC = b"T360"
+FORMAT_VERSION = 1
+KIND_HEADER = 0x48
+KIND_FRAME = 0x46
+ENVELOPE = struct.Struct("<4sBBHII")
+ENVELOPE_SIZE = ENVELOPE.size  # 16
+FRAME_FIXED = struct.Struct("<IIdHH8f")
+FRAME_FIXED_SIZE = FRAME_FIXED.size  # 52
+FLAG_KEYFRAME = 1
+# Paper profile: a lossless MSB keyframe of 6144 x 3072 is a few MB; 64 MiB leaves room
+# while refusing absurd lengths before allocating anything.
+DEFAULT_MAX_PAYLOAD = 64 * 1024 * 1024
+MAX_VIEWS = 64
+
+
+class RecordError(ValueError):
+    """Base class: a record could not be read. Subclasses say why."""
+
+
+class TruncatedRecord(RecordError):
+    """The bytes end before the record does (a torn tail or a short read)."""
+
+
+class CorruptRecord(RecordError):
+    """Bad magic or checksum mismatch: the bytes are not the record they claim to be."""
+
+
+class UnsupportedVersion(RecordError):
+    """The record was written by a format version this reader does not know."""
+
+
+class RecordTooLarge(RecordError):
+    """The declared payload length exceeds the configured limit."""
+
+
+class MalformedRecord(RecordError):
+    """The envelope is sound but the payload does not parse (bad JSON, wrong lengths...)."""
+
+
+@dataclass
+class StreamHeader:
+    """Everything a viewer needs before the first frame. Repeated where viewers may join."""
+
+    codec: str  # "hevc" | "vp9" | "av1"
+    views: int
+    tile_width: int
+    tile_height: int
+    fps: float
+    gop: int = 30
+    fold: bool = True
+    range_mode: str = "keyframe"  # "keyframe" | "frame"
+    lsb_qp: int = 28
+    encoder: str = ""  # e.g. "libx265", "hevc_nvenc", "libvpx-vp9"
+    msb_pix_fmt: str = "gray"
+    lsb_pix_fmt: str = "yuv444p"
+    codec_strings: dict = field(default_factory=dict)  # WebCodecs strings {"msb": ..., "lsb": ...}
+    profile: str = ""
+    format_version: int = FORMAT_VERSION
+    extra: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["format"] = "tele360"
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict) -> "StreamHeader":
+        if not isinstance(d, dict) or d.get("format") != "tele360":
+            raise MalformedRecord("stream header: not a tele360 header (missing 'format': 'tele360')")
+        known = {k: d[k] for k in cls.__dataclass_fields__ if k in d}
+        try:
+            h = cls(**known)
+        except TypeError as e:
+            raise MalformedRecord(f"stream header: {e}") from e
+        h.check()
+        return h
+
+    def check(self) -> None:
+        def bad(msg):
+            raise MalformedRecord(f"stream header: {msg}")
+
+        if self.format_version != FORMAT_VERSION:
+            raise UnsupportedVersion(f"stream header: format version {self.format_version}, this reader knows {FORMAT_VERSION}")
+        if self.codec not in ("hevc", "vp9", "av1"):
+            bad(f"unknown codec {self.codec!r} (expected hevc, vp9 or av1)")
+        for name in ("views", "tile_width", "tile_height", "gop"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                bad(f"{name} must be a positive integer, got {v!r}")
+        if self.views > MAX_VIEWS:
+            bad(f"views {self.views} exceeds {MAX_VIEWS}")
+        if self.tile_width > 4096 or self.tile_height > 4096:
+            bad(f"tile size {self.tile_width}x{self.tile_height} exceeds 4096")
+        if not isinstance(self.fps, (int, float)) or not (0 < self.fps <= 240):
+            bad(f"fps must be in (0, 240], got {self.fps!r}")
+        if self.range_mode not in ("keyframe", "frame"):
+            bad(f"range_mode must be 'keyframe' or 'frame', got {self.range_mode!r}")
+
+    def to_bytes(self) -> bytes:
+        return envelope(KIND_HEADER, json.dumps(self.to_json(), separators=(",", ":")).encode())
+
+
+@dataclass
+class FrameRecord:
+    frame_index: int
+    timestamp: float
+    keyframe: bool
+    ranges: Ranges
+    cameras: np.ndarray  # float32 (N,9)
+    msb: bytes
+    lsb: bytes
+
+    @property
+    def n_views(self) -> int:
+        return int(self.cameras.shape[0])
+
+    def to_bytes(self) -> bytes:
+        cams = np.ascontiguousarray(self.cameras, dtype="<f4")
+        if cams.ndim != 2 or cams.shape[1] != 9:
+            raise ValueError(f"cameras must be (N,9), got {cams.shape}")
+        fixed = FRAME_FIXED.pack(
+            self.frame_index, FLAG_KEYFRAME if self.keyframe else 0, float(self.timestamp),
+            cams.shape[0], 0, *self.ranges.as_array().tolist(),
+        )
+        payload = b"".join([fixed, cams.tobytes(), struct.pack("<II", len(self.msb), len(self.lsb)), self.msb, self.lsb])
+        return envelope(KIND_FRAME, payload)
+
+
+def envelope(kind: int, payload: bytes) -> bytes:
+    return ENVELOPE.pack(MAGIC, kind, FORMAT_VERSION, 0, len(payload), zlib.crc32(payload)) + payload
+
+
+def parse_envelope_header(buf: bytes | memoryview, max_payload: int = DEFAULT_MAX_PAYLOAD) -> tuple[int, int, int]:
+    """Check the first 16 bytes; return (kind, payload_length, crc). Raises RecordError."""
+    if len(buf) < ENVELOPE_SIZE:
+        raise TruncatedRecord(f"record envelope needs {ENVELOPE_SIZE} bytes, got {len(buf)}")
+    magic, kind, version, reserved, length, crc = ENVELOPE.unpack_from(buf, 0)
+    if magic != MAGIC:
+        raise CorruptRecord(f"bad magic {bytes(magic)!r} (expected {MAGIC!r}): not a tele360 record")
+    if version != FORMAT_VERSION:
+        raise UnsupportedVersion(f"record format version {version}; this reader knows {FORMAT_VERSION} (upgrade tele360)")
+    if kind not in (KIND_HEADER, KIND_FRAME):
+        raise MalformedRecord(f"unknown record kind 0x{kind:02x}")
+    if reserved != 0:
+        raise MalformedRecord(f"reserved envelope field is {reserved}, expected 0")
+    if length > max_payload:
+        raise RecordTooLarge(f"record payload of {length} bytes exceeds the limit of {max_payload} bytes")
+    return kind, length, crc
+
+
+def parse_record(buf: bytes | memoryview, max_payload: int = DEFAULT_MAX_PAYLOAD) -> tuple[StreamHeader | FrameRecord, int]:
+    """Parse one record at the start of ``buf``; return (record, bytes consumed)."""
+    kind, length, crc = parse_envelope_header(buf, max_payload)
+    end = ENVELOPE_SIZE + length
+    if len(buf) < end:
+        raise TruncatedRecord(f"record payload declares {length} bytes, only {len(buf) - ENVELOPE_SIZE} present")
+    payload = bytes(buf[ENVELOPE_SIZE:end])
+    if zlib.crc32(payload) != crc:
+        raise CorruptRecord("record checksum mismatch: the payload was damaged")
+    if kind == KIND_HEADER:
+        try:
+            d = json.loads(payload.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise MalformedRecord(f"stream header is not valid UTF-8 JSON: {e}") from e
+        return StreamHeader.from_json(d), end
+    return parse_frame_payload(payload), end
+
+
+def parse_frame_payload(payload: bytes) -> FrameRecord:
+    if len(payload) < FRAME_FIXED_SIZE:
+        raise MalformedRecord(f"frame payload of {len(payload)} bytes is shorter than its fixed part ({FRAME_FIXED_SIZE})")
+    index, flags, ts, n, reserved, *rng = FRAME_FIXED.unpack_from(payload, 0)
+    if n < 1 or n > MAX_VIEWS:
+        raise MalformedRecord(f"frame {index}: view count {n} outside 1..{MAX_VIEWS}")
+    if flags & ~FLAG_KEYFRAME:
+        raise MalformedRecord(f"frame {index}: unknown flags 0x{flags:x}")
+    off = FRAME_FIXED_SIZE
+    cam_bytes = 36 * n
+    if len(payload) < off + cam_bytes + 8:
+        raise MalformedRecord(f"frame {index}: payload too short for {n} cameras")
+    cams = np.frombuffer(payload, dtype="<f4", count=9 * n, offset=off).reshape(n, 9).astype(np.float32)
+    off += cam_bytes
+    msb_len, lsb_len = struct.unpack_from("<II", payload, off)
+    off += 8
+    if off + msb_len + lsb_len != len(payload):
+        raise MalformedRecord(
+            f"frame {index}: access-unit lengths {msb_len} + {lsb_len} do not match the payload ({len(payload) - off} bytes left)"
+        )
+    ranges = Ranges.from_array(rng)
+    if not (np.isfinite(ranges.as_array()).all() and np.isfinite(cams).all() and np.isfinite(ts)):
+        raise MalformedRecord(f"frame {index}: NaN or Inf in ranges, cameras or timestamp")
+    try:
+        ranges.validate()
+    except ValueError as e:
+        raise MalformedRecord(f"frame {index}: {e}") from e
+    msb = payload[off:off + msb_len]
+    lsb = payload[off + msb_len:]
+    return FrameRecord(index, ts, bool(flags & FLAG_KEYFRAME), ranges, cams, msb, lsb)
+
+
+def iter_records(buf: bytes, max_payload: int = DEFAULT_MAX_PAYLOAD):
+    """Parse a concatenation of records; stops with the error of the first bad one."""
+    off = 0
+    mv = memoryview(buf)
+    while off < len(buf):
+        rec, n = parse_record(mv[off:], max_payload)
+        yield rec
+        off += n
