@@ -11,10 +11,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..codec.decoder import DecodedPlanes
-from ..format.canvas import unpack_valid
+from ..format.canvas import fold_low_bytes, unpack_valid
 from ..format.gaussians import Gaussians
 from ..format.quantize import Codes, Ranges, dequantize
-from ..format.records import FrameRecord, StreamHeader
+from ..format.records import DecodedRecord, FrameRecord, StreamHeader
 
 
 @dataclass
@@ -75,3 +75,47 @@ class DecodedFrame:
 def reassemble(planes: DecodedPlanes, header: StreamHeader) -> DecodedFrame:
     view, pixel, codes = unpack_valid(planes.msb, planes.lsb, header.views, header.fold)
     return DecodedFrame(planes.record, header, view, pixel, codes)
+
+
+# ---- server-side decoded records (docs/FORMAT.md section 5.1) -------------------------
+def _valid_bytes(planes: DecodedPlanes, header: StreamHeader):
+    """(mask (N,H,W), (17, M) uint8 decoded canvas bytes of the valid pixels)."""
+    n, h, w = header.views, header.tile_height, header.tile_width
+    msb, lsb = planes.msb, planes.lsb
+    msb_x = msb[:h].reshape(h, n, w).transpose(1, 0, 2)
+    mask = msb_x != 0
+    v, y, x = np.nonzero(mask)
+    col = v.astype(np.intp) * w + x
+    row = y.astype(np.intp)
+    rows = [msb[row + r * h, col] for r in range(3)]
+    for r in range(5):
+        for c in range(3):
+            if (r, c) != (4, 2):
+                rows.append(lsb[c, row + r * h, col])
+    return mask, np.stack(rows) if rows[0].size else np.zeros((17, 0), np.uint8)
+
+
+def planes_to_decoded_record(planes: DecodedPlanes, header: StreamHeader) -> DecodedRecord:
+    """Pack a decoded frame for a viewer that cannot decode the codec itself."""
+    mask, valid = _valid_bytes(planes, header)
+    r = planes.record
+    bits = np.packbits(mask.reshape(-1), bitorder="little").tobytes()
+    return DecodedRecord(r.frame_index, r.timestamp, r.keyframe, r.ranges, r.cameras, int(valid.shape[1]),
+                         bits, np.ascontiguousarray(valid).tobytes())
+
+
+def reassemble_decoded(rec: DecodedRecord, header: StreamHeader) -> DecodedFrame:
+    """A server-decoded record -> the same DecodedFrame local decoding gives."""
+    n, h, w = header.views, header.tile_height, header.tile_width
+    mask = rec.mask(n, h, w)
+    v, y, x = np.nonzero(mask)
+    p = rec.plane_array()
+    high = p[0:3].T
+    low = p[3:6].T
+    if header.fold:
+        low = fold_low_bytes(high, low)
+    position = (high.astype(np.uint16) << 8) | low.astype(np.uint16)
+    codes = Codes(position, p[6:9].T.copy(), np.stack([p[15], p[9], p[10], p[11]], axis=-1),
+                  p[12:15].T.copy(), p[16].copy())
+    fr = FrameRecord(rec.frame_index, rec.timestamp, rec.keyframe, rec.ranges, rec.cameras, b"", b"")
+    return DecodedFrame(fr, header, v.astype(np.uint8), (y * w + x).astype(np.uint32), codes)

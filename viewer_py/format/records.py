@@ -41,6 +41,7 @@ MAGIC = b"T360"
 FORMAT_VERSION = 1
 KIND_HEADER = 0x48
 KIND_FRAME = 0x46
+KIND_DECODED = 0x44  # server-side decoded frame (docs/FORMAT.md section 5.1)
 ENVELOPE = struct.Struct("<4sBBHII")
 ENVELOPE_SIZE = ENVELOPE.size  # 16
 FRAME_FIXED = struct.Struct("<IIdHH8f")
@@ -165,6 +166,83 @@ class FrameRecord:
         return envelope(KIND_FRAME, payload)
 
 
+DECODED_PLANES = 17  # MSB X,Y,Z + LSB rows 0..4 x channels 0..2, minus the padding channel
+DECODED_SUB = struct.Struct("<III")  # valid count M, compression (0 none, 1 zlib), body length
+MAX_DECODED_BODY = 512 * 1024 * 1024
+
+
+@dataclass
+class DecodedRecord:
+    """A frame decoded by the server, for viewers without a decoder for the codec.
+
+    Body (zlib-compressed when ``compression == 1``): the mask as a bitset of N*H*W bits
+    (view-major, row-major, least significant bit first), then 17 planes of M bytes each,
+    one byte per valid Gaussian in compaction order: MSB X, MSB Y, MSB Z, then LSB
+    (row 0 ch 0, row 0 ch 1, row 0 ch 2, row 1 ch 0, ..., row 4 ch 0, row 4 ch 1).
+    These are the decoded canvas bytes themselves (still folded), so the browser's
+    reassembly reads them with unchanged meaning."""
+
+    frame_index: int
+    timestamp: float
+    keyframe: bool
+    ranges: Ranges
+    cameras: np.ndarray
+    count: int
+    mask_bits: bytes
+    planes: bytes  # 17 * count bytes
+
+    @property
+    def n_views(self) -> int:
+        return int(self.cameras.shape[0])
+
+    def to_bytes(self, compress: bool = True, level: int = 1) -> bytes:
+        cams = np.ascontiguousarray(self.cameras, dtype="<f4")
+        fixed = FRAME_FIXED.pack(self.frame_index, FLAG_KEYFRAME if self.keyframe else 0, float(self.timestamp),
+                                 cams.shape[0], 0, *self.ranges.as_array().tolist())
+        body = self.mask_bits + self.planes
+        if compress:
+            body = zlib.compress(body, level)
+        sub = DECODED_SUB.pack(self.count, 1 if compress else 0, len(body))
+        return envelope(KIND_DECODED, b"".join([fixed, cams.tobytes(), sub, body]))
+
+    def plane_array(self) -> np.ndarray:
+        """(17, M) uint8 view of the planes."""
+        return np.frombuffer(self.planes, np.uint8).reshape(DECODED_PLANES, self.count)
+
+    def mask(self, views: int, height: int, width: int) -> np.ndarray:
+        bits = np.unpackbits(np.frombuffer(self.mask_bits, np.uint8), bitorder="little")[: views * height * width]
+        return bits.astype(bool).reshape(views, height, width)
+
+
+def parse_decoded_payload(payload: bytes) -> DecodedRecord:
+    index, flags, ts, ranges, cams, off = _parse_frame_prefix(payload)
+    if len(payload) < off + DECODED_SUB.size:
+        raise MalformedRecord(f"decoded frame {index}: payload too short")
+    count, compression, body_len = DECODED_SUB.unpack_from(payload, off)
+    off += DECODED_SUB.size
+    if off + body_len != len(payload):
+        raise MalformedRecord(f"decoded frame {index}: body length {body_len} does not match the payload")
+    body = payload[off:]
+    if compression == 1:
+        try:
+            d = zlib.decompressobj()
+            body = d.decompress(body, MAX_DECODED_BODY)
+            if d.unconsumed_tail:
+                raise MalformedRecord(f"decoded frame {index}: body inflates beyond {MAX_DECODED_BODY} bytes")
+        except zlib.error as e:
+            raise MalformedRecord(f"decoded frame {index}: body does not inflate: {e}") from e
+    elif compression != 0:
+        raise MalformedRecord(f"decoded frame {index}: unknown compression {compression}")
+    planes_len = DECODED_PLANES * count
+    mask_len = len(body) - planes_len
+    if mask_len < 0:
+        raise MalformedRecord(f"decoded frame {index}: body of {len(body)} bytes cannot hold {count} Gaussians")
+    mask_bits = body[:mask_len]
+    if int(np.unpackbits(np.frombuffer(mask_bits, np.uint8)).sum()) != count:
+        raise MalformedRecord(f"decoded frame {index}: mask has a different number of set bits than the count {count}")
+    return DecodedRecord(index, ts, bool(flags & FLAG_KEYFRAME), ranges, cams, count, mask_bits, body[mask_len:])
+
+
 def envelope(kind: int, payload: bytes) -> bytes:
     return ENVELOPE.pack(MAGIC, kind, FORMAT_VERSION, 0, len(payload), zlib.crc32(payload)) + payload
 
@@ -178,7 +256,7 @@ def parse_envelope_header(buf: bytes | memoryview, max_payload: int = DEFAULT_MA
         raise CorruptRecord(f"bad magic {bytes(magic)!r} (expected {MAGIC!r}): not a tele360 record")
     if version != FORMAT_VERSION:
         raise UnsupportedVersion(f"record format version {version}; this reader knows {FORMAT_VERSION} (upgrade tele360)")
-    if kind not in (KIND_HEADER, KIND_FRAME):
+    if kind not in (KIND_HEADER, KIND_FRAME, KIND_DECODED):
         raise MalformedRecord(f"unknown record kind 0x{kind:02x}")
     if reserved != 0:
         raise MalformedRecord(f"reserved envelope field is {reserved}, expected 0")
@@ -202,10 +280,14 @@ def parse_record(buf: bytes | memoryview, max_payload: int = DEFAULT_MAX_PAYLOAD
         except (UnicodeDecodeError, json.JSONDecodeError) as e:
             raise MalformedRecord(f"stream header is not valid UTF-8 JSON: {e}") from e
         return StreamHeader.from_json(d), end
+    if kind == KIND_DECODED:
+        return parse_decoded_payload(payload), end
     return parse_frame_payload(payload), end
 
 
-def parse_frame_payload(payload: bytes) -> FrameRecord:
+def _parse_frame_prefix(payload: bytes):
+    """The fixed part and cameras shared by frame and decoded records; returns
+    (index, flags, ts, ranges, cameras, offset after cameras)."""
     if len(payload) < FRAME_FIXED_SIZE:
         raise MalformedRecord(f"frame payload of {len(payload)} bytes is shorter than its fixed part ({FRAME_FIXED_SIZE})")
     index, flags, ts, n, reserved, *rng = FRAME_FIXED.unpack_from(payload, 0)
@@ -219,12 +301,6 @@ def parse_frame_payload(payload: bytes) -> FrameRecord:
         raise MalformedRecord(f"frame {index}: payload too short for {n} cameras")
     cams = np.frombuffer(payload, dtype="<f4", count=9 * n, offset=off).reshape(n, 9).astype(np.float32)
     off += cam_bytes
-    msb_len, lsb_len = struct.unpack_from("<II", payload, off)
-    off += 8
-    if off + msb_len + lsb_len != len(payload):
-        raise MalformedRecord(
-            f"frame {index}: access-unit lengths {msb_len} + {lsb_len} do not match the payload ({len(payload) - off} bytes left)"
-        )
     ranges = Ranges.from_array(rng)
     if not (np.isfinite(ranges.as_array()).all() and np.isfinite(cams).all() and np.isfinite(ts)):
         raise MalformedRecord(f"frame {index}: NaN or Inf in ranges, cameras or timestamp")
@@ -232,6 +308,17 @@ def parse_frame_payload(payload: bytes) -> FrameRecord:
         ranges.validate()
     except ValueError as e:
         raise MalformedRecord(f"frame {index}: {e}") from e
+    return index, flags, ts, ranges, cams, off
+
+
+def parse_frame_payload(payload: bytes) -> FrameRecord:
+    index, flags, ts, ranges, cams, off = _parse_frame_prefix(payload)
+    msb_len, lsb_len = struct.unpack_from("<II", payload, off)
+    off += 8
+    if off + msb_len + lsb_len != len(payload):
+        raise MalformedRecord(
+            f"frame {index}: access-unit lengths {msb_len} + {lsb_len} do not match the payload ({len(payload) - off} bytes left)"
+        )
     msb = payload[off:off + msb_len]
     lsb = payload[off + msb_len:]
     return FrameRecord(index, ts, bool(flags & FLAG_KEYFRAME), ranges, cams, msb, lsb)

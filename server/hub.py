@@ -1,0 +1,251 @@
+"""Fan-out hub: one ``Stream`` per stream id, many ``Viewer`` queues per stream.
+
+Transports (WebSocket, WebRTC data channel, the server-side decoder) all subscribe here:
+
+    viewer = stream.subscribe(transport="ws")
+    try:
+        while True:
+            item = await viewer.get()      # Item(kind="header"|"frame", data=bytes, ...)
+            await send(item.data)
+            viewer.mark_sent(item)
+    finally:
+        stream.unsubscribe(viewer)
+
+Rules (design notes section 6):
+- A late joiner starts at once from the latest keyframe: the stream keeps the current GOP
+  and replays it to every new viewer, after the stream header.
+- A slow viewer never slows the producer or the other viewers: ``publish`` only appends to
+  bounded per-viewer queues. When one overflows, that viewer's queue is emptied and it
+  skips to the next keyframe (a P-frame without its reference is garbage).
+"""
+from __future__ import annotations
+
+import asyncio
+import collections
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from viewer_py.format.records import FrameRecord, StreamHeader
+
+DEFAULT_QUEUE_FRAMES = 90  # 3 s at 30 fps: longer than a GOP, so a joiner's replay fits
+LATENCY_WINDOW = 2000
+
+
+@dataclass
+class Item:
+    kind: str  # "header" | "frame"
+    data: bytes
+    frame_index: int = -1
+    keyframe: bool = False
+    capture_ts: float = 0.0
+    ingest_ns: int = 0  # time.monotonic_ns() when the server received it
+
+
+class Viewer:
+    """One subscriber's bounded queue."""
+
+    _ids = 0
+
+    def __init__(self, stream: "Stream", maxsize: int, transport: str, decoded: bool = False):
+        Viewer._ids += 1
+        self.id = Viewer._ids
+        self.stream = stream
+        self.maxsize = maxsize
+        self.transport = transport
+        self.decoded = decoded
+        self.queue: collections.deque[Item] = collections.deque()
+        self.waiting_for_keyframe = False
+        self.dropped = 0
+        self.sent = 0
+        self.bytes_sent = 0
+        self.closed = False
+        self._event = asyncio.Event()
+        self.connected_at = time.time()
+
+    def offer(self, item: Item) -> None:
+        if self.closed:
+            return
+        if item.kind == "header":
+            # A new header resets the viewer's decoder: frames queued before it are useless.
+            self.dropped += sum(1 for i in self.queue if i.kind == "frame")
+            self.queue.clear()
+            self.queue.append(item)
+            self.waiting_for_keyframe = True
+            self._event.set()
+            return
+        if self.waiting_for_keyframe:
+            if not item.keyframe:
+                self.dropped += 1
+                return
+            self.waiting_for_keyframe = False
+        if sum(1 for i in self.queue if i.kind == "frame") >= self.maxsize:
+            # Overflow: drop what is queued (keeping a pending header) and wait for a keyframe.
+            headers = [i for i in self.queue if i.kind == "header"]
+            self.dropped += len(self.queue) - len(headers) + 1
+            self.queue.clear()
+            self.queue.extend(headers)
+            self.waiting_for_keyframe = not item.keyframe
+            if item.keyframe:
+                self.queue.append(item)
+            self._event.set()
+            return
+        self.queue.append(item)
+        self._event.set()
+
+    async def get(self) -> Item:
+        while not self.queue:
+            if self.closed:
+                raise ConnectionAbortedError("viewer closed")
+            self._event.clear()
+            await self._event.wait()
+        return self.queue.popleft()
+
+    def mark_sent(self, item: Item) -> None:
+        self.sent += 1
+        self.bytes_sent += len(item.data)
+        if item.kind == "frame" and item.ingest_ns:
+            self.stream.latencies_ms.append((time.monotonic_ns() - item.ingest_ns) / 1e6)
+
+    def close(self) -> None:
+        self.closed = True
+        self._event.set()
+
+    def stats(self) -> dict:
+        return {
+            "id": self.id, "transport": self.transport, "decoded": self.decoded,
+            "queue_depth": sum(1 for i in self.queue if i.kind == "frame"), "dropped": self.dropped,
+            "sent": self.sent, "bytes_sent": self.bytes_sent, "waiting_for_keyframe": self.waiting_for_keyframe,
+        }
+
+
+class OutOfOrderRecord(ValueError):
+    pass
+
+
+class Stream:
+    """One live stream: its header, its current GOP, its viewers and its statistics."""
+
+    def __init__(self, stream_id: str, header: StreamHeader, source: str, queue_frames: int = DEFAULT_QUEUE_FRAMES):
+        self.id = stream_id
+        self.source = source  # "demo" | "recording" | "ingest"
+        self.queue_frames = queue_frames
+        self.viewers: set[Viewer] = set()
+        self.gop: list[Item] = []
+        self.latencies_ms: collections.deque[float] = collections.deque(maxlen=LATENCY_WINDOW)
+        self.frames_in = 0
+        self.bytes_in = 0
+        self._recent: collections.deque[tuple[float, int]] = collections.deque(maxlen=300)  # (time, bytes)
+        self.last_frame_index: int | None = None
+        self.producer_connected = source != "ingest"
+        self.listeners: list = []  # callables(item) run on publish (recorders, decoders)
+        self.controls = None  # a playback controller for recording-backed streams (or None)
+        self.set_header(header)
+
+    # ---- producer side ----------------------------------------------------------------
+    def set_header(self, header: StreamHeader) -> None:
+        """(Re)start the stream with ``header``; viewers get it and resync at a keyframe."""
+        self.header = header
+        self.header_item = Item("header", header.to_bytes())
+        self.gop = []
+        self.last_frame_index = None
+        for v in list(self.viewers):
+            v.offer(self.header_item)
+        for fn in self.listeners:
+            fn(self.header_item)
+
+    def restart_sequence(self) -> None:
+        """A producer reconnected (or a recording looped): frame numbers may start over and
+        viewers resume at the next keyframe."""
+        self.last_frame_index = None
+        self.gop = []
+        for v in self.viewers:
+            v.waiting_for_keyframe = True
+
+    def publish(self, data: bytes, record: FrameRecord) -> Item:
+        """Fan one frame record out to every viewer. Never blocks."""
+        if self.last_frame_index is not None and record.frame_index <= self.last_frame_index:
+            raise OutOfOrderRecord(
+                f"frame {record.frame_index} arrived after frame {self.last_frame_index}: records must have increasing frame indices"
+            )
+        if record.n_views != self.header.views:
+            raise ValueError(f"frame {record.frame_index} has {record.n_views} views, the stream header says {self.header.views}")
+        item = Item("frame", data, record.frame_index, record.keyframe, record.timestamp, time.monotonic_ns())
+        self.last_frame_index = record.frame_index
+        if record.keyframe:
+            self.gop = [item]
+        elif self.gop:
+            self.gop.append(item)
+        self.frames_in += 1
+        self.bytes_in += len(data)
+        self._recent.append((time.monotonic(), len(data)))
+        for v in list(self.viewers):
+            v.offer(item)
+        for fn in self.listeners:
+            fn(item)
+        return item
+
+    # ---- viewer side ------------------------------------------------------------------
+    def subscribe(self, transport: str = "ws", maxsize: int | None = None, decoded: bool = False) -> Viewer:
+        v = Viewer(self, maxsize or self.queue_frames, transport, decoded)
+        v.offer(self.header_item)
+        for item in self.gop:  # late joiner: start at once from the latest keyframe
+            v.offer(item)
+        if not self.gop:
+            v.waiting_for_keyframe = True
+        self.viewers.add(v)
+        return v
+
+    def unsubscribe(self, viewer: Viewer) -> None:
+        viewer.close()
+        self.viewers.discard(viewer)
+
+    # ---- stats ------------------------------------------------------------------------
+    def ingest_rates(self) -> tuple[float, float]:
+        """(frames per second, bits per second) over the last few seconds."""
+        now = time.monotonic()
+        recent = [(t, b) for t, b in self._recent if now - t <= 5.0]
+        if len(recent) < 2:
+            return 0.0, 0.0
+        span = max(recent[-1][0] - recent[0][0], 1e-6)
+        return (len(recent) - 1) / span, 8 * sum(b for _, b in recent[1:]) / span
+
+    def stats(self) -> dict:
+        fps, bps = self.ingest_rates()
+        lat = np.array(self.latencies_ms) if self.latencies_ms else None
+        return {
+            "id": self.id, "source": self.source, "producer_connected": self.producer_connected,
+            "codec": self.header.codec, "views": self.header.views,
+            "tile": [self.header.tile_width, self.header.tile_height], "fps": self.header.fps,
+            "profile": self.header.profile, "ingest_fps": round(fps, 2), "bitrate_bps": round(bps),
+            "frames_in": self.frames_in, "bytes_in": self.bytes_in, "last_frame_index": self.last_frame_index,
+            "gop_cached": len(self.gop), "viewers": [v.stats() for v in self.viewers],
+            "server_latency_ms": None if lat is None else {
+                "p50": round(float(np.percentile(lat, 50)), 3), "p99": round(float(np.percentile(lat, 99)), 3),
+                "samples": int(lat.size)},
+        }
+
+    def close(self) -> None:
+        for v in list(self.viewers):
+            v.close()
+        self.viewers.clear()
+
+
+class Hub:
+    """All streams of a server."""
+
+    def __init__(self):
+        self.streams: dict[str, Stream] = {}
+
+    def get(self, stream_id: str) -> Stream | None:
+        return self.streams.get(stream_id)
+
+    def add(self, stream: Stream) -> Stream:
+        self.streams[stream.id] = stream
+        return stream
+
+    def remove(self, stream_id: str) -> None:
+        s = self.streams.pop(stream_id, None)
+        if s:
+            s.close()
