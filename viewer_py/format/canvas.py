@@ -79,12 +79,9 @@ def pack(codes: Codes, mask: np.ndarray, fold: bool) -> tuple[np.ndarray, np.nda
 def unpack(msb: np.ndarray, lsb_planes: np.ndarray, views: int, fold: bool) -> tuple[np.ndarray, Codes]:
     """Decoded planes -> (mask (N,H,W), per-pixel Codes shaped (N,H,W,...)).
 
-    ``msb``: (3H, NW) uint8. ``lsb_planes``: (3, 5H, NW) uint8 (planar, as a decoder
-    returns them) or (5H, NW, 3) (interleaved)."""
-    if lsb_planes.ndim == 3 and lsb_planes.shape[0] == 3 and lsb_planes.shape[-1] != 3:
-        lsb = np.moveaxis(lsb_planes, 0, -1)
-    else:
-        lsb = lsb_planes
+    ``msb``: (3H, NW) uint8. ``lsb_planes``: (3, 5H, NW) uint8, planar as a decoder
+    returns them (``np.moveaxis(lsb, -1, 0)`` of a packed canvas)."""
+    lsb = np.moveaxis(lsb_planes, 0, -1)
     hi = _canvas_to_tiles(msb, MSB_ROWS, views)  # (3,N,H,W)
     lt = _canvas_to_tiles(lsb, LSB_ROWS, views)  # (5,N,H,W,3)
     mask = hi[0] != 0
@@ -104,10 +101,7 @@ def unpack_valid(msb: np.ndarray, lsb_planes: np.ndarray, views: int, fold: bool
     Vectorised: gathers directly from the canvases instead of unpacking every pixel."""
     h = msb.shape[0] // MSB_ROWS
     w = msb.shape[1] // views
-    if lsb_planes.ndim == 3 and lsb_planes.shape[0] == 3 and lsb_planes.shape[-1] != 3:
-        planes = lsb_planes
-    else:
-        planes = np.moveaxis(lsb_planes, -1, 0)
+    planes = lsb_planes  # planar (3, 5H, NW)
     # MSB X row as (N,H,W): the empty-pixel rule reads only this lossless byte.
     msb_x = msb[:h].reshape(h, views, w).transpose(1, 0, 2)
     v, y, x = np.nonzero(msb_x)

@@ -23,9 +23,11 @@ CODE_MAX = 65535
 X_SPAN = CODE_MAX - X_CODE_MIN  # 65279 steps across the X range
 YZ_SPAN = CODE_MAX  # 65535 steps across the Y and Z ranges
 
-# Keyframe ranges are widened by this fraction of their extent (each side) so that a
-# moving performer stays inside them for the rest of the GOP.
-DEFAULT_RANGE_MARGIN = 0.10
+# Keyframe position ranges are widened on each side by this fraction of their LARGEST
+# extent (a thin axis, e.g. a person's depth, grows most when a leg or arm swings out),
+# so a moving performer stays inside them for the rest of the GOP. Log-scale ranges are
+# widened by the same fraction of their own extent.
+DEFAULT_RANGE_MARGIN = 0.25
 MIN_EXTENT = 1e-3  # world units / log units: keeps a degenerate (flat) range invertible
 
 
@@ -63,11 +65,13 @@ class Ranges:
 
 
 def compute_ranges(positions: np.ndarray, log_scales: np.ndarray, margin: float = DEFAULT_RANGE_MARGIN) -> Ranges:
-    """Ranges covering the given valid attributes, widened by ``margin`` of the extent."""
+    """Ranges covering the given valid attributes, widened by ``margin`` (see above)."""
     lo = positions.min(axis=0).astype(np.float64)
     hi = positions.max(axis=0).astype(np.float64)
-    ext = np.maximum(hi - lo, MIN_EXTENT)
+    ext = max(float((hi - lo).max()), MIN_EXTENT)
     lo, hi = lo - margin * ext, hi + margin * ext
+    thin = hi - lo < MIN_EXTENT  # margin 0 on a flat axis: keep the range invertible
+    lo, hi = np.where(thin, lo - MIN_EXTENT, lo), np.where(thin, hi + MIN_EXTENT, hi)
     slo, shi = float(log_scales.min()), float(log_scales.max())
     sext = max(shi - slo, MIN_EXTENT)
     slo, shi = slo - margin * sext, shi + margin * sext

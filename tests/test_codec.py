@@ -1,0 +1,107 @@
+"""Codec round trips through real libx265 / libvpx-vp9 encoders and FFmpeg decoders."""
+import numpy as np
+import pytest
+
+from tests.maps_factory import smooth_maps
+from viewer_py.codec.decoder import DecodeError, StreamDecoder
+from viewer_py.codec.encoder import StreamEncoder
+from viewer_py.decode.reassemble import reassemble
+from viewer_py.format.canvas import pack
+from viewer_py.format.quantize import position_step
+from viewer_py.format.records import FrameRecord, parse_record
+from viewer_py.synth.performer import SyntheticPerformer
+
+
+def run(frames, **kw):
+    """Encode then decode; return [(maps, encoder codes, packed msb, record, decoded frame)]."""
+    first = frames[0]
+    enc = StreamEncoder(first.n_views, first.width, first.height, **kw)
+    dec = StreamDecoder(enc.header)
+    out = []
+    for m in frames:
+        recs = enc.encode(m)
+        assert len(recs) == 1, "zero latency: one record per frame, at once"
+        rec, _ = parse_record(recs[0])
+        msb, _ = pack(enc.last_codes, m.mask, enc.fold)
+        (planes,) = dec.decode(rec)
+        out.append((m, enc.last_codes, msb, rec, planes, reassemble(planes, enc.header)))
+    assert enc.flush() == [] and dec.flush() == []
+    return enc, out
+
+
+@pytest.fixture(scope="module")
+def performer_frames():
+    p = SyntheticPerformer("tiny")
+    return [p.frame(i) for i in range(6)]
+
+
+@pytest.mark.parametrize("codec", ["hevc", "vp9"])
+@pytest.mark.parametrize("fold", [True, False])
+def test_lossless_lsb_decodes_every_code_exactly(codec, fold, performer_frames):
+    enc, out = run(performer_frames, codec=codec, qp=0, gop=3, fold=fold)
+    for m, codes, msb, rec, planes, fr in out:
+        assert fr.codes.equals(codes)
+        v, y, x = np.nonzero(m.mask)
+        assert np.array_equal(fr.view, v) and np.array_equal(fr.pixel, y * m.width + x)
+
+
+@pytest.mark.parametrize("codec", ["hevc", "vp9"])
+def test_lossy_lsb_keeps_the_set_of_gaussians_and_bounds_position_error(codec, performer_frames):
+    enc, out = run(performer_frames, codec=codec, qp=28, gop=3)
+    worst = 0
+    for m, codes, msb, rec, planes, fr in out:
+        assert np.array_equal(planes.msb, msb), "the MSB plane is lossless"
+        v, y, x = np.nonzero(m.mask)
+        assert np.array_equal(fr.view, v) and np.array_equal(fr.pixel, y * m.width + x)
+        err = np.abs(fr.codes.position.astype(int) - codes.position.astype(int))
+        assert err.max() <= 255, "the high byte is exact, so the error stays within one low byte"
+        worst = max(worst, int(err.max()))
+        g = fr.gaussians()
+        world_err = np.abs(g.positions - m.positions[m.mask]).max(axis=0)
+        assert (world_err <= (err.max() + 0.5) * position_step(rec.ranges) + 1e-6).all()
+    assert worst > 0, "QP 28 is lossy: some error is expected (else the test is not testing)"
+
+
+def test_keyframes_are_aligned_and_ranges_change_only_at_keyframes(performer_frames):
+    enc, out = run(performer_frames * 2, codec="hevc", qp=28, gop=4, range_mode="keyframe")
+    keys = [rec.keyframe for *_, rec, _, _ in out]
+    assert keys == [i % 4 == 0 for i in range(len(out))]
+    for i in range(1, len(out)):
+        if not out[i][3].keyframe:
+            assert out[i][3].ranges == out[i - 1][3].ranges
+
+
+def test_per_frame_ranges_change_every_frame(performer_frames):
+    enc, out = run(performer_frames, codec="vp9", qp=28, gop=30, range_mode="frame")
+    ranges = [rec.ranges for *_, rec, _, _ in out]
+    assert all(a != b for a, b in zip(ranges, ranges[1:]))
+
+
+def test_leaving_the_ranges_forces_a_keyframe_in_both_streams():
+    frames = [smooth_maps(frame=i) for i in range(4)]
+    for f in frames[2:]:
+        f.positions[..., 1] += 5.0  # the performer jumps far outside the keyframe's box
+    enc, out = run(frames, codec="hevc", qp=28, gop=30)
+    assert [rec.keyframe for *_, rec, _, _ in out] == [True, False, True, False]
+    assert enc.forced_keyframes == 1
+
+
+def test_decoder_waits_for_a_keyframe_and_reports_garbage(performer_frames):
+    enc = StreamEncoder(2, 64, 64, codec="hevc", qp=28, gop=3)
+    recs = [parse_record(enc.encode(m)[0])[0] for m in performer_frames[:5]]
+    dec = StreamDecoder(enc.header)
+    assert dec.decode(recs[1]) == [] and dec.decode(recs[2]) == [] and dec.skipped == 2
+    assert len(dec.decode(recs[3])) == 1  # frame 3 is the next keyframe
+    bad = FrameRecord(9, 0.0, True, recs[0].ranges, recs[0].cameras, b"\x00\x00\x01garbage" * 10, b"junk")
+    with pytest.raises(DecodeError):
+        StreamDecoder(enc.header).decode(bad)
+
+
+def test_encoder_refuses_bad_parameters_and_mismatched_frames():
+    with pytest.raises(ValueError, match="QP"):
+        StreamEncoder(2, 64, 64, qp=60)
+    with pytest.raises(ValueError, match="codec"):
+        StreamEncoder(2, 64, 64, codec="mpeg2")
+    enc = StreamEncoder(2, 64, 64, codec="vp9")
+    with pytest.raises(ValueError, match="stream is 2 x 64x64"):
+        enc.encode(smooth_maps(n=3))
