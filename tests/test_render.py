@@ -12,7 +12,7 @@ import pytest
 from viewer_py.format.gaussians import Gaussians
 from viewer_py.render.camera import Camera
 from viewer_py.render.projection import (
-    NEAR_PLANE, covariance_3d, depth_keys, project, sort_back_to_front,
+    NEAR_PLANE, argsort_u32_stable, covariance_3d, depth_keys, project, sort_back_to_front,
 )
 from viewer_py.render.reference import psnr, quantize, rasterize, render_reference
 
@@ -259,6 +259,12 @@ def test_sort_back_to_front_keys_and_ties():
     # reverse of a stable ascending sort = the reference's front-to-back order reversed
     assert list(order[::-1]) == list(np.argsort(f, kind="stable"))
     assert sort_back_to_front(np.zeros(0)).shape == (0,)
+    # the two-digit radix argsort equals numpy's stable argsort on many ties
+    rng = np.random.default_rng(5)
+    keys = rng.integers(0, 2**32, size=20000, dtype=np.uint64).astype(np.uint32)
+    keys[::3] = keys[1::3][: len(keys[::3])]  # plenty of equal keys
+    keys[:100] = np.uint32(0x12340000) + rng.integers(0, 3, 100).astype(np.uint32)
+    np.testing.assert_array_equal(argsort_u32_stable(keys), np.argsort(keys, kind="stable"))
 
 
 # ---------------------------------------------------------------------------------------
@@ -335,6 +341,51 @@ def test_gl_matches_reference_near(gl):
 def test_gl_matches_reference_dense_disc(gl):
     rng = np.random.default_rng(13)
     _compare(gl, scene_disc(rng), Camera.orbit(15, 25, 2.6, width=160, height=144), (0.2, 0.2, 0.2))
+
+
+def _load_inria_ply(path) -> Gaussians:
+    """Minimal reader of a binary INRIA 3DGS PLY (float properties only, f_dc colours, logit
+    opacities, log scales, wxyz rotations): enough for the shared donut asset."""
+    data = path.read_bytes()
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    head = data[:end].decode("ascii").splitlines()
+    n = int(next(ln for ln in head if ln.startswith("element vertex")).split()[-1])
+    names = [ln.split()[-1] for ln in head if ln.startswith("property")]
+    assert all(ln.split()[1] == "float" for ln in head if ln.startswith("property"))
+    a = np.frombuffer(data, dtype="<f4", count=n * len(names), offset=end).reshape(n, len(names))
+    c = {k: a[:, i].astype(np.float64) for i, k in enumerate(names)}
+    sh_c0 = 0.28209479177387814
+    col = np.clip(0.5 + sh_c0 * np.stack([c["f_dc_0"], c["f_dc_1"], c["f_dc_2"]], 1), 0, 1)
+    q = np.stack([c[f"rot_{i}"] for i in range(4)], 1)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return make(np.stack([c["x"], c["y"], c["z"]], 1), np.exp(np.stack([c[f"scale_{i}"] for i in range(3)], 1)),
+                q, col, 1 / (1 + np.exp(-c["opacity"])))
+
+
+def test_gl_matches_reference_trained_donut(gl, shared_assets):
+    """A real trained 3DGS scene (45,624 Gaussians, shared/assets)."""
+    g = _load_inria_ply(shared_assets / "donut_3dgs.ply")
+    assert len(g) == 45624
+    ctr = np.median(g.positions, axis=0)
+    cam = Camera.look_at(ctr + np.array([0.0, -0.3, 0.2]), ctr, up=(0, 0, 1), width=128, height=128)
+    _compare(gl, g, cam, (1.0, 1.0, 1.0))
+
+
+def test_gl_performer_matches_ground_truth(gl):
+    """The synthetic performer's Gaussian maps, rendered from its own camera, look like its
+    independent ray caster's picture (checks camera, pixel and orientation conventions
+    end to end); upside down they clearly do not."""
+    from viewer_py.synth.performer import SyntheticPerformer
+
+    perf = SyntheticPerformer("tiny")
+    g = Gaussians.from_maps(perf.frame(0))
+    cam = perf.camera(0)
+    img = gl(cam.width, cam.height).render(g, cam)
+    gt = np.asarray(perf.ground_truth(0, cam))[..., :3]
+    good, flipped = psnr(img, gt), psnr(img[::-1], gt)
+    assert good > 20 and good > flipped + 3, (good, flipped)
+    _, _, ref8 = render_reference(g, cam)
+    assert psnr(img, ref8) >= 40
 
 
 def test_gl_single_gaussian_centroid_is_pixel_centre_convention(gl):

@@ -52,7 +52,11 @@ def _missing_library_report() -> str:
     if not any(Path(p).exists() for p in ("/usr/share/glvnd/egl_vendor.d/50_mesa.json",
                                           "/etc/glvnd/egl_vendor.d/50_mesa.json")):
         missing.append("Mesa's EGL vendor library libEGL_mesa.so.0 (Debian package libegl-mesa0)")
-    return "; ".join(missing) if missing else "no library found missing"
+    if missing:
+        return "Missing: " + "; ".join(missing)
+    return ("The libraries look present, but EGL found no usable device: check that Mesa's EGL "
+            "vendor file (/usr/share/glvnd/egl_vendor.d/50_mesa.json, package libegl-mesa0) is "
+            "installed and that __EGL_VENDOR_LIBRARY_FILENAMES / EGL_PLATFORM are not overriding it")
 
 
 def shader_dir() -> Path:
@@ -82,7 +86,7 @@ def create_context():
     except Exception as e:  # glcontext raises plain Exceptions with the loader's text
         raise RendererUnavailable(
             f"cannot create a headless OpenGL context with EGL ({type(e).__name__}: {e}). "
-            f"Missing: {_missing_library_report()}. To fix: {_INSTALL_HINT}."
+            f"{_missing_library_report()}. To fix: {_INSTALL_HINT}."
         ) from e
 
 
