@@ -46,6 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     except (RecordError, ValueError, FileNotFoundError, KeyError) as e:
         print(f"tele360 {args.command}: error: {e}", file=sys.stderr)
         return 1
+    except BrokenPipeError:  # output piped into head & co.
+        return 0
     except KeyboardInterrupt:
         print(f"tele360 {args.command}: interrupted", file=sys.stderr)
         return 130

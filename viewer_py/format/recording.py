@@ -167,7 +167,10 @@ class RecordingReader:
                 rows.append((rec.frame_index, 1 if rec.keyframe else 0, off, n))
         idx = np.array(rows, dtype=INDEX_DTYPE)
         if write and self.report.torn_tail_bytes == 0:
-            write_index(self.path, idx, size)
+            try:
+                write_index(self.path, idx, size)
+            except OSError as e:  # a read-only folder: the in-memory index still works
+                log.info("could not write the index for %s (%s); using it in memory", self.path, e)
         return idx
 
     # ---- access ---------------------------------------------------------------------

@@ -1,0 +1,119 @@
+"""Export a recording to two standard MP4 files plus a JSON-lines metadata file, and back.
+
+The access units are remuxed, never re-encoded: ``msb.mp4`` and ``lsb.mp4`` play in any
+player that knows the codec (the pictures are the raw canvases) and ffprobe/ffmpeg read
+them; ``frames.jsonl`` carries the stream header (first line) and each frame's metadata.
+
+Remuxing goes through an elementary-stream file (Annex B for HEVC, IVF for VP9, OBU for
+AV1) that FFmpeg's demuxer parses: that gives the MP4 muxer the codec parameters (hvcC,
+vpcC) it needs without hand-writing those boxes.
+"""
+from __future__ import annotations
+
+import json
+import struct
+import tempfile
+from fractions import Fraction
+from pathlib import Path
+
+import av
+import numpy as np
+
+from ..format.quantize import Ranges
+from ..format.records import FrameRecord, StreamHeader
+from ..format.recording import RecordingReader, RecordingWriter
+
+ES_FORMATS = {"hevc": ("hevc", ".hevc"), "vp9": ("ivf", ".ivf"), "av1": ("obu", ".obu")}
+TO_ANNEXB = {"hevc": "hevc_mp4toannexb"}
+
+
+def _write_ivf(path: Path, frames: list[bytes], width: int, height: int, fps: Fraction) -> None:
+    with open(path, "wb") as f:
+        f.write(struct.pack("<4sHH4sHHIIII", b"DKIF", 0, 32, b"VP90", width, height, fps.numerator, fps.denominator, len(frames), 0))
+        for i, data in enumerate(frames):
+            f.write(struct.pack("<IQ", len(data), i))
+            f.write(data)
+
+
+def _remux_to_mp4(es_path: Path, es_format: str, out_path: Path, fps: Fraction, n: int) -> None:
+    with av.open(str(es_path), format=es_format) as src, av.open(str(out_path), "w", format="mp4") as dst:
+        ist = src.streams.video[0]
+        ost = dst.add_stream_from_template(ist)
+        ost.time_base = 1 / fps
+        for i, pkt in enumerate(p for p in src.demux(ist) if p.size):
+            pkt.stream = ost
+            pkt.pts = pkt.dts = i
+            pkt.time_base = 1 / fps
+            dst.mux(pkt)
+
+
+def export_mp4(recording: str | Path, out_dir: str | Path, progress: bool = True) -> dict:
+    """Write ``out_dir/msb.mp4``, ``lsb.mp4`` and ``frames.jsonl``. Returns a summary."""
+    from tqdm import tqdm
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    with RecordingReader(recording) as r:
+        h = r.header
+        fps = Fraction(h.fps).limit_denominator(1001)
+        es_format, ext = ES_FORMATS[h.codec]
+        msb_units, lsb_units = [], []
+        with open(out / "frames.jsonl", "w") as meta:
+            meta.write(json.dumps({"header": h.to_json()}) + "\n")
+            for rec in tqdm(r, total=len(r), desc="exporting", unit="frame", disable=not progress):
+                msb_units.append(rec.msb)
+                lsb_units.append(rec.lsb)
+                meta.write(json.dumps({
+                    "frame_index": rec.frame_index, "timestamp": rec.timestamp, "keyframe": rec.keyframe,
+                    "ranges": [float(v) for v in rec.ranges.as_array()],
+                    "cameras": [[float(v) for v in row] for row in rec.cameras],
+                }) + "\n")
+    if not msb_units:
+        raise ValueError(f"{recording}: holds no frames to export")
+    (mh, mw), (lh, lw) = (3 * h.tile_height, h.views * h.tile_width), (5 * h.tile_height, h.views * h.tile_width)
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, units, (hh, ww) in (("msb", msb_units, (mh, mw)), ("lsb", lsb_units, (lh, lw))):
+            es = Path(tmp) / (name + ext)
+            if es_format == "ivf":
+                _write_ivf(es, units, ww, hh, fps)
+            else:
+                es.write_bytes(b"".join(units))
+            _remux_to_mp4(es, es_format, out / f"{name}.mp4", fps, len(units))
+    return {"frames": len(msb_units), "files": [str(out / n) for n in ("msb.mp4", "lsb.mp4", "frames.jsonl")]}
+
+
+def _mp4_units(path: Path, codec: str) -> list[bytes]:
+    with av.open(str(path)) as src:
+        st = src.streams.video[0]
+        bsf = None
+        if codec in TO_ANNEXB:
+            bsf = av.bitstream.BitStreamFilterContext(TO_ANNEXB[codec], st)
+        units = []
+        for pkt in src.demux(st):
+            pkts = bsf.filter(pkt) if bsf is not None else ([pkt] if pkt.size else [])
+            units.extend(bytes(p) for p in pkts if p.size)
+        if bsf is not None:
+            units.extend(bytes(p) for p in bsf.filter(None) if p.size)
+        return units
+
+
+def import_mp4(in_dir: str | Path, recording: str | Path) -> dict:
+    """Read an export back into a recording (the same frames, metadata and pictures)."""
+    d = Path(in_dir)
+    for name in ("msb.mp4", "lsb.mp4", "frames.jsonl"):
+        if not (d / name).is_file():
+            raise FileNotFoundError(f"{d / name}: missing (an export holds msb.mp4, lsb.mp4 and frames.jsonl)")
+    lines = (d / "frames.jsonl").read_text().splitlines()
+    try:
+        header = StreamHeader.from_json(json.loads(lines[0])["header"])
+        metas = [json.loads(line) for line in lines[1:] if line.strip()]
+    except (json.JSONDecodeError, KeyError, IndexError) as e:
+        raise ValueError(f"{d / 'frames.jsonl'}: not an export's metadata file ({e})") from e
+    msb, lsb = _mp4_units(d / "msb.mp4", header.codec), _mp4_units(d / "lsb.mp4", header.codec)
+    if not (len(msb) == len(lsb) == len(metas)):
+        raise ValueError(f"{d}: {len(msb)} MSB and {len(lsb)} LSB access units for {len(metas)} metadata lines")
+    with RecordingWriter(recording, header) as w:
+        for m, a, b in zip(metas, msb, lsb):
+            w.append(FrameRecord(int(m["frame_index"]), float(m["timestamp"]), bool(m["keyframe"]),
+                                 Ranges.from_array(m["ranges"]), np.asarray(m["cameras"], np.float32), a, b))
+    return {"frames": len(metas)}

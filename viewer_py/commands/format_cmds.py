@@ -1,0 +1,195 @@
+"""``tele360 synth | encode | decode | inspect | export-mp4 | import-mp4``."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def register(sub) -> None:
+    p = sub.add_parser("synth", help="write Gaussian maps of the built-in synthetic performer",
+                       description="Write frame_NNNNNN.npz Gaussian maps of the animated synthetic performer.")
+    p.add_argument("-o", "--output", required=True, help="output folder (created)")
+    p.add_argument("--profile", default="tiny", help="tiny (2x64^2), default (4x512^2) or paper (6x1024^2); default: tiny")
+    p.add_argument("--frames", type=int, default=30, help="number of frames (default 30)")
+    p.add_argument("--start", type=int, default=0, help="first frame index (default 0)")
+    p.set_defaults(handler=cmd_synth)
+
+    p = sub.add_parser("encode", help="encode Gaussian maps (or the synthetic performer) into a recording",
+                       description="Encode a folder of Gaussian maps into a .t360 recording (two video streams).")
+    p.add_argument("maps", help="folder of frame_NNNNNN.npz files, or synth:PROFILE[:FRAMES] for the built-in performer")
+    p.add_argument("-o", "--output", required=True, help="recording file to write (.t360); must not exist")
+    p.add_argument("--codec", default="hevc", choices=["hevc", "vp9", "av1"], help="video codec (default hevc)")
+    p.add_argument("--qp", type=int, default=28, help="LSB quantizer 0..51, 0 = lossless (default 28); VP9 uses its 0..63 scale")
+    p.add_argument("--gop", type=int, default=30, help="frames per GOP; keyframes at the same frames in both streams (default 30)")
+    p.add_argument("--fps", type=float, default=None, help="frame rate (default: the profile's, or 30)")
+    fold = p.add_mutually_exclusive_group()
+    fold.add_argument("--fold", dest="fold", action="store_true", default=True, help="fold position low bytes (default)")
+    fold.add_argument("--no-fold", dest="fold", action="store_false", help="plain split of position bytes")
+    p.add_argument("--range-mode", default="keyframe", choices=["keyframe", "frame"],
+                   help="quantization ranges change only at keyframes (default) or every frame")
+    p.add_argument("--hardware", default="auto", choices=["auto", "never", "require"],
+                   help="use hevc_nvenc when usable (auto), never, or fail without it")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.set_defaults(handler=cmd_encode)
+
+    p = sub.add_parser("decode", help="decode a recording back into Gaussian maps",
+                       description="Decode a recording into frame_NNNNNN.npz Gaussian maps (same format as the input).")
+    p.add_argument("recording")
+    p.add_argument("-o", "--output", required=True, help="output folder (created)")
+    p.add_argument("--start", type=int, default=None, help="first frame index to write")
+    p.add_argument("--stop", type=int, default=None, help="last frame index to write (inclusive)")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.set_defaults(handler=cmd_decode)
+
+    p = sub.add_parser("inspect", help="print a recording's header, frames, keyframes and bitrates",
+                       description="Print a recording's stream header, frame count, keyframes, bytes per stream and bitrate.")
+    p.add_argument("recording")
+    p.add_argument("--json", action="store_true", help="print JSON instead of text")
+    p.add_argument("--frames", action="store_true", help="also list every frame")
+    p.set_defaults(handler=cmd_inspect)
+
+    p = sub.add_parser("export-mp4", help="export a recording to msb.mp4, lsb.mp4 and frames.jsonl",
+                       description="Remux a recording (no re-encoding) into two MP4 files and a JSON-lines metadata file.")
+    p.add_argument("recording")
+    p.add_argument("-o", "--output", required=True, help="output folder (created)")
+    p.set_defaults(handler=cmd_export_mp4)
+
+    p = sub.add_parser("import-mp4", help="import an export-mp4 folder back into a recording",
+                       description="Read msb.mp4, lsb.mp4 and frames.jsonl back into a .t360 recording.")
+    p.add_argument("folder")
+    p.add_argument("-o", "--output", required=True, help="recording file to write (.t360); must not exist")
+    p.set_defaults(handler=cmd_import_mp4)
+
+
+def _frames_source(spec: str):
+    """(iterator of GaussianMaps, count or None, profile name, fps)."""
+    if spec.startswith("synth:"):
+        from ..synth.performer import SyntheticPerformer
+        from ..synth.profiles import get_profile
+
+        parts = spec.split(":")
+        prof = get_profile(parts[1] if len(parts) > 1 and parts[1] else "tiny")
+        n = int(parts[2]) if len(parts) > 2 else 30
+        perf = SyntheticPerformer(prof)
+        name = parts[1] if len(parts) > 1 else "tiny"
+        return (perf.frame(i) for i in range(n)), n, name, float(prof.fps)
+    from ..format.maps import iter_maps_folder, list_maps_folder
+
+    return iter_maps_folder(spec), len(list_maps_folder(spec)), "", 30.0
+
+
+def cmd_synth(args) -> int:
+    from ..synth.performer import write_sequence
+
+    out = write_sequence(args.profile, args.frames, args.output, progress=True, start=args.start)
+    print(f"wrote {args.frames} frames of the {args.profile} performer to {out}")
+    return 0
+
+
+def cmd_encode(args) -> int:
+    from ..codec.encoder import encode_sequence
+
+    out = Path(args.output)
+    if out.exists():
+        print(f"tele360 encode: {out} exists; choose a new file name (recordings are never overwritten)", file=sys.stderr)
+        return 1
+    frames, total, profile, fps = _frames_source(args.maps)
+    header, stats = encode_sequence(
+        frames, out, progress=not args.no_progress, total=total, codec=args.codec, qp=args.qp, gop=args.gop,
+        fps=args.fps or fps, fold=args.fold, range_mode=args.range_mode, hardware=args.hardware, profile=profile,
+    )
+    size = out.stat().st_size
+    secs = stats["frames"] / header.fps
+    print(f"{out}: {stats['frames']} frames, {header.codec} via {header.encoder}, {size / 1e6:.2f} MB, "
+          f"{8 * size / secs / 1e6:.2f} Mbit/s at {header.fps:g} fps, encoded at {stats['fps']:.1f} fps"
+          + (f", {stats['forced_keyframes']} extra keyframes for range changes" if stats["forced_keyframes"] else ""))
+    return 0
+
+
+def cmd_decode(args) -> int:
+    from tqdm import tqdm
+
+    from ..decode.frames import iter_recording
+    from ..format.maps import frame_path
+    from ..format.recording import RecordingReader
+
+    with RecordingReader(args.recording) as r:
+        total = len(r)
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    n = 0
+    for fr in tqdm(iter_recording(args.recording, args.start, args.stop, threads="frame"), total=total,
+                   desc="decoding", unit="frame", disable=args.no_progress):
+        fr.to_maps().save(frame_path(out, fr.frame_index))
+        n += 1
+    print(f"wrote {n} decoded frames to {out}")
+    return 0
+
+
+def recording_summary(path) -> dict:
+    from ..format.recording import RecordingReader
+
+    with RecordingReader(path) as r:
+        h = r.header
+        lens = np.array([[len(rec.msb), len(rec.lsb)] for rec in r], dtype=np.int64).reshape(-1, 2)
+        frames = [{"frame_index": int(row["frame_index"]), "keyframe": bool(row["flags"] & 1),
+                   "offset": int(row["offset"]), "bytes": int(row["length"])} for row in r.index]
+        report = r.report
+    n = len(frames)
+    dur = n / h.fps if n else 0.0
+    return {
+        "file": str(path), "header": h.to_json(), "frames": n, "duration_s": round(dur, 3),
+        "keyframes": [f["frame_index"] for f in frames if f["keyframe"]],
+        "bytes": {"msb": int(lens[:, 0].sum()), "lsb": int(lens[:, 1].sum())},
+        "bits_per_frame": {"msb": float(8 * lens[:, 0].mean()) if n else 0, "lsb": float(8 * lens[:, 1].mean()) if n else 0},
+        "mbit_per_s": {"msb": 8 * lens[:, 0].sum() / dur / 1e6 if dur else 0, "lsb": 8 * lens[:, 1].sum() / dur / 1e6 if dur else 0},
+        "damaged_records": report.damaged, "torn_tail_bytes": report.torn_tail_bytes, "frame_list": frames,
+    }
+
+
+def cmd_inspect(args) -> int:
+    s = recording_summary(args.recording)
+    if not args.frames:
+        s.pop("frame_list")
+    if args.json:
+        print(json.dumps(s, indent=2))
+        return 0
+    h = s["header"]
+    print(f"{s['file']}")
+    print(f"  codec {h['codec']} ({h['encoder']}), {h['views']} views of {h['tile_width']}x{h['tile_height']}, "
+          f"{h['fps']:g} fps, GOP {h['gop']}, LSB QP {h['lsb_qp']}, fold {'on' if h['fold'] else 'off'}, "
+          f"ranges per {h['range_mode']}, profile {h['profile'] or '-'}")
+    print(f"  {s['frames']} frames ({s['duration_s']} s), {len(s['keyframes'])} keyframes at {s['keyframes'][:12]}"
+          + (" ..." if len(s["keyframes"]) > 12 else ""))
+    b, bpf, mbps = s["bytes"], s["bits_per_frame"], s["mbit_per_s"]
+    print(f"  MSB: {b['msb']} bytes, {bpf['msb']:.0f} bits/frame, {mbps['msb']:.3f} Mbit/s")
+    print(f"  LSB: {b['lsb']} bytes, {bpf['lsb']:.0f} bits/frame, {mbps['lsb']:.3f} Mbit/s")
+    print(f"  total {mbps['msb'] + mbps['lsb']:.3f} Mbit/s")
+    if s["damaged_records"] or s["torn_tail_bytes"]:
+        print(f"  damage: {len(s['damaged_records'])} damaged records, torn tail of {s['torn_tail_bytes']} bytes")
+    for f in s.get("frame_list", []):
+        print(f"  frame {f['frame_index']:6d} {'K' if f['keyframe'] else ' '} {f['bytes']:9d} bytes at {f['offset']}")
+    return 0
+
+
+def cmd_export_mp4(args) -> int:
+    from ..codec.mp4 import export_mp4
+
+    res = export_mp4(args.recording, args.output)
+    print(f"exported {res['frames']} frames: " + ", ".join(res["files"]))
+    return 0
+
+
+def cmd_import_mp4(args) -> int:
+    from ..codec.mp4 import import_mp4
+
+    if Path(args.output).exists():
+        print(f"tele360 import-mp4: {args.output} exists; choose a new file name", file=sys.stderr)
+        return 1
+    res = import_mp4(args.folder, args.output)
+    print(f"imported {res['frames']} frames into {args.output}")
+    return 0
