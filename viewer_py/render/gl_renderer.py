@@ -105,6 +105,7 @@ class SplatRenderer:
         if not (1 <= self.width <= 16384 and 1 <= self.height <= 16384):
             raise ValueError("width and height must be in 1..16384")
         self.background = np.asarray(background, dtype=np.float32).reshape(3)
+        self._background4 = np.append(self.background, np.float32(0))
         self.projection_dtype = projection_dtype
         self.last_timings: dict[str, float] = {}
         self.last_count = 0  # Gaussians drawn by the last call
@@ -149,7 +150,12 @@ class SplatRenderer:
         """uint8 (H, W, 3): the picture over the background, round-half-up quantised."""
         rgba = self.render_float(gaussians, camera)
         t0 = time.perf_counter()
-        out = np.clip(np.floor(rgba[..., :3].astype(np.float64) * 255.0 + 0.5), 0, 255).astype(np.uint8)
+        v = rgba.astype(np.float64)  # clip(floor(v * 255 + 0.5), 0, 255), in place
+        v *= 255.0
+        v += 0.5
+        np.floor(v, out=v)
+        np.clip(v, 0, 255, out=v)
+        out = np.ascontiguousarray(v[..., :3].astype(np.uint8))
         self.last_timings["quantize"] = (time.perf_counter() - t0) * 1e3
         self.last_timings["total"] += self.last_timings["quantize"]
         return out
@@ -184,16 +190,18 @@ class SplatRenderer:
 
         m = int(order.size)
         if m:
+            # interleaved per-instance rows in draw order (np.take: much faster than a[idx]
+            # on 2-D arrays)
             inst = np.empty((m, 10), dtype=np.float32)
-            inst[:, 0:2] = proj.means2d[order]
-            inst[:, 2:5] = proj.conics[order]
-            inst[:, 5:8] = np.asarray(gaussians.colors, dtype=np.float32).reshape(-1, 3)[order]
-            inst[:, 8] = op[order]
-            inst[:, 9] = proj.radii[order]
+            inst[:, 0:2] = np.take(proj.means2d, order, axis=0)
+            inst[:, 2:5] = np.take(proj.conics, order, axis=0)
+            inst[:, 5:8] = np.take(np.asarray(gaussians.colors).reshape(-1, 3), order, axis=0)
+            inst[:, 8] = np.take(op, order)
+            inst[:, 9] = np.take(proj.radii, order)
             if m > self._capacity:
                 self._capacity = max(m, 2 * self._capacity)
                 self.instances.orphan(self._capacity * 40)
-            self.instances.write(inst.tobytes())
+            self.instances.write(inst)
         t3 = time.perf_counter()
         tm["upload"] = (t3 - t2) * 1e3
 
@@ -216,8 +224,8 @@ class SplatRenderer:
         t5 = time.perf_counter()
         tm["readback"] = (t5 - t4) * 1e3
 
-        out = buf.copy()
-        out[..., :3] += (1.0 - buf[..., 3:4]) * self.background
+        out = (1.0 - buf[..., 3:4]) * self._background4  # C + (1 - A) bg; A stays A
+        out += buf
         t6 = time.perf_counter()
         tm["composite"] = (t6 - t5) * 1e3
         tm["total"] = (t6 - t_start) * 1e3
