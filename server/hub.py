@@ -58,6 +58,7 @@ class Viewer:
         self.queue: collections.deque[Item] = collections.deque()
         self.waiting_for_keyframe = False
         self.dropped = 0
+        self.overflows = 0  # times the queue overflowed (each one a skip to the next keyframe)
         self.sent = 0
         self.bytes_sent = 0
         self.closed = False
@@ -83,7 +84,8 @@ class Viewer:
         if sum(1 for i in self.queue if i.kind == "frame") >= self.maxsize:
             # Overflow: drop what is queued (keeping a pending header) and wait for a keyframe.
             headers = [i for i in self.queue if i.kind == "header"]
-            self.dropped += len(self.queue) - len(headers) + 1
+            self.dropped += len(self.queue) - len(headers) + (0 if item.keyframe else 1)
+            self.overflows += 1
             self.queue.clear()
             self.queue.extend(headers)
             self.waiting_for_keyframe = not item.keyframe
@@ -116,6 +118,7 @@ class Viewer:
         return {
             "id": self.id, "transport": self.transport, "decoded": self.decoded,
             "queue_depth": sum(1 for i in self.queue if i.kind == "frame"), "dropped": self.dropped,
+            "overflows": self.overflows,
             "sent": self.sent, "bytes_sent": self.bytes_sent, "waiting_for_keyframe": self.waiting_for_keyframe,
         }
 

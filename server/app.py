@@ -1,0 +1,177 @@
+"""The Tele360 Live server: ``create_app(config) -> FastAPI``.
+
+State shared with the routers (and the plug-ins written beside them):
+
+- ``app.state.config``   -- :class:`server.config.ServerConfig`
+- ``app.state.hub``      -- :class:`server.hub.Hub`, every stream's fan-out
+- ``app.state.sources``  -- {stream id: Source} for server-produced streams (demo, recordings)
+- ``app.state.recorders`` -- live StreamRecorders (closed on shutdown)
+- ``app.state.started_at`` -- time.monotonic() at startup
+
+Routers: pages (``/``, ``/view/{stream}``, static ``/static/web`` and ``/static/shaders``),
+api (``/api/...``, ``/healthz``), ws (``/ws/{stream}``), ingest (``/ingest/{stream}``), and,
+when present, the WebRTC signaling router (``server/routers/webrtc.py``). The OpenAPI docs
+stay on at ``/docs``.
+"""
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import mimetypes
+import sys
+import time
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+from fastapi import FastAPI
+from fastapi.staticfiles import StaticFiles
+
+from .config import ConfigError, ServerConfig
+from .hub import Hub
+from .sources import DemoSource, RecordingSource
+
+log = logging.getLogger("tele360.server")
+
+ROOT = Path(__file__).resolve().parent.parent
+WEB_DIR = ROOT / "web"
+SHADERS_DIR = ROOT / "shaders"
+
+for _ext, _type in ((".js", "text/javascript"), (".mjs", "text/javascript"), (".wgsl", "text/wgsl"),
+                    (".glsl", "text/plain"), (".frag", "text/plain"), (".vert", "text/plain"),
+                    (".wasm", "application/wasm"), (".json", "application/json")):
+    mimetypes.add_type(_type, _ext)
+
+
+# ---- structured logs --------------------------------------------------------------------
+class StructuredFormatter(logging.Formatter):
+    """One line per event: ``key=value`` pairs (default) or a JSON object.
+
+    Fields: ts, level, logger, msg, then whatever the call passed as ``extra={"kv": {...}}``."""
+
+    def __init__(self, fmt: str = "kv"):
+        super().__init__()
+        self.fmt = fmt
+
+    def format(self, record: logging.LogRecord) -> str:
+        fields = {
+            "ts": time.strftime("%Y-%m-%dT%H:%M:%S", time.localtime(record.created)) + f".{int(record.msecs):03d}",
+            "level": record.levelname.lower(), "logger": record.name, "msg": record.getMessage(),
+        }
+        fields.update(getattr(record, "kv", None) or {})
+        if record.exc_info:
+            fields["exc"] = self.formatException(record.exc_info)
+        if self.fmt == "json":
+            return json.dumps(fields, default=str)
+        return " ".join(f"{k}={_kv(v)}" for k, v in fields.items())
+
+
+def _kv(v) -> str:
+    s = str(v)
+    if s == "" or any(c in s for c in ' ="\n\t'):
+        return json.dumps(s)
+    return s
+
+
+def setup_logging(fmt: str = "kv", level: int = logging.INFO, stream=None) -> None:
+    """Route every logger (ours, uvicorn's, the SDK's) through one structured handler."""
+    handler = logging.StreamHandler(stream or sys.stderr)
+    handler.setFormatter(StructuredFormatter(fmt))
+    root = logging.getLogger()
+    for h in list(root.handlers):
+        root.removeHandler(h)
+    root.addHandler(handler)
+    root.setLevel(level)
+    for name in ("uvicorn", "uvicorn.error", "uvicorn.access"):
+        lg = logging.getLogger(name)
+        lg.handlers = []
+        lg.propagate = True
+
+
+# ---- the application --------------------------------------------------------------------
+@asynccontextmanager
+async def lifespan(app: FastAPI):
+    cfg: ServerConfig = app.state.config
+    hub: Hub = app.state.hub
+    app.state.started_at = time.monotonic()
+    log.info("server starting", extra={"kv": {
+        "host": cfg.host, "port": cfg.port, "data_dir": str(cfg.data_dir), "ingest": cfg.ingest_enabled,
+        "token": bool(cfg.ingest_token), "insecure_local_ingest": cfg.insecure_local_ingest,
+        "demo": cfg.demo, "recordings": len(cfg.recordings), "record": cfg.record,
+        "max_record_bytes": cfg.max_record_bytes, "max_viewers": cfg.max_viewers_per_stream}})
+    if not cfg.ingest_enabled:
+        log.info("ingest disabled: set TELE360_INGEST_TOKEN or --ingest-token to accept producers "
+                 "(or --insecure-local-ingest on loopback)")
+    tasks = []
+    for p in cfg.recordings:
+        src = RecordingSource(Path(p).stem, Path(p), cfg)
+        app.state.sources[src.id] = src
+        await src.start(hub)
+    if cfg.demo:
+        src = DemoSource(cfg)
+        app.state.sources[src.id] = src
+        tasks.append(asyncio.get_running_loop().create_task(src.start(hub), name="demo-prepare"))
+    app.state.background = tasks
+    try:
+        yield
+    finally:
+        log.info("server shutting down", extra={"kv": {"streams": len(hub.streams)}})
+        for t in tasks:
+            t.cancel()
+        for src in list(app.state.sources.values()):
+            await src.stop()
+        for rec in list(app.state.recorders):
+            rec.close()
+        app.state.recorders.clear()
+        for sid in list(hub.streams):
+            hub.remove(sid)  # closes every viewer queue: their send loops end
+        for fn in list(app.state.shutdown_hooks):
+            try:
+                res = fn()
+                if asyncio.iscoroutine(res):
+                    await res
+            except Exception:  # noqa: BLE001
+                log.exception("shutdown hook failed")
+        log.info("server stopped")
+
+
+def create_app(config: ServerConfig | None = None) -> FastAPI:
+    config = (config or ServerConfig.from_env()).validate()
+    ids = [Path(p).stem for p in config.recordings] + (["demo"] if config.demo else [])
+    if len(set(ids)) != len(ids):
+        raise ConfigError(f"two sources share a stream id: {ids}; rename the recording files")
+    app = FastAPI(title="Tele360 Live server", version="0.1.0", lifespan=lifespan,
+                  description="Live volumetric Gaussian-splat telepresence: ingest, fan-out, recordings. "
+                              "WebSocket endpoints (/ws/{stream}, /ingest/{stream}) are documented in docs/SERVER.md.")
+    app.state.config = config
+    app.state.hub = Hub()
+    app.state.sources = {}
+    app.state.recorders = set()
+    app.state.producers = {}  # stream id -> description of the connected producer
+    app.state.shutdown_hooks = []  # plug-ins may append callables (sync or async)
+    app.state.started_at = time.monotonic()
+    app.state.first_served = {}  # stream id -> seconds from startup to its first frame sent
+
+    from .routers import api, ingest, pages, ws
+
+    app.include_router(api.router)
+    app.include_router(ws.router)
+    app.include_router(ingest.router)
+    app.include_router(pages.router)
+    # Plug-ins written beside this file: included when present.
+    for name in ("webrtc",):
+        try:
+            mod = __import__(f"server.routers.{name}", fromlist=["router"])
+        except ModuleNotFoundError as e:
+            if e.name != f"server.routers.{name}":
+                log.warning("optional router failed to import", extra={"kv": {"router": name, "error": str(e)}})
+            continue
+        except ImportError as e:
+            log.warning("optional router failed to import", extra={"kv": {"router": name, "error": str(e)}})
+            continue
+        app.include_router(mod.router)
+        log.debug("optional router included", extra={"kv": {"router": name}})
+
+    app.mount("/static/web", StaticFiles(directory=WEB_DIR, check_dir=False), name="web")
+    app.mount("/static/shaders", StaticFiles(directory=SHADERS_DIR, check_dir=False), name="shaders")
+    return app

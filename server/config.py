@@ -1,0 +1,180 @@
+"""Server settings: one dataclass, filled from CLI arguments and the environment.
+
+Environment variables (a CLI flag wins over its variable):
+
+    TELE360_INGEST_TOKEN   bearer token producers must present on /ingest/{stream}
+    TELE360_DATA_DIR       cache + recordings folder (default ./cache)
+    TELE360_HOST, TELE360_PORT
+    TELE360_ALLOWED_ORIGINS  comma-separated extra origins allowed to open WebSockets
+                             ("*" allows every origin)
+
+Security rules enforced by :meth:`ServerConfig.validate` (the server refuses to start):
+- ingest needs a token, unless ``insecure_local_ingest`` is set, which only binds loopback;
+- ``local_only`` servers only bind loopback.
+"""
+from __future__ import annotations
+
+import ipaddress
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from viewer_py.format.records import DEFAULT_MAX_PAYLOAD, ENVELOPE_SIZE
+
+DEFAULT_PORT = 8360
+DEFAULT_HOST = "127.0.0.1"
+DEFAULT_MAX_VIEWERS = 64
+DEFAULT_QUEUE_FRAMES = 90  # 3 s at 30 fps: longer than a GOP, so a joiner's replay fits
+
+# Stream ids and recording names everywhere (URLs, file names): no dots, no slashes,
+# so no name can reach outside the recordings folder.
+NAME_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
+
+
+def valid_name(name: str) -> bool:
+    return isinstance(name, str) and NAME_RE.fullmatch(name) is not None
+
+
+class ConfigError(ValueError):
+    """The settings are unsafe or inconsistent; the message says what to do."""
+
+
+def is_loopback(host: str) -> bool:
+    if host in ("localhost", "localhost.localdomain"):
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+@dataclass
+class ServerConfig:
+    host: str = DEFAULT_HOST
+    port: int = DEFAULT_PORT
+    data_dir: Path = Path("./cache")
+    ingest_token: str | None = None
+    insecure_local_ingest: bool = False  # ingest without a token; loopback only
+    ingest: bool | None = None  # None: enabled when a token is set (or insecure_local_ingest)
+    max_record_bytes: int = DEFAULT_MAX_PAYLOAD  # payload limit of one record (envelope excluded)
+    max_viewers_per_stream: int = DEFAULT_MAX_VIEWERS
+    allowed_origins: list[str] = field(default_factory=list)  # besides same host and localhost
+    queue_frames: int = DEFAULT_QUEUE_FRAMES
+    local_only: bool = False  # refuse to bind anything but loopback
+    # sources
+    demo: bool = True
+    demo_profile: str = "default"
+    demo_frames: int = 90
+    demo_codec: str = "hevc"
+    demo_qp: int = 28
+    demo_gop: int = 30
+    recordings: list[Path] = field(default_factory=list)  # files served as streams
+    loop_recordings: bool = True
+    record: bool = False  # record every ingest stream into data_dir/recordings
+    log_format: str = "kv"  # "kv" (key=value) or "json"
+    progress: bool = True  # progress bar while the demo encodes
+
+    # ---- derived ------------------------------------------------------------------
+    @property
+    def ingest_enabled(self) -> bool:
+        if self.ingest is not None:
+            return self.ingest
+        return bool(self.ingest_token) or self.insecure_local_ingest
+
+    @property
+    def ws_max_message_bytes(self) -> int:
+        """WebSocket message limit: one record (payload + envelope) per message."""
+        return self.max_record_bytes + ENVELOPE_SIZE
+
+    @property
+    def recordings_dir(self) -> Path:
+        return Path(self.data_dir) / "recordings"
+
+    @property
+    def cache_dir(self) -> Path:
+        return Path(self.data_dir) / "demo"
+
+    def validate(self) -> "ServerConfig":
+        if self.ingest_enabled and not self.ingest_token and not self.insecure_local_ingest:
+            raise ConfigError(
+                "ingest is enabled but no ingest token is set: producers could push anything. "
+                "Set TELE360_INGEST_TOKEN (or pass --ingest-token TOKEN), or pass "
+                "--insecure-local-ingest to accept producers without a token on a loopback-only server."
+            )
+        if self.insecure_local_ingest and not is_loopback(self.host):
+            raise ConfigError(
+                f"--insecure-local-ingest only binds loopback, but the host is {self.host!r}. "
+                "Use --host 127.0.0.1, or set an ingest token (TELE360_INGEST_TOKEN / --ingest-token) instead."
+            )
+        if self.local_only and not is_loopback(self.host):
+            raise ConfigError(f"local_only is set but the host {self.host!r} is not a loopback address")
+        if not (0 <= int(self.port) <= 65535):
+            raise ConfigError(f"port {self.port} is outside 0..65535")
+        if self.max_record_bytes < 1024:
+            raise ConfigError(f"max record size {self.max_record_bytes} is too small (>= 1024 bytes)")
+        if self.max_viewers_per_stream < 1:
+            raise ConfigError("max viewers per stream must be >= 1")
+        if self.queue_frames < 1:
+            raise ConfigError("queue frames must be >= 1")
+        if self.demo_frames < 1:
+            raise ConfigError("demo frames must be >= 1")
+        if self.demo_codec not in ("hevc", "vp9"):
+            raise ConfigError(f"demo codec must be hevc or vp9, got {self.demo_codec!r}")
+        if not 0 <= self.demo_qp <= 51:
+            raise ConfigError(f"demo QP must be in 0..51, got {self.demo_qp}")
+        if self.log_format not in ("kv", "json"):
+            raise ConfigError(f"log format must be kv or json, got {self.log_format!r}")
+        for p in self.recordings:
+            if not valid_name(Path(p).stem):
+                raise ConfigError(
+                    f"recording {p}: its file name (without .t360) becomes the stream id and must match "
+                    f"{NAME_RE.pattern}; rename the file")
+        self.data_dir = Path(self.data_dir)
+        return self
+
+    @classmethod
+    def from_env(cls, env: dict | None = None, **overrides) -> "ServerConfig":
+        """Defaults, then the environment, then ``overrides`` (CLI values that are not None)."""
+        env = os.environ if env is None else env
+        kw: dict = {}
+        if env.get("TELE360_INGEST_TOKEN"):
+            kw["ingest_token"] = env["TELE360_INGEST_TOKEN"]
+        if env.get("TELE360_DATA_DIR"):
+            kw["data_dir"] = Path(env["TELE360_DATA_DIR"])
+        if env.get("TELE360_HOST"):
+            kw["host"] = env["TELE360_HOST"]
+        if env.get("TELE360_PORT"):
+            kw["port"] = int(env["TELE360_PORT"])
+        if env.get("TELE360_ALLOWED_ORIGINS"):
+            kw["allowed_origins"] = [o.strip() for o in env["TELE360_ALLOWED_ORIGINS"].split(",") if o.strip()]
+        kw.update({k: v for k, v in overrides.items() if v is not None})
+        return cls(**kw)
+
+
+def origin_allowed(origin: str | None, host_header: str | None, config: ServerConfig) -> bool:
+    """May a WebSocket upgrade carrying ``Origin: origin`` proceed?
+
+    - no Origin header: yes (not a browser: browsers always send one on WebSocket upgrades);
+    - the page's own origin (same host:port as the request's Host header): yes;
+    - localhost / 127.0.0.1 / [::1] on any port: yes (local development);
+    - anything listed in ``config.allowed_origins`` (exact ``scheme://host[:port]``), or "*": yes;
+    - everything else (another site's page opening our stream): no.
+    """
+    if origin is None or origin == "":
+        return True
+    if "*" in config.allowed_origins or origin in config.allowed_origins:
+        return True
+    from urllib.parse import urlsplit
+
+    try:
+        u = urlsplit(origin)
+        hostname = u.hostname
+        netloc = u.netloc.lower()
+    except ValueError:
+        return False
+    if u.scheme not in ("http", "https") or not hostname:
+        return False
+    if host_header and netloc == host_header.strip().lower():
+        return True
+    return hostname in ("localhost", "127.0.0.1", "::1")

@@ -1,0 +1,172 @@
+"""Producer WebSocket: ``/ingest/{stream}`` (docs/SERVER.md).
+
+Authentication: ``Authorization: Bearer <token>`` on the upgrade request, compared in
+constant time with the server's ingest token. Header only (no ``?token=`` query: URLs end
+up in logs and browser history; browsers cannot set this header, and producers are not
+browsers). Wrong or missing token: the connection is closed with 1008 and a reason before
+any data is read.
+
+Protocol: binary messages, one record per message. The first record must be a stream
+header, then frame records. Every message is parsed with ``parse_record`` (limit: the
+server's max record size). A bad record -- malformed, checksum mismatch, a declared length
+over the limit, a frame before any header, a non-increasing frame index, the wrong number
+of views, a server-decoded record, a text message -- is skipped, and the producer gets a
+JSON text message ``{"error": "...", "kind": "MalformedRecord", "frame": 12}`` (``frame`` is
+null when unknown). Viewers never see it. A message over the WebSocket size limit (max record
+size + 16 bytes of envelope) closes the connection with 1009.
+
+Reconnects: when the producer disconnects the stream stays and its viewers stay connected.
+A producer reconnecting with the same header continues the stream (frame numbers may start
+over; viewers resume at the next keyframe); with a different header the viewers receive the
+new header. ``?record=1`` (or the server's ``--record``) records the session into
+``DATA/recordings/``.
+
+Close codes: 1008 bad/missing token or origin, or ingest disabled; 1009 message too big;
+4400 invalid stream name; 4409 the stream is served by the server itself (demo/recording)
+or another producer is connected.
+"""
+from __future__ import annotations
+
+import hmac
+import json
+import logging
+
+from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+
+from viewer_py.format.records import FrameRecord, RecordError, StreamHeader, parse_record
+
+from ..config import origin_allowed, valid_name
+from ..hub import OutOfOrderRecord, Stream
+from ..sources import StreamRecorder
+from .ws import CLOSE_BAD_NAME, CLOSE_POLICY, refuse
+
+log = logging.getLogger("tele360.server")
+router = APIRouter()
+
+CLOSE_TOO_BIG = 1009
+CLOSE_CONFLICT = 4409
+
+
+def _bearer(header: str | None) -> str | None:
+    if not header:
+        return None
+    scheme, _, value = header.partition(" ")
+    if scheme.lower() != "bearer" or not value.strip():
+        return None
+    return value.strip()
+
+
+def token_ok(cfg, presented: str | None) -> bool:
+    if cfg.ingest_token:
+        return presented is not None and hmac.compare_digest(presented.encode(), cfg.ingest_token.encode())
+    return cfg.insecure_local_ingest  # no token configured: only the explicit loopback mode
+
+
+@router.websocket("/ingest/{stream_id}")
+async def ingest(ws: WebSocket, stream_id: str):
+    app = ws.app
+    cfg = app.state.config
+    hub = app.state.hub
+    if not valid_name(stream_id):
+        return await refuse(ws, CLOSE_BAD_NAME, "invalid stream name: use 1-64 characters of A-Z a-z 0-9 _ -")
+    if not cfg.ingest_enabled:
+        return await refuse(ws, CLOSE_POLICY, "ingest is disabled on this server (start it with --ingest-token or TELE360_INGEST_TOKEN)")
+    if not origin_allowed(ws.headers.get("origin"), ws.headers.get("host"), cfg):
+        return await refuse(ws, CLOSE_POLICY, f"origin {ws.headers.get('origin')} is not allowed")
+    presented = _bearer(ws.headers.get("authorization"))
+    if not token_ok(cfg, presented):
+        why = "missing ingest token (send 'Authorization: Bearer TOKEN')" if presented is None else "wrong ingest token"
+        log.warning("producer refused", extra={"kv": {"stream": stream_id, "reason": why,
+                                                      "client": ws.client.host if ws.client else "?"}})
+        return await refuse(ws, CLOSE_POLICY, why)
+    existing = hub.get(stream_id)
+    if existing is not None and existing.source != "ingest":
+        return await refuse(ws, CLOSE_CONFLICT, f"stream {stream_id} is a {existing.source} stream of this server; choose another name")
+    if stream_id in app.state.sources:
+        return await refuse(ws, CLOSE_CONFLICT, f"stream {stream_id} is reserved for a server source; choose another name")
+    if stream_id in app.state.producers:
+        return await refuse(ws, CLOSE_CONFLICT, f"another producer is connected to stream {stream_id}")
+    await ws.accept()
+    record = cfg.record or ws.query_params.get("record", "").lower() in ("1", "true", "yes", "on")
+    client = f"{ws.client.host}:{ws.client.port}" if ws.client else "?"
+    session = {"client": client, "records": 0, "refused": 0, "record": record}
+    app.state.producers[stream_id] = session
+    log.info("producer connected", extra={"kv": {"stream": stream_id, "client": client, "record": record}})
+    stream: Stream | None = None
+    recorder: StreamRecorder | None = None
+    limit = cfg.max_record_bytes
+
+    async def refuse_record(e: Exception, frame: int | None) -> None:
+        session["refused"] += 1
+        log.warning("record refused", extra={"kv": {"stream": stream_id, "frame": frame, "kind": type(e).__name__, "error": str(e)}})
+        await ws.send_text(json.dumps({"error": str(e), "kind": type(e).__name__, "frame": frame}))
+
+    try:
+        while True:
+            msg = await ws.receive()
+            if msg["type"] == "websocket.disconnect":
+                break
+            data = msg.get("bytes")
+            if data is None:
+                await refuse_record(ValueError("text messages are not records: send binary messages, one record each"), None)
+                continue
+            if len(data) > cfg.ws_max_message_bytes:  # the server's WS limit normally closes first
+                await ws.close(code=CLOSE_TOO_BIG, reason=f"message of {len(data)} bytes exceeds {cfg.ws_max_message_bytes}")
+                break
+            try:
+                rec, used = parse_record(data, limit)
+                if used != len(data):
+                    raise RecordError(f"message holds {len(data) - used} bytes after the record: send one record per message")
+            except RecordError as e:
+                await refuse_record(e, None)
+                continue
+            if isinstance(rec, StreamHeader):
+                stream = _on_header(app, stream_id, rec, stream)
+                if record and recorder is None:
+                    recorder = StreamRecorder(stream, cfg.recordings_dir, limit)
+                    app.state.recorders.add(recorder)
+                continue
+            if not isinstance(rec, FrameRecord):
+                await refuse_record(ValueError("producers send frame records, not server-decoded records"), rec.frame_index)
+                continue
+            if stream is None:
+                await refuse_record(ValueError("the first record must be a stream header"), rec.frame_index)
+                continue
+            try:
+                stream.publish(data, rec)
+                session["records"] += 1
+            except (OutOfOrderRecord, ValueError) as e:
+                await refuse_record(e, rec.frame_index)
+    except WebSocketDisconnect:
+        pass
+    except RuntimeError as e:  # send on a closing connection
+        log.info("producer connection error", extra={"kv": {"stream": stream_id, "error": str(e)}})
+    finally:
+        app.state.producers.pop(stream_id, None)
+        if stream is not None:
+            stream.producer_connected = False
+        if recorder is not None:
+            recorder.close()
+            app.state.recorders.discard(recorder)
+        log.info("producer disconnected", extra={"kv": {"stream": stream_id, "records": session["records"],
+                                                        "refused": session["refused"]}})
+
+
+def _on_header(app, stream_id: str, header: StreamHeader, current: Stream | None) -> Stream:
+    hub = app.state.hub
+    cfg = app.state.config
+    stream = hub.get(stream_id)
+    if stream is None:
+        stream = hub.add(Stream(stream_id, header, "ingest", cfg.queue_frames))
+        log.info("stream created", extra={"kv": {"stream": stream_id, "codec": header.codec, "views": header.views,
+                                                 "tile": f"{header.tile_width}x{header.tile_height}", "fps": header.fps}})
+    elif header.to_json() == stream.header.to_json():
+        stream.restart_sequence()  # same stream continues; frame numbers may start over
+        if current is None:
+            log.info("producer resumed stream", extra={"kv": {"stream": stream_id}})
+    else:
+        stream.set_header(header)  # viewers get the new header and resync at a keyframe
+        log.info("stream header changed", extra={"kv": {"stream": stream_id, "codec": header.codec, "views": header.views,
+                                                        "tile": f"{header.tile_width}x{header.tile_height}"}})
+    stream.producer_connected = True
+    return stream

@@ -1,0 +1,73 @@
+"""HTML pages: ``/`` (the stream list) and ``/view/{stream}`` (the browser viewer).
+
+The viewer page loads ``/static/web/main.js`` as an ES module and hands it its settings as
+inline JSON (``<script type="application/json" id="tele360-config">``), also mirrored in
+``data-stream`` on ``#tele360``. The page renders even before ``web/main.js`` exists.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from fastapi import APIRouter, Request
+from fastapi.responses import HTMLResponse
+from fastapi.templating import Jinja2Templates
+
+from ..config import valid_name
+from .api import describe_stream
+
+TEMPLATES = Jinja2Templates(directory=str(Path(__file__).resolve().parent.parent / "templates"))
+router = APIRouter()
+
+
+def _streams(app) -> list[dict]:
+    out = [describe_stream(app, s) for s in app.state.hub.streams.values()]
+    for sid, src in app.state.sources.items():
+        if app.state.hub.get(sid) is None:
+            out.append({"id": sid, "source": src.kind, "state": src.state, "progress": src.progress,
+                        "error": src.error, "view_url": f"/view/{sid}"})
+    return out
+
+
+@router.get("/", response_class=HTMLResponse, include_in_schema=False)
+async def index(request: Request):
+    return TEMPLATES.TemplateResponse(request, "index.html", {"streams": _streams(request.app)})
+
+
+def viewer_config(app, stream_id: str) -> dict:
+    s = app.state.hub.get(stream_id)
+    src = app.state.sources.get(stream_id)
+    cfg = {
+        "stream": stream_id,
+        "ws": f"/ws/{stream_id}",
+        "ws_decoded": f"/ws/{stream_id}?decoded=1",
+        "webrtc_offer": f"/webrtc/{stream_id}/offer",
+        "api": f"/api/streams/{stream_id}",
+        "stats": f"/api/streams/{stream_id}/stats",
+        "control": f"/api/streams/{stream_id}/control",
+        "shaders": "/static/shaders/wgsl/",
+        "web": "/static/web/",
+        "known": s is not None or src is not None,
+        "source": s.source if s is not None else (src.kind if src is not None else None),
+        "controls": bool(s is not None and s.controls is not None) or (src is not None),
+    }
+    if s is not None:
+        cfg["header"] = s.header.to_json()
+        if s.controls is not None:
+            cfg["playback"] = s.controls.state()
+    elif src is not None:
+        cfg["state"] = src.state
+    return cfg
+
+
+@router.get("/view/{stream_id}", response_class=HTMLResponse, include_in_schema=False)
+async def view(request: Request, stream_id: str):
+    if not valid_name(stream_id):
+        return HTMLResponse("<h1>400: invalid stream name</h1><p>Stream names are 1-64 characters of "
+                            "A-Z a-z 0-9 _ -.</p><p><a href='/'>All streams</a></p>", status_code=400)
+    cfg = viewer_config(request.app, stream_id)
+    # Inline JSON inside <script>: escape '<' so no value can close the element.
+    cfg_json = json.dumps(cfg).replace("<", "\\u003c")
+    return TEMPLATES.TemplateResponse(
+        request, "viewer.html", {"stream_id": stream_id, "config_json": cfg_json, "known": cfg["known"]},
+        status_code=200 if cfg["known"] else 404)

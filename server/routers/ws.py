@@ -1,0 +1,159 @@
+"""Viewer WebSocket: ``/ws/{stream}`` (docs/SERVER.md).
+
+The server sends binary messages, one record per message: the stream header record, then
+frame records (from the latest keyframe on: a late joiner starts at once), and a new header
+whenever the producer changes it. With ``?decoded=1`` the records are server-decoded records
+(docs/FORMAT.md 5.1) from ``server/server_decode.py``, after a header with
+``extra.delivery = "decoded"``.
+
+The send loop reads the viewer's own bounded hub queue: a slow viewer only fills its own
+queue, which the hub empties on overflow (skipping to the next keyframe); nothing here ever
+blocks the hub or the producer. Messages from the viewer are read and ignored (they only
+keep the connection's state current).
+
+Close codes (always after the upgrade, with a reason a person can read):
+    1001  server shutting down / stream removed
+    1008  origin not allowed
+    1013  too many viewers on this stream, try again later
+    4400  invalid stream name (must match [A-Za-z0-9_-]{1,64})
+    4404  no such stream
+    4415  server-side decoding (?decoded=1) is not available on this server
+    4500  the stream's source failed (reason says why)
+"""
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+
+from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+
+from ..config import origin_allowed, valid_name
+from ..sources import find_stream
+
+log = logging.getLogger("tele360.server")
+router = APIRouter()
+
+CLOSE_GOING_AWAY = 1001
+CLOSE_POLICY = 1008
+CLOSE_TRY_AGAIN = 1013
+CLOSE_BAD_NAME = 4400
+CLOSE_NO_STREAM = 4404
+CLOSE_NO_DECODER = 4415
+CLOSE_SOURCE_FAILED = 4500
+
+
+def _truthy(v: str | None) -> bool:
+    return (v or "").lower() in ("1", "true", "yes", "on")
+
+
+async def refuse(ws: WebSocket, code: int, reason: str) -> None:
+    """Accept the upgrade only to close it with a code and reason (a refused handshake
+    would reach the browser as a bare 403 without either)."""
+    await ws.accept()
+    await ws.close(code=code, reason=reason[:120])  # close reasons are limited to 123 bytes
+
+
+def viewer_count(app, stream) -> int:
+    n = len(stream.viewers)
+    reg = getattr(app.state.hub, "server_decoders", None)
+    if reg is not None:
+        d = reg.decoders.get(stream.id)
+        if d is not None and d.source is stream:
+            n += len(d.fanout.viewers)
+    return n
+
+
+def load_server_decode():
+    try:
+        from .. import server_decode
+    except ModuleNotFoundError as e:
+        if e.name not in ("server.server_decode",):
+            log.warning("server_decode failed to import", extra={"kv": {"error": str(e)}})
+        return None
+    except ImportError as e:
+        log.warning("server_decode failed to import", extra={"kv": {"error": str(e)}})
+        return None
+    return server_decode if hasattr(server_decode, "subscribe_decoded") else None
+
+
+@router.websocket("/ws/{stream_id}")
+async def view_stream(ws: WebSocket, stream_id: str):
+    app = ws.app
+    cfg = app.state.config
+    if not valid_name(stream_id):
+        return await refuse(ws, CLOSE_BAD_NAME, "invalid stream name: use 1-64 characters of A-Z a-z 0-9 _ -")
+    origin = ws.headers.get("origin")
+    if not origin_allowed(origin, ws.headers.get("host"), cfg):
+        log.warning("viewer refused: origin", extra={"kv": {"stream": stream_id, "origin": origin}})
+        return await refuse(ws, CLOSE_POLICY, f"origin {origin} is not allowed (start the server with --allowed-origin {origin})")
+    decoded = _truthy(ws.query_params.get("decoded"))
+    sd = None
+    if decoded:
+        sd = load_server_decode()
+        if sd is None:
+            return await refuse(ws, CLOSE_NO_DECODER, "server-side decoding is not available on this server")
+    stream = await find_stream(app.state.hub, app.state.sources, stream_id)
+    if stream is None:
+        src = app.state.sources.get(stream_id)
+        if src is not None and src.state == "failed":
+            return await refuse(ws, CLOSE_SOURCE_FAILED, f"stream {stream_id} failed to start: {src.error}")
+        return await refuse(ws, CLOSE_NO_STREAM, f"no stream named {stream_id}")
+    if viewer_count(app, stream) >= cfg.max_viewers_per_stream:
+        log.warning("viewer refused: full", extra={"kv": {"stream": stream_id, "max": cfg.max_viewers_per_stream}})
+        return await refuse(ws, CLOSE_TRY_AGAIN,
+                            f"stream {stream_id} has its maximum of {cfg.max_viewers_per_stream} viewers: try again later")
+    await ws.accept()
+    if decoded:
+        try:
+            viewer = await sd.subscribe_decoded(app.state, stream, maxsize=cfg.queue_frames, transport="ws")
+        except KeyError:
+            return await ws.close(code=CLOSE_NO_STREAM, reason=f"no stream named {stream_id}")
+        unsubscribe = getattr(sd, "unsubscribe_decoded", None) or (lambda v: v.stream.unsubscribe(v))
+    else:
+        viewer = stream.subscribe(transport="ws", maxsize=cfg.queue_frames)
+        unsubscribe = stream.unsubscribe
+    client = f"{ws.client.host}:{ws.client.port}" if ws.client else "?"
+    log.info("viewer connected", extra={"kv": {"stream": stream_id, "viewer": viewer.id, "client": client,
+                                               "decoded": decoded, "viewers": viewer_count(app, stream)}})
+
+    async def drain_incoming():
+        try:
+            while True:
+                msg = await ws.receive()
+                if msg["type"] == "websocket.disconnect":
+                    return
+        except (WebSocketDisconnect, RuntimeError):
+            return
+
+    reader = asyncio.get_running_loop().create_task(drain_incoming())
+    reason = "client left"
+    try:
+        while True:
+            get = asyncio.ensure_future(viewer.get())
+            done, _ = await asyncio.wait({get, reader}, return_when=asyncio.FIRST_COMPLETED)
+            if reader in done:
+                get.cancel()
+                break
+            try:
+                item = get.result()
+            except ConnectionAbortedError:
+                reason = "stream closed"
+                try:
+                    await ws.close(code=CLOSE_GOING_AWAY, reason="stream closed (server shutting down or stream removed)")
+                except RuntimeError:
+                    pass
+                break
+            await ws.send_bytes(item.data)
+            viewer.mark_sent(item)
+            if item.kind == "frame" and stream_id not in app.state.first_served:
+                secs = round(time.monotonic() - app.state.started_at, 3)
+                app.state.first_served[stream_id] = secs
+                log.info("first frame served", extra={"kv": {"stream": stream_id, "since_startup_s": secs}})
+    except (WebSocketDisconnect, RuntimeError, ConnectionError) as e:
+        reason = f"send failed: {type(e).__name__}"
+    finally:
+        reader.cancel()
+        unsubscribe(viewer)
+        log.info("viewer left", extra={"kv": {"stream": stream_id, "viewer": viewer.id, "reason": reason,
+                                              "sent": viewer.sent, "dropped": viewer.dropped}})

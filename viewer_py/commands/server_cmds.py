@@ -1,0 +1,203 @@
+"""``tele360 serve`` (the server) and ``tele360 push`` (replay a recording as a live producer)."""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import sys
+import time
+from pathlib import Path
+
+DEFAULT_PORT = 8360
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "serve", help="run the Tele360 server (demo stream, ingest, viewers, recordings)",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        description="Run the Tele360 Live server: the browser viewer at /view/STREAM, viewer WebSockets at "
+                    "/ws/STREAM, producer ingest at /ingest/STREAM, the JSON API at /api (docs at /docs). "
+                    "Environment: TELE360_INGEST_TOKEN, TELE360_DATA_DIR, TELE360_HOST, TELE360_PORT, "
+                    "TELE360_ALLOWED_ORIGINS. See docs/SERVER.md.")
+    p.add_argument("--host", default=None, help="address to bind (default 127.0.0.1, or $TELE360_HOST); "
+                                                  "0.0.0.0 serves other machines")
+    p.add_argument("--port", type=int, default=None, help=f"port (default {DEFAULT_PORT}, or $TELE360_PORT; 0 picks a free one)")
+    p.add_argument("--data-dir", type=Path, default=None,
+                   help="cache (encoded demo) and recordings folder (default ./cache, or $TELE360_DATA_DIR)")
+    p.add_argument("--recording", type=Path, action="append", default=[], metavar="FILE",
+                   help="serve a .t360 recording as the stream named after the file (repeatable)")
+    p.add_argument("--once", action="store_true", help="play --recording files once instead of looping")
+    p.add_argument("--no-demo", action="store_true", help="do not serve the built-in synthetic demo stream")
+    p.add_argument("--demo-profile", default="default", help="synthetic performer profile of the demo (tiny, default, paper)")
+    p.add_argument("--demo-frames", type=int, default=90, help="frames in the demo loop (90 = 3 s at 30 fps)")
+    p.add_argument("--demo-codec", choices=("hevc", "vp9"), default="hevc",
+                   help="demo codec; vp9 decodes in browsers without HEVC (WebCodecs)")
+    p.add_argument("--demo-qp", type=int, default=28, help="demo LSB QP (0 = lossless)")
+    p.add_argument("--ingest-token", default=None,
+                   help="bearer token producers must send (default $TELE360_INGEST_TOKEN); enables ingest")
+    p.add_argument("--insecure-local-ingest", action="store_true",
+                   help="accept producers without a token; only allowed when binding loopback")
+    p.add_argument("--no-ingest", action="store_true", help="disable /ingest even when a token is set")
+    p.add_argument("--record", action="store_true", help="record every ingest stream into DATA_DIR/recordings")
+    p.add_argument("--max-record-mb", type=float, default=64.0, help="largest record (payload) accepted, MiB")
+    p.add_argument("--max-viewers", type=int, default=64, help="viewers per stream (more get close code 1013)")
+    p.add_argument("--queue-frames", type=int, default=90,
+                   help="per-viewer queue length in frames; on overflow a viewer skips to the next keyframe")
+    p.add_argument("--allowed-origin", action="append", default=None, metavar="ORIGIN",
+                   help="extra origin (scheme://host[:port]) allowed to open WebSockets, or '*' (repeatable); "
+                        "the server's own origin and localhost are always allowed")
+    p.add_argument("--local-only", action="store_true", help="refuse to bind anything but loopback")
+    p.add_argument("--log-format", choices=("kv", "json"), default="kv", help="log lines as key=value or JSON")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar while the demo encodes (log lines only)")
+    p.set_defaults(handler=cmd_serve)
+
+    q = sub.add_parser(
+        "push", help="replay a recording to a server as a live producer",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        description="Send a .t360 recording to a server's ingest endpoint at the recording's frame rate, as a "
+                    "live producer would. The server's refusals (bad records) are printed; the push goes on.")
+    q.add_argument("recording", type=Path, help=".t360 recording to send")
+    q.add_argument("url", help="ingest URL, e.g. ws://127.0.0.1:8360/ingest/alice")
+    q.add_argument("--token", default=None, help="ingest token (default $TELE360_INGEST_TOKEN)")
+    q.add_argument("--loop", action="store_true",
+                   help="repeat forever (the header is re-sent at each loop: frame numbers start over)")
+    q.add_argument("--fps", type=float, default=None, help="send rate (default: the recording's fps)")
+    q.add_argument("--fast", action="store_true", help="send as fast as the connection allows (no pacing)")
+    q.add_argument("--keep-timestamps", action="store_true",
+                   help="keep the recorded capture timestamps (default: rewrite them to the send time)")
+    q.add_argument("--record", action="store_true", help="ask the server to record this stream (?record=1)")
+    q.add_argument("--frames", type=int, default=None, help="stop after this many frames")
+    q.set_defaults(handler=cmd_push)
+
+
+# ---- serve ------------------------------------------------------------------------------
+def build_config(args):
+    from server.config import ServerConfig
+
+    overrides = dict(
+        host=args.host, port=args.port, data_dir=args.data_dir, ingest_token=args.ingest_token,
+        insecure_local_ingest=args.insecure_local_ingest or None, record=args.record or None,
+        max_record_bytes=int(args.max_record_mb * 1024 * 1024), max_viewers_per_stream=args.max_viewers,
+        queue_frames=args.queue_frames, allowed_origins=args.allowed_origin, local_only=args.local_only or None,
+        demo=not args.no_demo, demo_profile=args.demo_profile, demo_frames=args.demo_frames,
+        demo_codec=args.demo_codec, demo_qp=args.demo_qp, recordings=list(args.recording),
+        loop_recordings=not args.once, log_format=args.log_format, progress=not args.no_progress,
+        ingest=False if args.no_ingest else None,
+    )
+    return ServerConfig.from_env(**overrides).validate()
+
+
+def cmd_serve(args) -> int:
+    import logging
+
+    import uvicorn
+
+    from server.app import create_app, setup_logging
+
+    cfg = build_config(args)
+    for p in cfg.recordings:
+        if not Path(p).is_file():
+            raise FileNotFoundError(f"--recording {p}: no such file")
+    setup_logging(cfg.log_format, logging.DEBUG if getattr(args, "verbose", False) else logging.INFO)
+    app = create_app(cfg)
+    ucfg = uvicorn.Config(
+        app, host=cfg.host, port=cfg.port, log_config=None, lifespan="on",
+        ws_max_size=cfg.ws_max_message_bytes,  # one record per message; bigger closes with 1009
+        ws_per_message_deflate=False,  # video records do not compress: deflate would only burn CPU
+        ws_ping_interval=20.0, ws_ping_timeout=20.0, timeout_graceful_shutdown=5,
+    )
+    server = uvicorn.Server(ucfg)
+
+    async def announce():
+        while not server.started:
+            if server.should_exit:
+                return
+            await asyncio.sleep(0.05)
+        sock = server.servers[0].sockets[0].getsockname()
+        host = cfg.host if cfg.host not in ("0.0.0.0", "::") else "127.0.0.1"
+        if ":" in host:
+            host = f"[{host}]"
+        base = f"http://{host}:{sock[1]}"
+        app.state.base_url = base
+        streams = ([] if not cfg.demo else ["demo"]) + [Path(p).stem for p in cfg.recordings]
+        print(f"tele360 serve: listening on {base}", flush=True)
+        for sid in streams:
+            print(f"tele360 serve: viewer: {base}/view/{sid}", flush=True)
+        if cfg.ingest_enabled:
+            print(f"tele360 serve: ingest: ws://{host}:{sock[1]}/ingest/NAME", flush=True)
+
+    async def main():
+        t = asyncio.get_running_loop().create_task(announce())
+        try:
+            await server.serve()
+        finally:
+            t.cancel()
+
+    asyncio.run(main())
+    return 0
+
+
+# ---- push -------------------------------------------------------------------------------
+def cmd_push(args) -> int:
+    return asyncio.run(push(args))
+
+
+async def push(args) -> int:
+    from viewer_py.format.recording import RecordingReader
+    from viewer_py.transport.producer import Producer, ProducerError, retimestamp
+
+    token = args.token or os.environ.get("TELE360_INGEST_TOKEN")
+
+    def show(err: dict) -> None:
+        frame = err.get("frame")
+        where = f"frame {frame}" if frame is not None else "record"
+        print(f"tele360 push: server refused {where}: {err.get('error')}", file=sys.stderr, flush=True)
+
+    with RecordingReader(args.recording) as reader:
+        if len(reader) == 0:
+            raise ValueError(f"{args.recording}: no frame records to send")
+        fps = args.fps or reader.header.fps
+        period = 0.0 if args.fast else 1.0 / fps
+        producer = Producer(args.url, token, on_error=show, record=args.record)
+        try:
+            await producer.connect()
+        except ProducerError as e:
+            print(f"tele360 push: {e}", file=sys.stderr)
+            return 1
+        print(f"tele360 push: sending {args.recording} ({len(reader)} frames, {reader.header.codec}, "
+              f"{reader.header.views} views {reader.header.tile_width}x{reader.header.tile_height}) "
+              f"to {producer.url} at {'max' if args.fast else f'{fps:g}'} fps{' looping' if args.loop else ''}",
+              flush=True)
+        sent = 0
+        t0 = time.monotonic()
+        next_t = t0
+        try:
+            while True:
+                await producer.send_header(reader.header)
+                for i in range(len(reader)):
+                    if args.frames is not None and sent >= args.frames:
+                        break
+                    data = reader.raw_at(i)
+                    if not args.keep_timestamps:
+                        data = retimestamp(data, time.time())
+                    await producer.send_record(data)
+                    sent += 1
+                    if period:
+                        next_t += period
+                        delay = next_t - time.monotonic()
+                        if delay > 0:
+                            await asyncio.sleep(delay)
+                        elif delay < -period:
+                            next_t = time.monotonic()
+                if not args.loop or (args.frames is not None and sent >= args.frames):
+                    break
+            await asyncio.sleep(0.2)  # let refusals of the last records arrive
+        except ProducerError as e:
+            print(f"tele360 push: {e}", file=sys.stderr)
+            return 1
+        finally:
+            await producer.close()
+        secs = time.monotonic() - t0
+        print(f"tele360 push: sent {sent} frames in {secs:.1f} s ({sent / max(secs, 1e-9):.1f} fps, "
+              f"{producer.bytes_sent / max(secs, 1e-9) * 8 / 1e6:.1f} Mbit/s), {len(producer.errors)} refused", flush=True)
+        return 1 if producer.errors else 0

@@ -1,0 +1,158 @@
+"""Producer SDK: push a live stream to a Tele360 server's ``/ingest/{stream}`` WebSocket.
+
+    async with Producer("ws://server:8360/ingest/alice", token) as p:
+        await p.send_header(encoder.header)
+        for maps in camera_frames():
+            for rec in encoder.encode(maps):
+                await p.send_record(rec)
+
+Records are sent one per binary message. The server answers a refused record with a JSON
+text message ``{"error": ..., "kind": ..., "frame": ...}`` and keeps the connection; the
+producer collects them in :attr:`Producer.errors` and calls ``on_error`` (default: log a
+warning). A closed connection (wrong token, message too big...) raises
+:class:`ProducerError` from the next send, with the server's close code and reason.
+To continue a stream after a reconnect, send the same header again (frame numbers may
+then start over; viewers resume at the next keyframe).
+"""
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import struct
+import zlib
+from typing import Callable
+
+import websockets
+from websockets.asyncio.client import ClientConnection, connect
+
+from ..format.records import (
+    DEFAULT_MAX_PAYLOAD, ENVELOPE, ENVELOPE_SIZE, KIND_FRAME, FrameRecord, MalformedRecord, StreamHeader,
+)
+
+log = logging.getLogger(__name__)
+_TS = struct.Struct("<d")
+
+
+def retimestamp(data: bytes, ts: float) -> bytes:
+    """The frame record ``data`` with its capture timestamp set to ``ts`` (CRC redone);
+    everything else byte for byte the same. Replaying a recording "live" uses the send time."""
+    magic, kind, version, reserved, length, _crc = ENVELOPE.unpack_from(data, 0)
+    if kind != KIND_FRAME or len(data) != ENVELOPE_SIZE + length:
+        raise MalformedRecord("retimestamp: not a complete frame record")
+    payload = bytearray(memoryview(data)[ENVELOPE_SIZE:])
+    _TS.pack_into(payload, 8, ts)
+    return ENVELOPE.pack(magic, kind, version, reserved, length, zlib.crc32(payload)) + payload
+
+
+class ProducerError(ConnectionError):
+    """The server closed the ingest connection (or refused it); ``code`` and ``reason`` say why."""
+
+    def __init__(self, message: str, code: int | None = None, reason: str = ""):
+        super().__init__(message)
+        self.code = code
+        self.reason = reason
+
+
+def ingest_url(url: str) -> str:
+    """Accept ws(s):// and http(s):// URLs of the ingest endpoint."""
+    if url.startswith("http://"):
+        return "ws://" + url[len("http://"):]
+    if url.startswith("https://"):
+        return "wss://" + url[len("https://"):]
+    if not url.startswith(("ws://", "wss://")):
+        raise ValueError(f"ingest URL must start with ws://, wss://, http:// or https://, got {url!r}")
+    return url
+
+
+class Producer:
+    def __init__(self, url: str, token: str | None, *, on_error: Callable[[dict], None] | None = None,
+                 open_timeout: float = 10.0, proxy: str | bool | None = True, record: bool = False,
+                 max_message_bytes: int = DEFAULT_MAX_PAYLOAD + ENVELOPE_SIZE):
+        self.url = ingest_url(url)
+        if record:
+            self.url += ("&" if "?" in self.url else "?") + "record=1"
+        self.token = token
+        self.on_error = on_error or (lambda e: log.warning("server refused frame %s: %s", e.get("frame"), e.get("error")))
+        self.open_timeout = open_timeout
+        self.proxy = proxy
+        self.max_message_bytes = max_message_bytes
+        self.errors: list[dict] = []
+        self.sent = 0
+        self.bytes_sent = 0
+        self.ws: ClientConnection | None = None
+        self._reader: asyncio.Task | None = None
+
+    async def connect(self) -> "Producer":
+        headers = {"Authorization": f"Bearer {self.token}"} if self.token else {}
+        try:
+            self.ws = await connect(self.url, additional_headers=headers, compression=None, max_size=1 << 20,
+                                    open_timeout=self.open_timeout, proxy=self.proxy, write_limit=1 << 20)
+        except websockets.InvalidStatus as e:
+            raise ProducerError(f"{self.url}: the server refused the connection: HTTP {e.response.status_code}",
+                                e.response.status_code) from e
+        self._reader = asyncio.get_running_loop().create_task(self._read())
+        return self
+
+    async def _read(self) -> None:
+        try:
+            async for msg in self.ws:
+                if isinstance(msg, str):
+                    try:
+                        err = json.loads(msg)
+                    except json.JSONDecodeError:
+                        err = {"error": msg, "frame": None}
+                    self.errors.append(err)
+                    self.on_error(err)
+        except websockets.ConnectionClosed:
+            pass
+
+    def _closed_error(self) -> ProducerError:
+        rcvd = self.ws.close_code if self.ws is not None else None
+        reason = self.ws.close_reason if self.ws is not None else ""
+        return ProducerError(f"the server closed the ingest connection: {rcvd} {reason}".strip(), rcvd, reason or "")
+
+    async def _send(self, data: bytes) -> None:
+        if self.ws is None:
+            await self.connect()
+        if len(data) > self.max_message_bytes:
+            raise ValueError(f"record of {len(data)} bytes exceeds the server limit of {self.max_message_bytes}")
+        try:
+            await self.ws.send(data)
+        except websockets.ConnectionClosed as e:
+            raise self._closed_error() from e
+        self.sent += 1
+        self.bytes_sent += len(data)
+
+    async def send_header(self, header: StreamHeader | bytes) -> None:
+        await self._send(header.to_bytes() if isinstance(header, StreamHeader) else bytes(header))
+
+    async def send_record(self, record: FrameRecord | bytes) -> None:
+        await self._send(record.to_bytes() if isinstance(record, FrameRecord) else bytes(record))
+
+    async def wait_closed(self, timeout: float | None = None) -> tuple[int | None, str]:
+        """Wait until the server closes the connection; (code, reason)."""
+        if self.ws is None:
+            return None, ""
+        try:
+            await asyncio.wait_for(self.ws.wait_closed(), timeout)
+        except asyncio.TimeoutError:
+            pass
+        return self.ws.close_code, self.ws.close_reason or ""
+
+    async def close(self) -> None:
+        if self.ws is not None:
+            await self.ws.close()
+            if self._reader is not None:
+                try:
+                    await asyncio.wait_for(self._reader, 5)
+                except (asyncio.TimeoutError, asyncio.CancelledError):
+                    self._reader.cancel()
+
+    async def __aenter__(self) -> "Producer":
+        if self.ws is None:
+            await self.connect()
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.close()
