@@ -441,6 +441,12 @@ def test_gl_depth_order(gl):
     for parts in ([front, back], [back, front]):
         img = r.render(Gaussians.concat(parts), cam)
         assert img[32, 32, 0] > 240 and img[32, 32, 2] < 10
+    # equal depths: the lower index is in front (the reference's stable front-to-back order)
+    tie = make([[0, 0, 3], [0, 0, 3]], [0.3] * 3, colors=[[1, 0, 0], [0, 0, 1]], opac=[0.99, 0.99])
+    img = r.render(tie, cam)
+    assert img[32, 32, 0] > 240 and img[32, 32, 2] < 10
+    _, _, ref8 = render_reference(tie, cam)
+    assert img.tobytes() == ref8.tobytes()
 
 
 def test_gl_deterministic(gl):
