@@ -98,27 +98,38 @@ def unpack_valid(msb: np.ndarray, lsb_planes: np.ndarray, views: int, fold: bool
     """Like :func:`unpack` but returns only the valid pixels, compacted in view-major,
     row-major order: (view uint8 (M,), pixel uint32 (M,), Codes with rows = Gaussians).
 
-    Vectorised: gathers directly from the canvases instead of unpacking every pixel."""
+    Vectorised and gather-based (flat indices into the canvases, no per-pixel unpacking):
+    this runs on every decoded frame, so it is kept well under the video decode time."""
     h = msb.shape[0] // MSB_ROWS
     w = msb.shape[1] // views
-    planes = lsb_planes  # planar (3, 5H, NW)
-    # MSB X row as (N,H,W): the empty-pixel rule reads only this lossless byte.
-    msb_x = msb[:h].reshape(h, views, w).transpose(1, 0, 2)
-    v, y, x = np.nonzero(msb_x)
-    col = v.astype(np.intp) * w + x
-    row = y.astype(np.intp)
-    high = np.stack([msb[row, col], msb[row + h, col], msb[row + 2 * h, col]], axis=-1)
+    stride = msb.shape[1]  # N * W
+    # MSB X row as contiguous (N,H,W): the empty-pixel rule reads only this lossless byte.
+    msb_x = np.ascontiguousarray(msb[:h].reshape(h, views, w).transpose(1, 0, 2))
+    flat = np.flatnonzero(msb_x)  # (v*H + y)*W + x, already in view-major, row-major order
+    v, rem = np.divmod(flat, h * w)
+    y, x = np.divmod(rem, w)
+    idx = y * stride + v * w + x  # flat index into one canvas tile row
+    tile = h * stride
+    msb_flat = msb.reshape(-1)
+    planes = lsb_planes.reshape(3, -1)
 
-    def lsb_at(r, c):
-        return planes[c, row + r * h, col]
+    def gather(flat_canvas, tile_row):
+        return flat_canvas.take(idx + tile_row * tile)
 
-    low = np.stack([lsb_at(0, 0), lsb_at(0, 1), lsb_at(0, 2)], axis=-1)
+    # Attributes are gathered into contiguous rows (structure of arrays) and handed out as
+    # (M, k) transposed views: the per-row arithmetic downstream stays contiguous.
+    m = idx.shape[0]
+    high = np.empty((3, m), np.uint8)
+    low = np.empty((3, m), np.uint8)
+    for r in range(3):
+        high[r] = gather(msb_flat, r)
+        low[r] = gather(planes[r], 0)
     if fold:
-        low = fold_low_bytes(high, low)
-    position = (high.astype(np.uint16) << 8) | low.astype(np.uint16)
-    scale = np.stack([lsb_at(1, 0), lsb_at(1, 1), lsb_at(1, 2)], axis=-1)
-    rotation = np.stack([lsb_at(4, 0), lsb_at(2, 0), lsb_at(2, 1), lsb_at(2, 2)], axis=-1)
-    color = np.stack([lsb_at(3, 0), lsb_at(3, 1), lsb_at(3, 2)], axis=-1)
-    opacity = lsb_at(4, 1)
+        low ^= (high & 1) * np.uint8(255)  # 255 - low where the high byte is odd
+    position = ((high.astype(np.uint16) << 8) | low).T
+    scale = np.stack([gather(planes[c], 1) for c in range(3)]).T
+    rotation = np.stack([gather(planes[0], 4), gather(planes[0], 2), gather(planes[1], 2), gather(planes[2], 2)]).T
+    color = np.stack([gather(planes[c], 3) for c in range(3)]).T
+    opacity = gather(planes[1], 4)
     codes = Codes(position, scale, rotation, color, opacity)
     return v.astype(np.uint8), (y * w + x).astype(np.uint32), codes

@@ -139,21 +139,33 @@ def dequantize(codes: Codes, ranges: Ranges):
     lo = np.array(ranges.pos_min, f32)
     hi = np.array(ranges.pos_max, f32)
     step = (hi - lo) / np.array([X_SPAN, YZ_SPAN, YZ_SPAN], f32)
-    offset = np.array([X_CODE_MIN, 0, 0], f32)
-    positions = lo + (codes.position.astype(f32) - offset) * step
+    offset = (X_CODE_MIN, 0, 0)
+    # Work on contiguous per-component rows (M,) and return (M, k) views of them.
+    pos_rows = np.ascontiguousarray(codes.position.T)  # free when the codes already are SoA
+    positions = np.empty(pos_rows.shape, f32)
+    for a in range(3):
+        positions[a] = lo[a] + (pos_rows[a].astype(f32) - f32(offset[a])) * step[a]
 
+    # 8-bit attributes: evaluate the formula once per possible code (a 256-entry table) and
+    # look the codes up: the same float32 formula per value, many times faster.
     smin, smax = f32(ranges.log_scale_min), f32(ranges.log_scale_max)
-    scales = np.exp(smin + codes.scale.astype(f32) * ((smax - smin) / f32(255))).astype(f32)
+    all_codes = np.arange(256, dtype=f32)
+    scale_lut = np.exp(smin + all_codes * ((smax - smin) / f32(255))).astype(f32)
+    unit_lut = all_codes / f32(255)
+    signed_lut = (all_codes - f32(128)) / f32(127)
+    scales = scale_lut[np.ascontiguousarray(codes.scale.T)]
 
-    r = codes.rotation.astype(f32)
-    q = np.empty(r.shape, f32)
-    q[..., 0] = r[..., 0] / f32(255)
-    q[..., 1:] = (r[..., 1:] - f32(128)) / f32(127)
-    n = np.sqrt((q * q).sum(axis=-1, keepdims=True))
-    q = np.where(n > 0, q / np.where(n > 0, n, 1), np.array([1, 0, 0, 0], f32)).astype(f32)
+    rot_rows = np.ascontiguousarray(codes.rotation.T)
+    q = np.stack([unit_lut[rot_rows[0]], signed_lut[rot_rows[1]], signed_lut[rot_rows[2]], signed_lut[rot_rows[3]]])
+    n = np.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    zero = n == 0  # all-128 xyz with w = 0 cannot come from the encoder; make it identity
+    q /= np.where(zero, f32(1), n)
+    if zero.any():
+        q[:, zero] = np.array([1, 0, 0, 0], f32)[:, None]
 
-    colors = codes.color.astype(f32) / f32(255)
-    opacities = codes.opacity.astype(f32) / f32(255)
+    colors = unit_lut[np.ascontiguousarray(codes.color.T)]
+    opacities = unit_lut[codes.opacity]
+    positions, scales, q, colors = positions.T, scales.T, q.T, colors.T
     return positions.astype(f32), scales, q, colors, opacities
 
 
