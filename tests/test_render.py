@@ -14,7 +14,7 @@ from viewer_py.render.camera import Camera
 from viewer_py.render.projection import (
     NEAR_PLANE, argsort_u32_stable, covariance_3d, depth_keys, project, sort_back_to_front,
 )
-from viewer_py.render.reference import psnr, quantize, rasterize, render_reference
+from viewer_py.render.reference import psnr, quantize, render_reference
 
 # ---------------------------------------------------------------------------------------
 # helpers
