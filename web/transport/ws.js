@@ -1,0 +1,141 @@
+// WebSocket transport: /ws/{stream} (binary, one record per message), with reconnect and
+// exponential backoff (docs/SERVER.md close codes).
+//
+//   const t = new WsTransport({url, onRecord(arrayBuffer), onState(state, info)});
+//   t.start(); t.setUrl(otherUrl) /* reconnects at once */; t.close();
+//
+// States passed to onState:
+//   "connecting" {attempt}
+//   "open"       {}
+//   "retrying"   {attempt, delayMs, code, reason, why}   why: "server-gone" | "stream-missing" |
+//                                                         "busy" | "source-failed" | "closed"
+//   "failed"     {code, reason, why}                     no retry (invalid name, no server decoder)
+//   "closed"     {}                                      close() was called
+// A missing stream (close 4404) keeps retrying slowly: the producer may start it later.
+
+export const CLOSE = {
+  GOING_AWAY: 1001,
+  POLICY: 1008,
+  TRY_AGAIN: 1013,
+  BAD_NAME: 4400,
+  NO_STREAM: 4404,
+  NO_DECODER: 4415,
+  SOURCE_FAILED: 4500,
+};
+
+export const DEFAULT_BACKOFF = { initialMs: 300, maxMs: 5000, factor: 2, jitter: 0.2, missingMs: 3000 };
+
+/** ws:// or wss:// URL for a path on this page's origin (http -> ws, https -> wss). */
+export function wsUrl(path, base = (typeof location !== "undefined" ? location.href : "http://127.0.0.1/")) {
+  const u = new URL(path, base);
+  u.protocol = u.protocol === "https:" ? "wss:" : u.protocol === "http:" ? "ws:" : u.protocol;
+  return u.toString();
+}
+
+export class WsTransport {
+  constructor({ url, onRecord, onState = () => {}, backoff = {} }) {
+    this.kind = "ws";
+    this.url = url;
+    this.onRecord = onRecord;
+    this.onState = onState;
+    this.backoff = { ...DEFAULT_BACKOFF, ...backoff };
+    this.ws = null;
+    this.attempt = 0;
+    this.timer = null;
+    this.closed = false;
+    this.everOpened = false;
+    this.stats = { messages: 0, bytes: 0, connects: 0, disconnects: 0 };
+  }
+
+  start() {
+    this.closed = false;
+    this.connect();
+  }
+
+  setUrl(url) {
+    this.url = url;
+    this.attempt = 0;
+    this.dropSocket();
+    clearTimeout(this.timer);
+    if (!this.closed) this.connect();
+  }
+
+  close() {
+    this.closed = true;
+    clearTimeout(this.timer);
+    this.dropSocket();
+    this.onState("closed", {});
+  }
+
+  dropSocket() {
+    const ws = this.ws;
+    this.ws = null;
+    if (ws) {
+      ws.onopen = ws.onmessage = ws.onclose = ws.onerror = null;
+      try { ws.close(1000, "viewer closing"); } catch (_) { /* not open yet */ }
+    }
+  }
+
+  connect() {
+    clearTimeout(this.timer);
+    this.attempt++;
+    this.onState("connecting", { attempt: this.attempt, url: this.url });
+    let ws;
+    try {
+      ws = new WebSocket(this.url);
+    } catch (e) {
+      this.onState("failed", { code: 0, reason: String(e.message || e), why: "bad-url" });
+      return;
+    }
+    ws.binaryType = "arraybuffer";
+    this.ws = ws;
+    let opened = false;
+    ws.onopen = () => {
+      opened = true;
+      this.everOpened = true;
+      this.stats.connects++;
+      this.onState("open", { attempt: this.attempt });
+    };
+    ws.onmessage = (ev) => {
+      if (typeof ev.data === "string") return; // the server sends binary records only
+      if (opened && this.attempt !== 0) this.attempt = 0; // data flows: the next failure starts the backoff over
+      this.stats.messages++;
+      this.stats.bytes += ev.data.byteLength;
+      this.onRecord(ev.data);
+    };
+    ws.onerror = () => { /* onclose follows with the code */ };
+    ws.onclose = (ev) => {
+      if (this.ws !== ws) return;
+      this.ws = null;
+      if (opened) this.stats.disconnects++;
+      if (this.closed) return;
+      this.handleClose(ev.code, ev.reason || "", opened);
+    };
+  }
+
+  handleClose(code, reason, opened) {
+    const b = this.backoff;
+    let why = "server-gone";
+    let delay = Math.min(b.maxMs, b.initialMs * Math.pow(b.factor, Math.max(0, this.attempt - 1)));
+    if (code === CLOSE.NO_STREAM) {
+      why = "stream-missing";
+      delay = Math.max(delay, b.missingMs);
+    } else if (code === CLOSE.BAD_NAME || code === CLOSE.NO_DECODER || code === CLOSE.POLICY) {
+      this.onState("failed", { code, reason, why: code === CLOSE.NO_DECODER ? "no-server-decoder" : code === CLOSE.POLICY ? "origin" : "bad-name" });
+      return;
+    } else if (code === CLOSE.TRY_AGAIN) {
+      why = "busy";
+      delay = Math.max(delay, b.missingMs);
+    } else if (code === CLOSE.SOURCE_FAILED) {
+      why = "source-failed";
+      delay = b.maxMs;
+    } else if (code === 1000 && opened) {
+      why = "closed";
+    }
+    delay = Math.round(delay * (1 + b.jitter * (Math.random() * 2 - 1)));
+    this.onState("retrying", { attempt: this.attempt, delayMs: delay, code, reason, why, wasOpen: opened });
+    this.timer = setTimeout(() => {
+      if (!this.closed) this.connect();
+    }, delay);
+  }
+}
