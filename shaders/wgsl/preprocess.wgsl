@@ -1,0 +1,146 @@
+// Preprocess: project every Gaussian to a screen-space splat and write its sort key.
+//
+// MIRRORS viewer_py/render/projection.py (project, depth_keys, sort_back_to_front) and the
+// reference 3DGS rasterizer it follows (graphdeco-inria diff-gaussian-rasterization,
+// cuda_rasterizer/forward.cu preprocessCUDA / computeCov3D / computeCov2D); the splats feed
+// render.wgsl, which mirrors shaders/glsl/splat.vert + splat.frag. Same conventions:
+//  * camera: OpenCV axes, world-to-camera rows view0..2 (rotation | translation), focal
+//    f = size / (2 tan(fov / 2)), principal point at the image centre;
+//  * Sigma = R S S^T R^T (R from the normalised (w, x, y, z) quaternion, S = diag(scale));
+//  * cov2d = J W Sigma W^T J^T with x/z, y/z clamped to +-1.3 tan(fov/2) in J only, plus
+//    0.3 px^2 on the diagonal; conic = inverse (a, b, c); dropped when det <= 0;
+//  * radius = ceil(3 sqrt(mid + sqrt(max(0.1, mid^2 - det)))), mid = (a + c) / 2 of cov2d;
+//  * pixel coordinates: x right, y down, pixel (i, j) centre at (i + 0.5, j + 0.5):
+//    u = fx x / z + W / 2, v = fy y / z + H / 2;
+//  * near plane: z <= 0.2 culled (forward.cu in_frustum); no far plane;
+//  * culled also: opacity < 1/255 (never passes the alpha test), non-finite results, and
+//    boxes [u - r, u + r] x [v - r, v + r] holding no pixel centre.
+// Computed in float32 (Python: float64 by default; they agree to ~1e-5 relative).
+//
+// Sort keys: key = depth_keys(z) (IEEE-754 order-preserving u32). Python draws
+// reverse(stable_argsort(key)). Here Gaussian j writes slot n - 1 - j with key' = ~key and
+// value j (culled: key' = 0xffffffff, sorted last); a stable ascending sort of key' then
+// lists the visible Gaussians far to near with ties in descending index, exactly Python's
+// order, and the first instance_count entries are what render.wgsl draws.
+
+struct Params {
+  view0: vec4<f32>,
+  view1: vec4<f32>,
+  view2: vec4<f32>,
+  focal: vec2<f32>,     // fx, fy (pixels)
+  lim: vec2<f32>,       // 1.3 tan(fov_x / 2), 1.3 tan(fov_y / 2)
+  size: vec2<f32>,      // W, H
+  n: u32,               // Gaussians processed (slots written)
+  near: f32,            // 0.2
+}
+
+struct DrawArgs {
+  vertex_count: u32,
+  instance_count: atomic<u32>,
+  first_vertex: u32,
+  first_instance: u32,
+}
+
+@group(0) @binding(0) var<uniform> P: Params;
+@group(0) @binding(1) var<storage, read> gauss: array<vec4<f32>>;   // reassemble.wgsl layout
+@group(0) @binding(2) var<storage, read> total: array<u32>;         // [0] = Gaussians on the GPU
+@group(0) @binding(3) var<storage, read_write> splats: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read_write> keys: array<u32>;
+@group(0) @binding(5) var<storage, read_write> vals: array<u32>;
+@group(0) @binding(6) var<storage, read_write> draw: DrawArgs;
+
+const LOW_PASS: f32 = 0.3;
+const EXTENT_SIGMA: f32 = 3.0;
+const EIGEN_FLOOR: f32 = 0.1;
+const ALPHA_MIN: f32 = 1.0 / 255.0;
+
+fn quat_to_matrix(q: vec4<f32>) -> mat3x3<f32> {
+  // q = (w, x, y, z), normalised (zero -> identity, as projection.quats_to_matrices)
+  let n = sqrt(dot(q, q));
+  var u = vec4<f32>(1.0, 0.0, 0.0, 0.0);
+  if (n > 0.0) { u = q / n; }
+  let w = u.x; let x = u.y; let y = u.z; let z = u.w;
+  // mat3x3 takes columns; rows of R as in projection.py
+  return mat3x3<f32>(
+    vec3<f32>(1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y + w * z), 2.0 * (x * z - w * y)),
+    vec3<f32>(2.0 * (x * y - w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z + w * x)),
+    vec3<f32>(2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y)));
+}
+
+fn depth_key(z: f32) -> u32 {
+  let bits = bitcast<u32>(z);
+  if ((bits & 0x80000000u) != 0u) { return ~bits; }
+  return bits | 0x80000000u;
+}
+
+fn is_finite(v: f32) -> bool {
+  // bit test (not v == v): fast-math compilers may fold comparisons on NaN
+  return (bitcast<u32>(v) & 0x7f800000u) != 0x7f800000u;
+}
+
+@compute @workgroup_size(256)
+fn preprocess(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
+              @builtin(num_workgroups) nwg: vec3<u32>) {
+  let j = (wid.x + wid.y * nwg.x) * 256u + t;
+  if (j >= P.n) { return; }
+  let slot = P.n - 1u - j;
+  var key = 0xffffffffu;
+  if (j < total[0]) {
+    let g0 = gauss[4u * j];
+    let g1 = gauss[4u * j + 1u];
+    let g2 = gauss[4u * j + 2u];
+    let g3 = gauss[4u * j + 3u];
+    let pos = g0.xyz;
+    let opacity = g0.w;
+    let x = dot(P.view0.xyz, pos) + P.view0.w;
+    let y = dot(P.view1.xyz, pos) + P.view1.w;
+    let z = dot(P.view2.xyz, pos) + P.view2.w;
+    if (z > P.near && opacity >= ALPHA_MIN) {
+      let inv_z = 1.0 / z;
+      let tx = clamp(x * inv_z, -P.lim.x, P.lim.x) * z;
+      let ty = clamp(y * inv_z, -P.lim.y, P.lim.y) * z;
+      let fx = P.focal.x;
+      let fy = P.focal.y;
+      // J (2x3) rows
+      let j0 = vec3<f32>(fx * inv_z, 0.0, -fx * tx * inv_z * inv_z);
+      let j1 = vec3<f32>(0.0, fy * inv_z, -fy * ty * inv_z * inv_z);
+      // W = world-to-camera rotation (rows view0..2.xyz); T = J W (rows t0, t1)
+      let wc0 = vec3<f32>(P.view0.x, P.view1.x, P.view2.x);  // columns of W
+      let wc1 = vec3<f32>(P.view0.y, P.view1.y, P.view2.y);
+      let wc2 = vec3<f32>(P.view0.z, P.view1.z, P.view2.z);
+      let t0 = vec3<f32>(dot(j0, wc0), dot(j0, wc1), dot(j0, wc2));
+      let t1 = vec3<f32>(dot(j1, wc0), dot(j1, wc1), dot(j1, wc2));
+      // Sigma = M M^T, M = R S; T Sigma T^T = (T M)(T M)^T
+      let r = quat_to_matrix(g2);
+      let m = mat3x3<f32>(r[0] * g1.x, r[1] * g1.y, r[2] * g1.z);  // columns scaled: R S
+      let a0 = t0 * m;  // row vector t0 times M
+      let a1 = t1 * m;
+      let cxx = dot(a0, a0) + LOW_PASS;
+      let cxy = dot(a0, a1);
+      let cyy = dot(a1, a1) + LOW_PASS;
+      let det = cxx * cyy - cxy * cxy;
+      if (det > 0.0) {
+        let inv_det = 1.0 / det;
+        let conic = vec3<f32>(cyy * inv_det, -cxy * inv_det, cxx * inv_det);
+        let mid = 0.5 * (cxx + cyy);
+        let lam1 = mid + sqrt(max(EIGEN_FLOOR, mid * mid - det));
+        let radius = ceil(EXTENT_SIGMA * sqrt(max(lam1, 0.0)));
+        let u = fx * x * inv_z + 0.5 * P.size.x;
+        let v = fy * y * inv_z + 0.5 * P.size.y;
+        let finite = is_finite(u) && is_finite(v) && is_finite(radius)
+          && is_finite(conic.x) && is_finite(conic.y) && is_finite(conic.z);
+        let on_screen = u + radius >= 0.5 && u - radius <= P.size.x - 0.5
+          && v + radius >= 0.5 && v - radius <= P.size.y - 0.5;
+        if (finite && on_screen && radius > 0.0) {
+          key = ~depth_key(z);
+          splats[3u * j] = vec4<f32>(u, v, radius, z);
+          splats[3u * j + 1u] = vec4<f32>(conic, opacity);
+          splats[3u * j + 2u] = vec4<f32>(g3.xyz, 0.0);
+          atomicAdd(&draw.instance_count, 1u);
+        }
+      }
+    }
+  }
+  keys[slot] = key;
+  vals[slot] = j;
+}

@@ -1,0 +1,243 @@
+// Reassembly: decoded planes -> integer codes of the valid Gaussians -> float Gaussians.
+//
+// MIRRORS viewer_py/format/canvas.py (unpack_valid: tile layout, fold rule, empty-pixel
+// rule), viewer_py/format/quantize.py (dequantize, float32) and viewer_py/decode/reassemble.py
+// (reassemble, reassemble_decoded for server-decoded records). docs/FORMAT.md sections 2, 3
+// and 5.1. The integer results (codes, views, pixel indices, compaction order) must equal
+// Python's exactly; tests/test_browser_gpu.py checks it.
+//
+// Pixels are visited in linear order g = view * H * W + y * W + x (view-major, then
+// row-major): the compaction order. Each workgroup owns a block of 1024 consecutive pixels
+// (4 per thread). count_*: valid pixels per block -> block_counts. The caller scans
+// block_counts (scan.wgsl, exclusive) -> block offsets. scatter_*: recomputes the flags,
+// scans the threads' counts inside the workgroup and writes each valid pixel to its rank.
+// Deterministic (no atomics); ranks >= capacity are dropped (the count is still exact).
+//
+// Two sources, one layout:
+//  planes path: srcA = MSB canvas bytes (3H x NW, row stride msb_stride), srcB = the three
+//    LSB planes (5H x NW each, row stride lsb_stride, plane p at byte p * lsb_plane);
+//    a pixel is valid iff its MSB X byte != 0.
+//  decoded path (server-decoded record): srcA = mask bitset (bit g, LSB first), srcB = the
+//    17 planes of M bytes (plane p, Gaussian j at byte p * M + j).
+//
+// Outputs per Gaussian j:
+//  codes[6j..6j+5] = (px | py << 16, pz | view << 16, sx | sy << 8 | sz << 16 | opacity << 24,
+//                     qw | qx << 8 | qy << 16 | qz << 24, r | g << 8 | b << 16, pixel)
+//  gauss[4j..4j+3] = (position.xyz, opacity), (scale.xyz, 0), rotation (w, x, y, z), (rgb, 0)
+
+struct Params {
+  views: u32,
+  width: u32,
+  height: u32,
+  pixels: u32,       // views * height * width
+  msb_stride: u32,   // bytes per MSB canvas row
+  lsb_stride: u32,   // bytes per LSB plane row
+  lsb_plane: u32,    // bytes between LSB planes in srcB
+  fold: u32,         // 1: low bytes are folded (255 - low where the high byte is odd)
+  capacity: u32,     // Gaussians the output buffers hold
+  count_in: u32,     // decoded path: M (plane length)
+  num_blocks: u32,   // ceil(pixels / 1024)
+  _pad: u32,
+  pos_min: vec4<f32>,   // xyz
+  pos_step: vec4<f32>,  // xyz: (max - min) / (65279, 65535, 65535), float32 as numpy
+  ls_min: f32,
+  ls_step: f32,         // (log_scale_max - log_scale_min) / 255, float32
+  _p0: f32,
+  _p1: f32,
+}
+
+@group(0) @binding(0) var<uniform> P: Params;
+@group(0) @binding(1) var<storage, read> srcA: array<u32>;
+@group(0) @binding(2) var<storage, read> srcB: array<u32>;
+@group(0) @binding(3) var<storage, read_write> block_counts: array<u32>;
+@group(0) @binding(4) var<storage, read_write> codes: array<u32>;
+@group(0) @binding(5) var<storage, read_write> gauss: array<vec4<f32>>;
+@group(0) @binding(6) var<storage, read_write> total: array<u32>;  // [0] = M (valid pixels)
+
+const WG: u32 = 256u;
+const PER_THREAD: u32 = 4u;
+const PER_WG: u32 = 1024u;
+const X_CODE_MIN: f32 = 256.0;
+
+var<workgroup> temp: array<u32, 256>;
+
+fn byteA(i: u32) -> u32 { return (srcA[i >> 2u] >> ((i & 3u) * 8u)) & 0xffu; }
+fn byteB(i: u32) -> u32 { return (srcB[i >> 2u] >> ((i & 3u) * 8u)) & 0xffu; }
+
+// (view, y, x, canvas column) of linear pixel g
+fn locate(g: u32) -> vec4<u32> {
+  let hw = P.height * P.width;
+  let v = g / hw;
+  let r = g - v * hw;
+  let y = r / P.width;
+  let x = r - y * P.width;
+  return vec4<u32>(v, y, x, v * P.width + x);
+}
+
+fn valid_planes(g: u32) -> bool {
+  let l = locate(g);
+  return byteA(l.y * P.msb_stride + l.w) != 0u;
+}
+
+fn valid_mask(g: u32) -> bool {
+  return ((srcA[g >> 5u] >> (g & 31u)) & 1u) != 0u;
+}
+
+fn unfold(high: u32, low: u32) -> u32 {
+  if (P.fold != 0u && (high & 1u) == 1u) { return 255u - low; }
+  return low;
+}
+
+// codes + float Gaussian j. pos: uint16 codes; sc: scale codes; rot: (w, x, y, z) codes.
+fn emit(j: u32, view: u32, pixel: u32, pos: vec3<u32>, sc: vec3<u32>, rot: vec4<u32>, col: vec3<u32>, op: u32) {
+  if (j >= P.capacity) { return; }
+  let c = j * 6u;
+  codes[c] = pos.x | (pos.y << 16u);
+  codes[c + 1u] = pos.z | (view << 16u);
+  codes[c + 2u] = sc.x | (sc.y << 8u) | (sc.z << 16u) | (op << 24u);
+  codes[c + 3u] = rot.x | (rot.y << 8u) | (rot.z << 16u) | (rot.w << 24u);
+  codes[c + 4u] = col.x | (col.y << 8u) | (col.z << 16u);
+  codes[c + 5u] = pixel;
+
+  // dequantize (quantize.py dequantize, float32, same operation order)
+  let p = P.pos_min.xyz + (vec3<f32>(pos) - vec3<f32>(X_CODE_MIN, 0.0, 0.0)) * P.pos_step.xyz;
+  let s = exp(vec3<f32>(P.ls_min) + vec3<f32>(sc) * P.ls_step);
+  var q = vec4<f32>(f32(rot.x) / 255.0, (vec3<f32>(rot.yzw) - vec3<f32>(128.0)) / 127.0);
+  let n = sqrt(dot(q, q));
+  if (n > 0.0) { q = q / n; } else { q = vec4<f32>(1.0, 0.0, 0.0, 0.0); }
+  let o = j * 4u;
+  gauss[o] = vec4<f32>(p, f32(op) / 255.0);
+  gauss[o + 1u] = vec4<f32>(s, 0.0);
+  gauss[o + 2u] = q;
+  gauss[o + 3u] = vec4<f32>(vec3<f32>(col) / 255.0, 0.0);
+}
+
+fn emit_planes(g: u32, j: u32) {
+  let l = locate(g);
+  let h = P.height;
+  let ms = P.msb_stride;
+  let ls = P.lsb_stride;
+  let hi = vec3<u32>(byteA(l.y * ms + l.w), byteA((l.y + h) * ms + l.w), byteA((l.y + 2u * h) * ms + l.w));
+  // LSB canvas byte (tile row r, channel c)
+  let r0 = l.y * ls + l.w;
+  let rs = h * ls;
+  let c1 = P.lsb_plane;
+  let c2 = 2u * P.lsb_plane;
+  let lo = vec3<u32>(unfold(hi.x, byteB(r0)), unfold(hi.y, byteB(c1 + r0)), unfold(hi.z, byteB(c2 + r0)));
+  let pos = (hi << vec3<u32>(8u)) | lo;
+  let sc = vec3<u32>(byteB(r0 + rs), byteB(c1 + r0 + rs), byteB(c2 + r0 + rs));
+  let rot = vec4<u32>(byteB(r0 + 4u * rs), byteB(r0 + 2u * rs), byteB(c1 + r0 + 2u * rs), byteB(c2 + r0 + 2u * rs));
+  let col = vec3<u32>(byteB(r0 + 3u * rs), byteB(c1 + r0 + 3u * rs), byteB(c2 + r0 + 3u * rs));
+  let op = byteB(c1 + r0 + 4u * rs);
+  emit(j, l.x, l.y * P.width + l.z, pos, sc, rot, col, op);
+}
+
+fn emit_mask(g: u32, j: u32) {
+  if (j >= P.count_in) { return; }  // popcount != M: refused on the CPU, never read past
+  let l = locate(g);
+  let m = P.count_in;
+  // planes: 0..2 MSB X,Y,Z; 3..5 LSB row 0 (low bytes, folded); 6..8 scale; 9..11 q x,y,z;
+  // 12..14 rgb; 15 q w; 16 opacity
+  let hi = vec3<u32>(byteB(j), byteB(m + j), byteB(2u * m + j));
+  let lo = vec3<u32>(unfold(hi.x, byteB(3u * m + j)), unfold(hi.y, byteB(4u * m + j)), unfold(hi.z, byteB(5u * m + j)));
+  let pos = (hi << vec3<u32>(8u)) | lo;
+  let sc = vec3<u32>(byteB(6u * m + j), byteB(7u * m + j), byteB(8u * m + j));
+  let rot = vec4<u32>(byteB(15u * m + j), byteB(9u * m + j), byteB(10u * m + j), byteB(11u * m + j));
+  let col = vec3<u32>(byteB(12u * m + j), byteB(13u * m + j), byteB(14u * m + j));
+  let op = byteB(16u * m + j);
+  emit(j, l.x, l.y * P.width + l.z, pos, sc, rot, col, op);
+}
+
+// Inclusive Hillis-Steele scan of temp[] over the workgroup; returns temp[t] afterwards.
+fn wg_scan(t: u32, v: u32) -> u32 {
+  temp[t] = v;
+  workgroupBarrier();
+  for (var off = 1u; off < WG; off = off << 1u) {
+    var s = temp[t];
+    if (t >= off) { s = s + temp[t - off]; }
+    workgroupBarrier();
+    temp[t] = s;
+    workgroupBarrier();
+  }
+  return temp[t];
+}
+
+fn wg_sum(t: u32, v: u32) -> u32 {
+  temp[t] = v;
+  workgroupBarrier();
+  for (var off = WG / 2u; off > 0u; off = off >> 1u) {
+    if (t < off) { temp[t] = temp[t] + temp[t + off]; }
+    workgroupBarrier();
+  }
+  return temp[0];
+}
+
+@compute @workgroup_size(256)
+fn count_planes(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
+                @builtin(num_workgroups) nwg: vec3<u32>) {
+  let b = wid.x + wid.y * nwg.x;
+  let base = b * PER_WG + t * PER_THREAD;
+  var cnt = 0u;
+  for (var k = 0u; k < PER_THREAD; k++) {
+    let g = base + k;
+    if (g < P.pixels && valid_planes(g)) { cnt += 1u; }
+  }
+  let s = wg_sum(t, cnt);
+  if (t == 0u && b < P.num_blocks) { block_counts[b] = s; }
+}
+
+@compute @workgroup_size(256)
+fn count_mask(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
+              @builtin(num_workgroups) nwg: vec3<u32>) {
+  let b = wid.x + wid.y * nwg.x;
+  let base = b * PER_WG + t * PER_THREAD;
+  var cnt = 0u;
+  for (var k = 0u; k < PER_THREAD; k++) {
+    let g = base + k;
+    if (g < P.pixels && valid_mask(g)) { cnt += 1u; }
+  }
+  let s = wg_sum(t, cnt);
+  if (t == 0u && b < P.num_blocks) { block_counts[b] = s; }
+}
+
+@compute @workgroup_size(256)
+fn scatter_planes(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
+                  @builtin(num_workgroups) nwg: vec3<u32>) {
+  let b = wid.x + wid.y * nwg.x;
+  let base = b * PER_WG + t * PER_THREAD;
+  var flags = 0u;
+  var cnt = 0u;
+  for (var k = 0u; k < PER_THREAD; k++) {
+    let g = base + k;
+    if (g < P.pixels && valid_planes(g)) { flags |= 1u << k; cnt += 1u; }
+  }
+  let incl = wg_scan(t, cnt);
+  if (b >= P.num_blocks) { return; }
+  let offset = block_counts[b];
+  var j = offset + incl - cnt;
+  for (var k = 0u; k < PER_THREAD; k++) {
+    if ((flags & (1u << k)) != 0u) { emit_planes(base + k, j); j += 1u; }
+  }
+  if (t == WG - 1u && b == P.num_blocks - 1u) { total[0] = offset + incl; }
+}
+
+@compute @workgroup_size(256)
+fn scatter_mask(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
+                @builtin(num_workgroups) nwg: vec3<u32>) {
+  let b = wid.x + wid.y * nwg.x;
+  let base = b * PER_WG + t * PER_THREAD;
+  var flags = 0u;
+  var cnt = 0u;
+  for (var k = 0u; k < PER_THREAD; k++) {
+    let g = base + k;
+    if (g < P.pixels && valid_mask(g)) { flags |= 1u << k; cnt += 1u; }
+  }
+  let incl = wg_scan(t, cnt);
+  if (b >= P.num_blocks) { return; }
+  let offset = block_counts[b];
+  var j = offset + incl - cnt;
+  for (var k = 0u; k < PER_THREAD; k++) {
+    if ((flags & (1u << k)) != 0u) { emit_mask(base + k, j); j += 1u; }
+  }
+  if (t == WG - 1u && b == P.num_blocks - 1u) { total[0] = offset + incl; }
+}

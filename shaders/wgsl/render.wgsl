@@ -1,0 +1,77 @@
+// Splat rendering: one instanced quad per visible Gaussian, far to near, premultiplied.
+//
+// MIRRORS shaders/glsl/splat.vert + splat.frag (the Python viewer's moderngl renderer,
+// viewer_py/render/gl_renderer.py) and viewer_py/render/projection.py: the same quad
+// (+-(radius + 0.5) px around the mean), the same per-pixel test and alpha:
+//   d = mean - pixel_centre; |d.x| or |d.y| > radius -> discard;
+//   power = -0.5 (a dx^2 + c dy^2) - b dx dy; power > 0 -> discard;
+//   alpha = min(0.99, opacity exp(power)); alpha < 1/255 -> discard;
+//   out = (rgb alpha, alpha), blended ONE, ONE_MINUS_SRC_ALPHA into a float target cleared
+//   to (0, 0, 0, 0); composite once at the end: C + (1 - A) background.
+// Pixel coordinates: x right, y down, pixel (i, j) centre at (i + 0.5, j + 0.5). WebGPU's
+// framebuffer is y-down with clip y up, so clip y = 1 - 2 v / H and @builtin(position).xy
+// is that image coordinate (GL: no flip, clip y = 2 v / H - 1; the same pixels).
+// Instance i draws Gaussian order[i] (the sorted values of sort.wgsl, far to near).
+
+struct Uniforms {
+  size: vec2<f32>,      // W, H
+  _p: vec2<f32>,
+  background: vec4<f32>,
+}
+
+@group(0) @binding(0) var<uniform> U: Uniforms;
+@group(0) @binding(1) var<storage, read> order: array<u32>;
+@group(0) @binding(2) var<storage, read> splats: array<vec4<f32>>;  // preprocess.wgsl layout
+
+struct VOut {
+  @builtin(position) pos: vec4<f32>,
+  @location(0) @interpolate(flat) mean: vec2<f32>,
+  @location(1) @interpolate(flat) radius: f32,
+  @location(2) @interpolate(flat) conic: vec4<f32>,   // a, b, c, opacity
+  @location(3) @interpolate(flat) color: vec3<f32>,
+}
+
+@vertex
+fn vs_splat(@builtin(vertex_index) vi: u32, @builtin(instance_index) ii: u32) -> VOut {
+  let g = order[ii];
+  let s0 = splats[3u * g];
+  let s1 = splats[3u * g + 1u];
+  let s2 = splats[3u * g + 2u];
+  // triangle strip corners (-1,-1), (1,-1), (-1,1), (1,1)
+  let corner = vec2<f32>(f32(vi & 1u) * 2.0 - 1.0, f32(vi >> 1u) * 2.0 - 1.0);
+  let p = s0.xy + corner * (s0.z + 0.5);
+  var o: VOut;
+  o.pos = vec4<f32>(p.x / U.size.x * 2.0 - 1.0, 1.0 - p.y / U.size.y * 2.0, 0.0, 1.0);
+  o.mean = s0.xy;
+  o.radius = s0.z;
+  o.conic = s1;
+  o.color = s2.xyz;
+  return o;
+}
+
+@fragment
+fn fs_splat(in: VOut) -> @location(0) vec4<f32> {
+  let d = in.mean - in.pos.xy;
+  if (abs(d.x) > in.radius || abs(d.y) > in.radius) { discard; }
+  let power = -0.5 * (in.conic.x * d.x * d.x + in.conic.z * d.y * d.y) - in.conic.y * d.x * d.y;
+  if (power > 0.0) { discard; }
+  let alpha = min(0.99, in.conic.w * exp(power));
+  if (alpha < 1.0 / 255.0) { discard; }
+  return vec4<f32>(in.color * alpha, alpha);
+}
+
+// ---- composite over the background (for the on-screen canvas; capture() composites the
+// read-back float pixels on the CPU exactly as gl_renderer.py does). Uses U.background. ---
+@group(0) @binding(3) var accum: texture_2d<f32>;
+
+@vertex
+fn vs_full(@builtin(vertex_index) vi: u32) -> @builtin(position) vec4<f32> {
+  let uv = vec2<f32>(f32((vi << 1u) & 2u), f32(vi & 2u));
+  return vec4<f32>(uv * 2.0 - 1.0, 0.0, 1.0);
+}
+
+@fragment
+fn fs_composite(@builtin(position) pos: vec4<f32>) -> @location(0) vec4<f32> {
+  let c = textureLoad(accum, vec2<i32>(pos.xy), 0);
+  return vec4<f32>(c.rgb + (1.0 - c.a) * U.background.rgb, 1.0);
+}

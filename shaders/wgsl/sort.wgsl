@@ -1,0 +1,120 @@
+// Portable LSD radix sort of (key, value) u32 pairs, 4 bits per pass, stable.
+//
+// MIRRORS viewer_py/render/projection.py sort_back_to_front (numpy's stable argsort of the
+// uint32 depth keys): the preprocess pass writes keys such that a stable ASCENDING sort
+// yields the back-to-front draw order (see preprocess.wgsl), and this sort is stable, so
+// the order (ties included) equals Python's.
+//
+// One pass (shift = 0, 4, ..., 28), as PlayCanvas's portable radix sort: no decoupled
+// look-back, no one-sweep, no reliance on forward-progress guarantees between workgroups:
+//  1. histogram: each workgroup counts the 16 digits of its block of 1024 keys and writes
+//     hist[digit * num_blocks + block] (digit-major);
+//  2. an exclusive scan of hist (scan.wgsl) gives every (digit, block) its global offset;
+//  3. scatter: each workgroup ranks its keys stably within the block (a workgroup scan of
+//     per-thread digit counters, 16 bits per digit, packed in two vec4<u32>) and writes
+//     key and value to offset + rank.
+
+struct Params {
+  n: u32,
+  shift: u32,
+  num_blocks: u32,
+  _p: u32,
+}
+
+@group(0) @binding(0) var<uniform> P: Params;
+@group(0) @binding(1) var<storage, read> keys_in: array<u32>;
+@group(0) @binding(2) var<storage, read> vals_in: array<u32>;
+@group(0) @binding(3) var<storage, read_write> keys_out: array<u32>;
+@group(0) @binding(4) var<storage, read_write> vals_out: array<u32>;
+@group(0) @binding(5) var<storage, read_write> hist: array<u32>;
+
+const WG: u32 = 256u;
+const PER_THREAD: u32 = 4u;
+const PER_WG: u32 = 1024u;
+
+var<workgroup> counts: array<atomic<u32>, 16>;
+var<workgroup> lo: array<vec4<u32>, 256>;  // digits 0..7: word d / 2, half d % 2
+var<workgroup> hi: array<vec4<u32>, 256>;  // digits 8..15
+
+@compute @workgroup_size(256)
+fn histogram(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
+             @builtin(num_workgroups) nwg: vec3<u32>) {
+  let b = wid.x + wid.y * nwg.x;
+  if (t < 16u) { atomicStore(&counts[t], 0u); }
+  workgroupBarrier();
+  let base = b * PER_WG + t * PER_THREAD;
+  for (var e = 0u; e < PER_THREAD; e++) {
+    let i = base + e;
+    if (i < P.n) { atomicAdd(&counts[(keys_in[i] >> P.shift) & 15u], 1u); }
+  }
+  workgroupBarrier();
+  if (t < 16u && b < P.num_blocks) { hist[t * P.num_blocks + b] = atomicLoad(&counts[t]); }
+}
+
+fn one_hot(d: u32) -> array<vec4<u32>, 2> {
+  var r: array<vec4<u32>, 2>;
+  r[0] = vec4<u32>(0u);
+  r[1] = vec4<u32>(0u);
+  let word = (d >> 1u) & 3u;
+  let v = 1u << ((d & 1u) * 16u);
+  var w = vec4<u32>(0u);
+  w[word] = v;
+  if (d < 8u) { r[0] = w; } else { r[1] = w; }
+  return r;
+}
+
+fn counter(a: vec4<u32>, b: vec4<u32>, d: u32) -> u32 {
+  let word = (d >> 1u) & 3u;
+  var w = a;
+  if (d >= 8u) { w = b; }
+  return (w[word] >> ((d & 1u) * 16u)) & 0xffffu;
+}
+
+@compute @workgroup_size(256)
+fn scatter(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
+           @builtin(num_workgroups) nwg: vec3<u32>) {
+  let b = wid.x + wid.y * nwg.x;
+  let base = b * PER_WG + t * PER_THREAD;
+  var keys: array<u32, 4>;
+  var vals: array<u32, 4>;
+  var mine_lo = vec4<u32>(0u);
+  var mine_hi = vec4<u32>(0u);
+  for (var e = 0u; e < PER_THREAD; e++) {
+    let i = base + e;
+    if (i < P.n) {
+      keys[e] = keys_in[i];
+      vals[e] = vals_in[i];
+      let oh = one_hot((keys[e] >> P.shift) & 15u);
+      mine_lo += oh[0];
+      mine_hi += oh[1];
+    }
+  }
+  lo[t] = mine_lo;
+  hi[t] = mine_hi;
+  workgroupBarrier();
+  for (var off = 1u; off < WG; off = off << 1u) {
+    var a = lo[t];
+    var c = hi[t];
+    if (t >= off) { a += lo[t - off]; c += hi[t - off]; }
+    workgroupBarrier();
+    lo[t] = a;
+    hi[t] = c;
+    workgroupBarrier();
+  }
+  if (b >= P.num_blocks) { return; }
+  // exclusive counters: keys of earlier threads in this block, per digit
+  var run_lo = lo[t] - mine_lo;
+  var run_hi = hi[t] - mine_hi;
+  for (var e = 0u; e < PER_THREAD; e++) {
+    let i = base + e;
+    if (i < P.n) {
+      let d = (keys[e] >> P.shift) & 15u;
+      let dst = hist[d * P.num_blocks + b] + counter(run_lo, run_hi, d);
+      keys_out[dst] = keys[e];
+      vals_out[dst] = vals[e];
+      let oh = one_hot(d);
+      run_lo += oh[0];
+      run_hi += oh[1];
+    }
+  }
+}

@@ -1,0 +1,431 @@
+// The browser viewer's GPU pipeline, one facade over the passes (web/gpu/README.md):
+//   reassemble (planes or server-decoded record -> codes + float Gaussians)
+//   -> preprocess (project, cull, sort keys) -> radix sort (far to near) -> draw (instanced
+//   quads, drawIndirect, premultiplied blending into a float target) -> composite.
+// Mirrors the Python viewer (viewer_py/decode/reassemble.py, viewer_py/render/gl_renderer.py):
+// the same frame and camera give the same picture (tests/test_browser_gpu.py: PSNR >= 35 dB).
+//
+//   const r = await createSplatPipeline({device, canvas, views, tileWidth, tileHeight, fold, background});
+//   await r.setPlanes(msbU8, [lsbY, lsbU, lsbV], {frameIndex, ranges, cameras});
+//   await r.setDecoded({count, maskBits, planes}, {frameIndex, ranges, cameras});
+//   r.render(cameraJSON);                       // to the canvas (if any)
+//   const url = await r.capture(cameraJSON, w, h);   // PNG data URL, offscreen
+//   const codes = await r.readbackCodes();
+//   const t = await r.timeStages(10, cameraJSON);
+//   r.stats  // {count, drawn, total, capacity, maxGaussians, capped, message, frameIndex, ...}
+import { cameraFromJSON, resized } from '../camera.js';
+import { createDevice, planCapacity } from './device.js';
+import { Preprocessor, SPLAT_VEC4 } from './preprocess.js';
+import { Reassembler } from './reassemble.js';
+import { SplatDrawer } from './render.js';
+import { RadixSort } from './sort.js';
+import { readBuffer, roundUp } from './util.js';
+
+const DEFAULT_INITIAL_CAPACITY = 1 << 18;
+
+export async function createSplatPipeline(options) {
+  const p = new SplatPipeline(options);
+  await p._init();
+  return p;
+}
+
+export class SplatPipeline {
+  /** options: {device?, canvas?, views, tileWidth, tileHeight, fold = true,
+   *  background = [0,0,0] (rgb in [0,1]), shaderBase?, maxGaussians?, memoryBudget? (bytes),
+   *  initialCapacity?, onMessage?(text) } */
+  constructor(options) {
+    const { views, tileWidth, tileHeight } = options;
+    if (!(views >= 1 && views <= 64 && tileWidth >= 1 && tileHeight >= 1)) {
+      throw new Error(`createSplatPipeline: need views (1..64), tileWidth, tileHeight; got ${views}, ${tileWidth}, ${tileHeight}`);
+    }
+    this.options = options;
+    this.device = options.device ?? null;
+    this.canvas = options.canvas ?? null;
+    this.views = views;
+    this.tileWidth = tileWidth;
+    this.tileHeight = tileHeight;
+    this.fold = options.fold ?? true;
+    this.background = Float32Array.from(options.background ?? [0, 0, 0]);
+    this.count = 0;
+    this.meta = null;
+    this.generation = 0;
+    this._chain = Promise.resolve();
+    this.stats = {
+      count: 0, drawn: 0, total: 0, capacity: 0, maxGaussians: 0, capped: false, message: '', frameIndex: -1,
+      setMs: 0, plan: null, accumFormat: null,
+    };
+  }
+
+  async _init() {
+    const o = this.options;
+    if (!this.device) ({ device: this.device } = await createDevice({ onError: (m) => this._message(m) }));
+    const device = this.device;
+    this.plan = planCapacity(device, this, { memoryBudget: o.memoryBudget ?? Infinity });
+    this.maxGaussians = Math.max(1, Math.min(this.plan.maxGaussians, o.maxGaussians ?? Infinity));
+    if (!this.plan.canvasesFit) throw new Error(this.plan.message);
+    const cap = Math.min(this.maxGaussians, this.plan.pixels, o.initialCapacity ?? DEFAULT_INITIAL_CAPACITY);
+    const base = o.shaderBase;
+    const [reasm, pre, sortModules, drawer] = await Promise.all([
+      Reassembler.create(device, { views: this.views, tileWidth: this.tileWidth, tileHeight: this.tileHeight, fold: this.fold, capacity: cap, shaderBase: base }),
+      Preprocessor.create(device, base), RadixSort.loadModules(device, base), SplatDrawer.create(device, base)]);
+    this.reasm = reasm;
+    this.pre = pre;
+    this.sortModules = sortModules;
+    this.drawer = drawer;
+    this.drawArgs = device.createBuffer({
+      label: 'draw args', size: 16,
+      usage: GPUBufferUsage.STORAGE | GPUBufferUsage.INDIRECT | GPUBufferUsage.COPY_DST | GPUBufferUsage.COPY_SRC,
+    });
+    device.queue.writeBuffer(this.drawArgs, 0, new Uint32Array([4, 0, 0, 0]));
+    this.drawnStaging = device.createBuffer({ size: 16, usage: GPUBufferUsage.COPY_DST | GPUBufferUsage.MAP_READ });
+    this.drawnBusy = false;
+    this._allocate(cap);
+    if (this.canvas) {
+      this.context = this.canvas.getContext('webgpu');
+      this.canvasFormat = navigator.gpu.getPreferredCanvasFormat();
+      this.context.configure({ device, format: this.canvasFormat, alphaMode: 'opaque' });
+    }
+    Object.assign(this.stats, { maxGaussians: this.maxGaussians, plan: this.plan, accumFormat: drawer.accumFormat });
+    if (this.plan.message) console.info(`tele360 GPU: ${this.plan.message}`);
+  }
+
+  _allocate(capacity) {
+    this.capacity = capacity;
+    this.reasm.setCapacity(capacity);
+    this.pre.setCapacity(capacity);
+    this.sorter?.destroy();
+    this.sorter = new RadixSort(this.device, this.sortModules, capacity);
+    this.pre.bind({ gauss: this.reasm.gauss, total: this.reasm.total, keys: this.sorter.keys, values: this.sorter.values, drawArgs: this.drawArgs });
+    this.generation++;
+    this.stats.capacity = capacity;
+  }
+
+  /** Make room for `needed` Gaussians (up to maxGaussians); true if it reallocated. */
+  _ensureCapacity(needed) {
+    const want = Math.min(this.maxGaussians, needed);
+    if (want <= this.capacity) return false;
+    const grown = Math.min(this.maxGaussians, Math.max(roundUp(want, 1024), Math.ceil(this.capacity * 1.5)));
+    this._allocate(grown);
+    return true;
+  }
+
+  _enqueue(fn) {
+    const p = this._chain.then(fn);
+    this._chain = p.catch(() => {});
+    return p;
+  }
+
+  _message(text) {
+    this.stats.message = text;
+    if (this.options.onMessage) { this.options.onMessage(text); return; }
+    console.warn(`tele360 GPU: ${text}`);
+    const parent = this.canvas?.parentElement;
+    if (parent && typeof document !== 'undefined') {
+      let el = parent.querySelector(':scope > .tele360-gpu-message');
+      if (!el) {
+        el = document.createElement('div');
+        el.className = 'tele360-gpu-message';
+        el.style.cssText = 'position:absolute;left:8px;bottom:8px;padding:4px 8px;background:#a00c;color:#fff;font:12px sans-serif;border-radius:4px;pointer-events:none';
+        parent.appendChild(el);
+      }
+      el.textContent = text;
+      el.hidden = !text;
+    }
+  }
+
+  _setMeta(meta) {
+    if (!meta || !meta.ranges || meta.ranges.length < 8) throw new Error('meta.ranges: need Float32Array(8) (pos_min xyz, pos_max xyz, log_scale_min, log_scale_max)');
+    const r = Array.from(meta.ranges).slice(0, 8);
+    if (!r.every(Number.isFinite) || r[3] <= r[0] || r[4] <= r[1] || r[5] <= r[2] || r[7] <= r[6]) {
+      throw new Error(`meta.ranges are not finite or inverted: ${r}`);
+    }
+    this.meta = meta;
+    this.reasm.setRanges(meta.ranges);
+    this.stats.frameIndex = meta.frameIndex ?? -1;
+  }
+
+  _setCount(total) {
+    const wasCapped = this.stats.capped;
+    this.count = Math.min(total, this.capacity);
+    const capped = total > this.count;
+    Object.assign(this.stats, { count: this.count, total, capped });
+    if (capped) {
+      this._message(`frame ${this.stats.frameIndex}: ${total.toLocaleString()} Gaussians, this GPU draws at most `
+        + `${this.count.toLocaleString()} (buffer limits): the rest are not shown`);
+    } else if (wasCapped) {
+      this._message('');
+    }
+  }
+
+  _reassemble() {
+    const enc = this.device.createCommandEncoder({ label: 'reassemble' });
+    this.reasm.encode(enc);
+    this.device.queue.submit([enc.finish()]);
+  }
+
+  /** Locally decoded planes: msb Uint8Array (3H x N*W), lsb [Y, U, V] (5H x N*W each; or one
+   *  array of the three), meta {frameIndex, ranges, cameras, msbStride?, lsbStride?}.
+   *  Resolves to stats once the Gaussian count is known (the GPU count is read back). */
+  setPlanes(msb, lsb, meta) {
+    return this._enqueue(async () => {
+      const t0 = performance.now();
+      this._setMeta(meta);
+      this.reasm.uploadPlanes(msb, lsb, { msbStride: meta.msbStride, lsbStride: meta.lsbStride });
+      this._reassemble();
+      let total = await this.reasm.readCount();
+      if (total > this.capacity && this._ensureCapacity(total)) {
+        this._reassemble(); // the planes are still on the GPU: redo with room for all
+        total = await this.reasm.readCount();
+      }
+      this._setCount(total);
+      this.stats.setMs = performance.now() - t0;
+      return this.stats;
+    });
+  }
+
+  /** A server-decoded record (FORMAT.md 5.1): {count, maskBits: Uint8Array, planes:
+   *  Uint8Array(17 * count)}, meta as setPlanes. */
+  setDecoded({ count, maskBits, planes }, meta) {
+    return this._enqueue(async () => {
+      const t0 = performance.now();
+      this._setMeta(meta);
+      this._ensureCapacity(count);
+      this.reasm.uploadDecoded(count, maskBits, planes);
+      this._reassemble();
+      this._setCount(count);
+      this.stats.setMs = performance.now() - t0;
+      return this.stats;
+    });
+  }
+
+  setBackground(rgb) { this.background = Float32Array.from(rgb); }
+
+  _camera(camera, width, height) {
+    let cam = cameraFromJSON(camera);
+    if (width !== undefined && height !== undefined && (cam.width !== width || cam.height !== height)) {
+      cam = resized(cam, width, height);
+    }
+    return cam;
+  }
+
+  _encodeFrame(enc, cam, target) {
+    const n = this.count;
+    enc.clearBuffer(this.drawArgs, 4, 4);
+    this.pre.encode(enc, cam, n);
+    this.sorter.encode(enc, n);
+    this.drawer.encodeSplats(enc, target, {
+      order: this.sorter.values, splats: this.pre.splats, drawArgs: n ? this.drawArgs : null, generation: this.generation,
+    }, this.background);
+  }
+
+  /** Draw the current frame for `camera` (camera.js JSON) into the canvas (its size wins:
+   *  the camera is resized to it, fov_y kept). No canvas: does nothing, returns false. */
+  render(camera) {
+    if (!this.context) return false;
+    const w = this.canvas.width, h = this.canvas.height;
+    const cam = this._camera(camera, w, h);
+    const t = this.drawer.target(w, h, 'screen');
+    const enc = this.device.createCommandEncoder({ label: 'frame' });
+    this._encodeFrame(enc, cam, t);
+    this.drawer.encodeComposite(enc, t, this.context.getCurrentTexture().createView(), this.canvasFormat, this.background);
+    const track = !this.drawnBusy;
+    if (track) enc.copyBufferToBuffer(this.drawArgs, 0, this.drawnStaging, 0, 16);
+    this.device.queue.submit([enc.finish()]);
+    if (track) {
+      this.drawnBusy = true;
+      this.drawnStaging.mapAsync(GPUMapMode.READ).then(() => {
+        this.stats.drawn = new Uint32Array(this.drawnStaging.getMappedRange())[1];
+        this.drawnStaging.unmap();
+        this.drawnBusy = false;
+      }, () => { this.drawnBusy = false; });
+    }
+    return true;
+  }
+
+  /** Offscreen render at width x height (default: the camera's size; a different size keeps
+   *  fov_y) -> {width, height, rgba: Uint8ClampedArray (composited, 8-bit, alpha 255),
+   *  accum: Float32Array (premultiplied rgb + coverage A before the background), drawn}.
+   *  The composite and quantisation are gl_renderer.py's, in the same float32 order:
+   *  out = C + (1 - A) bg, then clip(floor(out * 255 + 0.5)). */
+  capturePixels(camera, width, height) {
+    return this._enqueue(async () => {
+      const cam = this._camera(camera, width, height);
+      const w = cam.width, h = cam.height;
+      const t = this.drawer.target(w, h, 'capture');
+      const enc = this.device.createCommandEncoder({ label: 'capture' });
+      this._encodeFrame(enc, cam, t);
+      const f32 = this.drawer.accumFormat === 'rgba32float';
+      const bpp = f32 ? 16 : 8;
+      const bytesPerRow = roundUp(w * bpp, 256);
+      const staging = this.device.createBuffer({ size: bytesPerRow * h, usage: GPUBufferUsage.COPY_DST | GPUBufferUsage.MAP_READ });
+      enc.copyTextureToBuffer({ texture: t.texture }, { buffer: staging, bytesPerRow, rowsPerImage: h }, [w, h]);
+      this.device.queue.submit([enc.finish()]);
+      const [, args] = await Promise.all([staging.mapAsync(GPUMapMode.READ), readBuffer(this.device, this.drawArgs, 16)]);
+      const raw = staging.getMappedRange();
+      const accum = new Float32Array(w * h * 4);
+      for (let y = 0; y < h; y++) {
+        const row = f32 ? new Float32Array(raw, y * bytesPerRow, w * 4) : halfToFloat(new Uint16Array(raw, y * bytesPerRow, w * 4));
+        accum.set(row, y * w * 4);
+      }
+      staging.unmap();
+      staging.destroy();
+      this.stats.drawn = new Uint32Array(args)[1];
+      return { width: w, height: h, rgba: compositeQuantize(accum, this.background), accum, drawn: this.stats.drawn };
+    });
+  }
+
+  /** Offscreen render -> PNG data URL (what window.tele360.capture() returns). */
+  async capture(camera, width, height) {
+    const { width: w, height: h, rgba } = await this.capturePixels(camera, width, height);
+    return encodePNG(rgba, w, h);
+  }
+
+  /** Integer codes of the current frame, compaction order (bit-exact parity with
+   *  viewer_py's unpack_valid / reassemble_decoded). */
+  readbackCodes() {
+    return this._enqueue(() => this.reasm.readCodes(this.count));
+  }
+
+  /** Float32 Gaussians of the current frame (quantize.dequantize's formulas). */
+  readbackGaussians() {
+    return this._enqueue(() => this.reasm.readGaussians(this.count));
+  }
+
+  /** Run the preprocess for `camera` and read its outputs per Gaussian (projection.project's):
+   *  {count, visible: Uint8Array, means: Float32Array(2n), radii, depths, conics (3n), drawn,
+   *  order: Uint32Array (after the sort: the drawn Gaussians far to near)}. Invisible rows
+   *  hold unspecified values. */
+  readbackProjected(camera, width, height) {
+    return this._enqueue(async () => {
+      const cam = this._camera(camera, width, height);
+      const n = this.count;
+      const enc = this.device.createCommandEncoder({ label: 'preprocess readback' });
+      enc.clearBuffer(this.drawArgs, 4, 4);
+      this.pre.encode(enc, cam, n);
+      this.device.queue.submit([enc.finish()]);
+      const [sp, keys, args] = await Promise.all([
+        readBuffer(this.device, this.pre.splats, n * SPLAT_VEC4 * 16), readBuffer(this.device, this.sorter.keys, n * 4),
+        readBuffer(this.device, this.drawArgs, 16)]);
+      const enc2 = this.device.createCommandEncoder({ label: 'sort readback' });
+      this.sorter.encode(enc2, n);
+      this.device.queue.submit([enc2.finish()]);
+      const drawn = new Uint32Array(args)[1];
+      const order = new Uint32Array(await readBuffer(this.device, this.sorter.values, drawn * 4));
+      const s = new Float32Array(sp);
+      const k = new Uint32Array(keys);
+      const out = {
+        count: n, drawn, order, visible: new Uint8Array(n), means: new Float32Array(2 * n), radii: new Float32Array(n),
+        depths: new Float32Array(n), conics: new Float32Array(3 * n),
+      };
+      for (let j = 0; j < n; j++) {
+        out.visible[j] = k[n - 1 - j] !== 0xffffffff ? 1 : 0;
+        const o = j * 12;
+        out.means[2 * j] = s[o]; out.means[2 * j + 1] = s[o + 1];
+        out.radii[j] = s[o + 2]; out.depths[j] = s[o + 3];
+        out.conics.set(s.subarray(o + 4, o + 7), 3 * j);
+      }
+      return out;
+    });
+  }
+
+  /** GPU time per frame of each stage, ms: each stage is recorded nFrames times into one
+   *  submission and timed with queue.onSubmittedWorkDone() (rAF is capped here). Stages:
+   *  reassemble (of the last uploaded frame), preprocess, sort, draw (splats + composite),
+   *  frame (preprocess + sort + draw). */
+  timeStages(nFrames = 10, camera = null, width, height) {
+    return this._enqueue(async () => {
+      if (!this.reasm.mode) throw new Error('timeStages: no frame uploaded');
+      const cam = camera ? this._camera(camera, width, height)
+        : this._camera({ rotation: [1, 0, 0, 0], center: [0, 1, 3], fov: [0.8, 0.8], width: 512, height: 512 });
+      const dev = this.device;
+      const t = this.drawer.target(cam.width, cam.height, 'bench');
+      const out = dev.createTexture({ size: [cam.width, cam.height], format: 'rgba8unorm', usage: GPUTextureUsage.RENDER_ATTACHMENT });
+      const outView = out.createView();
+      const stages = {
+        reassemble: (enc) => this.reasm.encode(enc),
+        preprocess: (enc) => { enc.clearBuffer(this.drawArgs, 4, 4); this.pre.encode(enc, cam, this.count); },
+        sort: (enc) => this.sorter.encode(enc, this.count),
+        draw: (enc) => {
+          this.drawer.encodeSplats(enc, t, { order: this.sorter.values, splats: this.pre.splats, drawArgs: this.count ? this.drawArgs : null, generation: this.generation }, this.background);
+          this.drawer.encodeComposite(enc, t, outView, 'rgba8unorm', this.background);
+        },
+      };
+      stages.frame = (enc) => { stages.preprocess(enc); stages.sort(enc); stages.draw(enc); };
+      const result = { nFrames, count: this.count, width: cam.width, height: cam.height, accumFormat: this.drawer.accumFormat };
+      for (const [name, fn] of Object.entries(stages)) {
+        const warm = dev.createCommandEncoder();
+        fn(warm);
+        dev.queue.submit([warm.finish()]);
+        await dev.queue.onSubmittedWorkDone();
+        const t0 = performance.now();
+        const enc = dev.createCommandEncoder({ label: `time ${name}` });
+        for (let i = 0; i < nFrames; i++) fn(enc);
+        dev.queue.submit([enc.finish()]);
+        await dev.queue.onSubmittedWorkDone();
+        result[name] = (performance.now() - t0) / nFrames;
+      }
+      result.drawn = new Uint32Array(await readBuffer(dev, this.drawArgs, 16))[1];
+      out.destroy();
+      return result;
+    });
+  }
+
+  destroy() {
+    this.reasm?.destroy();
+    this.pre?.destroy();
+    this.sorter?.destroy();
+    this.drawer?.destroy();
+    this.drawArgs?.destroy();
+  }
+}
+
+// ---- CPU helpers ----------------------------------------------------------------------
+const fr = Math.fround;
+
+/** gl_renderer.py's composite + quantisation, float32 order: v = C + (1 - A) bg (float32),
+ *  q = clip(floor(v * 255 + 0.5), 0, 255) (float64); alpha 255. */
+export function compositeQuantize(accum, background) {
+  const n = accum.length / 4;
+  const out = new Uint8ClampedArray(n * 4);
+  const bg = [fr(background[0]), fr(background[1]), fr(background[2])];
+  for (let i = 0; i < n; i++) {
+    const a = fr(1 - accum[4 * i + 3]);
+    for (let c = 0; c < 3; c++) {
+      const v = fr(accum[4 * i + c] + fr(a * bg[c]));
+      out[4 * i + c] = Math.min(255, Math.max(0, Math.floor(v * 255 + 0.5)));
+    }
+    out[4 * i + 3] = 255;
+  }
+  return out;
+}
+
+export function halfToFloat(h) {
+  const out = new Float32Array(h.length);
+  for (let i = 0; i < h.length; i++) {
+    const v = h[i], s = v & 0x8000 ? -1 : 1, e = (v >> 10) & 0x1f, m = v & 0x3ff;
+    out[i] = e === 0 ? s * m * 2 ** -24 : e === 31 ? (m ? NaN : s * Infinity) : s * (1 + m / 1024) * 2 ** (e - 15);
+  }
+  return out;
+}
+
+/** RGBA8 pixels -> PNG data URL (OffscreenCanvas, else a DOM canvas). */
+export async function encodePNG(rgba, width, height) {
+  const img = new ImageData(rgba instanceof Uint8ClampedArray ? rgba : new Uint8ClampedArray(rgba.buffer), width, height);
+  let blob;
+  if (typeof OffscreenCanvas !== 'undefined') {
+    const c = new OffscreenCanvas(width, height);
+    c.getContext('2d').putImageData(img, 0, 0);
+    blob = await c.convertToBlob({ type: 'image/png' });
+  } else {
+    const c = document.createElement('canvas');
+    c.width = width; c.height = height;
+    c.getContext('2d').putImageData(img, 0, 0);
+    return c.toDataURL('image/png');
+  }
+  return new Promise((resolve, reject) => {
+    const fr2 = new FileReader();
+    fr2.onload = () => resolve(fr2.result);
+    fr2.onerror = () => reject(fr2.error);
+    fr2.readAsDataURL(blob);
+  });
+}

@@ -1,0 +1,135 @@
+// Splat draw (shaders/wgsl/render.wgsl): instanced quads, drawIndirect with the instance
+// count written by the preprocess pass, premultiplied alpha ONE / ONE_MINUS_SRC_ALPHA far to
+// near into a float target (rgba32float when float32-blendable, like the Python renderer's
+// RGBA32F; else rgba16float), then a composite over the background into a canvas.
+// Mirrors viewer_py/render/gl_renderer.py + shaders/glsl/splat.*.
+import { createBuffer, createShaderModule, UNIFORM } from './util.js';
+
+export class SplatDrawer {
+  static async create(device, shaderBase) {
+    const module = await createShaderModule(device, 'render.wgsl', shaderBase);
+    return new SplatDrawer(device, module);
+  }
+
+  constructor(device, module) {
+    this.device = device;
+    this.module = module;
+    this.accumFormat = device.features.has('float32-blendable') ? 'rgba32float' : 'rgba16float';
+    const V = GPUShaderStage.VERTEX, F = GPUShaderStage.FRAGMENT;
+    this.splatLayout = device.createBindGroupLayout({
+      label: 'splat draw',
+      entries: [
+        { binding: 0, visibility: V | F, buffer: { type: 'uniform' } },
+        { binding: 1, visibility: V, buffer: { type: 'read-only-storage' } },
+        { binding: 2, visibility: V, buffer: { type: 'read-only-storage' } },
+      ],
+    });
+    this.compLayout = device.createBindGroupLayout({
+      label: 'composite',
+      entries: [
+        { binding: 0, visibility: F, buffer: { type: 'uniform' } },
+        { binding: 3, visibility: F, texture: { sampleType: 'unfilterable-float' } },
+      ],
+    });
+    const blend = {
+      color: { srcFactor: 'one', dstFactor: 'one-minus-src-alpha', operation: 'add' },
+      alpha: { srcFactor: 'one', dstFactor: 'one-minus-src-alpha', operation: 'add' },
+    };
+    this.splatPipe = device.createRenderPipeline({
+      label: 'splats',
+      layout: device.createPipelineLayout({ bindGroupLayouts: [this.splatLayout] }),
+      vertex: { module, entryPoint: 'vs_splat' },
+      fragment: { module, entryPoint: 'fs_splat', targets: [{ format: this.accumFormat, blend }] },
+      primitive: { topology: 'triangle-strip', cullMode: 'none' },
+    });
+    this.compPipes = new Map();
+    this.uniforms = new Map(); // per target size
+    this.targets = new Map();
+  }
+
+  _uniform(width, height, background) {
+    const key = `${width}x${height}`;
+    let u = this.uniforms.get(key);
+    if (!u) {
+      u = createBuffer(this.device, 32, UNIFORM(), `draw uniforms ${key}`);
+      this.uniforms.set(key, u);
+    }
+    const bg = background ?? [0, 0, 0];
+    this.device.queue.writeBuffer(u, 0, new Float32Array([width, height, 0, 0, bg[0], bg[1], bg[2], 1]));
+    return u;
+  }
+
+  /** The float accumulation texture for a size (cached; 'screen' and 'capture' slots). */
+  target(width, height, slot = 'screen') {
+    let t = this.targets.get(slot);
+    if (!t || t.width !== width || t.height !== height) {
+      t?.texture.destroy();
+      const texture = this.device.createTexture({
+        label: `accum ${slot}`, size: [width, height], format: this.accumFormat,
+        usage: GPUTextureUsage.RENDER_ATTACHMENT | GPUTextureUsage.COPY_SRC | GPUTextureUsage.TEXTURE_BINDING,
+      });
+      t = { texture, view: texture.createView(), width, height, bgs: new Map() };
+      this.targets.set(slot, t);
+    }
+    return t;
+  }
+
+  /** Record the splat draw into target `t` (cleared to 0). `bufs`: {order, splats, drawArgs}. */
+  encodeSplats(encoder, t, bufs, background) {
+    const u = this._uniform(t.width, t.height, background);
+    const key = bufs.generation;
+    let bg = t.bgs.get(key);
+    if (!bg) {
+      bg = this.device.createBindGroup({
+        layout: this.splatLayout,
+        entries: [{ binding: 0, resource: { buffer: u } }, { binding: 1, resource: { buffer: bufs.order } },
+          { binding: 2, resource: { buffer: bufs.splats } }],
+      });
+      t.bgs.clear();
+      t.bgs.set(key, bg);
+    }
+    const pass = encoder.beginRenderPass({
+      label: 'splats',
+      colorAttachments: [{ view: t.view, clearValue: [0, 0, 0, 0], loadOp: 'clear', storeOp: 'store' }],
+    });
+    if (bufs.drawArgs) {
+      pass.setPipeline(this.splatPipe);
+      pass.setBindGroup(0, bg);
+      pass.drawIndirect(bufs.drawArgs, 0);
+    }
+    pass.end();
+  }
+
+  /** Record the composite of target `t` over the background into `outView` (format). */
+  encodeComposite(encoder, t, outView, format, background) {
+    let pipe = this.compPipes.get(format);
+    if (!pipe) {
+      pipe = this.device.createRenderPipeline({
+        label: `composite ${format}`,
+        layout: this.device.createPipelineLayout({ bindGroupLayouts: [this.compLayout] }),
+        vertex: { module: this.module, entryPoint: 'vs_full' },
+        fragment: { module: this.module, entryPoint: 'fs_composite', targets: [{ format }] },
+        primitive: { topology: 'triangle-list' },
+      });
+      this.compPipes.set(format, pipe);
+    }
+    const u = this._uniform(t.width, t.height, background);
+    const bg = this.device.createBindGroup({
+      layout: this.compLayout,
+      entries: [{ binding: 0, resource: { buffer: u } }, { binding: 3, resource: t.view }],
+    });
+    const pass = encoder.beginRenderPass({
+      label: 'composite',
+      colorAttachments: [{ view: outView, clearValue: [0, 0, 0, 1], loadOp: 'clear', storeOp: 'store' }],
+    });
+    pass.setPipeline(pipe);
+    pass.setBindGroup(0, bg);
+    pass.draw(3);
+    pass.end();
+  }
+
+  destroy() {
+    for (const t of this.targets.values()) t.texture.destroy();
+    for (const u of this.uniforms.values()) u.destroy();
+  }
+}

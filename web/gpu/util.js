@@ -1,0 +1,106 @@
+// Small WebGPU helpers shared by the passes (web/gpu/*.js).
+
+const shaderCache = new Map();
+
+/** Where the WGSL files live: ../../shaders/wgsl/ next to this module (the repository
+ *  layout; a server must serve /shaders/wgsl/ beside /web/), unless overridden. */
+export const DEFAULT_SHADER_BASE = new URL('../../shaders/wgsl/', import.meta.url).href;
+
+/** Fetch a WGSL file (cached per URL). */
+export async function loadShaderSource(name, base = DEFAULT_SHADER_BASE) {
+  const url = new URL(name, base).href;
+  if (!shaderCache.has(url)) {
+    shaderCache.set(url, fetch(url).then((r) => {
+      if (!r.ok) throw new Error(`cannot load shader ${url}: HTTP ${r.status}`);
+      return r.text();
+    }));
+  }
+  return shaderCache.get(url);
+}
+
+/** Create a shader module and fail loudly on WGSL compile errors. */
+export async function createShaderModule(device, name, base) {
+  const code = await loadShaderSource(name, base);
+  const module = device.createShaderModule({ label: name, code });
+  if (module.getCompilationInfo) {
+    const info = await module.getCompilationInfo();
+    const errors = info.messages.filter((m) => m.type === 'error');
+    if (errors.length) {
+      throw new Error(`${name}: ` + errors.map((m) => `${m.lineNum}:${m.linePos} ${m.message}`).join('\n'));
+    }
+  }
+  return module;
+}
+
+export const roundUp = (n, a) => Math.ceil(n / a) * a;
+
+/** A buffer of at least `size` bytes (rounded up to 16, min 16). */
+export function createBuffer(device, size, usage, label) {
+  return device.createBuffer({ label, size: Math.max(16, roundUp(size, 16)), usage });
+}
+
+export const STORAGE = () => GPUBufferUsage.STORAGE | GPUBufferUsage.COPY_DST | GPUBufferUsage.COPY_SRC;
+export const UNIFORM = () => GPUBufferUsage.UNIFORM | GPUBufferUsage.COPY_DST;
+
+/** queue.writeBuffer for any byte length (writeBuffer needs multiples of 4: the tail is
+ *  padded with zeros). `data` is a TypedArray or ArrayBuffer. */
+export function writeBytes(device, buffer, offset, data) {
+  const u8 = data instanceof Uint8Array ? data
+    : ArrayBuffer.isView(data) ? new Uint8Array(data.buffer, data.byteOffset, data.byteLength)
+      : new Uint8Array(data);
+  const body = u8.byteLength & ~3;
+  if (body) device.queue.writeBuffer(buffer, offset, u8.buffer, u8.byteOffset, body);
+  const tail = u8.byteLength - body;
+  if (tail) {
+    const pad = new Uint8Array(4);
+    pad.set(u8.subarray(body));
+    device.queue.writeBuffer(buffer, offset + body, pad);
+  }
+}
+
+/** Workgroup grid for `groups` workgroups within maxComputeWorkgroupsPerDimension:
+ *  [x, y]; shaders linearise with wid.x + wid.y * num_workgroups.x and guard the excess. */
+export function grid(device, groups) {
+  const max = device.limits.maxComputeWorkgroupsPerDimension;
+  if (groups <= max) return [Math.max(1, groups), 1];
+  const y = Math.ceil(groups / max);
+  return [Math.ceil(groups / y), y];
+}
+
+export function dispatch(pass, device, groups) {
+  const [x, y] = grid(device, groups);
+  pass.dispatchWorkgroups(x, y);
+}
+
+/** Bind group layout entries: kinds 'u' uniform, 'r' read-only storage, 'w' storage. */
+export function layout(device, kinds, visibility = GPUShaderStage.COMPUTE, label) {
+  return device.createBindGroupLayout({
+    label,
+    entries: [...kinds].map((k, i) => ({
+      binding: i, visibility,
+      buffer: { type: k === 'u' ? 'uniform' : k === 'r' ? 'read-only-storage' : 'storage' },
+    })),
+  });
+}
+
+export function bindGroup(device, lay, buffers, label) {
+  return device.createBindGroup({
+    label, layout: lay,
+    entries: buffers.map((b, i) => ({ binding: i, resource: b.buffer ? b : { buffer: b } })),
+  });
+}
+
+/** Copy `size` bytes of `src` (from `offset`) to a fresh staging buffer and map it:
+ *  resolves to an ArrayBuffer copy. */
+export async function readBuffer(device, src, size, offset = 0) {
+  const n = Math.max(4, roundUp(size, 4));
+  const staging = device.createBuffer({ size: n, usage: GPUBufferUsage.COPY_DST | GPUBufferUsage.MAP_READ });
+  const enc = device.createCommandEncoder();
+  enc.copyBufferToBuffer(src, offset, staging, 0, n);
+  device.queue.submit([enc.finish()]);
+  await staging.mapAsync(GPUMapMode.READ);
+  const out = staging.getMappedRange().slice(0, size);
+  staging.unmap();
+  staging.destroy();
+  return out;
+}
