@@ -1,0 +1,287 @@
+"""Shared helpers for server tests: a real uvicorn server on a free loopback port (in a
+thread, or in a subprocess for crash tests), real websockets clients, tiny records."""
+from __future__ import annotations
+
+import functools
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import uvicorn
+from websockets.exceptions import ConnectionClosed
+from websockets.sync.client import connect
+
+from viewer_py.format.quantize import Ranges
+from viewer_py.format.records import FrameRecord, StreamHeader, parse_record
+
+ROOT = Path(__file__).resolve().parents[1]
+TOKEN = "test-token"
+
+
+# ---- records ----------------------------------------------------------------------------
+@functools.lru_cache(maxsize=None)
+def tiny_sequence(frames: int = 40, gop: int = 10, codec: str = "hevc") -> tuple[StreamHeader, tuple[bytes, ...]]:
+    """Real encoded records of the tiny profile (2 views, 64x64): (header, records)."""
+    from viewer_py.codec.encoder import StreamEncoder
+    from viewer_py.synth.performer import SyntheticPerformer
+
+    perf = SyntheticPerformer("tiny")
+    p = perf.profile
+    enc = StreamEncoder(p.views, p.width, p.height, p.fps, codec=codec, qp=28, gop=gop, profile="tiny")
+    out = []
+    for i in range(frames):
+        out.extend(enc.encode(perf.frame(i)))
+    out.extend(enc.flush())
+    return enc.header, tuple(out)
+
+
+def write_tiny_recording(path: Path, frames: int = 40, gop: int = 10) -> Path:
+    from viewer_py.format.recording import RecordingWriter
+
+    header, recs = tiny_sequence(frames, gop)
+    with RecordingWriter(path, header) as w:
+        for r in recs:
+            w.append(r)
+    return path
+
+
+def fake_header(views: int = 2, size: int = 64, gop: int = 10, **kw) -> StreamHeader:
+    return StreamHeader(codec="hevc", views=views, tile_width=size, tile_height=size, fps=30.0, gop=gop,
+                        profile="fake", **kw)
+
+
+def fake_frame(index: int, gop: int = 10, views: int = 2, au_bytes: int = 1000, seed: int = 0) -> bytes:
+    """A well-formed frame record with random access units (the server never decodes)."""
+    rng = np.random.default_rng(seed * 100003 + index)
+    r = Ranges(np.array([-1, 0, -1], np.float32), np.array([1, 2, 1], np.float32), -8.0, -2.0)
+    cams = np.zeros((views, 9), np.float32)
+    cams[:, 0] = 1.0
+    cams[:, 7:] = 0.7
+    return FrameRecord(index, time.time(), index % gop == 0, r, cams,
+                       rng.bytes(au_bytes), rng.bytes(au_bytes)).to_bytes()
+
+
+def frame_index(data: bytes) -> int:
+    return int.from_bytes(data[16:20], "little")
+
+
+def is_key(data: bytes) -> bool:
+    return bool(int.from_bytes(data[20:24], "little") & 1)
+
+
+def kind(data: bytes) -> str:
+    return chr(data[4])
+
+
+# ---- servers ----------------------------------------------------------------------------
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class ServerThread:
+    """``create_app(config)`` under a real uvicorn on 127.0.0.1:<free port>, in a thread."""
+
+    def __init__(self, config):
+        from server.app import create_app
+
+        self.config = config
+        self.app = create_app(config)
+        self.port = free_port()
+        config.port = self.port
+        ucfg = uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning", lifespan="on",
+                              ws_max_size=config.ws_max_message_bytes, ws_per_message_deflate=False,
+                              timeout_graceful_shutdown=2)
+        self.server = uvicorn.Server(ucfg)
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+
+    @property
+    def http(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    @property
+    def ws(self) -> str:
+        return f"ws://127.0.0.1:{self.port}"
+
+    def start(self) -> "ServerThread":
+        self.thread.start()
+        deadline = time.monotonic() + 20
+        while not self.server.started:
+            if time.monotonic() > deadline or not self.thread.is_alive():
+                raise RuntimeError("server did not start")
+            time.sleep(0.02)
+        return self
+
+    def stop(self) -> None:
+        self.server.should_exit = True
+        self.thread.join(10)
+
+    def get(self, path: str):
+        return http_json(self.http + path)
+
+    def post(self, path: str, body: dict):
+        return http_json(self.http + path, body)
+
+
+def http_json(url: str, body: dict | None = None):
+    """(status, parsed JSON or text)."""
+    data = None if body is None else json.dumps(body).encode()
+    req = urllib.request.Request(url, data=data, headers={"Content-Type": "application/json"} if data else {},
+                                 method="POST" if data is not None else "GET")
+    opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))
+    try:
+        with opener.open(req, timeout=10) as r:
+            raw, status = r.read(), r.status
+    except urllib.error.HTTPError as e:
+        raw, status = e.read(), e.code
+    try:
+        return status, json.loads(raw)
+    except json.JSONDecodeError:
+        return status, raw.decode(errors="replace")
+
+
+class ServerProcess:
+    """``tele360 serve ARGS`` in a subprocess (for the SIGKILL test)."""
+
+    def __init__(self, *args: str, env: dict | None = None):
+        e = {**os.environ, **(env or {}), "PYTHONPATH": str(ROOT)}
+        self.proc = subprocess.Popen([sys.executable, "-m", "viewer_py.cli", "serve", "--port", "0", *args],
+                                     cwd=ROOT, env=e, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.lines: list[str] = []
+        self.port = None
+        deadline = time.monotonic() + 30
+        while self.port is None:
+            line = self.proc.stdout.readline()
+            if not line:
+                raise RuntimeError("server exited:\n" + "".join(self.lines))
+            self.lines.append(line)
+            m = re.search(r"listening on http://127\.0\.0\.1:(\d+)", line)
+            if m:
+                self.port = int(m.group(1))
+            if time.monotonic() > deadline:
+                raise RuntimeError("server did not start:\n" + "".join(self.lines))
+        threading.Thread(target=self._drain, daemon=True).start()
+
+    def _drain(self):
+        for line in self.proc.stdout:
+            self.lines.append(line)
+
+    @property
+    def ws(self) -> str:
+        return f"ws://127.0.0.1:{self.port}"
+
+    @property
+    def http(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def kill(self, sig=signal.SIGKILL) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+        self.proc.wait(10)
+
+
+# ---- clients ----------------------------------------------------------------------------
+def open_viewer(url: str, origin: str | None = None, rcvbuf: int | None = None, **kw):
+    sock = None
+    if rcvbuf is not None:
+        host, port = url.split("//", 1)[1].split("/", 1)[0].split(":")
+        sock = socket.socket()
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+        sock.connect((host, int(port)))
+    return connect(url, compression=None, max_size=None, proxy=None, origin=origin, sock=sock,
+                   open_timeout=10, close_timeout=kw.pop("close_timeout", 1), **kw).__enter__()  # (closed explicitly by the tests)
+
+
+def open_producer(url: str, token: str | None = TOKEN, **kw):
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    return connect(url, compression=None, max_size=None, proxy=None, additional_headers=headers, open_timeout=10,
+                   **kw).__enter__()
+
+
+def close_of(ws, timeout: float = 5.0) -> tuple[int | None, str]:
+    """Read until the server closes; (code, reason)."""
+    try:
+        while True:
+            ws.recv(timeout=timeout)
+    except ConnectionClosed as e:
+        return (e.rcvd.code, e.rcvd.reason) if e.rcvd else (None, "")
+    except TimeoutError:
+        return None, "timeout"
+
+
+def recv_until_quiet(ws, quiet: float = 0.4, limit: int = 10_000) -> list[bytes]:
+    out = []
+    try:
+        while len(out) < limit:
+            m = ws.recv(timeout=quiet)
+            out.append(m)
+    except TimeoutError:
+        pass
+    return out
+
+
+def recv_n(ws, n: int, timeout: float = 10.0) -> list[bytes]:
+    out = []
+    deadline = time.monotonic() + timeout
+    while len(out) < n:
+        out.append(ws.recv(timeout=max(0.01, deadline - time.monotonic())))
+    return out
+
+
+def wait_for(cond, timeout: float = 10.0, interval: float = 0.02, what: str = "condition"):
+    deadline = time.monotonic() + timeout
+    while True:
+        v = cond()
+        if v:
+            return v
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(interval)
+
+
+class Collector(threading.Thread):
+    """Read a viewer connection in the background (optionally slowly)."""
+
+    def __init__(self, ws, delay: float = 0.0, stop_after: int | None = None):
+        super().__init__(daemon=True)
+        self.ws, self.delay, self.stop_after = ws, delay, stop_after
+        self.msgs: list[bytes] = []
+        self.closed: tuple | None = None
+        self._halt = threading.Event()
+
+    def run(self):
+        try:
+            while not self._halt.is_set():
+                try:
+                    m = self.ws.recv(timeout=0.2)
+                except TimeoutError:
+                    continue
+                self.msgs.append(m)
+                if self.stop_after and len(self.msgs) >= self.stop_after:
+                    return
+                if self.delay:
+                    time.sleep(self.delay)
+        except ConnectionClosed as e:
+            self.closed = (e.rcvd.code, e.rcvd.reason) if e.rcvd else (None, "")
+
+    def frames(self) -> list[bytes]:
+        return [m for m in self.msgs if isinstance(m, bytes) and kind(m) in "FD"]
+
+    def stop(self):
+        self._halt.set()
+        self.join(5)
+        self.ws.close()
+
+
+def parse(data: bytes):
+    return parse_record(data)[0]
