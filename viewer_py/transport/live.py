@@ -1,0 +1,225 @@
+"""Live viewing from Python: a stream URL -> decoded frames.
+
+    with open_live("ws://127.0.0.1:8360/ws/demo") as live:
+        for frame in live:                 # DecodedFrame (viewer_py/decode/reassemble.py)
+            g = frame.gaussians()
+
+URLs:
+- ``ws://HOST[:PORT]/ws/STREAM`` and ``wss://...``: the WebSocket transport;
+- ``webrtc+http://HOST:PORT/STREAM`` (and ``webrtc+https://``): an aiortc data channel,
+  signaled with ``POST http(s)://HOST:PORT/offer``;
+- ``?decoded=1`` on either (or ``decoded=True``): the server decodes (docs/FORMAT.md 5.1)
+  and the frames are rebuilt with ``reassemble_decoded``; otherwise the records are decoded
+  here with ``StreamDecoder`` (PyAV). Both give bit-identical DecodedFrames.
+
+Reconnecting politely: when the connection fails or ends, wait (0.5 s, doubling up to
+``max_backoff`` s, plus jitter) and connect again, up to ``retries`` times in a row (None:
+forever); a connection that delivered frames resets the count. Refusals that cannot get
+better (no such stream, HTTP 4xx) are raised at once. After a reconnect the decoder restarts
+at the header and keyframe the server sends first.
+"""
+from __future__ import annotations
+
+import asyncio
+import collections
+import logging
+import random
+import time
+from dataclasses import dataclass
+from typing import AsyncIterator, Iterator
+from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
+
+from ..codec.decoder import DecodeError, StreamDecoder
+from ..decode.reassemble import DecodedFrame, reassemble, reassemble_decoded
+from ..format.records import DecodedRecord, FrameRecord, RecordError, StreamHeader, parse_record
+from .ws_client import ClientStats, _ThreadedIterator, ws_records
+
+log = logging.getLogger(__name__)
+
+# WebSocket close codes from the server that retrying cannot fix (server/routers/ws.py).
+PERMANENT_WS_CODES = {1008, 4400, 4404, 4415}
+
+
+class LiveError(ConnectionError):
+    """The stream cannot be viewed (and retrying will not help, or retries ran out)."""
+
+
+@dataclass
+class LiveURL:
+    transport: str  # "ws" | "webrtc"
+    url: str  # ws(s)://... for ws; http(s)://HOST:PORT for webrtc
+    stream: str
+    decoded: bool
+
+
+def parse_live_url(url: str, decoded: bool | None = None) -> LiveURL:
+    u = urlsplit(url)
+    q = dict(parse_qsl(u.query))
+    dec = decoded if decoded is not None else q.get("decoded", "").lower() in ("1", "true", "yes", "on")
+    if u.scheme in ("ws", "wss"):
+        parts = [p for p in u.path.split("/") if p]
+        stream = parts[-1] if parts else ""
+        rest = [(k, v) for k, v in parse_qsl(u.query) if k != "decoded"] + ([("decoded", "1")] if dec else [])
+        return LiveURL("ws", urlunsplit((u.scheme, u.netloc, u.path, urlencode(rest), "")), stream, dec)
+    if u.scheme in ("webrtc+http", "webrtc+https", "webrtc"):
+        parts = [p for p in u.path.split("/") if p]
+        if not u.netloc or not parts:
+            raise ValueError(f"{url!r}: expected webrtc+http://HOST:PORT/STREAM")
+        scheme = "https" if u.scheme == "webrtc+https" else "http"
+        prefix = "/".join(parts[:-1])
+        base = urlunsplit((scheme, u.netloc, ("/" + prefix) if prefix else "", "", ""))
+        return LiveURL("webrtc", base, parts[-1], dec)
+    raise ValueError(f"{url!r}: not a live stream URL (ws://HOST/ws/STREAM, wss://..., webrtc+http://HOST:PORT/STREAM)")
+
+
+def _permanent(e: BaseException) -> bool:
+    status = getattr(e, "status", None)
+    if isinstance(status, int) and 400 <= status < 500 and status != 429:
+        return True
+    rcvd = getattr(e, "rcvd", None)  # websockets.ConnectionClosed
+    if rcvd is not None and getattr(rcvd, "code", None) in PERMANENT_WS_CODES:
+        return True
+    resp = getattr(e, "response", None)  # websockets.InvalidStatus (handshake refused)
+    code = getattr(resp, "status_code", None)
+    return isinstance(code, int) and 400 <= code < 500 and code != 429
+
+
+class FrameDecoder:
+    """Records (any mix of header, frame and decoded records) -> DecodedFrames."""
+
+    def __init__(self):
+        self.header: StreamHeader | None = None
+        self.decoder: StreamDecoder | None = None
+        self.frames = 0
+        self.errors = 0
+
+    def push(self, data: bytes) -> list[DecodedFrame]:
+        rec, _ = parse_record(data)
+        if isinstance(rec, StreamHeader):
+            self.header = rec
+            self.decoder = None if (rec.extra or {}).get("delivery") == "decoded" else StreamDecoder(rec)
+            return []
+        if self.header is None:
+            return []  # a frame before any header (cannot happen with our server)
+        if isinstance(rec, DecodedRecord):
+            self.frames += 1
+            return [reassemble_decoded(rec, self.header)]
+        if isinstance(rec, FrameRecord):
+            if self.decoder is None:
+                self.decoder = StreamDecoder(self.header)
+            try:
+                out = [reassemble(p, self.header) for p in self.decoder.decode(rec)]
+            except DecodeError as e:
+                log.warning("live: %s; waiting for the next keyframe", e)
+                self.errors += 1
+                self.decoder.reset()
+                return []
+            self.frames += len(out)
+            return out
+        return []
+
+
+class LiveStream:
+    """An iterator of DecodedFrames from a live URL, reconnecting politely; a context manager."""
+
+    def __init__(self, url: str, *, decoded: bool | None = None, retries: int | None = 10,
+                 max_backoff: float = 10.0, timeout: float = 15.0, max_frames: int | None = None,
+                 max_queue: int = 90):
+        self.target = parse_live_url(url, decoded)
+        self.retries = retries
+        self.max_backoff = max_backoff
+        self.timeout = timeout
+        self.max_queue = max_queue
+        self.stats = ClientStats()
+        self.dec = FrameDecoder()
+        self.header: StreamHeader | None = None
+        self._it = _ThreadedIterator(self._records, None)
+        self._max_frames = max_frames
+        self._count = 0
+        self._pending: collections.deque[DecodedFrame] = collections.deque()
+
+    def _connect(self) -> AsyncIterator[bytes]:
+        t = self.target
+        if t.transport == "ws":
+            return ws_records(t.url, max_queue=self.max_queue, open_timeout=self.timeout, stats=self.stats)
+        from .webrtc_client import webrtc_records
+
+        return webrtc_records(t.url, t.stream, decoded=t.decoded, timeout=self.timeout,
+                              max_queue=self.max_queue, stats=self.stats)
+
+    async def _records(self) -> AsyncIterator[bytes]:
+        failures = 0
+        while True:
+            delivered = 0
+            err: BaseException | None = None
+            try:
+                async for data in self._connect():
+                    delivered += 1
+                    yield data
+            except asyncio.CancelledError:
+                raise
+            except Exception as e:  # noqa: BLE001 - every connection error is retried or raised
+                err = e
+                self.stats.errors.append(f"{type(e).__name__}: {e}")
+                if _permanent(e):
+                    raise LiveError(f"{self.target.url}: {e}") from e
+            if delivered > 1:
+                failures = 0  # it worked for a while: start the backoff over
+            failures += 1
+            if self.retries is not None and failures > self.retries:
+                raise LiveError(f"{self.target.url}: gave up after {self.retries} reconnects"
+                                + (f" (last error: {err})" if err else " (the server kept closing the stream)"))
+            delay = min(self.max_backoff, 0.5 * 2 ** (failures - 1)) * (0.75 + 0.5 * random.random())
+            log.info("live: connection %s; reconnecting in %.1f s", f"failed ({err})" if err else "ended", delay)
+            await asyncio.sleep(delay)
+
+    def __iter__(self) -> Iterator[DecodedFrame]:
+        return self
+
+    def __next__(self) -> DecodedFrame:
+        return self.next_frame()
+
+    def next_frame(self, timeout: float | None = None) -> DecodedFrame:
+        """The next decoded frame; TimeoutError after ``timeout`` s without one (None: wait)."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while not self._pending:
+            if self._max_frames is not None and self._count >= self._max_frames:
+                self.close()
+                raise StopIteration
+            left = None if deadline is None else deadline - time.monotonic()
+            if left is not None and left <= 0:
+                raise TimeoutError(f"{self.target.url}: no frame within {timeout} s")
+            data = self._it.get(left)  # StopIteration at the end, LiveError when retries ran out
+            try:
+                frames = self.dec.push(data)
+            except RecordError as e:
+                log.warning("live: bad record: %s", e)
+                continue
+            self.header = self.dec.header
+            self._pending.extend(frames)
+        self._count += 1
+        return self._pending.popleft()
+
+    def close(self) -> None:
+        self._it.close()
+
+    def __enter__(self) -> "LiveStream":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def open_live(url: str, **kwargs) -> LiveStream:
+    """Decoded frames of the live stream at ``url`` (see the module doc); ``close()`` it or use
+    ``with``. Keyword arguments: decoded, retries, max_backoff, timeout, max_frames, max_queue."""
+    return LiveStream(url, **kwargs)
+
+
+def snapshot_frame(url: str, timeout: float = 30.0, **kwargs) -> DecodedFrame:
+    """The first decoded frame of a live stream (for ``tele360 snapshot ws://...``)."""
+    with open_live(url, timeout=min(timeout, 15.0), **kwargs) as live:
+        try:
+            return live.next_frame(timeout)
+        except StopIteration:
+            raise LiveError(f"{url}: the stream ended before a frame arrived") from None

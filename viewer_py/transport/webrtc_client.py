@@ -1,0 +1,267 @@
+"""WebRTC client (aiortc): offer -> ``POST /offer`` -> answer -> a data channel of chunked
+records (docs/FORMAT.md section 5.2), reassembled into whole records.
+
+    async for data in webrtc_records("http://127.0.0.1:8360", "demo", decoded=False):
+        rec, _ = parse_record(data)
+
+    for data in iter_webrtc_records("http://127.0.0.1:8360", "demo", max_records=100):
+        ...
+
+The chunk format and the ICE host restriction live here and the server imports them, so both
+ends agree. ICE: only the addresses given to :func:`set_ice_hosts` are gathered (default
+127.0.0.1; aioice itself would gather on every interface except loopback) and no STUN/TURN
+server is contacted.
+"""
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import ipaddress
+import json
+import os
+import struct
+import urllib.error
+import urllib.request
+from urllib.parse import urlsplit
+from typing import AsyncIterator, Iterable, Iterator
+
+import aioice.ice
+from aiortc import RTCConfiguration, RTCPeerConnection, RTCSessionDescription
+
+from .ws_client import DEFAULT_MAX_QUEUE, ClientStats, RecordQueue, _ThreadedIterator
+
+# ---- chunking (docs/FORMAT.md section 5.2) --------------------------------------------
+CHUNK_HEADER = struct.Struct("<IHHII")  # record id, chunk index, chunk count, total length, reserved
+CHUNK_HEADER_SIZE = CHUNK_HEADER.size  # 16
+DEFAULT_CHUNK_BYTES = 16384  # whole chunk message (header + payload); the safe interop size
+MAX_CHUNK_COUNT = 0xFFFF
+
+DEFAULT_HOSTS = ("127.0.0.1",)
+ENV_HOSTS = "TELE360_WEBRTC_HOSTS"
+
+
+def chunk_record(data: bytes, record_id: int, chunk_bytes: int = DEFAULT_CHUNK_BYTES) -> list[bytes]:
+    """Split one record into data-channel messages of at most ``chunk_bytes`` bytes."""
+    payload = chunk_bytes - CHUNK_HEADER_SIZE
+    if payload < 1:
+        raise ValueError(f"chunk size {chunk_bytes} leaves no room for payload")
+    n = max(1, -(-len(data) // payload))
+    if n > MAX_CHUNK_COUNT:
+        raise ValueError(f"record of {len(data)} bytes needs {n} chunks of {chunk_bytes} bytes (max {MAX_CHUNK_COUNT})")
+    rid = record_id & 0xFFFFFFFF
+    mv = memoryview(data)
+    return [CHUNK_HEADER.pack(rid, i, n, len(data), 0) + mv[i * payload:(i + 1) * payload] for i in range(n)]
+
+
+class ChunkError(ValueError):
+    """A data-channel message is not a valid chunk."""
+
+
+class ChunkAssembler:
+    """Chunks in (in order, as an ordered reliable channel delivers them), records out.
+
+    A chunk of a different record id before the current record is complete discards the
+    partial record (counted in ``discarded``) and starts the new one at its chunk 0."""
+
+    def __init__(self, max_record_bytes: int = 64 << 20):
+        self.max_record_bytes = max_record_bytes
+        self._id: int | None = None
+        self._parts: list[bytes] = []
+        self._count = 0
+        self._total = 0
+        self._have = 0
+        self.discarded = 0
+        self.records = 0
+
+    def push(self, msg: bytes) -> bytes | None:
+        if isinstance(msg, str) or len(msg) < CHUNK_HEADER_SIZE:
+            raise ChunkError(f"data-channel message of {len(msg)} {'chars' if isinstance(msg, str) else 'bytes'} is not a chunk")
+        rid, idx, count, total, reserved = CHUNK_HEADER.unpack_from(msg, 0)
+        if reserved != 0 or count == 0 or idx >= count or total > self.max_record_bytes:
+            raise ChunkError(f"bad chunk header (record {rid}, chunk {idx}/{count}, total {total}, reserved {reserved})")
+        body = msg[CHUNK_HEADER_SIZE:]
+        if self._id is not None and (rid != self._id or idx != len(self._parts)):
+            self.discarded += 1
+            self._id = None
+        if self._id is None:
+            if idx != 0:
+                return None  # the middle of a record whose start we missed
+            self._id, self._parts, self._count, self._total, self._have = rid, [], count, total, 0
+        if count != self._count or total != self._total:
+            self.discarded += 1
+            self._id = None
+            return None
+        self._parts.append(body)
+        self._have += len(body)
+        if len(self._parts) < self._count:
+            if self._have >= self._total:
+                raise ChunkError(f"record {rid}: chunks exceed the declared length {total}")
+            return None
+        self._id = None
+        if self._have != self._total:
+            raise ChunkError(f"record {rid}: chunks hold {self._have} bytes, the header says {total}")
+        self.records += 1
+        return b"".join(self._parts)
+
+
+# ---- ICE host restriction ----------------------------------------------------------------
+_original_get_host_addresses = aioice.ice.get_host_addresses
+_hosts: list[str] | None = list(DEFAULT_HOSTS)
+
+
+def _restricted_get_host_addresses(use_ipv4: bool, use_ipv6: bool) -> list[str]:
+    if _hosts is None:
+        return _original_get_host_addresses(use_ipv4=use_ipv4, use_ipv6=use_ipv6)
+    return [h for h in _hosts if (use_ipv6 if ":" in h else use_ipv4)]
+
+
+def parse_hosts(value: "str | Iterable[str] | None") -> list[str] | None:
+    """``"127.0.0.1,10.200.1.1"`` / a list -> a list; ``"*"`` -> None (every interface)."""
+    if value is None:
+        return list(DEFAULT_HOSTS)
+    items = [h.strip() for h in value.split(",")] if isinstance(value, str) else [str(h).strip() for h in value]
+    items = [h for h in items if h]
+    if "*" in items or "all" in items:
+        return None
+    return items or list(DEFAULT_HOSTS)
+
+
+def set_ice_hosts(hosts: "str | Iterable[str] | None") -> list[str] | None:
+    """Restrict the host addresses aioice gathers on (process wide, client and server)."""
+    global _hosts
+    _hosts = parse_hosts(hosts)
+    aioice.ice.get_host_addresses = _restricted_get_host_addresses
+    return _hosts
+
+
+
+
+
+def rtc_configuration() -> RTCConfiguration:
+    """No STUN/TURN: only the configured host candidates (aiortc's default is Google's STUN)."""
+    return RTCConfiguration(iceServers=[])
+
+
+class SignalingError(ConnectionError):
+    """The server refused the offer (HTTP status and its message)."""
+
+    def __init__(self, status: int, message: str):
+        super().__init__(f"POST /offer: HTTP {status}: {message}")
+        self.status = status
+
+
+def _post_json(url: str, body: dict, timeout: float) -> dict:
+    req = urllib.request.Request(url, json.dumps(body).encode(), {"Content-Type": "application/json"}, method="POST")
+    try:
+        with urllib.request.urlopen(req, timeout=timeout) as r:
+            return json.loads(r.read())
+    except urllib.error.HTTPError as e:
+        try:
+            detail = json.loads(e.read()).get("detail", "")
+        except Exception:
+            detail = e.reason
+        raise SignalingError(e.code, str(detail)) from None
+
+
+def client_hosts(base_url: str, hosts: "str | Iterable[str] | None" = None) -> "str | list[str] | None":
+    """Where the client gathers: ``hosts`` if given, else $TELE360_WEBRTC_HOSTS, else 127.0.0.1
+    for a loopback server, else aioice's own choice (every interface, ``"*"``)."""
+    if hosts is not None:
+        return hosts
+    env = os.environ.get(ENV_HOSTS)
+    if env:
+        return env
+    host = urlsplit(base_url).hostname or ""
+    try:
+        loop = host == "localhost" or ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        loop = False
+    return ["127.0.0.1"] if loop else "*"
+
+
+async def connect(base_url: str, stream: str, *, decoded: bool = False, timeout: float = 15.0,
+                  label: str = "tele360", hosts: "str | Iterable[str] | None" = None,
+                  on_message=None) -> tuple[RTCPeerConnection, object]:
+    """Open a peer connection to ``base_url`` (``http://HOST:PORT``) for ``stream``; return
+    (pc, channel) once the data channel is open. Raises TimeoutError / SignalingError.
+    ``hosts``: the local addresses ICE may use (see :func:`client_hosts`; process wide).
+    ``on_message``: the channel's message handler, registered before the channel opens (the
+    server sends the header at once: a handler added after ``open`` can miss it)."""
+    set_ice_hosts(client_hosts(base_url, hosts))
+    pc = RTCPeerConnection(rtc_configuration())
+    channel = pc.createDataChannel(label, ordered=True)
+    if on_message is not None:
+        channel.on("message", on_message)
+    opened = asyncio.Event()
+    channel.on("open", opened.set)
+    try:
+        await pc.setLocalDescription(await pc.createOffer())
+        body = {"sdp": pc.localDescription.sdp, "type": pc.localDescription.type, "stream": stream, "decoded": bool(decoded)}
+        answer = await asyncio.to_thread(_post_json, base_url.rstrip("/") + "/offer", body, timeout)
+        await pc.setRemoteDescription(RTCSessionDescription(sdp=answer["sdp"], type=answer["type"]))
+        await asyncio.wait_for(opened.wait(), timeout)
+    except asyncio.TimeoutError:
+        state = (pc.iceConnectionState, pc.connectionState)
+        await pc.close()
+        raise TimeoutError(f"WebRTC: data channel did not open within {timeout} s (ICE, connection state: {state})") from None
+    except BaseException:
+        await pc.close()
+        raise
+    return pc, channel
+
+
+async def webrtc_records(base_url: str, stream: str, *, decoded: bool = False, timeout: float = 15.0,
+                         max_queue: int = DEFAULT_MAX_QUEUE, stats: ClientStats | None = None,
+                         hosts: "str | Iterable[str] | None" = None) -> AsyncIterator[bytes]:
+    """Whole records from the server's data channel, until the connection ends."""
+    stats = stats or ClientStats()
+    rq = RecordQueue(max_queue, stats)
+    asm = ChunkAssembler()
+    ended = asyncio.Event()
+    errors: list[BaseException] = []
+
+    def on_message(msg):
+        try:
+            data = asm.push(msg)
+        except ChunkError as e:
+            errors.append(e)
+            ended.set()
+            rq._event.set()
+            return
+        if data is not None:
+            rq.put(data)
+
+    pc, channel = await connect(base_url, stream, decoded=decoded, timeout=timeout, hosts=hosts,
+                                on_message=on_message)
+    stats.connects += 1
+
+    def on_end(*_):
+        ended.set()
+        rq._event.set()
+
+    channel.on("close", on_end)
+
+    @pc.on("connectionstatechange")
+    def on_state():
+        if pc.connectionState in ("failed", "closed"):
+            on_end()
+
+    try:
+        while True:
+            if rq.q:
+                yield rq.q.popleft()
+                continue
+            if ended.is_set():
+                break
+            rq._event.clear()
+            await rq._event.wait()
+        if errors:
+            raise errors[0]
+    finally:
+        with contextlib.suppress(Exception):
+            await pc.close()
+
+
+def iter_webrtc_records(base_url: str, stream: str, *, max_records: int | None = None, **kwargs) -> Iterator[bytes]:
+    """Synchronous wrapper of :func:`webrtc_records` (an iterator with ``close()``)."""
+    return _ThreadedIterator(lambda: webrtc_records(base_url, stream, **kwargs), max_records)

@@ -1,0 +1,250 @@
+"""WebSocket client: ``ws://HOST[:PORT]/ws/STREAM[?decoded=1]`` -> records (bytes).
+
+One binary message is one record (the stream header first, then frame records, or decoded
+records for ``?decoded=1``); text messages (server notices) are skipped.
+
+    async for data in ws_records("ws://127.0.0.1:8360/ws/demo"):
+        rec, _ = parse_record(data)
+
+    for data in iter_ws_records(url, max_records=100):   # the same, synchronous
+        ...
+
+A consumer slower than the stream does not grow memory without bound: at most
+``max_queue`` records wait; on overflow the client drops frames until the next keyframe
+(like the server's hub does), counting them in ``ClientStats.dropped``.
+"""
+from __future__ import annotations
+
+import asyncio
+import collections
+import queue as _queue
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import AsyncIterator, Iterator
+from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
+
+from ..format.records import DEFAULT_MAX_PAYLOAD, ENVELOPE_SIZE, FLAG_KEYFRAME, KIND_DECODED, KIND_FRAME, KIND_HEADER
+
+DEFAULT_MAX_QUEUE = 90
+
+
+@dataclass
+class ClientStats:
+    records: int = 0
+    bytes: int = 0
+    dropped: int = 0
+    connects: int = 0
+    errors: list = field(default_factory=list)
+
+
+def record_kind(data: bytes) -> int:
+    return data[4] if len(data) > 4 else -1
+
+
+def is_keyframe_record(data: bytes) -> bool:
+    """A frame/decoded record with its keyframe flag set (flags: payload offset 4)."""
+    return (record_kind(data) in (KIND_FRAME, KIND_DECODED) and len(data) >= ENVELOPE_SIZE + 8
+            and bool(int.from_bytes(data[ENVELOPE_SIZE + 4:ENVELOPE_SIZE + 8], "little") & FLAG_KEYFRAME))
+
+
+class RecordQueue:
+    """A bounded record queue with the hub's overflow rule: skip to the next keyframe."""
+
+    def __init__(self, maxsize: int = DEFAULT_MAX_QUEUE, stats: ClientStats | None = None):
+        self.maxsize = maxsize
+        self.q: collections.deque[bytes] = collections.deque()
+        self.stats = stats or ClientStats()
+        self.waiting_for_keyframe = False
+        self._event = asyncio.Event()
+
+    def put(self, data: bytes) -> None:
+        kind = record_kind(data)
+        self.stats.records += 1
+        self.stats.bytes += len(data)
+        if kind == KIND_HEADER:
+            self.q.append(data)
+        elif self.waiting_for_keyframe and not is_keyframe_record(data):
+            self.stats.dropped += 1
+        elif sum(1 for d in self.q if record_kind(d) != KIND_HEADER) >= self.maxsize:
+            headers = [d for d in self.q if record_kind(d) == KIND_HEADER]
+            self.stats.dropped += len(self.q) - len(headers)
+            self.q.clear()
+            self.q.extend(headers)
+            key = is_keyframe_record(data)
+            self.waiting_for_keyframe = not key
+            if key:
+                self.q.append(data)
+            else:
+                self.stats.dropped += 1
+        else:
+            self.waiting_for_keyframe = False
+            self.q.append(data)
+        self._event.set()
+
+    async def get(self) -> bytes:
+        while not self.q:
+            self._event.clear()
+            await self._event.wait()
+        return self.q.popleft()
+
+
+def ws_url(url: str, decoded: bool | None = None) -> str:
+    """Normalise a viewer URL; ``decoded`` True/False sets/clears ``?decoded=1``."""
+    u = urlsplit(url)
+    if u.scheme not in ("ws", "wss"):
+        raise ValueError(f"not a WebSocket URL: {url!r} (expected ws://HOST/ws/STREAM or wss://...)")
+    if decoded is None:
+        return url
+    q = [(k, v) for k, v in parse_qsl(u.query) if k != "decoded"]
+    if decoded:
+        q.append(("decoded", "1"))
+    return urlunsplit((u.scheme, u.netloc, u.path, urlencode(q), u.fragment))
+
+
+async def ws_records(url: str, *, decoded: bool | None = None, max_queue: int = DEFAULT_MAX_QUEUE,
+                     open_timeout: float = 10.0, stats: ClientStats | None = None,
+                     max_message: int = DEFAULT_MAX_PAYLOAD + ENVELOPE_SIZE, **connect_kwargs) -> AsyncIterator[bytes]:
+    """Records of one WebSocket connection, until the server closes it (no reconnecting
+    here: see viewer_py/transport/live.py). Raises OSError / websockets errors on failure."""
+    import websockets
+
+    stats = stats or ClientStats()
+    rq = RecordQueue(max_queue, stats)
+    url = ws_url(url, decoded)
+    async with websockets.connect(url, max_size=max_message, open_timeout=open_timeout,
+                                  compression=None, **connect_kwargs) as ws:
+        stats.connects += 1
+        done = asyncio.Event()
+
+        async def reader():
+            try:
+                async for msg in ws:
+                    if isinstance(msg, (bytes, bytearray, memoryview)):
+                        rq.put(bytes(msg))
+            finally:
+                done.set()
+                rq._event.set()
+
+        task = asyncio.ensure_future(reader())
+        try:
+            while True:
+                if not rq.q:
+                    if done.is_set():
+                        break
+                    rq._event.clear()
+                    await rq._event.wait()
+                    continue
+                yield rq.q.popleft()
+            if task.done() and task.exception() is not None:
+                raise task.exception()
+        finally:
+            task.cancel()
+
+
+class _ThreadedIterator:
+    """Runs an async record generator on a private event loop in a thread; iterates it
+    synchronously. ``close()`` (or leaving a ``with``) stops it."""
+
+    _END = object()
+
+    def __init__(self, agen_factory, max_records: int | None = None, buffer: int = 4):
+        self._factory = agen_factory
+        self._q: _queue.Queue = _queue.Queue(maxsize=buffer)
+        self._max = max_records
+        self._stop = threading.Event()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._task: asyncio.Task | None = None
+        self._thread = threading.Thread(target=self._run, daemon=True, name="tele360-client")
+        self._thread.start()
+
+    def _run(self):
+        loop = asyncio.new_event_loop()
+        self._loop = loop
+
+        async def main():
+            n = 0
+            try:
+                async for item in self._factory():
+                    while not self._stop.is_set():  # hand over without ever blocking the loop
+                        try:
+                            self._q.put_nowait(item)
+                            break
+                        except _queue.Full:
+                            await asyncio.sleep(0.005)
+                    if self._stop.is_set():
+                        return
+                    n += 1
+                    if self._max is not None and n >= self._max:
+                        return
+            except asyncio.CancelledError:
+                pass
+            except BaseException as e:  # delivered to the consumer
+                self._put_final(e)
+                return
+            self._put_final(self._END)
+
+        try:
+            self._task = loop.create_task(main())
+            loop.run_until_complete(self._task)
+            loop.run_until_complete(loop.shutdown_asyncgens())
+        finally:
+            loop.close()
+
+    def _put_final(self, v):
+        while not self._stop.is_set():
+            try:
+                self._q.put(v, timeout=0.1)
+                return
+            except _queue.Full:
+                continue
+
+    def __iter__(self):
+        return self
+
+    def __next__(self):
+        return self.get()
+
+    def get(self, timeout: float | None = None):
+        """The next item; StopIteration at the end; TimeoutError after ``timeout`` s."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            try:
+                item = self._q.get(timeout=0.1)
+            except _queue.Empty:
+                if not self._thread.is_alive() and self._q.empty():
+                    raise StopIteration
+                if deadline is not None and time.monotonic() > deadline:
+                    raise TimeoutError(f"nothing received within {timeout} s") from None
+                continue
+            if item is self._END:
+                self._thread.join(5)
+                raise StopIteration
+            if isinstance(item, BaseException):
+                self._thread.join(5)
+                raise item
+            return item
+
+    def close(self):
+        self._stop.set()
+        loop, task = self._loop, self._task
+        if loop is not None and task is not None and not loop.is_closed():
+            try:
+                loop.call_soon_threadsafe(task.cancel)
+            except RuntimeError:
+                pass
+        self._thread.join(10)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __del__(self):
+        self._stop.set()
+
+
+def iter_ws_records(url: str, *, max_records: int | None = None, **kwargs) -> Iterator[bytes]:
+    """Synchronous wrapper of :func:`ws_records` (an iterator with ``close()``)."""
+    return _ThreadedIterator(lambda: ws_records(url, **kwargs), max_records)
