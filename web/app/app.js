@@ -71,6 +71,7 @@ export function readConfig() {
     worker: p.get("worker") === null ? cfg.worker !== false : truthy(p.get("worker")),
     camera: p.get("camera") || cfg.camera || null,
     background: parseBackground(p.get("bg") || cfg.background),
+    present: ["canvas", "readback"].includes(p.get("present")) ? p.get("present") : cfg.present || null,
   };
 }
 
@@ -140,6 +141,13 @@ export class ViewerApp {
     this.shownTimes = [];
     this.device = null;
     this.createPipeline = null;
+    this.lastFrame = null;
+    this.deviceRecoveries = 0;
+    // "canvas": the pipeline draws into the WebGPU canvas. "readback": it renders offscreen
+    // and the pixels are put into a 2D canvas (headless Chromium loses the device on any
+    // WebGPU canvas present, so it starts in this mode; ?present= overrides).
+    this.present = config.present || (/HeadlessChrome/.test(navigator.userAgent) ? "readback" : "canvas");
+    this.state.present = this.present;
   }
 
   // ---- start-up ------------------------------------------------------------------------
@@ -176,27 +184,13 @@ export class ViewerApp {
       this.fatal("webgpu-missing", MESSAGES.noAdapter.title, MESSAGES.noAdapter.text);
       return false;
     }
-    // The GPU pipeline's own device set-up (web/gpu/device.js: the limits and features it
-    // needs); a plain device if that module is missing.
+    this.adapter = adapter;
     try {
-      let made = null;
-      try {
-        const dev = await import(DEVICE_MODULE);
-        made = await dev.createDevice({ onError: (msg) => { this.state.lastError = msg; } });
-      } catch (e) {
-        if (e instanceof TypeError && /import|fetch|module/i.test(e.message)) made = { device: await adapter.requestDevice() };
-        else throw e;
-      }
-      this.device = made.device;
-      this.gpuInfo = made.info || null;
+      await this.createGpuDevice();
     } catch (e) {
       this.fatal("webgpu-missing", MESSAGES.noAdapter.title, `${MESSAGES.noAdapter.text}\n(${errText(e)})`);
       return false;
     }
-    this.device.lost.then((info) => {
-      if (this.closed) return;
-      this.fatal("error", "The GPU device was lost", `${info.message || info.reason || ""}\nReload the page to start again.`);
-    });
     try {
       const mod = await import(PIPELINE_MODULE);
       this.createPipeline = mod.createSplatPipeline;
@@ -208,6 +202,77 @@ export class ViewerApp {
     return true;
   }
 
+  /** The GPU pipeline's own device set-up (web/gpu/device.js: the limits and features it
+   * needs); a plain device if that module is missing. */
+  async createGpuDevice() {
+    let made = null;
+    try {
+      const dev = await import(DEVICE_MODULE);
+      made = await dev.createDevice({ onError: (msg) => { this.state.lastError = msg; } });
+    } catch (e) {
+      if (e instanceof TypeError && /import|fetch|module/i.test(e.message)) {
+        const adapter = (await navigator.gpu.requestAdapter()) || this.adapter;
+        made = { device: await adapter.requestDevice() };
+      } else throw e;
+    }
+    const device = made.device;
+    this.device = device;
+    this.gpuInfo = made.info || null;
+    device.lost.then((info) => this.onDeviceLost(device, info));
+    return device;
+  }
+
+  /** A lost device (a GPU reset, or a browser whose WebGPU canvas presentation fails, as
+   * headless Chromium's does) is replaced once, drawing through an offscreen read-back
+   * into a 2D canvas from then on; a second loss is reported. */
+  async onDeviceLost(device, info) {
+    if (this.closed || device !== this.device || info.reason === "destroyed" && this.destroyingDevice) return;
+    const why = `${info.message || info.reason || "unknown reason"}`;
+    console.warn(`tele360: GPU device lost (${why})`);
+    if (this.deviceRecoveries >= 1) {
+      this.fatal("error", "The GPU device was lost", `${why}\nReload the page to start again.`);
+      return;
+    }
+    this.deviceRecoveries = (this.deviceRecoveries || 0) + 1;
+    const wasCanvas = this.present === "canvas";
+    this.present = "readback";
+    this.state.present = this.present;
+    this.notice("gpu", `The GPU device was lost (${why}). Restarted the GPU pipeline` +
+      (wasCanvas ? ", drawing through an offscreen read-back (slower)." : "."));
+    this.pipeline = null;
+    this.pipelineKey = "";
+    this.pipelinePromise = null;
+    this.gpuChain = Promise.resolve();
+    if (wasCanvas) this.replaceCanvas();
+    try {
+      await this.createGpuDevice();
+    } catch (e) {
+      this.fatal("error", "The GPU device was lost", `${why}; a new one could not be created: ${errText(e)}`);
+      return;
+    }
+    if (this.state.header) {
+      if (!this.latest && this.lastFrame) this.latest = this.lastFrame;
+      this.ensurePipeline(this.state.header);
+    }
+  }
+
+  /** A fresh canvas element with the same id (a canvas keeps its first context type). */
+  replaceCanvas() {
+    const old = this.canvas;
+    const c = old.cloneNode(false);
+    c.width = old.width;
+    c.height = old.height;
+    old.replaceWith(c);
+    this.canvas = c;
+    this.ui.canvas = c;
+    this.ctx2d = null;
+    this.cam.attach(c, () => this.requestRender());
+    if (this.resizeObserver) {
+      this.resizeObserver.disconnect();
+      this.resizeObserver.observe(c);
+    }
+  }
+
   fatal(kind, title, text) {
     this.state.message = { kind, title, text };
     this.ui.showMessage(kind, title, text);
@@ -217,18 +282,22 @@ export class ViewerApp {
 
   setupCanvas() {
     const resize = () => {
+      const canvas = this.canvas;
       const dpr = Math.min(window.devicePixelRatio || 1, 2);
       const max = (this.device && this.device.limits.maxTextureDimension2D) || 4096;
-      const w = Math.max(16, Math.min(max, Math.round((this.canvas.clientWidth || 640) * dpr)));
-      const h = Math.max(16, Math.min(max, Math.round((this.canvas.clientHeight || 480) * dpr)));
-      if (this.canvas.width !== w || this.canvas.height !== h) {
-        this.canvas.width = w;
-        this.canvas.height = h;
+      const w = Math.max(16, Math.min(max, Math.round((canvas.clientWidth || 640) * dpr)));
+      const h = Math.max(16, Math.min(max, Math.round((canvas.clientHeight || 480) * dpr)));
+      if (canvas.width !== w || canvas.height !== h) {
+        canvas.width = w;
+        canvas.height = h;
         this.requestRender();
       }
     };
     resize();
-    if (typeof ResizeObserver !== "undefined") new ResizeObserver(resize).observe(this.canvas);
+    if (typeof ResizeObserver !== "undefined") {
+      this.resizeObserver = new ResizeObserver(resize);
+      this.resizeObserver.observe(this.canvas);
+    }
     else window.addEventListener("resize", resize);
   }
 
@@ -362,9 +431,10 @@ export class ViewerApp {
         try { old.destroy(); } catch (_) { /* already gone */ }
       }
       const p = await this.createPipeline({
-        device: this.device, canvas: this.canvas, views: h.views, tileWidth: h.tile_width,
+        device: this.device, canvas: this.present === "canvas" ? this.canvas : null, views: h.views, tileWidth: h.tile_width,
         tileHeight: h.tile_height, fold: h.fold, background: this.config.background,
         shaderBase: this.config.shaders ? new URL(this.config.shaders, location.href).href : undefined,
+        onMessage: (text) => this.notice("gpu", text),
       });
       if (this.pipelineKey === key) this.pipeline = p;
       return p;
@@ -414,6 +484,7 @@ export class ViewerApp {
       if (m.type === "planes") await p.setPlanes(m.msb, m.lsb, m.meta);
       else await p.setDecoded({ count: m.count, maskBits: m.maskBits, planes: m.planes }, m.meta);
       this.current = m.meta;
+      this.lastFrame = m;
       this.cam.learn(m.meta.cameras, m.meta.ranges);
       this.cam.updateStreamCameras(m.meta.cameras);
       if (m.type === "decoded") this.state.gaussians = m.count;
@@ -423,7 +494,7 @@ export class ViewerApp {
     if (!this.dirty || !this.current) return;
     this.dirty = false;
     const cam = this.cameraJson();
-    if (cam) await p.render(cam);
+    if (cam) await this.draw(p, cam);
     if (shown) {
       const st = p.stats || {};
       const g = st.gaussians ?? st.count ?? st.numGaussians;
@@ -440,6 +511,27 @@ export class ViewerApp {
         this.holdAt = null;
       }
       this.resolveWaiters(shown);
+    }
+  }
+
+  async draw(p, cam) {
+    if (this.present === "canvas") {
+      p.render(cam);
+      return;
+    }
+    const w = this.canvas.width;
+    const h = this.canvas.height;
+    if (!this.ctx2d) this.ctx2d = this.canvas.getContext("2d");
+    if (typeof p.capturePixels === "function") {
+      const { width, height, rgba } = await p.capturePixels(cam, w, h);
+      if (this.canvas.width === width && this.canvas.height === height) {
+        this.ctx2d.putImageData(new ImageData(new Uint8ClampedArray(rgba.buffer, rgba.byteOffset, rgba.length), width, height), 0, 0);
+      }
+    } else {
+      const img = new Image();
+      img.src = await p.capture(cam, w, h);
+      await img.decode();
+      this.ctx2d.drawImage(img, 0, 0);
     }
   }
 

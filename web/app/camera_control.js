@@ -5,6 +5,7 @@
 import { cameraFromJSON, cameraToJSON, fromStreamView, orbitCamera, parseOrbitSpec, quatToMatrix, resized } from "../camera.js";
 
 const DEG = Math.PI / 180;
+export const ORBIT_MARGIN = 1.25;
 
 /** The point the stream's cameras look at: least-squares intersection of their optical
  * axes (ring cameras all aim at the performer). Falls back to the middle of the
@@ -37,7 +38,8 @@ export function performerFrame(cameras, ranges) {
       let dist = 0;
       for (const c of centers) dist += Math.hypot(c[0] - t[0], c[1] - t[1], c[2] - t[2]);
       dist /= centers.length;
-      if (dist > 1e-3) return { target: t, distance: dist, fovY };
+      // a little further out than the capture cameras, which frame the performer tightly
+      if (dist > 1e-3) return { target: t, distance: ORBIT_MARGIN * dist, fovY, cameraDistance: dist };
     }
   }
   if (n === 1) {
