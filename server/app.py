@@ -125,6 +125,11 @@ async def lifespan(app: FastAPI):
         app.state.recorders.clear()
         for sid in list(hub.streams):
             hub.remove(sid)  # closes every viewer queue: their send loops end
+        from .routers.ws import load_server_decode
+
+        sd = load_server_decode()
+        if sd is not None and hasattr(sd, "close_all"):
+            sd.close_all(hub)  # stop the server-side decoders' threads
         for fn in list(app.state.shutdown_hooks):
             try:
                 res = fn()
@@ -154,6 +159,8 @@ def create_app(config: ServerConfig | None = None) -> FastAPI:
 
     from .routers import api, ingest, pages, ws
 
+    app.state.plugins = {"webrtc": False, "server_decode": ws.load_server_decode() is not None}
+
     app.include_router(api.router)
     app.include_router(ws.router)
     app.include_router(ingest.router)
@@ -170,6 +177,7 @@ def create_app(config: ServerConfig | None = None) -> FastAPI:
             log.warning("optional router failed to import", extra={"kv": {"router": name, "error": str(e)}})
             continue
         app.include_router(mod.router)
+        app.state.plugins[name] = True
         log.debug("optional router included", extra={"kv": {"router": name}})
 
     app.mount("/static/web", StaticFiles(directory=WEB_DIR, check_dir=False), name="web")

@@ -64,6 +64,7 @@ class Viewer:
         self.closed = False
         self._event = asyncio.Event()
         self.connected_at = time.time()
+        self.joined_ns = time.monotonic_ns()  # replayed GOP items predate it: not latency samples
 
     def offer(self, item: Item) -> None:
         if self.closed:
@@ -107,7 +108,7 @@ class Viewer:
     def mark_sent(self, item: Item) -> None:
         self.sent += 1
         self.bytes_sent += len(item.data)
-        if item.kind == "frame" and item.ingest_ns:
+        if item.kind == "frame" and item.ingest_ns >= self.joined_ns:
             self.stream.latencies_ms.append((time.monotonic_ns() - item.ingest_ns) / 1e6)
 
     def close(self) -> None:

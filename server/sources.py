@@ -49,6 +49,9 @@ from .hub import Hub, Item, OutOfOrderRecord, Stream
 
 log = logging.getLogger("tele360.server")
 
+# Late by less than this (a busy event loop, a starved process): send the missed frames at
+# once so the stream keeps its rate; later than this: drop the schedule (no long bursts).
+CATCH_UP_S = 0.25
 _FRAME_HEAD = struct.Struct("<IIdH")  # index, flags, timestamp, views (prefix of FRAME_FIXED)
 
 
@@ -188,8 +191,8 @@ class RecordingPlayer:
             if not self._advance():
                 continue
             next_t += period
-            if time.monotonic() - next_t > period:
-                next_t = time.monotonic()  # fell behind (a stall): do not burst to catch up
+            if time.monotonic() - next_t > CATCH_UP_S:
+                next_t = time.monotonic()  # a long stall: start the schedule over instead of bursting
 
     def start(self) -> asyncio.Task:
         self._task = asyncio.get_running_loop().create_task(self.run(), name=f"player:{self.stream.id}")

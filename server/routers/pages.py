@@ -41,7 +41,8 @@ def viewer_config(app, stream_id: str) -> dict:
         "stream": stream_id,
         "ws": f"/ws/{stream_id}",
         "ws_decoded": f"/ws/{stream_id}?decoded=1",
-        "webrtc_offer": f"/webrtc/{stream_id}/offer",
+        "webrtc_offer": "/offer" if app.state.plugins.get("webrtc") else None,  # POST {sdp, type, stream, decoded}
+        "server_decode": bool(app.state.plugins.get("server_decode")),
         "api": f"/api/streams/{stream_id}",
         "stats": f"/api/streams/{stream_id}/stats",
         "control": f"/api/streams/{stream_id}/control",
