@@ -302,3 +302,65 @@ def test_webcodecs_hevc_falls_back(page, static_server):
         pytest.skip("this browser decodes HEVC with WebCodecs: no fallback to test here")
     assert fb and fb[0]["reason"] == "codec-missing" and "HEVC" in fb[0]["detail"], out["other"]
     assert out["planes"] == []
+
+
+# ---- the viewer page: GPU reassembly through the real server ------------------------------
+@pytest.fixture(scope="module")
+def golden_server(tmp_path_factory):
+    from server.config import ServerConfig
+    from tests.server_fixtures import ServerThread
+
+    cfg = ServerConfig(demo=False, recordings=[golden("vp9"), golden("hevc")],
+                       data_dir=tmp_path_factory.mktemp("golden_server"), progress=False)
+    srv = ServerThread(cfg).start()
+    yield srv
+    srv.stop()
+
+
+JS_HOLD_AND_READ = """
+const t = window.tele360;
+const shown = await t.waitForFrame(arg.frame, {hold: true, timeoutMs: 60000});
+const c = await t.readbackCodes();
+const mode = t.state.mode;
+t.release();
+const enc = (a) => { const u = new Uint8Array(a.buffer, a.byteOffset, a.byteLength); let s = '';
+  for (let i = 0; i < u.length; i += 0x8000) s += String.fromCharCode.apply(null, u.subarray(i, i + 0x8000));
+  return btoa(s); };
+return {shown, mode, count: c.count, positions: enc(c.positions), scales: enc(c.scales), rotations: enc(c.rotations),
+        colors: enc(c.colors), opacities: enc(c.opacities), views: enc(c.views), pixels: enc(c.pixels)};
+"""
+
+
+def _arr(s: str, dtype, cols=None):
+    a = np.frombuffer(base64.b64decode(s), dtype=dtype)
+    return a.reshape(-1, cols) if cols else a
+
+
+@pytest.mark.parametrize("codec,mode", [("vp9", "webcodecs"), ("hevc", "server-decoded")])
+def test_viewer_gpu_codes_identical_to_viewer_py(browser, golden_server, codec, mode):
+    """Every golden frame, held on screen, read back from the GPU: the integer codes, views
+    and pixels equal viewer_py's (tests/golden/*_expected.npz)."""
+    exp = expected(codec)
+    n = len([k for k in exp.files if k.endswith("_msb")])
+    page = browser.new_page(viewport=(200, 150))
+    try:
+        page.goto(f"{golden_server.http}/view/tiny_{codec}")
+        page.wait_for_function("window.tele360 && window.tele360.state.framesShown > 0", timeout=60000)
+        for i in range(n):
+            fi = int(exp[f"f{i}_frame_index"])
+            out = run_js(page, JS_HOLD_AND_READ, {"frame": fi})
+            assert out["mode"] == mode
+            assert out["shown"]["frameIndex"] == fi
+            m = len(exp[f"f{i}_view"])
+            assert out["count"] == m, f"frame {fi}: {out['count']} Gaussians in the browser, {m} in viewer_py"
+            np.testing.assert_array_equal(_arr(out["views"], np.uint8), exp[f"f{i}_view"])
+            np.testing.assert_array_equal(_arr(out["pixels"], np.uint32), exp[f"f{i}_pixel"])
+            np.testing.assert_array_equal(_arr(out["positions"], np.uint16, 3), exp[f"f{i}_position"])
+            np.testing.assert_array_equal(_arr(out["scales"], np.uint8, 3), exp[f"f{i}_scale"])
+            np.testing.assert_array_equal(_arr(out["rotations"], np.uint8, 4), exp[f"f{i}_rotation"])
+            np.testing.assert_array_equal(_arr(out["colors"], np.uint8, 3), exp[f"f{i}_color"])
+            np.testing.assert_array_equal(_arr(out["opacities"], np.uint8), exp[f"f{i}_opacity"])
+        assert not [line for line in page.tele360_log if line.startswith("pageerror")], page.tele360_log
+    finally:
+        page.context.close()
+        browser.contexts.remove(page.context)
