@@ -133,7 +133,10 @@ class StaticServer:
 
     def __init__(self, root: Path | str = REPO_ROOT):
         self.root = Path(root)
-        self._blobs: dict[str, tuple[bytes, str]] = {BLANK_PATH: (_BLANK_HTML, "text/html; charset=utf-8")}
+        self._blobs: dict[str, tuple[bytes, str]] = {
+            BLANK_PATH: (_BLANK_HTML, "text/html; charset=utf-8"),
+            "/favicon.ico": (b"", "image/x-icon"),  # no 404 noise in the page log
+        }
         handler = partial(_Handler, directory=str(self.root), blobs=self._blobs)
         self.httpd = ThreadingHTTPServer(("127.0.0.1", 0), handler)
         self.httpd.daemon_threads = True

@@ -1,16 +1,125 @@
-"""Browser GPU pipeline tests (web/gpu/, shaders/wgsl/): headless Chromium + WebGPU."""
+"""Browser GPU pipeline (web/gpu/, shaders/wgsl/) in headless Chromium + WebGPU (SwiftShader),
+one test per pass against its Python mirror:
+
+- web/camera.js  == viewer_py/render/camera.py (orbit, JSON, matrices);
+- reassemble.wgsl == viewer_py.format.canvas.unpack_valid (codes, views, pixels, bit-exact;
+  fold on and off, random masks, random "lossy" LSB bytes everywhere, odd sizes, strides),
+  server-decoded path == reassemble_decoded, floats == quantize.dequantize (float32);
+- sort.wgsl == numpy's stable argsort (duplicates, sizes not multiples of a workgroup);
+- preprocess.wgsl == viewer_py.render.projection.project (float tolerance), draw order ==
+  sort_back_to_front;
+- the whole pipeline == viewer_py.render.gl_renderer.SplatRenderer (PSNR >= 35 dB; PNGs
+  saved under artifacts/);
+- capacity: growth on demand, a cap with a message, the paper-profile plan.
+
+Sizes are tiny: SwiftShader is a CPU rasterizer.
+"""
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import pytest
 
 from tests.browser_support import (  # noqa: F401  (fixtures)
-    JS_B64, b64, browser, gpu_page, page, png_from_data_url, run_js, static_server, webgpu_info,
+    JS_B64, b64, browser, gpu_page, page, png_from_data_url, run_js, save_artifact, static_server, webgpu_info,
 )
+from viewer_py.codec.decoder import DecodedPlanes
+from viewer_py.decode.reassemble import planes_to_decoded_record, reassemble_decoded
+from viewer_py.format.canvas import pack, unpack_valid
+from viewer_py.format.gaussians import Gaussians
+from viewer_py.format.quantize import Codes, Ranges, compute_ranges, dequantize, quantize
+from viewer_py.format.records import FrameRecord, StreamHeader
+from viewer_py.render.camera import Camera
+from viewer_py.render.projection import depth_keys, project, sort_back_to_front
 
-pytestmark = pytest.mark.browser
+pytestmark = [pytest.mark.browser, pytest.mark.timeout(300)]
+
+RANGES = Ranges((-1.0, -0.5, -2.0), (1.0, 2.0, 1.5), -6.0, -1.0)
 
 
+# ---- helpers ------------------------------------------------------------------------------
+def rand_codes(rng, m) -> Codes:
+    pos = rng.integers(0, 65536, size=(m, 3)).astype(np.uint16)
+    pos[:, 0] = rng.integers(256, 65536, size=m)
+    return Codes(pos, rng.integers(0, 256, (m, 3)).astype(np.uint8), rng.integers(0, 256, (m, 4)).astype(np.uint8),
+                 rng.integers(0, 256, (m, 3)).astype(np.uint8), rng.integers(0, 256, m).astype(np.uint8))
+
+
+def random_canvases(rng, n, h, w, fold, density=0.4, lossy=True):
+    """Canvases of a random mask (view 1 empty when n > 1) with random codes; `lossy`
+    overwrites every LSB byte of the valid pixels and of the empty ones with noise (a lossy
+    LSB stream can never create or delete a Gaussian: only the MSB X byte decides)."""
+    mask = rng.random((n, h, w)) < density
+    if n > 1:
+        mask[1] = False
+    codes = rand_codes(rng, int(mask.sum()))
+    msb, lsb = pack(codes, mask, fold)
+    planes = np.ascontiguousarray(np.moveaxis(lsb, -1, 0))
+    if lossy:
+        planes = rng.integers(0, 256, planes.shape).astype(np.uint8)
+    return mask, msb, planes
+
+
+def camera_js(cam: Camera) -> dict:
+    return cam.to_json()
+
+
+JS_GET = "const get = async (p) => new Uint8Array(await (await fetch(p)).arrayBuffer());\n"
+
+# creates `r` (the pipeline) and uploads planes from blobs arg.msb / arg.lsb
+JS_PIPELINE_PLANES = JS_GET + """
+const {createSplatPipeline} = await import('/web/gpu/pipeline.js');
+const r = await createSplatPipeline({views: arg.n, tileWidth: arg.w, tileHeight: arg.h, fold: arg.fold,
+    background: arg.bg ?? [0, 0, 0], initialCapacity: arg.initialCapacity, maxGaussians: arg.maxGaussians});
+const msb = await get(arg.msb), lsb = await get(arg.lsb);
+const P = arg.h * 5 * arg.lsbStride;
+const stats = await r.setPlanes(msb, [lsb.subarray(0, P), lsb.subarray(P, 2 * P), lsb.subarray(2 * P, 3 * P)],
+    {frameIndex: 7, ranges: Float32Array.from(arg.ranges), cameras: new Float32Array(9 * arg.n),
+     msbStride: arg.msbStride, lsbStride: arg.lsbStride});
+"""
+
+JS_CODES_OUT = """
+const c = await r.readbackCodes();
+const A = (a) => Array.from(a);
+return {stats: {count: stats.count, total: stats.total, capped: stats.capped, message: stats.message,
+                capacity: stats.capacity, frameIndex: stats.frameIndex},
+        positions: A(c.positions), scales: A(c.scales), rotations: A(c.rotations), colors: A(c.colors),
+        opacities: A(c.opacities), views: A(c.views), pixels: A(c.pixels), count: c.count};
+"""
+
+
+def planes_args(static_server, tag, msb, planes, n, h, w, fold, ranges=RANGES, msb_stride=None, lsb_stride=None, **kw):
+    """Blobs + run_js argument for JS_PIPELINE_PLANES. Strides pad the rows."""
+    nw = n * w
+    ms, ls = msb_stride or nw, lsb_stride or nw
+    msb_p = np.zeros((msb.shape[0], ms), np.uint8)
+    msb_p[:, :nw] = msb
+    lsb_p = np.full((3, planes.shape[1], ls), 77, np.uint8)  # padding bytes must be ignored
+    lsb_p[:, :, :nw] = planes
+    return {"msb": static_server.add_blob(f"{tag}_msb.bin", msb_p), "lsb": static_server.add_blob(f"{tag}_lsb.bin", lsb_p),
+            "n": n, "h": h, "w": w, "fold": fold, "ranges": ranges.as_array().tolist(),
+            "msbStride": ms, "lsbStride": ls, **kw}
+
+
+def assert_codes_equal(out, view, pixel, codes: Codes, count=None):
+    m = len(view) if count is None else count
+    assert out["count"] == m
+    assert np.array_equal(np.array(out["views"], np.uint8), view[:m])
+    assert np.array_equal(np.array(out["pixels"], np.uint32), pixel[:m])
+    assert np.array_equal(np.array(out["positions"], np.uint16).reshape(-1, 3), codes.position[:m])
+    assert np.array_equal(np.array(out["scales"], np.uint8).reshape(-1, 3), codes.scale[:m])
+    assert np.array_equal(np.array(out["rotations"], np.uint8).reshape(-1, 4), codes.rotation[:m])
+    assert np.array_equal(np.array(out["colors"], np.uint8).reshape(-1, 3), codes.color[:m])
+    assert np.array_equal(np.array(out["opacities"], np.uint8), codes.opacity[:m])
+
+
+def psnr(a, b):
+    mse = np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2)
+    return float("inf") if mse == 0 else 10 * math.log10(255.0 ** 2 / mse)
+
+
+# ---- environment ---------------------------------------------------------------------------
 def test_webgpu_adapter_is_swiftshader(gpu_page):
     info = webgpu_info(gpu_page)
     assert info["adapter"] and info["architecture"] == "swiftshader", info
@@ -29,9 +138,7 @@ def test_static_server_blobs_and_b64(gpu_page, static_server):
 
 # ---- web/camera.js mirrors viewer_py/render/camera.py ---------------------------------------
 def test_camera_js_matches_python(gpu_page):
-    import math
-
-    from viewer_py.render.camera import Camera
+    from viewer_py.render.camera import matrix_to_quat, quat_to_matrix
 
     cases = [(0, 0, 3, (0, 0.9, 0), 40, 64, 48), (90, 20, 2.5, (0.1, 1, -0.2), 55, 100, 100),
              (-135, -30, 4, (0, 0, 0), 30, 80, 120), (10, 89.9, 3, (0, 0.5, 0), 60, 32, 32)]
@@ -40,8 +147,10 @@ def test_camera_js_matches_python(gpu_page):
         return arg.map(([az, el, d, t, fy, w, h]) => {
           const cam = c.orbitCamera(az, el, d, t, fy * Math.PI / 180, w, h);
           const back = c.cameraFromJSON(JSON.stringify(c.cameraToJSON(cam)));
-          return {cam: c.cameraToJSON(back), view: c.worldToCam(cam), focal: c.focal(cam),
-                  q: c.matrixToQuat(c.quatToMatrix([0.3, -0.5, 0.1, 0.8]))};
+          const rs = c.resized(cam, 2 * w, h);
+          return {cam: c.cameraToJSON(back), view: c.worldToCam(cam), focal: c.focal(cam), resized: rs.fov,
+                  q: c.matrixToQuat(c.quatToMatrix([0.3, -0.5, 0.1, 0.8])),
+                  px: c.projectPoint(cam, [0.1, 0.7, 0.2])};
         });
     """, [list(c) for c in cases])
     for (az, el, d, t, fy, w, h), o in zip(cases, out):
@@ -53,7 +162,11 @@ def test_camera_js_matches_python(gpu_page):
         assert (o["cam"]["width"], o["cam"]["height"]) == (w, h)
         np.testing.assert_allclose(np.array(o["view"]).reshape(4, 4), cam.world_to_cam, atol=1e-12)
         np.testing.assert_allclose(o["focal"], cam.focal, rtol=1e-12)
-    from viewer_py.render.camera import matrix_to_quat, quat_to_matrix
+        np.testing.assert_allclose(o["resized"], cam.resized(2 * w, h).fov, rtol=1e-12)
+        g = Gaussians(np.array([[0.1, 0.7, 0.2]], np.float64), np.ones((1, 3)), np.array([[1.0, 0, 0, 0]]),
+                      np.ones((1, 3)), np.ones(1))
+        p = project(g, cam)
+        np.testing.assert_allclose(o["px"][:2], p.means2d[0], rtol=1e-9)
     np.testing.assert_allclose(out[0]["q"], matrix_to_quat(quat_to_matrix([0.3, -0.5, 0.1, 0.8])), atol=1e-12)
 
 
@@ -67,3 +180,379 @@ def test_camera_js_rejects_bad_json(gpu_page):
         return bad.map((b) => { try { c.cameraFromJSON(b); return null; } catch (e) { return e.message; } });
     """)
     assert all(errs), errs
+
+
+# ---- reassembly: planes path ---------------------------------------------------------------
+@pytest.mark.parametrize("fold", [True, False])
+@pytest.mark.parametrize("n,h,w,density,lossy", [(3, 17, 13, 0.4, True), (2, 64, 64, 0.7, False), (1, 5, 7, 1.0, True)])
+def test_reassemble_planes_bit_exact(gpu_page, static_server, fold, n, h, w, density, lossy):
+    rng = np.random.default_rng(n * 1000 + h + fold)
+    mask, msb, planes = random_canvases(rng, n, h, w, fold, density, lossy)
+    view, pixel, codes = unpack_valid(msb, planes, n, fold)
+    out = run_js(gpu_page, JS_PIPELINE_PLANES + JS_CODES_OUT,
+                 planes_args(static_server, f"r{n}{h}{fold}", msb, planes, n, h, w, fold))
+    assert out["stats"]["total"] == int(mask.sum()) == len(view)
+    assert out["stats"]["frameIndex"] == 7
+    assert_codes_equal(out, view, pixel, codes)
+
+
+def test_reassemble_planes_with_row_strides(gpu_page, static_server):
+    """VideoFrame.copyTo may return padded rows: strides > N*W are honoured."""
+    rng = np.random.default_rng(5)
+    n, h, w = 2, 9, 11
+    mask, msb, planes = random_canvases(rng, n, h, w, True)
+    view, pixel, codes = unpack_valid(msb, planes, n, True)
+    out = run_js(gpu_page, JS_PIPELINE_PLANES + JS_CODES_OUT,
+                 planes_args(static_server, "strides", msb, planes, n, h, w, True, msb_stride=32, lsb_stride=29))
+    assert_codes_equal(out, view, pixel, codes)
+
+
+def test_reassemble_floats_match_dequantize(gpu_page, static_server):
+    rng = np.random.default_rng(11)
+    n, h, w = 2, 16, 16
+    mask, msb, planes = random_canvases(rng, n, h, w, True, 0.5, lossy=False)
+    view, pixel, codes = unpack_valid(msb, planes, n, True)
+    pos, sc, rot, col, op = dequantize(codes, RANGES)
+    out = run_js(gpu_page, JS_PIPELINE_PLANES + """
+        const g = await r.readbackGaussians();
+        const A = (a) => Array.from(a);
+        return {count: g.count, positions: A(g.positions), scales: A(g.scales), rotations: A(g.rotations),
+                colors: A(g.colors), opacities: A(g.opacities)};
+    """, planes_args(static_server, "floats", msb, planes, n, h, w, True))
+    assert out["count"] == len(view)
+    f = lambda k, c: np.array(out[k], np.float32).reshape(-1, c) if c else np.array(out[k], np.float32)  # noqa: E731
+    # a fused multiply-add may round once instead of twice: a few ulp of the extent
+    np.testing.assert_allclose(f("positions", 3), pos, rtol=0, atol=4e-7 * 4)
+    np.testing.assert_allclose(f("scales", 3), sc, rtol=1e-5)  # GPU exp: a few ulp
+    np.testing.assert_allclose(f("rotations", 4), rot, rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(f("colors", 3), col)
+    np.testing.assert_array_equal(f("opacities", 0), op)
+
+
+# ---- reassembly: server-decoded path ----------------------------------------------------------
+def decoded_record(msb, planes, n, h, w, fold):
+    header = StreamHeader(codec="hevc", views=n, tile_width=w, tile_height=h, fps=30.0, fold=fold)
+    fr = FrameRecord(3, 0.1, True, RANGES, np.zeros((n, 9), np.float32), b"", b"")
+    return header, planes_to_decoded_record(DecodedPlanes(fr, msb, planes), header)
+
+
+JS_PIPELINE_DECODED = JS_GET + """
+const {createSplatPipeline} = await import('/web/gpu/pipeline.js');
+const r = await createSplatPipeline({views: arg.n, tileWidth: arg.w, tileHeight: arg.h, fold: arg.fold,
+    background: arg.bg ?? [0, 0, 0], initialCapacity: arg.initialCapacity});
+const stats = await r.setDecoded({count: arg.count, maskBits: await get(arg.mask), planes: await get(arg.planes)},
+    {frameIndex: 3, ranges: Float32Array.from(arg.ranges), cameras: new Float32Array(9 * arg.n)});
+"""
+
+
+@pytest.mark.parametrize("fold", [True, False])
+def test_reassemble_decoded_equals_planes(gpu_page, static_server, fold):
+    rng = np.random.default_rng(21 + fold)
+    n, h, w = 3, 19, 10  # N*H*W not a multiple of 8: the bitset's last byte is partial
+    mask, msb, planes = random_canvases(rng, n, h, w, fold, 0.45, lossy=True)
+    header, rec = decoded_record(msb, planes, n, h, w, fold)
+    frame = reassemble_decoded(rec, header)
+    view, pixel, codes = unpack_valid(msb, planes, n, fold)
+    assert frame.codes.equals(codes)  # the Python paths agree with each other
+    args = {"mask": static_server.add_blob(f"mask{fold}.bin", rec.mask_bits),
+            "planes": static_server.add_blob(f"planes{fold}.bin", rec.planes),
+            "count": rec.count, "n": n, "h": h, "w": w, "fold": fold, "ranges": RANGES.as_array().tolist(),
+            "initialCapacity": 16}  # forces a regrowth too
+    out = run_js(gpu_page, JS_PIPELINE_DECODED + JS_CODES_OUT, args)
+    assert out["stats"]["capacity"] >= rec.count
+    assert_codes_equal(out, frame.view, frame.pixel, frame.codes)
+
+
+def test_decoded_popcount_mismatch_is_refused(gpu_page, static_server):
+    rng = np.random.default_rng(3)
+    n, h, w = 1, 8, 8
+    mask, msb, planes = random_canvases(rng, n, h, w, True, 0.5)
+    header, rec = decoded_record(msb, planes, n, h, w, True)
+    args = {"mask": static_server.add_blob("pm_mask.bin", rec.mask_bits),
+            "planes": static_server.add_blob("pm_planes.bin", rec.planes + b"\0" * 17),
+            "count": rec.count + 1, "n": n, "h": h, "w": w, "fold": True, "ranges": RANGES.as_array().tolist()}
+    msg = run_js(gpu_page, JS_GET + """
+        const {createSplatPipeline} = await import('/web/gpu/pipeline.js');
+        const r = await createSplatPipeline({views: arg.n, tileWidth: arg.w, tileHeight: arg.h, fold: true});
+        try {
+          await r.setDecoded({count: arg.count, maskBits: await get(arg.mask), planes: await get(arg.planes)},
+                             {frameIndex: 0, ranges: Float32Array.from(arg.ranges)});
+          return null;
+        } catch (e) { return e.message; }
+    """, args)
+    assert msg and "popcount" in msg
+
+
+def test_empty_decoded_frame_draws_background(gpu_page, static_server):
+    n, h, w = 2, 4, 4
+    bits = np.packbits(np.zeros(n * h * w, bool), bitorder="little").tobytes()
+    cam = Camera.orbit(0, 0, 3, (0, 0, 0), math.radians(40), 8, 6)
+    out = run_js(gpu_page, JS_GET + """
+        const {createSplatPipeline} = await import('/web/gpu/pipeline.js');
+        const r = await createSplatPipeline({views: arg.n, tileWidth: arg.w, tileHeight: arg.h, background: [1, 0.5, 0]});
+        const st = await r.setDecoded({count: 0, maskBits: await get(arg.mask), planes: new Uint8Array(0)},
+                                      {frameIndex: 0, ranges: Float32Array.from(arg.ranges)});
+        return {count: st.count, url: await r.capture(arg.cam)};
+    """, {"mask": static_server.add_blob("empty_mask.bin", bits), "n": n, "h": h, "w": w,
+          "ranges": RANGES.as_array().tolist(), "cam": cam.to_json()})
+    assert out["count"] == 0
+    img = png_from_data_url(out["url"])
+    assert img.shape == (6, 8, 3) and (img == [255, 128, 0]).all()
+
+
+# ---- capacity: growth and cap ----------------------------------------------------------------
+def test_capacity_grows_then_caps_with_message(gpu_page, static_server):
+    rng = np.random.default_rng(8)
+    n, h, w = 2, 32, 32
+    mask, msb, planes = random_canvases(rng, n, h, w, True, 0.9, lossy=False)
+    view, pixel, codes = unpack_valid(msb, planes, n, True)
+    m = len(view)
+    grown = run_js(gpu_page, JS_PIPELINE_PLANES + JS_CODES_OUT,
+                   planes_args(static_server, "grow", msb, planes, n, h, w, True, initialCapacity=10))
+    assert grown["stats"]["capacity"] >= m and not grown["stats"]["capped"]
+    assert_codes_equal(grown, view, pixel, codes)
+    cap = 300
+    capped = run_js(gpu_page, JS_PIPELINE_PLANES + JS_CODES_OUT,
+                    planes_args(static_server, "cap", msb, planes, n, h, w, True, maxGaussians=cap))
+    st = capped["stats"]
+    assert st["capped"] and st["total"] == m and st["count"] == cap and "at most" in st["message"]
+    assert_codes_equal(capped, view, pixel, codes, count=cap)  # the first `cap` in compaction order
+
+
+def test_capacity_plan_for_paper_profile(gpu_page):
+    out = run_js(gpu_page, """
+        const {planCapacity, PAPER_PROFILE} = await import('/web/gpu/device.js');
+        const dev = (mib) => ({limits: {maxStorageBufferBindingSize: mib * 2 ** 20, maxBufferSize: mib * 2 ** 20}});
+        return [128, 256, 1024].map((m) => planCapacity(dev(m), PAPER_PROFILE))
+          .concat([planCapacity(dev(1024), PAPER_PROFILE, {memoryBudget: 64 * 2 ** 20}),
+                   planCapacity(dev(64), PAPER_PROFILE)]);
+    """)
+    small, mid, big, budget, tiny = out
+    assert small["pixels"] == 6 * 1024 * 1024
+    assert small["fitsTypical"] and not small["fitsWorstCase"] and small["message"]
+    assert small["maxGaussians"] == 128 * 2 ** 20 // 64
+    assert big["fitsWorstCase"] and not big["message"]
+    assert not budget["fitsTypical"] and "budget" in budget["message"]
+    assert not tiny["canvasesFit"] and "LSB canvas" in tiny["message"]
+
+
+# ---- radix sort ---------------------------------------------------------------------------------
+@pytest.mark.parametrize("n,kind", [(1, "random"), (2, "random"), (1000, "random"), (1025, "dup"),
+                                    (5003, "dup"), (70001, "random"), (3001, "extremes")])
+def test_radix_sort_is_stable_argsort(gpu_page, static_server, n, kind):
+    rng = np.random.default_rng(n)
+    if kind == "dup":  # few distinct keys differing in several digits: stability matters
+        keys = (rng.integers(0, 7, n).astype(np.uint32) * np.uint32(0x10101001)).astype(np.uint32)
+    else:
+        keys = rng.integers(0, 2 ** 32, n, dtype=np.uint64).astype(np.uint32)
+        if kind == "extremes":
+            keys[::7] = 0xFFFFFFFF
+            keys[::11] = 0
+    out = run_js(gpu_page, """
+        const {createDevice} = await import('/web/gpu/device.js');
+        const {RadixSort} = await import('/web/gpu/sort.js');
+        const {readBuffer} = await import('/web/gpu/util.js');
+        const {device} = await createDevice();
+        const keys = new Uint32Array(await (await fetch(arg.keys)).arrayBuffer());
+        const s = await RadixSort.create(device, keys.length + 100);  // capacity > n
+        device.queue.writeBuffer(s.keys, 0, keys);
+        device.queue.writeBuffer(s.values, 0, Uint32Array.from(keys, (_, i) => i));
+        const enc = device.createCommandEncoder();
+        s.encode(enc, keys.length);
+        device.queue.submit([enc.finish()]);
+        const k = new Uint32Array(await readBuffer(device, s.keys, 4 * keys.length));
+        const v = new Uint32Array(await readBuffer(device, s.values, 4 * keys.length));
+        return {k: Array.from(k), v: Array.from(v)};
+    """, {"keys": static_server.add_blob(f"keys{n}{kind}.bin", keys)})
+    order = np.argsort(keys, kind="stable")
+    assert np.array_equal(np.array(out["v"]), order)
+    assert np.array_equal(np.array(out["k"], np.uint32), keys[order])
+
+
+# ---- preprocess vs projection.project; draw order vs sort_back_to_front --------------------------
+def random_scene_codes(rng, m, ranges: Ranges):
+    """Quantized random Gaussians inside `ranges` (positions, log scales spread out)."""
+    lo, hi = np.array(ranges.pos_min), np.array(ranges.pos_max)
+    pos = lo + (hi - lo) * rng.random((m, 3))
+    sc = np.exp(rng.uniform(ranges.log_scale_min, ranges.log_scale_max, (m, 3)))
+    q = rng.normal(size=(m, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return quantize(pos, sc, q, rng.random((m, 3)), rng.uniform(0, 1, m), ranges)
+
+
+def scene_canvases(rng, n, h, w, density, ranges, fold=True):
+    mask = rng.random((n, h, w)) < density
+    codes = random_scene_codes(rng, int(mask.sum()), ranges)
+    msb, lsb = pack(codes, mask, fold)
+    return mask, msb, np.ascontiguousarray(np.moveaxis(lsb, -1, 0))
+
+
+def test_preprocess_matches_projection(gpu_page, static_server):
+    rng = np.random.default_rng(4)
+    n, h, w = 2, 24, 24
+    ranges = Ranges((-1.2, -0.2, -1.2), (1.2, 2.0, 1.2), -5.5, -2.0)
+    mask, msb, planes = scene_canvases(rng, n, h, w, 0.6, ranges)
+    view, pixel, codes = unpack_valid(msb, planes, n, True)
+    g = Gaussians(*dequantize(codes, ranges))
+    # close enough that some Gaussians are behind the near plane or off screen
+    cam = Camera.look_at((0.3, 1.0, 1.6), (0, 0.9, 0), fov_y=math.radians(60), width=64, height=48)
+    out = run_js(gpu_page, JS_PIPELINE_PLANES + """
+        const p = await r.readbackProjected(arg.cam);
+        const A = (a) => Array.from(a);
+        return {count: p.count, drawn: p.drawn, visible: A(p.visible), means: A(p.means), radii: A(p.radii),
+                depths: A(p.depths), conics: A(p.conics), order: A(p.order)};
+    """, planes_args(static_server, "pre", msb, planes, n, h, w, True, ranges=ranges, cam=cam.to_json()))
+    proj = project(g, cam)
+    keep = proj.valid & (g.opacities >= np.float32(1 / 255))
+    vis = np.array(out["visible"], bool)
+    assert out["count"] == len(g) and out["drawn"] == int(vis.sum())
+    assert 0 < keep.sum() < len(g), "the scene must exercise culling"
+    # float32 vs float64 may flip a Gaussian exactly on a culling boundary: allow a handful
+    assert (vis != keep).sum() <= max(2, len(g) // 500), np.nonzero(vis != keep)
+    both = vis & keep
+    means = np.array(out["means"]).reshape(-1, 2)[both]
+    conics = np.array(out["conics"]).reshape(-1, 3)[both]
+    np.testing.assert_allclose(means, proj.means2d[both], rtol=1e-5, atol=1e-3)
+    np.testing.assert_allclose(np.array(out["depths"])[both], proj.depths[both], rtol=1e-5)
+    scale = np.abs(proj.conics[both]).max(axis=1, keepdims=True)
+    np.testing.assert_allclose(conics / scale, proj.conics[both] / scale, rtol=0, atol=2e-3)
+    radii = np.array(out["radii"])[both]
+    diff = np.abs(radii - proj.radii[both])
+    assert diff.max() <= 1 and (diff > 0).mean() < 0.01  # ceil() of nearly-equal values
+    # draw order: sort_back_to_front of the GPU's own float32 depths over the drawn set
+    idx = np.nonzero(vis)[0]
+    gpu_depths = np.array(out["depths"], np.float32)
+    expect = idx[sort_back_to_front(gpu_depths[idx])]
+    assert np.array_equal(np.array(out["order"]), expect)
+    assert np.all(np.diff(depth_keys(gpu_depths[expect]).astype(np.int64)) <= 0)
+
+
+# ---- the whole pipeline vs the Python moderngl renderer --------------------------------------
+def _python_render(msb, planes, n, fold, ranges, cam, bg):
+    from viewer_py.render.gl_renderer import SplatRenderer
+
+    view, pixel, codes = unpack_valid(msb, planes, n, fold)
+    g = Gaussians(*dequantize(codes, ranges), view, pixel)
+    with SplatRenderer(cam.width, cam.height, background=bg) as r:
+        return r.render(g, cam), len(g)
+
+
+def _performer_canvases(fold=True):
+    from viewer_py.synth.performer import SyntheticPerformer
+
+    perf = SyntheticPerformer("tiny")
+    maps = perf.frame(0)
+    g = Gaussians.from_maps(maps)
+    ranges = compute_ranges(g.positions, np.log(g.scales))
+    codes = quantize(g.positions, g.scales, g.rotations, g.colors, g.opacities, ranges)
+    msb, lsb = pack(codes, maps.mask, fold)
+    return perf, maps.mask, msb, np.ascontiguousarray(np.moveaxis(lsb, -1, 0)), ranges
+
+
+JS_CAPTURE = """
+const url = await r.capture(arg.cam, arg.cw, arg.ch);
+return {url, count: stats.count, drawn: r.stats.drawn};
+"""
+
+
+@pytest.mark.parametrize("azimuth,elevation,bg", [(30, 10, (0.2, 0.3, 0.4)), (200, -15, (1.0, 1.0, 1.0))])
+def test_render_matches_python_renderer(gpu_page, static_server, azimuth, elevation, bg):
+    perf, mask, msb, planes, ranges = _performer_canvases()
+    n, h, w = mask.shape
+    cam = Camera.orbit(azimuth, elevation, 2.8, perf.center(), math.radians(40), 96, 80)
+    ref, m = _python_render(msb, planes, n, True, ranges, cam, bg)
+    out = run_js(gpu_page, JS_PIPELINE_PLANES + JS_CAPTURE,
+                 planes_args(static_server, f"perf{azimuth}", msb, planes, n, h, w, True, ranges=ranges,
+                             cam=cam.to_json(), bg=list(bg)))
+    img = png_from_data_url(out["url"])
+    save_artifact(f"browser_gpu_az{azimuth}.png", img)
+    save_artifact(f"python_gl_az{azimuth}.png", ref)
+    assert out["count"] == m and 0 < out["drawn"] <= m
+    assert img.shape == ref.shape
+    p = psnr(img, ref)
+    print(f"PSNR browser vs Python (az {azimuth}): {p:.1f} dB, max abs diff {np.abs(img.astype(int) - ref).max()}")
+    assert p >= 35, p
+    assert (img != np.array(bg) * 255).any(axis=2).mean() > 0.05  # the performer is in the picture
+
+
+def test_render_random_scene_and_resized_capture(gpu_page, static_server):
+    """Overlapping anisotropic splats, some behind the camera; capture at another size than
+    the camera's (fov_y kept, as Camera.resized)."""
+    rng = np.random.default_rng(9)
+    n, h, w = 2, 20, 20
+    ranges = Ranges((-1.0, 0.0, -1.0), (1.0, 2.0, 1.0), -4.5, -2.0)
+    mask, msb, planes = scene_canvases(rng, n, h, w, 0.8, ranges, fold=False)
+    cam = Camera.orbit(60, 25, 2.2, (0, 1, 0), math.radians(50), 64, 64)
+    shot = cam.resized(80, 56)
+    bg = (0.05, 0.05, 0.1)
+    ref, _ = _python_render(msb, planes, n, False, ranges, shot, bg)
+    out = run_js(gpu_page, JS_PIPELINE_PLANES + JS_CAPTURE,
+                 planes_args(static_server, "rand", msb, planes, n, h, w, False, ranges=ranges, cam=cam.to_json(),
+                             cw=80, ch=56, bg=list(bg)))
+    img = png_from_data_url(out["url"])
+    save_artifact("browser_gpu_random.png", img)
+    save_artifact("python_gl_random.png", ref)
+    assert img.shape == (56, 80, 3)
+    p = psnr(img, ref)
+    print(f"PSNR browser vs Python (random scene): {p:.1f} dB")
+    assert p >= 35, p
+
+
+def test_decoded_path_renders_the_same_picture(gpu_page, static_server):
+    perf, mask, msb, planes, ranges = _performer_canvases(fold=True)
+    n, h, w = mask.shape
+    header = StreamHeader(codec="hevc", views=n, tile_width=w, tile_height=h, fps=30.0, fold=True)
+    fr = FrameRecord(0, 0.0, True, ranges, np.zeros((n, 9), np.float32), b"", b"")
+    rec = planes_to_decoded_record(DecodedPlanes(fr, msb, planes), header)
+    cam = Camera.orbit(-40, 5, 2.8, perf.center(), math.radians(40), 64, 64)
+    args = planes_args(static_server, "dp", msb, planes, n, h, w, True, ranges=ranges, cam=cam.to_json())
+    args.update(mask=static_server.add_blob("dp_mask.bin", rec.mask_bits),
+                planes=static_server.add_blob("dp_planes.bin", rec.planes), count=rec.count)
+    out = run_js(gpu_page, JS_PIPELINE_PLANES + """
+        const a = await r.capture(arg.cam);
+        await r.setDecoded({count: arg.count, maskBits: await get(arg.mask), planes: await get(arg.planes)},
+                           {frameIndex: 1, ranges: Float32Array.from(arg.ranges)});
+        return {a, b: await r.capture(arg.cam), count: r.stats.count};
+    """, args)
+    assert out["count"] == rec.count
+    assert out["a"] == out["b"]
+
+
+def test_render_to_canvas_and_time_stages(gpu_page, static_server):
+    """render() to a canvas: headless Chromium loses the device when a WebGPU canvas texture
+    is drawn, so present 'auto' picks the 2D read-back path there; its pixels equal
+    capture()'s within one level (GPU vs CPU float->8-bit rounding). timeStages() reports
+    every stage."""
+    perf, mask, msb, planes, ranges = _performer_canvases()
+    n, h, w = mask.shape
+    cam = Camera.orbit(0, 0, 2.8, perf.center(), math.radians(40), 64, 48)
+    out = run_js(gpu_page, JS_GET + """
+        const canvas = document.createElement('canvas');
+        canvas.width = 64; canvas.height = 48;
+        document.body.appendChild(canvas);
+        const {createSplatPipeline} = await import('/web/gpu/pipeline.js');
+        const r = await createSplatPipeline({canvas, views: arg.n, tileWidth: arg.w, tileHeight: arg.h, fold: true,
+                                             background: [0.1, 0.2, 0.3]});
+        const msb = await get(arg.msb), lsb = await get(arg.lsb);
+        const P = lsb.length / 3;
+        await r.setPlanes(msb, [lsb.subarray(0, P), lsb.subarray(P, 2 * P), lsb.subarray(2 * P)],
+                          {frameIndex: 0, ranges: Float32Array.from(arg.ranges)});
+        const drew = r.render(arg.cam);
+        const dropped = r.render(arg.cam);  // still reading back the first: dropped
+        for (let i = 0; i < 100 && r.presentBusy; i++) await new Promise((res) => setTimeout(res, 20));
+        const shown = Array.from(canvas.getContext('2d').getImageData(0, 0, 64, 48).data);
+        const cap = await r.capturePixels(arg.cam);
+        const t = await r.timeStages(2, arg.cam);
+        return {drew, dropped, present: r.stats.present, shown, cap: Array.from(cap.rgba), t,
+                drawn: r.stats.drawn, count: r.stats.count};
+    """, planes_args(static_server, "canvas", msb, planes, n, h, w, True, ranges=ranges, cam=cam.to_json()))
+    assert out["present"] == "2d" and out["drew"] and not out["dropped"]
+    assert 0 < out["drawn"] <= out["count"]
+    shown, cap = np.array(out["shown"]), np.array(out["cap"])
+    assert np.abs(shown - cap).max() <= 1 and (cap != np.tile([26, 51, 77, 255], 64 * 48)).any()
+    t = out["t"]
+    for k in ("reassemble", "preprocess", "sort", "draw", "frame"):
+        assert t[k] > 0, t
+    print("stage times (ms/frame, SwiftShader):", {k: round(t[k], 2) for k in ("reassemble", "preprocess", "sort", "draw", "frame")})
+    errors = [m for m in gpu_page.tele360_log if "error" in m.lower() and "404" not in m]
+    assert not errors, errors

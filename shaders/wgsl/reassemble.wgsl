@@ -53,6 +53,9 @@ struct Params {
 @group(0) @binding(4) var<storage, read_write> codes: array<u32>;
 @group(0) @binding(5) var<storage, read_write> gauss: array<vec4<f32>>;
 @group(0) @binding(6) var<storage, read_write> total: array<u32>;  // [0] = M (valid pixels)
+// Correctly rounded float32 c / 255 (vec4 k: codes 4k..4k+3) and (c - 128) / 127 (k + 64),
+// computed on the CPU: WGSL's division may be off by 2.5 ulp, numpy's is exact.
+@group(0) @binding(7) var<uniform> T: array<vec4<f32>, 128>;
 
 const WG: u32 = 256u;
 const PER_THREAD: u32 = 4u;
@@ -83,6 +86,9 @@ fn valid_mask(g: u32) -> bool {
   return ((srcA[g >> 5u] >> (g & 31u)) & 1u) != 0u;
 }
 
+fn div255(c: u32) -> f32 { return T[c >> 2u][c & 3u]; }
+fn signed127(c: u32) -> f32 { return T[64u + (c >> 2u)][c & 3u]; }
+
 fn unfold(high: u32, low: u32) -> u32 {
   if (P.fold != 0u && (high & 1u) == 1u) { return 255u - low; }
   return low;
@@ -102,14 +108,14 @@ fn emit(j: u32, view: u32, pixel: u32, pos: vec3<u32>, sc: vec3<u32>, rot: vec4<
   // dequantize (quantize.py dequantize, float32, same operation order)
   let p = P.pos_min.xyz + (vec3<f32>(pos) - vec3<f32>(X_CODE_MIN, 0.0, 0.0)) * P.pos_step.xyz;
   let s = exp(vec3<f32>(P.ls_min) + vec3<f32>(sc) * P.ls_step);
-  var q = vec4<f32>(f32(rot.x) / 255.0, (vec3<f32>(rot.yzw) - vec3<f32>(128.0)) / 127.0);
+  var q = vec4<f32>(div255(rot.x), signed127(rot.y), signed127(rot.z), signed127(rot.w));
   let n = sqrt(dot(q, q));
   if (n > 0.0) { q = q / n; } else { q = vec4<f32>(1.0, 0.0, 0.0, 0.0); }
   let o = j * 4u;
-  gauss[o] = vec4<f32>(p, f32(op) / 255.0);
+  gauss[o] = vec4<f32>(p, div255(op));
   gauss[o + 1u] = vec4<f32>(s, 0.0);
   gauss[o + 2u] = q;
-  gauss[o + 3u] = vec4<f32>(vec3<f32>(col) / 255.0, 0.0);
+  gauss[o + 3u] = vec4<f32>(div255(col.x), div255(col.y), div255(col.z), 0.0);
 }
 
 fn emit_planes(g: u32, j: u32) {

@@ -32,7 +32,7 @@ export async function createSplatPipeline(options) {
 export class SplatPipeline {
   /** options: {device?, canvas?, views, tileWidth, tileHeight, fold = true,
    *  background = [0,0,0] (rgb in [0,1]), shaderBase?, maxGaussians?, memoryBudget? (bytes),
-   *  initialCapacity?, onMessage?(text) } */
+   *  initialCapacity?, onMessage?(text), present = 'auto' | 'webgpu' | '2d' } */
   constructor(options) {
     const { views, tileWidth, tileHeight } = options;
     if (!(views >= 1 && views <= 64 && tileWidth >= 1 && tileHeight >= 1)) {
@@ -60,6 +60,10 @@ export class SplatPipeline {
     const o = this.options;
     if (!this.device) ({ device: this.device } = await createDevice({ onError: (m) => this._message(m) }));
     const device = this.device;
+    device.lost?.then((info) => {
+      this.stats.lost = true;
+      this._message(`WebGPU device lost (${info.reason || 'unknown'}): ${info.message}; reload the page`);
+    });
     this.plan = planCapacity(device, this, { memoryBudget: o.memoryBudget ?? Infinity });
     this.maxGaussians = Math.max(1, Math.min(this.plan.maxGaussians, o.maxGaussians ?? Infinity));
     if (!this.plan.canvasesFit) throw new Error(this.plan.message);
@@ -81,9 +85,16 @@ export class SplatPipeline {
     this.drawnBusy = false;
     this._allocate(cap);
     if (this.canvas) {
-      this.context = this.canvas.getContext('webgpu');
-      this.canvasFormat = navigator.gpu.getPreferredCanvasFormat();
-      this.context.configure({ device, format: this.canvasFormat, alphaMode: 'opaque' });
+      this.presentMode = resolvePresentMode(o.present);
+      if (this.presentMode === 'webgpu') {
+        this.context = this.canvas.getContext('webgpu');
+        this.canvasFormat = navigator.gpu.getPreferredCanvasFormat();
+        this.context.configure({ device, format: this.canvasFormat, alphaMode: 'opaque' });
+      } else {
+        this.context = this.canvas.getContext('2d');
+        this.presentBusy = false;
+      }
+      this.stats.present = this.presentMode;
     }
     Object.assign(this.stats, { maxGaussians: this.maxGaussians, plan: this.plan, accumFormat: drawer.accumFormat });
     if (this.plan.message) console.info(`tele360 GPU: ${this.plan.message}`);
@@ -224,6 +235,7 @@ export class SplatPipeline {
     if (!this.context) return false;
     const w = this.canvas.width, h = this.canvas.height;
     const cam = this._camera(camera, w, h);
+    if (this.presentMode === '2d') return this._render2d(cam, w, h);
     const t = this.drawer.target(w, h, 'screen');
     const enc = this.device.createCommandEncoder({ label: 'frame' });
     this._encodeFrame(enc, cam, t);
@@ -239,6 +251,40 @@ export class SplatPipeline {
         this.drawnBusy = false;
       }, () => { this.drawnBusy = false; });
     }
+    return true;
+  }
+
+  /** 'present: 2d': render offscreen, composite to rgba8unorm on the GPU, read back and
+   *  putImageData into the canvas's 2D context. A frame arriving while the previous one is
+   *  still being read back is dropped (stats.dropped counts them). */
+  _render2d(cam, w, h) {
+    if (this.presentBusy) { this.stats.dropped = (this.stats.dropped ?? 0) + 1; return false; }
+    this.presentBusy = true;
+    const t = this.drawer.target(w, h, 'screen');
+    if (!this.presentTex || this.presentTex.width !== w || this.presentTex.height !== h) {
+      this.presentTex?.destroy();
+      this.presentTex = this.device.createTexture({
+        size: [w, h], format: 'rgba8unorm', usage: GPUTextureUsage.RENDER_ATTACHMENT | GPUTextureUsage.COPY_SRC,
+      });
+    }
+    const bytesPerRow = roundUp(w * 4, 256);
+    const staging = this.device.createBuffer({ size: bytesPerRow * h + 16, usage: GPUBufferUsage.COPY_DST | GPUBufferUsage.MAP_READ });
+    const enc = this.device.createCommandEncoder({ label: 'frame (2d present)' });
+    this._encodeFrame(enc, cam, t);
+    this.drawer.encodeComposite(enc, t, this.presentTex.createView(), 'rgba8unorm', this.background);
+    enc.copyTextureToBuffer({ texture: this.presentTex }, { buffer: staging, bytesPerRow, rowsPerImage: h }, [w, h]);
+    enc.copyBufferToBuffer(this.drawArgs, 0, staging, bytesPerRow * h, 16);
+    this.device.queue.submit([enc.finish()]);
+    staging.mapAsync(GPUMapMode.READ).then(() => {
+      const raw = new Uint8Array(staging.getMappedRange());
+      const img = new ImageData(w, h);
+      for (let y = 0; y < h; y++) img.data.set(raw.subarray(y * bytesPerRow, y * bytesPerRow + 4 * w), 4 * w * y);
+      this.stats.drawn = new Uint32Array(raw.buffer, bytesPerRow * h, 4)[1];
+      staging.unmap();
+      staging.destroy();
+      if (this.canvas.width === w && this.canvas.height === h) this.context.putImageData(img, 0, 0);
+      this.presentBusy = false;
+    }, () => { staging.destroy(); this.presentBusy = false; });
     return true;
   }
 
@@ -376,7 +422,20 @@ export class SplatPipeline {
     this.sorter?.destroy();
     this.drawer?.destroy();
     this.drawArgs?.destroy();
+    this.presentTex?.destroy();
   }
+}
+
+/** How render() puts pictures on the canvas: 'webgpu' (a configured WebGPU canvas context,
+ *  the normal path), or '2d' (offscreen render + read-back + putImageData: slower, but the
+ *  only one that works in headless Chromium, where drawing to a WebGPU canvas texture
+ *  loses the device: "A valid external Instance reference no longer exists"). 'auto'
+ *  (default) picks '2d' in HeadlessChrome, else 'webgpu'. */
+export function resolvePresentMode(mode = 'auto') {
+  if (mode === 'webgpu' || mode === '2d') return mode;
+  if (mode !== 'auto') throw new Error(`present: 'auto', 'webgpu' or '2d', not ${mode}`);
+  const ua = globalThis.navigator?.userAgent ?? '';
+  return /HeadlessChrome/.test(ua) ? '2d' : 'webgpu';
 }
 
 // ---- CPU helpers ----------------------------------------------------------------------

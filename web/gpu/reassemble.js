@@ -39,7 +39,11 @@ export class Reassembler {
     this.fold = !!fold;
     this.pixels = views * tileWidth * tileHeight;
     this.numBlocks = Math.ceil(this.pixels / PX_PER_WG);
-    this.layout = layout(device, 'urrwwww', GPUShaderStage.COMPUTE, 'reassemble');
+    this.layout = layout(device, 'urrwwwwu', GPUShaderStage.COMPUTE, 'reassemble');
+    this.tables = createBuffer(device, 512 * 4, UNIFORM(), 'dequantization tables');
+    const tab = new Float32Array(512);
+    for (let c = 0; c < 256; c++) { tab[c] = f32(c / 255); tab[256 + c] = f32((c - 128) / 127); }
+    device.queue.writeBuffer(this.tables, 0, tab);
     const pl = device.createPipelineLayout({ bindGroupLayouts: [this.layout] });
     const pipe = (entryPoint) => device.createComputePipeline({ layout: pl, compute: { module, entryPoint } });
     this.pipes = {
@@ -160,7 +164,7 @@ export class Reassembler {
     this._writeParams();
     if (!this.bg) {
       this.bg = bindGroup(this.device, this.layout,
-        [this.params, this.srcA, this.srcB, this.blockCounts, this.codes, this.gauss, this.total]);
+        [this.params, this.srcA, this.srcB, this.blockCounts, this.codes, this.gauss, this.total, this.tables]);
     }
     const [count, scatter] = this.pipes[this.mode];
     const pass = encoder.beginComputePass({ label: 'reassemble' });
@@ -228,7 +232,7 @@ export class Reassembler {
   }
 
   destroy() {
-    for (const b of [this.params, this.blockCounts, this.total, this.srcA, this.srcB, this.codes, this.gauss]) b?.destroy();
+    for (const b of [this.params, this.tables, this.blockCounts, this.total, this.srcA, this.srcB, this.codes, this.gauss]) b?.destroy();
     this.scanner?.destroy();
   }
 }
