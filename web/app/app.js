@@ -314,6 +314,7 @@ export class ViewerApp {
 
   onTransportState(s, info) {
     this.state.connection = s;
+    queueMicrotask(() => this.refreshStatus());
     const id = this.config.stream;
     if (s === "retrying") {
       this.state.reconnects++;
@@ -565,11 +566,13 @@ export class ViewerApp {
   }
 
   // ---- API -------------------------------------------------------------------------------
+  /** opts: nothing (the current view at the canvas size), a camera (JSON: at its own size;
+   * "orbit:..." / "view:I": at the canvas size) or {camera?, width?, height?}. */
   async capture(opts) {
     let camera = null;
-    let w = this.canvas.width;
-    let h = this.canvas.height;
-    if (opts && typeof opts === "object" && ("camera" in opts || "width" in opts || "height" in opts) && !("rotation" in opts)) {
+    let w = null;
+    let h = null;
+    if (opts && typeof opts === "object" && !("rotation" in opts) && ("camera" in opts || "width" in opts || "height" in opts)) {
       if (opts.width) w = Math.trunc(opts.width);
       if (opts.height) h = Math.trunc(opts.height);
       if (opts.camera) camera = opts.camera;
@@ -584,15 +587,15 @@ export class ViewerApp {
         c.frame = this.cam.frame;
         c.cameras = this.cam.cameras;
         c.set(camera);
-        if (c.kind === "json" && !(opts && (opts.width || opts.height))) {
-          w = c.json.width;
-          h = c.json.height;
+        if (c.kind === "json") {
+          w = w || c.json.width;
+          h = h || c.json.height;
         }
-        cam = c.camera(w, h);
+        cam = c.camera(w || this.canvas.width, h || this.canvas.height);
       } else {
-        cam = this.cam.camera(w, h);
+        cam = this.cam.camera(w || this.canvas.width, h || this.canvas.height);
       }
-      return this.pipeline.capture(cam, w, h);
+      return this.pipeline.capture(cam, cam.width, cam.height);
     });
   }
 

@@ -1,0 +1,278 @@
+"""The browser viewer end to end: real server (uvicorn on loopback), headless Chromium.
+
+- the demo page shows a performer within seconds (capture() has many non-background
+  pixels) and keeps receiving frames (the frame counter advances);
+- a capture of a frame from a given camera matches the headless Python viewer's picture of
+  the same frame and camera (PSNR >= 35 dB), on the WebCodecs (VP9) and the server-decoded
+  (HEVC) paths; PNGs under artifacts/;
+- clear on-screen messages: WebGPU missing, codec missing (-> server-decoded, shown), a
+  decoder that claims support and then fails (-> server-decoded), stream missing (then the
+  viewer starts when the stream goes live), server gone (retrying; the viewer resumes when
+  the server is back);
+- the snapshot button and the read-back presentation give a visible picture.
+
+Pages are small (SwiftShader is slow) and the streams use the tiny profile.
+"""
+from __future__ import annotations
+
+import math
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.browser_support import (  # noqa: F401  (fixtures)
+    browser, png_from_data_url, run_js, save_artifact,
+)
+
+pytestmark = [pytest.mark.browser, pytest.mark.timeout(300)]
+
+GOLDEN = Path(__file__).resolve().parent / "golden"
+VIEWPORT = (240, 180)
+
+
+def _server(**kw):
+    from server.config import ServerConfig
+    from tests.server_fixtures import ServerThread
+
+    return ServerThread(ServerConfig(progress=False, **kw)).start()
+
+
+@pytest.fixture(scope="module")
+def rec_server(tmp_path_factory):
+    """The golden recordings as looping streams tiny_vp9 and tiny_hevc."""
+    srv = _server(demo=False, recordings=[GOLDEN / "tiny_vp9.t360", GOLDEN / "tiny_hevc.t360"],
+                  data_dir=tmp_path_factory.mktemp("e2e"))
+    yield srv
+    srv.stop()
+
+
+@pytest.fixture
+def new_page(browser):
+    pages = []
+
+    def make(viewport=VIEWPORT, init_script=None):
+        p = browser.new_page(viewport=viewport)
+        if init_script:
+            p.add_init_script(init_script)
+        pages.append(p)
+        return p
+
+    yield make
+    for p in pages:
+        try:
+            p.context.close()
+            browser.contexts.remove(p.context)
+        except Exception:
+            pass
+
+
+def state(page) -> dict:
+    return page.evaluate("""() => { const s = window.tele360.state; return {frameIndex: s.frameIndex,
+        framesShown: s.framesShown, mode: s.mode, transport: s.transport, connection: s.connection,
+        gaussians: s.gaussians, message: s.message, notices: s.notices, present: s.present}; }""")
+
+
+def wait_shown(page, n=1, timeout_ms=60000):
+    page.wait_for_function(f"window.tele360 && window.tele360.state.framesShown >= {n}", timeout=timeout_ms)
+
+
+def message(page) -> dict:
+    return page.evaluate("""() => { const m = document.getElementById('tele360-message');
+        return {hidden: m.hidden, kind: m.dataset.kind || '', title: document.getElementById('tele360-message-title').textContent,
+                text: document.getElementById('tele360-message-text').textContent}; }""")
+
+
+def notices(page) -> dict:
+    return page.evaluate("""() => Object.fromEntries([...document.querySelectorAll('#tele360-notices .tele360-notice')]
+        .map((n) => [n.dataset.kind, n.querySelector('.tele360-notice-text').textContent]))""")
+
+
+def no_page_errors(page):
+    errs = [line for line in page.tele360_log if line.startswith("pageerror")]
+    assert not errs, "\n".join(page.tele360_log[-30:])
+
+
+def psnr(a: np.ndarray, b: np.ndarray) -> float:
+    mse = np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2)
+    return float("inf") if mse == 0 else 10 * math.log10(255.0 ** 2 / mse)
+
+
+# ---- the demo ------------------------------------------------------------------------------
+def test_demo_page_shows_performer_and_keeps_receiving(browser, new_page, tmp_path):
+    srv = _server(demo=True, demo_profile="tiny", demo_frames=30, demo_gop=10, data_dir=tmp_path)
+    try:
+        page = new_page()
+        t0 = time.monotonic()
+        page.goto(f"{srv.http}/view/demo")
+        wait_shown(page, 1, timeout_ms=30000)
+        first = time.monotonic() - t0
+        url = run_js(page, "return await window.tele360.capture();")
+        img = png_from_data_url(url)
+        assert img.shape[:2] == (VIEWPORT[1], VIEWPORT[0])  # the canvas size
+        lit = int((img.max(axis=2) > 8).sum())
+        save_artifact("e2e_demo_capture.png", img)
+        assert lit > 0.03 * img.shape[0] * img.shape[1], f"only {lit} non-background pixels"
+        s1 = state(page)
+        time.sleep(1.5)
+        s2 = state(page)
+        assert s2["framesShown"] > s1["framesShown"], (s1, s2)
+        counter = page.locator("#tele360-frame")
+        assert int(counter.get_attribute("data-frames-shown")) >= s2["framesShown"] - 2
+        assert counter.inner_text().startswith("frame ")
+        assert s2["gaussians"] > 100 and s2["transport"] == "ws"
+        assert message(page)["hidden"], message(page)
+        assert "WebSocket open" in page.locator("#tele360-status").inner_text()
+        no_page_errors(page)
+        print(f"first frame after {first:.1f} s, mode {s2['mode']}")
+    finally:
+        srv.stop()
+
+
+# ---- the same picture as the Python viewer ------------------------------------------------
+@pytest.mark.parametrize("codec,mode", [("vp9", "webcodecs"), ("hevc", "server-decoded")])
+def test_capture_matches_python_viewer(new_page, rec_server, codec, mode):
+    from viewer_py.decode.frames import decode_frame
+    from viewer_py.render.camera import Camera
+    from viewer_py.render.gl_renderer import SplatRenderer
+    from viewer_py.synth.performer import BODY_CENTER
+
+    frame = 2
+    cam = Camera.orbit(35, 12, 3.6, BODY_CENTER, math.radians(45), 128, 160)
+    with SplatRenderer(cam.width, cam.height) as r:
+        want = r.render(decode_frame(GOLDEN / f"tiny_{codec}.t360", frame).gaussians(), cam)
+    page = new_page()
+    page.goto(f"{rec_server.http}/view/tiny_{codec}")
+    wait_shown(page)
+    url = run_js(page, """
+        await window.tele360.waitForFrame(arg.frame, {hold: true});
+        const url = await window.tele360.capture(arg.camera);
+        window.tele360.release();
+        return url;
+    """, {"frame": frame, "camera": cam.to_json()})
+    got = png_from_data_url(url)
+    assert state(page)["mode"] == mode
+    save_artifact(f"e2e_{codec}_f{frame}_browser.png", got)
+    save_artifact(f"e2e_{codec}_f{frame}_python.png", want)
+    assert got.shape == want.shape
+    p = psnr(got, want)
+    assert (want.max(axis=2) > 8).mean() > 0.05  # the camera sees the performer
+    assert p >= 35.0, f"{codec}: PSNR {p:.2f} dB < 35 dB (artifacts/e2e_{codec}_f{frame}_*.png)"
+
+
+def test_camera_api_and_snapshot_button(new_page, rec_server):
+    page = new_page()
+    page.goto(f"{rec_server.http}/view/tiny_vp9?camera=view:1")
+    wait_shown(page)
+    cam = run_js(page, "return window.tele360.getCamera();")
+    from viewer_py.synth.performer import SyntheticPerformer
+
+    want = SyntheticPerformer("tiny").cameras()[1]
+    np.testing.assert_allclose(cam["rotation"], want[:4], atol=1e-6)
+    np.testing.assert_allclose(cam["center"], want[4:7], atol=1e-6)
+    assert (cam["width"], cam["height"]) == (VIEWPORT[0], VIEWPORT[1])
+    orbit = run_js(page, "return window.tele360.setCamera('orbit:90,0,4');")
+    np.testing.assert_allclose(orbit["center"], [4, 0.9, 0], atol=1e-3)  # azimuth 90 looks from +x
+    with page.expect_download() as dl:
+        page.click("#tele360-snapshot")
+    path = dl.value.path()
+    assert dl.value.suggested_filename.startswith("tele360-tiny_vp9-frame") and Path(path).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # the read-back presentation draws into the page: a screenshot is not blank
+    run_js(page, "await window.tele360.waitForFrame(); await window.tele360.waitForFrame();")
+    if state(page)["present"] == "readback":
+        from PIL import Image
+        import io
+
+        shot = np.asarray(Image.open(io.BytesIO(page.locator("#tele360-canvas").screenshot())).convert("RGB"))
+        assert (shot.max(axis=2) > 8).mean() > 0.02
+    no_page_errors(page)
+
+
+# ---- clear messages -------------------------------------------------------------------------
+def test_webgpu_missing_message(new_page, rec_server):
+    page = new_page(init_script="delete Navigator.prototype.gpu; delete navigator.gpu;")
+    page.goto(f"{rec_server.http}/view/tiny_vp9")
+    page.wait_for_function("window.tele360 && window.tele360.state.message", timeout=30000)
+    m = message(page)
+    assert not m["hidden"] and m["kind"] == "webgpu-missing", m
+    assert "WebGPU" in m["title"]
+    assert "enable-unsafe-webgpu" in m["text"] and "Chrome" in m["text"]  # what to do about it
+    assert state(page)["framesShown"] == 0
+
+
+def test_codec_missing_falls_back_to_server_decoded(new_page, rec_server):
+    page = new_page()
+    page.goto(f"{rec_server.http}/view/tiny_hevc")
+    wait_shown(page, 2)
+    s = state(page)
+    assert s["mode"] == "server-decoded"
+    n = notices(page)
+    assert "codec-missing" in n and "HEVC" in n["codec-missing"] and "server-decoded" in n["codec-missing"], n
+    assert page.locator("#tele360-mode").get_attribute("data-mode") == "server-decoded"
+    assert message(page)["hidden"]
+    no_page_errors(page)
+
+
+def test_decoder_that_claims_support_then_fails_falls_back(new_page, rec_server):
+    """isConfigSupported says yes, the trial decode fails: server-decoded, said on screen."""
+    script = """
+      if (window.VideoDecoder) {
+        VideoDecoder.isConfigSupported = async (config) => ({supported: true, config});
+        const orig = VideoDecoder.prototype.configure;
+        VideoDecoder.prototype.configure = function (c) {
+          // the browser's decoder rejects HEVC asynchronously (error callback)
+          return orig.call(this, c);
+        };
+      }
+    """
+    page = new_page(init_script=script)
+    page.goto(f"{rec_server.http}/view/tiny_hevc?worker=0")
+    wait_shown(page, 2)
+    assert state(page)["mode"] == "server-decoded"
+    n = notices(page)
+    assert "codec-missing" in n and "decoder failed" in n["codec-missing"], n
+
+
+def test_stream_missing_then_goes_live(new_page, rec_server):
+    name = f"later{int(time.time() * 1000) % 100000}"
+    page = new_page()
+    page.goto(f"{rec_server.http}/view/{name}")
+    page.wait_for_function("window.tele360 && window.tele360.state.message && window.tele360.state.message.kind === 'stream-missing'",
+                           timeout=60000)
+    m = message(page)
+    assert not m["hidden"] and name in m["title"] and "starts by itself" in m["text"], m
+    folder = rec_server.config.recordings_dir
+    folder.mkdir(parents=True, exist_ok=True)
+    shutil.copy(GOLDEN / "tiny_vp9.t360", folder / f"{name}.t360")
+    status, body = rec_server.post(f"/api/recordings/{name}/open", {})
+    assert status == 200, body
+    wait_shown(page, 1, timeout_ms=60000)
+    assert message(page)["hidden"]
+
+
+def test_server_gone_then_back(new_page, tmp_path, monkeypatch):
+    from tests import server_fixtures
+
+    srv = _server(demo=False, recordings=[GOLDEN / "tiny_vp9.t360"], data_dir=tmp_path)
+    port = srv.port
+    page = new_page()
+    page.goto(f"{srv.http}/view/tiny_vp9")
+    wait_shown(page, 2)
+    srv.stop()
+    page.wait_for_function("window.tele360.state.message && window.tele360.state.message.kind === 'server-gone'", timeout=30000)
+    m = message(page)
+    assert not m["hidden"] and "lost" in m["title"] and "Retrying" in m["text"] and "resumes" in m["text"], m
+    assert "retrying" in page.locator("#tele360-status").inner_text()
+    time.sleep(1.0)  # a few failed reconnects (backoff)
+    shown = state(page)["framesShown"]
+    monkeypatch.setattr(server_fixtures, "free_port", lambda: port)
+    srv2 = _server(demo=False, recordings=[GOLDEN / "tiny_vp9.t360"], data_dir=tmp_path)
+    try:
+        wait_shown(page, shown + 3, timeout_ms=30000)
+        assert message(page)["hidden"], message(page)
+        assert state(page)["connection"] == "open"
+        no_page_errors(page)
+    finally:
+        srv2.stop()
