@@ -254,7 +254,7 @@ const buf = new Uint8Array(await (await fetch(arg.path)).arrayBuffer());
 const out = {planes: [], other: []};
 let done;
 const finished = new Promise((r) => { done = r; });
-const dec = createDecoder({useWorker: arg.worker, onMessage: (m) => {
+const dec = createDecoder({useWorker: arg.worker, options: arg.options || {}, onMessage: (m) => {
   if (m.type === 'planes') {
     out.planes.push({i: m.meta.frameIndex, key: m.meta.keyframe, msb: R.crc32(m.msb), len: m.msb.length,
                      lsb: m.lsb.map((p) => R.crc32(p)), lsbLen: m.lsb.map((p) => p.length)});
@@ -269,9 +269,9 @@ while (off < buf.length) {
   const len = new DataView(buf.buffer, off + 8, 4).getUint32(0, true) + 16;
   dec.push(buf.slice(off, off + len));
   off += len;
-  await new Promise((r) => setTimeout(r, 5));  // as from a network: the probe runs meanwhile
+  await new Promise((r) => setTimeout(r, arg.gapMs ?? 5));  // as from a network: the probe runs meanwhile
 }
-await Promise.race([finished, new Promise((r) => setTimeout(r, 20000))]);
+await Promise.race([finished, new Promise((r) => setTimeout(r, arg.settleMs ?? 20000))]);
 dec.close();
 return out;
 """
@@ -292,6 +292,25 @@ def test_webcodecs_vp9_planes_identical_to_pyav(page, static_server, worker):
         assert p["len"] == msb.size and p["lsbLen"] == [lsb[c].size for c in range(3)]
         assert p["msb"] == zlib.crc32(msb.tobytes()), f"frame {i}: MSB plane differs"
         assert p["lsb"] == [zlib.crc32(lsb[c].tobytes()) for c in range(3)], f"frame {i}: LSB planes differ"
+
+
+def test_webcodecs_slow_decoder_drops_whole_frames(page, static_server):
+    """A decoder that cannot keep up (here: no lag allowed at all) drops P-frames up to the
+    next keyframe; every frame it does emit is complete and exact."""
+    exp = expected("vp9")
+    n = len([k for k in exp.files if k.endswith("_msb")])
+    by_index = {int(exp[f"f{i}_frame_index"]): i for i in range(n)}
+    path = static_server.add_blob("drops_vp9.t360", golden("vp9").read_bytes())
+    out = run_js(page, JS_DECODE, {"path": path, "worker": True, "frames": n, "gapMs": 0,
+                                   "settleMs": 2000, "options": {"maxLagMs": -1}})
+    gaps = [o for o in out["other"] if o["type"] == "gap"]
+    assert gaps and "fell behind" in gaps[0]["reason"], out["other"]
+    assert 0 < len(out["planes"]) < n
+    assert out["planes"][0]["key"]
+    for p in out["planes"]:
+        i = by_index[p["i"]]
+        assert p["msb"] == zlib.crc32(exp[f"f{i}_msb"].tobytes())
+        assert p["lsb"] == [zlib.crc32(exp[f"f{i}_lsb"][c].tobytes()) for c in range(3)]
 
 
 def test_webcodecs_hevc_falls_back(page, static_server):
