@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from viewer_py.format.gaussians import Gaussians
+from viewer_py.format.ply import read_ply
 from viewer_py.render.camera import Camera
 from viewer_py.render.projection import (
     NEAR_PLANE, argsort_u32_stable, covariance_3d, depth_keys, project, sort_back_to_front,
@@ -343,28 +344,9 @@ def test_gl_matches_reference_dense_disc(gl):
     _compare(gl, scene_disc(rng), Camera.orbit(15, 25, 2.6, width=160, height=144), (0.2, 0.2, 0.2))
 
 
-def _load_inria_ply(path) -> Gaussians:
-    """Minimal reader of a binary INRIA 3DGS PLY (float properties only, f_dc colours, logit
-    opacities, log scales, wxyz rotations): enough for the shared donut asset."""
-    data = path.read_bytes()
-    end = data.index(b"end_header\n") + len(b"end_header\n")
-    head = data[:end].decode("ascii").splitlines()
-    n = int(next(ln for ln in head if ln.startswith("element vertex")).split()[-1])
-    names = [ln.split()[-1] for ln in head if ln.startswith("property")]
-    assert all(ln.split()[1] == "float" for ln in head if ln.startswith("property"))
-    a = np.frombuffer(data, dtype="<f4", count=n * len(names), offset=end).reshape(n, len(names))
-    c = {k: a[:, i].astype(np.float64) for i, k in enumerate(names)}
-    sh_c0 = 0.28209479177387814
-    col = np.clip(0.5 + sh_c0 * np.stack([c["f_dc_0"], c["f_dc_1"], c["f_dc_2"]], 1), 0, 1)
-    q = np.stack([c[f"rot_{i}"] for i in range(4)], 1)
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    return make(np.stack([c["x"], c["y"], c["z"]], 1), np.exp(np.stack([c[f"scale_{i}"] for i in range(3)], 1)),
-                q, col, 1 / (1 + np.exp(-c["opacity"])))
-
-
 def test_gl_matches_reference_trained_donut(gl, shared_assets):
     """A real trained 3DGS scene (45,624 Gaussians, shared/assets)."""
-    g = _load_inria_ply(shared_assets / "donut_3dgs.ply")
+    g = read_ply(shared_assets / "donut_3dgs.ply")
     assert len(g) == 45624
     ctr = np.median(g.positions, axis=0)
     cam = Camera.look_at(ctr + np.array([0.0, -0.3, 0.2]), ctr, up=(0, 0, 1), width=128, height=128)

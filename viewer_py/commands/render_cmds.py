@@ -1,0 +1,289 @@
+"""``tele360 snapshot | render | import-ply | export-ply`` (docs/VIEWER.md)."""
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import sys
+import time
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+
+from ..render.cameras_spec import (
+    ACCEPTED_FORMS, CameraSpecError, load_camera_path, parse_background, parse_camera_spec, parse_size,
+)
+
+log = logging.getLogger(__name__)
+
+CAMERA_HELP = f"camera: {ACCEPTED_FORMS}"
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "snapshot", help="render one frame of a recording or live stream to a PNG",
+        description="Render one frame of a recording (.t360) or a live stream (ws://...) from a camera "
+                    "into a PNG. The same input always gives the same bytes.")
+    p.add_argument("source", help="recording file, or live stream URL (ws://HOST:PORT/ws/STREAM)")
+    p.add_argument("--frame", type=int, default=None,
+                   help="frame index (default: the first frame; live: the first to arrive, or wait for this index)")
+    p.add_argument("--camera", default="view:0", help=f"{CAMERA_HELP} (default view:0)")
+    p.add_argument("--size", default=None, help="WxH or S (default: the stream's tile size, or the camera file's size)")
+    p.add_argument("--background", default="0,0,0", help="R,G,B in 0..1 (or 0..255), or black/white/gray (default black)")
+    p.add_argument("--timeout", type=float, default=30.0, help="live streams: seconds to wait for the frame (default 30)")
+    p.add_argument("-o", "--output", required=True, help="PNG file to write")
+    p.set_defaults(handler=cmd_snapshot)
+
+    p = sub.add_parser(
+        "render", help="render a recording (or live stream) to an H.264 MP4 while the camera moves",
+        description="Play a recording while the camera orbits (--orbit-speed) or follows a camera path "
+                    "(--camera-path); write H.264 (libx264, yuv420p, CRF 18) MP4.")
+    p.add_argument("source", help="recording file, or live stream URL (ws://...)")
+    p.add_argument("-o", "--output", required=True, help="MP4 file to write")
+    motion = p.add_mutually_exclusive_group()
+    motion.add_argument("--orbit-speed", type=float, default=None,
+                        help="degrees per second the camera turns about the vertical axis through the orbit "
+                             "target (default 30; 0: still)")
+    motion.add_argument("--camera-path", default=None, help="camera path JSON (keyframes or one camera per frame)")
+    p.add_argument("--camera", default="orbit:0,10",
+                   help=f"start camera for --orbit-speed: {ACCEPTED_FORMS} (default orbit:0,10)")
+    p.add_argument("--size", default=None, help="WxH or S, even (default: the stream's tile size)")
+    p.add_argument("--fps", type=float, default=None, help="output frame rate (default: the path's, else the stream's)")
+    p.add_argument("--frames", default=None, help="frame indices A:B to play, B excluded (default all; '10:' or ':50')")
+    p.add_argument("--loop-count", type=int, default=1, help="times to play the frames (default 1)")
+    p.add_argument("--duration", type=float, default=None,
+                   help="video length in seconds (default: loop-count x the played frames' duration; "
+                        "live streams: 10); the sequence loops as needed")
+    p.add_argument("--background", default="0,0,0", help="R,G,B in 0..1 (or 0..255), or black/white/gray (default black)")
+    p.add_argument("--crf", type=int, default=18, help="x264 constant rate factor (default 18)")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.set_defaults(handler=cmd_render)
+
+    p = sub.add_parser(
+        "import-ply", help="pack a static 3DGS scene (INRIA PLY) into a recording",
+        description="Lay the Gaussians of an INRIA 3DGS PLY into Gaussian-map tiles (3D Morton order -> 2D "
+                    "Morton order, N views of S x S slots) with a ring of virtual cameras, and encode F "
+                    "identical frames so the scene streams like any frame.")
+    p.add_argument("ply", help="INRIA 3DGS .ply (binary little endian)")
+    p.add_argument("-o", "--output", required=True, help="recording file to write (.t360); must not exist")
+    p.add_argument("--views", type=int, default=4, help="number of tiles / virtual ring cameras (default 4)")
+    p.add_argument("--size", type=int, default=None, help="tile size S, even (default: smallest with views x S^2 >= count)")
+    p.add_argument("--frames", type=int, default=1, help="frames to write, all the same scene (default 1)")
+    p.add_argument("--fps", type=float, default=30.0, help="frame rate (default 30)")
+    p.add_argument("--gop", type=int, default=30, help="frames per GOP (default 30)")
+    p.add_argument("--codec", default="hevc", choices=["hevc", "vp9", "av1"], help="video codec (default hevc)")
+    p.add_argument("--qp", type=int, default=28,
+                   help="LSB quantizer 0..51, 0 = lossless (default 28, as tele360 encode)")
+    p.add_argument("--up", default="y", choices=["x", "y", "z", "-x", "-y", "-z"],
+                   help="the scene's up axis, for the ring of virtual cameras (default y; z for z-up scenes)")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.set_defaults(handler=cmd_import_ply)
+
+    p = sub.add_parser(
+        "export-ply", help="write one frame of a recording as an INRIA 3DGS PLY",
+        description="Decode one frame and write its Gaussians as a binary INRIA 3DGS PLY (f_dc colours, "
+                    "logit opacities, log scales, wxyz rotations; no f_rest), which other splat tools open.")
+    p.add_argument("recording")
+    p.add_argument("--frame", type=int, default=None, help="frame index (default: the first frame)")
+    p.add_argument("-o", "--output", required=True, help="PLY file to write")
+    p.add_argument("--normals", action="store_true", help="also write zero nx, ny, nz (as the reference's save_ply)")
+    p.set_defaults(handler=cmd_export_ply)
+
+
+def _fail(cmd: str, msg: str) -> int:
+    print(f"tele360 {cmd}: error: {msg}", file=sys.stderr)
+    return 1
+
+
+def _camera_spec(cmd: str, text: str):
+    try:
+        return parse_camera_spec(text), None
+    except CameraSpecError as e:
+        return None, _fail(cmd, str(e))
+
+
+# ---- snapshot -------------------------------------------------------------------------------
+def cmd_snapshot(args) -> int:
+    from ..viewer import open_source, render, save_png
+
+    spec, err = _camera_spec("snapshot", args.camera)
+    if err is not None:
+        return err
+    size = parse_size(args.size) if args.size else None
+    bg = parse_background(args.background)
+    with open_source(args.source) as src:
+        frame = src.frame(args.frame, timeout=args.timeout)
+        try:
+            img = render(frame, spec, size, bg, header=src.header)
+        except CameraSpecError as e:
+            return _fail("snapshot", str(e))
+    save_png(img, args.output)
+    print(f"{args.output}: frame {frame.frame_index}, {len(frame)} Gaussians, {img.shape[1]}x{img.shape[0]}, "
+          f"camera {args.camera}")
+    return 0
+
+
+# ---- render ---------------------------------------------------------------------------------
+def _parse_frames(text: str | None) -> tuple[int | None, int | None]:
+    if text is None:
+        return None, None
+    parts = text.split(":")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        a = int(parts[0]) if parts[0].strip() else None
+        b = int(parts[1]) if parts[1].strip() else None
+    except ValueError:
+        raise ValueError(f"bad --frames {text!r}: expected A:B (frame indices, B excluded; either may be omitted)") from None
+    if a is not None and b is not None and b <= a:
+        raise ValueError(f"bad --frames {text!r}: B must be greater than A")
+    return a, b
+
+
+def _even(size, explicit: bool, what: str):
+    w, h = size
+    if w % 2 == 0 and h % 2 == 0:
+        return size
+    if explicit:
+        raise ValueError(f"--size {w}x{h}: H.264 in yuv420p needs even width and height "
+                         f"(try {w - w % 2 or 2}x{h - h % 2 or 2})")
+    ew, eh = max(2, w - w % 2), max(2, h - h % 2)
+    log.info("%s size %dx%d is odd: rendering %dx%d (yuv420p needs even sizes)", what, w, h, ew, eh)
+    return ew, eh
+
+
+def cmd_render(args) -> int:
+    import av
+    from tqdm import tqdm
+
+    from ..render.cameras_spec import orbit_target
+    from ..viewer import (
+        SequencePlayer, frame_gaussians, get_renderer, open_source, render_gaussians, resolve_camera,
+        rotate_about_vertical,
+    )
+
+    spec, err = _camera_spec("render", args.camera)
+    if err is not None:
+        return err
+    try:
+        path = load_camera_path(args.camera_path) if args.camera_path else None
+    except CameraSpecError as e:
+        return _fail("render", str(e))
+    if args.loop_count < 1:
+        return _fail("render", f"--loop-count must be >= 1, got {args.loop_count}")
+    if args.duration is not None and not args.duration > 0:
+        return _fail("render", f"--duration must be > 0, got {args.duration}")
+    if not 0 <= args.crf <= 51:
+        return _fail("render", f"--crf must be in 0..51, got {args.crf}")
+    size = parse_size(args.size) if args.size else None
+    if size is not None:
+        _even(size, True, "--size")
+    bg = parse_background(args.background)
+    a, b = _parse_frames(args.frames)
+    speed = 30.0 if args.orbit_speed is None else float(args.orbit_speed)
+    if not math.isfinite(speed):
+        return _fail("render", "--orbit-speed must be finite")
+
+    out = Path(args.output)
+    src = open_source(args.source)
+    try:
+        header = src.header
+        stream_fps = float(header.fps)
+        fps = args.fps or (path.fps if path is not None and path.fps else None) or stream_fps
+        if not 0 < fps <= 240:
+            return _fail("render", f"--fps must be in (0, 240], got {fps}")
+        if src.is_live:
+            player = None
+            first = src.frame(None)
+            if a is not None:
+                first = next(iter(src.frames(a, b)))
+            live_frames = src.frames(a, b)
+            duration = args.duration or 10.0
+        else:
+            seq = [i for i in src.frame_indices if (a is None or i >= a) and (b is None or i < b)]
+            if not seq:
+                return _fail("render", f"--frames {args.frames}: no frames there (the recording holds "
+                                       f"{src.frame_indices[0]} .. {src.frame_indices[-1]})")
+            player = SequencePlayer(src, seq)
+            first = player.get(0)
+            duration = args.duration or args.loop_count * len(seq) / stream_fps
+        n_out = max(1, int(round(duration * fps)))
+        g0 = frame_gaussians(first)
+        cams = np.asarray(first.cameras)
+        target = orbit_target(dict(header.extra or {}), cams, g0.positions)
+
+        def resolve(s):
+            return resolve_camera(s, first, size, header, g0)
+
+        try:
+            if path is not None:
+                bound = path.bind(resolve)
+                c0 = bound.first()
+                w, h = _even(size or (c0.width, c0.height), size is not None, "camera path")
+            else:
+                start = resolve(spec)
+                w, h = _even(size or (start.width, start.height), size is not None, "camera")
+                start = start if (start.width, start.height) == (w, h) else start.resized(w, h)
+        except CameraSpecError as e:
+            return _fail("render", str(e))
+
+        renderer = get_renderer(w, h, bg)
+        tmp = out.with_name(out.name + ".tmp.mp4")
+        container = av.open(str(tmp), mode="w", format="mp4")
+        try:
+            stream = container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1001))
+            stream.width, stream.height, stream.pix_fmt = w, h, "yuv420p"
+            stream.options = {"crf": str(args.crf), "preset": "medium"}
+            t0 = time.perf_counter()
+            for k in tqdm(range(n_out), desc="rendering", unit="frame", disable=args.no_progress):
+                t = k / fps
+                if player is not None:
+                    frame = player.get(int(math.floor(t * stream_fps + 1e-9)))
+                elif k == 0:
+                    frame = first
+                else:
+                    try:
+                        frame = next(live_frames)
+                    except StopIteration:
+                        break
+                cam = bound.camera_at(t, k, w, h) if path is not None else (
+                    rotate_about_vertical(start, target, speed * t) if speed else start)
+                img = render_gaussians(renderer, frame_gaussians(frame), cam)
+                vf = av.VideoFrame.from_ndarray(img, format="rgb24")
+                for pkt in stream.encode(vf):
+                    container.mux(pkt)
+            for pkt in stream.encode(None):
+                container.mux(pkt)
+        finally:
+            container.close()
+        tmp.replace(out)
+    finally:
+        src.close()
+    secs = time.perf_counter() - t0
+    print(f"{out}: {n_out} frames, {w}x{h} at {fps:g} fps ({n_out / fps:.2f} s), rendered in {secs:.1f} s")
+    return 0
+
+
+# ---- import-ply / export-ply ----------------------------------------------------------------
+def cmd_import_ply(args) -> int:
+    from ..viewer import import_ply
+
+    try:
+        s = import_ply(args.ply, args.output, views=args.views, size=args.size, frames=args.frames, fps=args.fps,
+                       up=args.up, codec=args.codec, qp=args.qp, gop=args.gop, progress=not args.no_progress)
+    except FileExistsError as e:
+        return _fail("import-ply", str(e))
+    print(f"{args.output}: {s['gaussians']} Gaussians in {s['views']} tiles of {s['tile']}x{s['tile']}, "
+          f"{s['frames']} frame(s), {s['codec']} via {s['encoder']} QP {s['qp']}"
+          f"{' (lossless)' if s['qp'] == 0 else ''}, {s['bytes'] / 1e6:.2f} MB, orbit target "
+          f"({', '.join(f'{v:.4g}' for v in s['target'])})")
+    return 0
+
+
+def cmd_export_ply(args) -> int:
+    from ..viewer import export_ply
+
+    n = export_ply(args.recording, args.output, args.frame, normals=args.normals)
+    print(f"{args.output}: {n} Gaussians")
+    return 0
