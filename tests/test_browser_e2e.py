@@ -276,3 +276,101 @@ def test_server_gone_then_back(new_page, tmp_path, monkeypatch):
         no_page_errors(page)
     finally:
         srv2.stop()
+
+
+# ---- WebRTC data channel (?transport=webrtc) ---------------------------------------------------
+@pytest.fixture(scope="module")
+def netns_webrtc(tmp_path_factory):
+    """Headless Chromium in a private network namespace joined to this one by a veth pair
+    the fixture makes (design notes section 8: Chromium offers no loopback candidates), and
+    the server bound to the host end of the pair, its ICE restricted to that address. All
+    traffic stays on the pair. Skips where namespaces cannot be made (not root, no `ip`)."""
+    import os
+    import subprocess
+    import threading
+
+    import uvicorn
+
+    from server.app import create_app
+    from server.config import ServerConfig
+    from tests.browser_support import Browser, require_chromium
+    from tests.server_fixtures import free_port
+
+    chromium = require_chromium()
+    if os.geteuid() != 0 or shutil.which("ip") is None:
+        pytest.skip("the WebRTC browser test needs root and iproute2 (a private network namespace)")
+    tag = f"{os.getpid() % 10000}"
+    ns, host_if, ns_if = f"t360rtc{tag}", f"t360h{tag}", f"t360n{tag}"
+    octet = 16 + os.getpid() % 200
+    host_ip, ns_ip = f"10.213.{octet}.1", f"10.213.{octet}.2"
+
+    def sh(cmd):
+        return subprocess.run(cmd, shell=True, capture_output=True, text=True)
+
+    steps = [f"ip netns add {ns}", f"ip link add {host_if} type veth peer name {ns_if}", f"ip link set {ns_if} netns {ns}",
+             f"ip addr add {host_ip}/24 dev {host_if}", f"ip link set {host_if} up",
+             f"ip netns exec {ns} ip addr add {ns_ip}/24 dev {ns_if}", f"ip netns exec {ns} ip link set {ns_if} up",
+             f"ip netns exec {ns} ip link set lo up", f"ip netns exec {ns} ip route add default via {host_ip}"]
+    server = thread = browser_ = None
+    try:
+        for cmd in steps:
+            r = sh(cmd)
+            if r.returncode != 0:
+                pytest.skip(f"cannot make a network namespace here ({cmd}: {r.stderr.strip()})")
+        cfg = ServerConfig(demo=False, recordings=[GOLDEN / "tiny_vp9.t360", GOLDEN / "tiny_hevc.t360"],
+                           data_dir=tmp_path_factory.mktemp("rtc"), progress=False, host=host_ip)
+        cfg.webrtc_hosts = host_ip  # read by server/routers/webrtc.py: ICE only on the veth address
+        port = free_port()
+        server = uvicorn.Server(uvicorn.Config(create_app(cfg), host=host_ip, port=port, log_level="warning",
+                                               ws_per_message_deflate=False, timeout_graceful_shutdown=2))
+        thread = threading.Thread(target=server.run, daemon=True)
+        thread.start()
+        deadline = time.monotonic() + 20
+        while not server.started:
+            assert time.monotonic() < deadline and thread.is_alive(), "server did not start"
+            time.sleep(0.02)
+        wrapper = tmp_path_factory.mktemp("bin") / "chromium-in-netns"
+        wrapper.write_text(f'#!/bin/sh\nexec ip netns exec {ns} {chromium} "$@"\n')
+        wrapper.chmod(0o755)
+        origin = f"http://{host_ip}:{port}"
+        # not loopback, so not a secure context by itself: WebGPU and WebCodecs need one
+        browser_ = Browser(str(wrapper), extra_flags=["--disable-features=WebRtcHideLocalIpsWithMdns",
+                                                      f"--unsafely-treat-insecure-origin-as-secure={origin}"])
+        yield browser_, origin
+    finally:
+        if browser_ is not None:
+            browser_.close()
+        if server is not None:
+            server.should_exit = True
+            thread.join(10)
+        sh(f"ip netns del {ns}")
+        sh(f"ip link del {host_if}")
+
+
+@pytest.mark.parametrize("codec,mode", [("vp9", "webcodecs"), ("hevc", "server-decoded")])
+def test_webrtc_transport_shows_the_same_gaussians(netns_webrtc, codec, mode):
+    b, origin = netns_webrtc
+    exp = np.load(GOLDEN / f"tiny_{codec}_expected.npz")
+    page = b.new_page(viewport=VIEWPORT)
+    try:
+        page.goto(f"{origin}/view/tiny_{codec}?transport=webrtc")
+        wait_shown(page, 3, timeout_ms=60000)
+        s = state(page)
+        assert s["transport"] == "webrtc" and s["mode"] == mode and s["connection"] == "open", s
+        out = run_js(page, """
+            await window.tele360.waitForFrame(arg, {hold: true});
+            const c = await window.tele360.readbackCodes();
+            window.tele360.release();
+            return {count: c.count, pos: Array.from(c.positions), pixels: Array.from(c.pixels),
+                    stats: window.tele360.transportStats()};
+        """, 1)
+        assert out["count"] == len(exp["f1_view"])
+        np.testing.assert_array_equal(np.array(out["pos"], np.uint16).reshape(-1, 3), exp["f1_position"])
+        np.testing.assert_array_equal(np.array(out["pixels"], np.uint32), exp["f1_pixel"])
+        st = out["stats"]
+        assert st["records"] > 3 and st["chunkErrors"] == 0
+        assert "WebRTC open" in page.locator("#tele360-status").inner_text()
+        no_page_errors(page)
+    finally:
+        page.context.close()
+        b.contexts.remove(page.context)
