@@ -66,20 +66,24 @@ async def run_viewers(url: str, n: int, warmup: float, seconds: float) -> dict:
     async def one(k: int):
         r = results[k]
         async with websockets.connect(url, compression=None, max_size=None, proxy=None, max_queue=64) as ws:
-            while True:
-                try:
-                    msg = await asyncio.wait_for(ws.recv(), max(0.05, end - time.monotonic()))
-                except asyncio.TimeoutError:
-                    msg = None
-                now = time.monotonic()
-                if now >= end:
-                    return
-                if msg is None or now < start_measure or msg[4] != 0x46:
-                    continue
-                r["frames"] += 1
-                r["bytes"] += len(msg)
-                cap = struct.unpack_from("<d", msg, 24)[0]  # capture timestamp (envelope 16 + offset 8)
-                r["lat"].append((time.time() - cap) * 1e3)
+            stopper = asyncio.get_running_loop().call_at(
+                asyncio.get_running_loop().time() + (end - time.monotonic()),
+                lambda: asyncio.ensure_future(ws.close()))
+            try:
+                async for msg in ws:  # lean loop: no per-message task or timeout
+                    now = time.monotonic()
+                    if now >= end:
+                        break
+                    if now < start_measure or msg[4] != 0x46:
+                        continue
+                    r["frames"] += 1
+                    r["bytes"] += len(msg)
+                    cap = struct.unpack_from("<d", msg, 24)[0]  # capture timestamp (envelope 16 + offset 8)
+                    r["lat"].append((time.time() - cap) * 1e3)
+            except websockets.ConnectionClosed:
+                pass
+            finally:
+                stopper.cancel()
 
     await asyncio.gather(*(one(k) for k in range(n)))
     return {"viewers": [{"fps": r["frames"] / seconds, "mbps": r["bytes"] * 8 / seconds / 1e6,
@@ -95,13 +99,14 @@ def viewer_main(args) -> int:
 
 
 # ---- orchestration --------------------------------------------------------------------------
-def start_server(data_dir: Path, profile: str, frames: int, codec: str, queue_frames: int):
+def start_server(data_dir: Path, profile: str, frames: int, codec: str, queue_frames: int, push: bool = False):
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     env.pop("TELE360_INGEST_TOKEN", None)
+    source = ["--no-demo", "--insecure-local-ingest"] if push else [
+        "--demo-profile", profile, "--demo-frames", str(frames), "--demo-codec", codec]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "viewer_py.cli", "serve", "--port", "0", "--data-dir", str(data_dir),
-         "--demo-profile", profile, "--demo-frames", str(frames), "--demo-codec", codec, "--no-progress",
-         "--max-viewers", "256", "--queue-frames", str(queue_frames)],
+        [sys.executable, "-m", "viewer_py.cli", "serve", "--port", "0", "--data-dir", str(data_dir), *source,
+         "--no-progress", "--max-viewers", "256", "--queue-frames", str(queue_frames)],
         cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     port = None
     deadline = time.monotonic() + 120
@@ -115,7 +120,7 @@ def start_server(data_dir: Path, profile: str, frames: int, codec: str, queue_fr
         if time.monotonic() > deadline:
             raise RuntimeError("server did not start")
     base = f"http://127.0.0.1:{port}"
-    while True:
+    while not push:
         h = http_json(base + "/healthz")
         if h["sources"].get("demo") == "ready":
             break
@@ -125,20 +130,30 @@ def start_server(data_dir: Path, profile: str, frames: int, codec: str, queue_fr
     return proc, base
 
 
-def measure(base: str, server_pid: int, n: int, warmup: float, seconds: float) -> dict:
-    ws_url = base.replace("http://", "ws://") + "/ws/demo"
-    child = subprocess.Popen([sys.executable, __file__, "--child", "--url", ws_url, "--n", str(n),
-                              "--warmup", str(warmup), "--seconds", str(seconds)],
-                             cwd=ROOT, stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+def measure(base: str, server_pid: int, n: int, warmup: float, seconds: float, stream: str = "demo",
+            procs: int = 1) -> dict:
+    ws_url = base.replace("http://", "ws://") + f"/ws/{stream}"
+    procs = max(1, min(procs, n))
+    counts = [n // procs + (1 if k < n % procs else 0) for k in range(procs)]
+    children = [subprocess.Popen([sys.executable, __file__, "--child", "--url", ws_url, "--n", str(c),
+                                  "--warmup", str(warmup), "--seconds", str(seconds)],
+                                 cwd=ROOT, stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+                for c in counts]
     time.sleep(warmup)
-    stats0 = http_json(base + "/api/streams/demo/stats")
+    stats0 = http_json(base + f"/api/streams/{stream}/stats")
     drops0 = {v["id"]: v["dropped"] for v in stats0["viewers"]}
-    cpu0, cpu_child0, t0 = cpu_seconds(server_pid), cpu_seconds(child.pid), time.monotonic()
+    cpu0, t0 = cpu_seconds(server_pid), time.monotonic()
+    cpu_child0 = sum(cpu_seconds(c.pid) for c in children)
     time.sleep(seconds)
-    cpu1, cpu_child1, t1 = cpu_seconds(server_pid), cpu_seconds(child.pid), time.monotonic()
-    stats1 = http_json(base + "/api/streams/demo/stats")
-    out, _ = child.communicate(timeout=seconds + 60)
-    res = json.loads(out.strip().splitlines()[-1])
+    cpu1, t1 = cpu_seconds(server_pid), time.monotonic()
+    cpu_child1 = sum(cpu_seconds(c.pid) for c in children)
+    stats1 = http_json(base + f"/api/streams/{stream}/stats")
+    res = {"viewers": [], "lat_all": []}
+    for c in children:
+        out, _ = c.communicate(timeout=seconds + 60)
+        part = json.loads(out.strip().splitlines()[-1])
+        res["viewers"] += part["viewers"]
+        res["lat_all"] += part["lat_all"]
     fps = [v["fps"] for v in res["viewers"]]
     drops = sum(v["dropped"] - drops0.get(v["id"], 0) for v in stats1["viewers"])
     lat = stats1.get("server_latency_ms") or {}
@@ -148,10 +163,10 @@ def measure(base: str, server_pid: int, n: int, warmup: float, seconds: float) -
         "dropped_total": drops, "dropped_per_viewer": round(drops / n, 1),
         "ingest_fps": stats1["ingest_fps"], "stream_mbps": round(stats1["bitrate_bps"] / 1e6, 1),
         "server_cpu_pct": round(100 * (cpu1 - cpu0) / (t1 - t0), 1),
-        "viewer_proc_cpu_pct": round(100 * (cpu_child1 - cpu_child0) / (t1 - t0), 1),
+        "viewer_proc_cpu_pct": round(100 * (cpu_child1 - cpu_child0) / (t1 - t0), 1),  # all viewer processes
         "server_latency_p50_ms": lat.get("p50"), "server_latency_p99_ms": lat.get("p99"),
         "client_latency_p50_ms": pct(res["lat_all"], 50), "client_latency_p99_ms": pct(res["lat_all"], 99),
-        "loadavg_1m": round(os.getloadavg()[0], 2),
+        "loadavg_1m": round(os.getloadavg()[0], 2), "viewer_procs": procs,
     }
 
 
@@ -165,6 +180,10 @@ def main() -> int:
     ap.add_argument("--codec", default="hevc", choices=("hevc", "vp9"))
     ap.add_argument("--queue-frames", type=int, default=90)
     ap.add_argument("--data-dir", type=Path, default=ROOT / "cache")
+    ap.add_argument("--source", choices=("demo", "push"), default="demo",
+                    help="demo: the server's own demo source; push: a separate producer process "
+                         "(tele360 push --loop) sends the same recording through /ingest")
+    ap.add_argument("--viewer-procs", type=int, default=1, help="spread the viewers over this many processes")
     ap.add_argument("--json", type=Path, default=None, help="write the results here too")
     # child mode (the viewer process)
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
@@ -183,24 +202,41 @@ def main() -> int:
     path, info = ensure_demo_recording(cfg)
     print(f"demo recording: {path.name} ({info['cache']}, {time.perf_counter() - t0:.1f} s)", file=sys.stderr)
     t0 = time.perf_counter()
-    proc, base = start_server(args.data_dir, args.profile, args.frames, args.codec, args.queue_frames)
+    push = args.source == "push"
+    proc, base = start_server(args.data_dir, args.profile, args.frames, args.codec, args.queue_frames, push)
     startup = time.perf_counter() - t0
     rows = []
+    stream = "bench" if push else "demo"
+    pusher = None
     try:
-        demo = http_json(base + "/api/streams/demo")
-        print(f"server up in {startup:.2f} s (first frame published {demo['startup'].get('first_frame_published_s')} s "
-              f"after startup); stream {demo['views']} x {demo['tile_width']}x{demo['tile_height']} {demo['codec']} "
-              f"@ {demo['fps']} fps", file=sys.stderr)
+        if push:
+            pusher = subprocess.Popen([sys.executable, "-m", "viewer_py.cli", "push", str(path),
+                                       base.replace("http://", "ws://") + "/ingest/bench", "--loop"],
+                                      cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)},
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            deadline = time.monotonic() + 30
+            while not any(s["id"] == "bench" for s in http_json(base + "/api/streams")):
+                if time.monotonic() > deadline:
+                    raise RuntimeError("the producer did not connect")
+                time.sleep(0.1)
+        demo = http_json(base + f"/api/streams/{stream}")
+        print(f"server up in {startup:.2f} s (first frame published "
+              f"{(demo.get('startup') or {}).get('first_frame_published_s')} s after startup); stream "
+              f"{demo['views']} x {demo['tile_width']}x{demo['tile_height']} {demo['codec']} @ {demo['fps']} fps, "
+              f"source {args.source}", file=sys.stderr)
         idle0, t_idle = cpu_seconds(proc.pid), time.monotonic()
         time.sleep(3)
         idle_cpu = 100 * (cpu_seconds(proc.pid) - idle0) / (time.monotonic() - t_idle)
         print(f"server CPU with no viewers: {idle_cpu:.1f}%", file=sys.stderr)
         for n in args.viewers:
-            r = measure(base, proc.pid, n, args.warmup, args.seconds)
+            r = measure(base, proc.pid, n, args.warmup, args.seconds, stream, args.viewer_procs)
             rows.append(r)
             print(json.dumps(r), file=sys.stderr)
             time.sleep(1.0)
     finally:
+        if pusher is not None:
+            pusher.terminate()
+            pusher.wait(10)
         proc.terminate()
         try:
             proc.wait(15)
@@ -214,6 +250,7 @@ def main() -> int:
     for r in rows:
         print("| " + " | ".join(str(r[c]) for c in cols) + " |")
     result = {"machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0]}, "profile": args.profile,
+              "source": args.source,
               "codec": args.codec, "seconds": args.seconds, "server_startup_s": round(startup, 2),
               "server_idle_cpu_pct": round(idle_cpu, 1), "rows": rows}
     if args.json:

@@ -206,6 +206,9 @@ def test_config_refuses_unsafe_ingest(tmp_path):
     r = subprocess.run([sys.executable, "-m", "viewer_py.cli", "serve", "--host", "0.0.0.0", "--insecure-local-ingest",
                         "--no-demo"], cwd=ROOT, capture_output=True, text=True, timeout=30)
     assert r.returncode != 0 and "loopback" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "viewer_py.cli", "serve", "--ingest", "--no-demo"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=30, env={"PATH": "/usr/bin:/bin", "PYTHONPATH": str(ROOT)})
+    assert r.returncode != 0 and "TELE360_INGEST_TOKEN" in r.stderr and "--insecure-local-ingest" in r.stderr
 
 
 def test_bad_records_refused_without_disturbing_viewers(server):
@@ -302,6 +305,29 @@ def test_recording_survives_sigkill_mid_write(tmp_path):
     # Every record the viewer received had been written (and flushed) before it was sent.
     assert got[:len(seen)] == seen
     assert got == sent[:len(got)]
+
+
+def test_graceful_shutdown_closes_recordings_and_viewers(tmp_path):
+    import signal
+
+    header, recs = tiny_sequence()
+    srv = ServerProcess("--no-demo", "--record", "--ingest-token", TOKEN, "--data-dir", str(tmp_path), "--no-progress")
+    try:
+        p = open_producer(f"{srv.ws}/ingest/x")
+        p.send(header.to_bytes())
+        time.sleep(0.2)
+        v = open_viewer(f"{srv.ws}/ws/x")
+        for r in recs[:15]:
+            p.send(r)
+        recv_n(v, 16)
+        srv.kill(signal.SIGTERM)
+        assert close_of(v, 5)[0] in (1001, 1012)
+    finally:
+        srv.kill()
+    (rec,) = (tmp_path / "recordings").glob("*.t360")
+    assert (rec.parent / (rec.name + ".idx")).is_file()  # closed properly: index written
+    with RecordingReader(rec) as r:
+        assert r.report.clean and len(r) == 15
 
 
 # ---- viewer checks ----------------------------------------------------------------------

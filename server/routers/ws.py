@@ -48,9 +48,12 @@ def _truthy(v: str | None) -> bool:
 
 
 async def refuse(ws: WebSocket, code: int, reason: str) -> None:
-    """Accept the upgrade only to close it with a code and reason (a refused handshake
-    would reach the browser as a bare 403 without either)."""
-    await ws.accept()
+    """Close with a code and a reason, accepting the upgrade first if needed (a refused
+    handshake would reach the browser as a bare 403 without either)."""
+    from starlette.websockets import WebSocketState
+
+    if ws.client_state == WebSocketState.CONNECTING:
+        await ws.accept()
     await ws.close(code=code, reason=reason[:120])  # close reasons are limited to 123 bytes
 
 
@@ -87,6 +90,8 @@ async def view_stream(ws: WebSocket, stream_id: str):
     if not origin_allowed(origin, ws.headers.get("host"), cfg):
         log.warning("viewer refused: origin", extra={"kv": {"stream": stream_id, "origin": origin}})
         return await refuse(ws, CLOSE_POLICY, f"origin {origin} is not allowed (start the server with --allowed-origin {origin})")
+    # Accept now: a viewer of a demo that is still encoding waits on an open connection.
+    await ws.accept()
     decoded = _truthy(ws.query_params.get("decoded"))
     sd = None
     if decoded:
@@ -103,7 +108,6 @@ async def view_stream(ws: WebSocket, stream_id: str):
         log.warning("viewer refused: full", extra={"kv": {"stream": stream_id, "max": cfg.max_viewers_per_stream}})
         return await refuse(ws, CLOSE_TRY_AGAIN,
                             f"stream {stream_id} has its maximum of {cfg.max_viewers_per_stream} viewers: try again later")
-    await ws.accept()
     if decoded:
         try:
             viewer = await sd.subscribe_decoded(app.state, stream, maxsize=cfg.queue_frames, transport="ws")

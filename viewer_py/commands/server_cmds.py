@@ -37,6 +37,8 @@ def register(sub) -> None:
                    help="bearer token producers must send (default $TELE360_INGEST_TOKEN); enables ingest")
     p.add_argument("--insecure-local-ingest", action="store_true",
                    help="accept producers without a token; only allowed when binding loopback")
+    p.add_argument("--ingest", action="store_true",
+                   help="require /ingest: refuse to start unless a token is set (or --insecure-local-ingest)")
     p.add_argument("--no-ingest", action="store_true", help="disable /ingest even when a token is set")
     p.add_argument("--record", action="store_true", help="record every ingest stream into DATA_DIR/recordings")
     p.add_argument("--max-record-mb", type=float, default=64.0, help="largest record (payload) accepted, MiB")
@@ -82,7 +84,7 @@ def build_config(args):
         demo=not args.no_demo, demo_profile=args.demo_profile, demo_frames=args.demo_frames,
         demo_codec=args.demo_codec, demo_qp=args.demo_qp, recordings=list(args.recording),
         loop_recordings=not args.once, log_format=args.log_format, progress=not args.no_progress,
-        ingest=False if args.no_ingest else None,
+        ingest=False if args.no_ingest else (True if args.ingest else None),
     )
     return ServerConfig.from_env(**overrides).validate()
 
