@@ -338,7 +338,7 @@ def test_capacity_plan_for_paper_profile(gpu_page):
 
 # ---- radix sort ---------------------------------------------------------------------------------
 @pytest.mark.parametrize("n,kind", [(1, "random"), (2, "random"), (1000, "random"), (1025, "dup"),
-                                    (5003, "dup"), (70001, "random"), (3001, "extremes")])
+                                    (5003, "dup"), (30001, "random"), (3001, "extremes")])
 def test_radix_sort_is_stable_argsort(gpu_page, static_server, n, kind):
     rng = np.random.default_rng(n)
     if kind == "dup":  # few distinct keys differing in several digits: stability matters

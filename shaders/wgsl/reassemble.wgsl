@@ -7,8 +7,8 @@
 // Python's exactly; tests/test_browser_gpu.py checks it.
 //
 // Pixels are visited in linear order g = view * H * W + y * W + x (view-major, then
-// row-major): the compaction order. Each workgroup owns a block of 1024 consecutive pixels
-// (4 per thread). count_*: valid pixels per block -> block_counts. The caller scans
+// row-major): the compaction order. Each workgroup owns a block of 2048 consecutive pixels
+// (8 per thread). count_*: valid pixels per block -> block_counts. The caller scans
 // block_counts (scan.wgsl, exclusive) -> block offsets. scatter_*: recomputes the flags,
 // scans the threads' counts inside the workgroup and writes each valid pixel to its rank.
 // Deterministic (no atomics); ranks >= capacity are dropped (the count is still exact).
@@ -36,7 +36,7 @@ struct Params {
   fold: u32,         // 1: low bytes are folded (255 - low where the high byte is odd)
   capacity: u32,     // Gaussians the output buffers hold
   count_in: u32,     // decoded path: M (plane length)
-  num_blocks: u32,   // ceil(pixels / 1024)
+  num_blocks: u32,   // ceil(pixels / 2048)
   _pad: u32,
   pos_min: vec4<f32>,   // xyz
   pos_step: vec4<f32>,  // xyz: (max - min) / (65279, 65535, 65535), float32 as numpy
@@ -58,11 +58,13 @@ struct Params {
 @group(0) @binding(7) var<uniform> T: array<vec4<f32>, 128>;
 
 const WG: u32 = 256u;
-const PER_THREAD: u32 = 4u;
-const PER_WG: u32 = 1024u;
+const PER_THREAD: u32 = 8u;   // consecutive pixels per thread (8 mask bits: one byte)
+const PER_WG: u32 = 2048u;
 const X_CODE_MIN: f32 = 256.0;
 
 var<workgroup> temp: array<u32, 256>;
+var<workgroup> part: array<u32, 16>;
+var<workgroup> wg_count: atomic<u32>;
 
 fn byteA(i: u32) -> u32 { return (srcA[i >> 2u] >> ((i & 3u) * 8u)) & 0xffu; }
 fn byteB(i: u32) -> u32 { return (srcB[i >> 2u] >> ((i & 3u) * 8u)) & 0xffu; }
@@ -154,28 +156,39 @@ fn emit_mask(g: u32, j: u32) {
   emit(j, l.x, l.y * P.width + l.z, pos, sc, rot, col, op);
 }
 
-// Inclusive Hillis-Steele scan of temp[] over the workgroup; returns temp[t] afterwards.
-fn wg_scan(t: u32, v: u32) -> u32 {
+// Exclusive scan of one value per thread across the workgroup, 3 barriers (see scan.wgsl).
+fn wg_exclusive(t: u32, v: u32) -> u32 {
   temp[t] = v;
   workgroupBarrier();
-  for (var off = 1u; off < WG; off = off << 1u) {
-    var s = temp[t];
-    if (t >= off) { s = s + temp[t - off]; }
-    workgroupBarrier();
-    temp[t] = s;
-    workgroupBarrier();
+  if (t < 16u) {
+    var acc = 0u;
+    for (var i = 0u; i < 16u; i++) {
+      let x = temp[16u * t + i];
+      temp[16u * t + i] = acc;
+      acc += x;
+    }
+    part[t] = acc;
   }
-  return temp[t];
+  workgroupBarrier();
+  if (t == 0u) {
+    var acc = 0u;
+    for (var i = 0u; i < 16u; i++) {
+      let x = part[i];
+      part[i] = acc;
+      acc += x;
+    }
+  }
+  workgroupBarrier();
+  return temp[t] + part[t / 16u];
 }
 
+// Block count: a workgroup atomic (a sum does not depend on the order of the additions).
 fn wg_sum(t: u32, v: u32) -> u32 {
-  temp[t] = v;
+  if (t == 0u) { atomicStore(&wg_count, 0u); }
   workgroupBarrier();
-  for (var off = WG / 2u; off > 0u; off = off >> 1u) {
-    if (t < off) { temp[t] = temp[t] + temp[t + off]; }
-    workgroupBarrier();
-  }
-  return temp[0];
+  if (v != 0u) { atomicAdd(&wg_count, v); }
+  workgroupBarrier();
+  return atomicLoad(&wg_count);
 }
 
 @compute @workgroup_size(256)
@@ -217,14 +230,14 @@ fn scatter_planes(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id
     let g = base + k;
     if (g < P.pixels && valid_planes(g)) { flags |= 1u << k; cnt += 1u; }
   }
-  let incl = wg_scan(t, cnt);
+  let excl = wg_exclusive(t, cnt);
   if (b >= P.num_blocks) { return; }
   let offset = block_counts[b];
-  var j = offset + incl - cnt;
+  var j = offset + excl;
   for (var k = 0u; k < PER_THREAD; k++) {
     if ((flags & (1u << k)) != 0u) { emit_planes(base + k, j); j += 1u; }
   }
-  if (t == WG - 1u && b == P.num_blocks - 1u) { total[0] = offset + incl; }
+  if (t == WG - 1u && b == P.num_blocks - 1u) { total[0] = offset + excl + cnt; }
 }
 
 @compute @workgroup_size(256)
@@ -238,12 +251,12 @@ fn scatter_mask(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) 
     let g = base + k;
     if (g < P.pixels && valid_mask(g)) { flags |= 1u << k; cnt += 1u; }
   }
-  let incl = wg_scan(t, cnt);
+  let excl = wg_exclusive(t, cnt);
   if (b >= P.num_blocks) { return; }
   let offset = block_counts[b];
-  var j = offset + incl - cnt;
+  var j = offset + excl;
   for (var k = 0u; k < PER_THREAD; k++) {
     if ((flags & (1u << k)) != 0u) { emit_mask(base + k, j); j += 1u; }
   }
-  if (t == WG - 1u && b == P.num_blocks - 1u) { total[0] = offset + incl; }
+  if (t == WG - 1u && b == P.num_blocks - 1u) { total[0] = offset + excl + cnt; }
 }

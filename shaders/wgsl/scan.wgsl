@@ -1,8 +1,8 @@
-// Exclusive prefix sum (scan) of u32, in place, 512 elements per workgroup, multi-level.
+// Exclusive prefix sum (scan) of u32, in place, 1024 elements per workgroup, multi-level.
 // Mirrors nothing in Python (numpy's cumsum): it is the building block of the deterministic
 // compaction (reassemble.wgsl) and of the radix sort's digit offsets (sort.wgsl).
 //
-// Level k: scan_blocks scans each 512-element block of `data` in place (exclusive) and
+// Level k: scan_blocks scans each 1024-element block of `data` in place (exclusive) and
 // writes the block's total to sums[block]; the caller scans `sums` the same way (next
 // level, whose `data` is this level's `sums`), then add_offsets adds sums[block] back.
 // No atomics, no inter-workgroup communication: portable, no forward-progress assumptions.
@@ -19,9 +19,41 @@ struct Params {
 @group(0) @binding(2) var<uniform> params: Params;
 
 const WG: u32 = 256u;
-const PER_WG: u32 = 512u;
+const PER_THREAD: u32 = 4u;
+const PER_WG: u32 = 1024u;
 
 var<workgroup> temp: array<u32, 256>;
+var<workgroup> part: array<u32, 16>;
+var<workgroup> wg_total: u32;
+
+// Exclusive scan of one value per thread across the workgroup with 3 barriers: 16 threads
+// scan 16 values each serially, one thread scans the 16 partial sums. (A Hillis-Steele
+// scan needs 16 barriers; SwiftShader, and GPUs generally, pay per barrier.)
+fn wg_exclusive(t: u32, v: u32) -> u32 {
+  temp[t] = v;
+  workgroupBarrier();
+  if (t < 16u) {
+    var acc = 0u;
+    for (var i = 0u; i < 16u; i++) {
+      let x = temp[16u * t + i];
+      temp[16u * t + i] = acc;
+      acc += x;
+    }
+    part[t] = acc;
+  }
+  workgroupBarrier();
+  if (t == 0u) {
+    var acc = 0u;
+    for (var i = 0u; i < 16u; i++) {
+      let x = part[i];
+      part[i] = acc;
+      acc += x;
+    }
+    wg_total = acc;
+  }
+  workgroupBarrier();
+  return temp[t] + part[t / 16u];
+}
 
 @compute @workgroup_size(256)
 fn scan_blocks(@builtin(local_invocation_index) t: u32,
@@ -29,26 +61,19 @@ fn scan_blocks(@builtin(local_invocation_index) t: u32,
                @builtin(num_workgroups) nwg: vec3<u32>) {
   let b = wid.x + wid.y * nwg.x;
   let n = params.n;
-  let i0 = b * PER_WG + 2u * t;
-  var a0 = 0u;
-  var a1 = 0u;
-  if (i0 < n) { a0 = data[i0]; }
-  if (i0 + 1u < n) { a1 = data[i0 + 1u]; }
-  let s = a0 + a1;
-  temp[t] = s;
-  workgroupBarrier();
-  for (var off = 1u; off < WG; off = off << 1u) {
-    var v = temp[t];
-    if (t >= off) { v = v + temp[t - off]; }
-    workgroupBarrier();
-    temp[t] = v;
-    workgroupBarrier();
+  let i0 = b * PER_WG + PER_THREAD * t;
+  var a: array<u32, 4>;
+  var s = 0u;
+  for (var k = 0u; k < PER_THREAD; k++) {
+    if (i0 + k < n) { a[k] = data[i0 + k]; }
+    s += a[k];
   }
-  let incl = temp[t];
-  let excl = incl - s;
-  if (i0 < n) { data[i0] = excl; }
-  if (i0 + 1u < n) { data[i0 + 1u] = excl + a0; }
-  if (t == WG - 1u && b * PER_WG < n) { sums[b] = incl; }
+  var excl = wg_exclusive(t, s);
+  for (var k = 0u; k < PER_THREAD; k++) {
+    if (i0 + k < n) { data[i0 + k] = excl; }
+    excl += a[k];
+  }
+  if (t == 0u && b * PER_WG < n) { sums[b] = wg_total; }
 }
 
 @compute @workgroup_size(256)
@@ -59,7 +84,8 @@ fn add_offsets(@builtin(local_invocation_index) t: u32,
   let n = params.n;
   if (b * PER_WG >= n) { return; }
   let off = sums[b];
-  let i0 = b * PER_WG + 2u * t;
-  if (i0 < n) { data[i0] = data[i0] + off; }
-  if (i0 + 1u < n) { data[i0 + 1u] = data[i0 + 1u] + off; }
+  let i0 = b * PER_WG + PER_THREAD * t;
+  for (var k = 0u; k < PER_THREAD; k++) {
+    if (i0 + k < n) { data[i0 + k] = data[i0 + k] + off; }
+  }
 }

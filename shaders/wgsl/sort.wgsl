@@ -7,11 +7,12 @@
 //
 // One pass (shift = 0, 4, ..., 28), as PlayCanvas's portable radix sort: no decoupled
 // look-back, no one-sweep, no reliance on forward-progress guarantees between workgroups:
-//  1. histogram: each workgroup counts the 16 digits of its block of 1024 keys and writes
+//  1. histogram: each workgroup counts the 16 digits of its block of 2048 keys and writes
 //     hist[digit * num_blocks + block] (digit-major);
 //  2. an exclusive scan of hist (scan.wgsl) gives every (digit, block) its global offset;
 //  3. scatter: each workgroup ranks its keys stably within the block (a workgroup scan of
-//     per-thread digit counters, 16 bits per digit, packed in two vec4<u32>) and writes
+//     per-thread digit counters, 16 bits per digit, packed in two vec4<u32>; each thread
+//     owns 8 consecutive keys) and writes
 //     key and value to offset + rank.
 
 struct Params {
@@ -29,12 +30,14 @@ struct Params {
 @group(0) @binding(5) var<storage, read_write> hist: array<u32>;
 
 const WG: u32 = 256u;
-const PER_THREAD: u32 = 4u;
-const PER_WG: u32 = 1024u;
+const PER_THREAD: u32 = 8u;
+const PER_WG: u32 = 2048u;   // <= 65535: the packed 16-bit counters cannot overflow
 
 var<workgroup> counts: array<atomic<u32>, 16>;
 var<workgroup> lo: array<vec4<u32>, 256>;  // digits 0..7: word d / 2, half d % 2
 var<workgroup> hi: array<vec4<u32>, 256>;  // digits 8..15
+var<workgroup> part_lo: array<vec4<u32>, 16>;
+var<workgroup> part_hi: array<vec4<u32>, 16>;
 
 @compute @workgroup_size(256)
 fn histogram(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
@@ -75,8 +78,8 @@ fn scatter(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: 
            @builtin(num_workgroups) nwg: vec3<u32>) {
   let b = wid.x + wid.y * nwg.x;
   let base = b * PER_WG + t * PER_THREAD;
-  var keys: array<u32, 4>;
-  var vals: array<u32, 4>;
+  var keys: array<u32, 8>;
+  var vals: array<u32, 8>;
   var mine_lo = vec4<u32>(0u);
   var mine_hi = vec4<u32>(0u);
   for (var e = 0u; e < PER_THREAD; e++) {
@@ -89,22 +92,44 @@ fn scatter(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: 
       mine_hi += oh[1];
     }
   }
+  // exclusive scan of the threads' counters, 3 barriers: 16 threads scan 16 entries each
+  // serially, one thread scans the 16 partial sums
   lo[t] = mine_lo;
   hi[t] = mine_hi;
   workgroupBarrier();
-  for (var off = 1u; off < WG; off = off << 1u) {
-    var a = lo[t];
-    var c = hi[t];
-    if (t >= off) { a += lo[t - off]; c += hi[t - off]; }
-    workgroupBarrier();
-    lo[t] = a;
-    hi[t] = c;
-    workgroupBarrier();
+  if (t < 16u) {
+    var acc_lo = vec4<u32>(0u);
+    var acc_hi = vec4<u32>(0u);
+    for (var i = 0u; i < 16u; i++) {
+      let k = 16u * t + i;
+      let x = lo[k];
+      let y = hi[k];
+      lo[k] = acc_lo;
+      hi[k] = acc_hi;
+      acc_lo += x;
+      acc_hi += y;
+    }
+    part_lo[t] = acc_lo;
+    part_hi[t] = acc_hi;
   }
+  workgroupBarrier();
+  if (t == 0u) {
+    var acc_lo = vec4<u32>(0u);
+    var acc_hi = vec4<u32>(0u);
+    for (var i = 0u; i < 16u; i++) {
+      let x = part_lo[i];
+      let y = part_hi[i];
+      part_lo[i] = acc_lo;
+      part_hi[i] = acc_hi;
+      acc_lo += x;
+      acc_hi += y;
+    }
+  }
+  workgroupBarrier();
   if (b >= P.num_blocks) { return; }
   // exclusive counters: keys of earlier threads in this block, per digit
-  var run_lo = lo[t] - mine_lo;
-  var run_hi = hi[t] - mine_hi;
+  var run_lo = lo[t] + part_lo[t / 16u];
+  var run_hi = hi[t] + part_hi[t / 16u];
   for (var e = 0u; e < PER_THREAD; e++) {
     let i = base + e;
     if (i < P.n) {

@@ -216,6 +216,7 @@ export class SplatPipeline {
     if (width !== undefined && height !== undefined && (cam.width !== width || cam.height !== height)) {
       cam = resized(cam, width, height);
     }
+    this.lastCamera = cam;
     return cam;
   }
 
@@ -375,14 +376,15 @@ export class SplatPipeline {
   }
 
   /** GPU time per frame of each stage, ms: each stage is recorded nFrames times into one
-   *  submission and timed with queue.onSubmittedWorkDone() (rAF is capped here). Stages:
+   *  submission and timed with queue.onSubmittedWorkDone() (rAF is capped here). The camera
+   *  defaults to the last one rendered or captured. Stages:
    *  reassemble (of the last uploaded frame), preprocess, sort, draw (splats + composite),
    *  frame (preprocess + sort + draw). */
   timeStages(nFrames = 10, camera = null, width, height) {
     return this._enqueue(async () => {
       if (!this.reasm.mode) throw new Error('timeStages: no frame uploaded');
-      const cam = camera ? this._camera(camera, width, height)
-        : this._camera({ rotation: [1, 0, 0, 0], center: [0, 1, 3], fov: [0.8, 0.8], width: 512, height: 512 });
+      const cam = camera ? this._camera(camera, width, height) : this.lastCamera
+        ?? this._camera({ rotation: [0, 0, 1, 0], center: [0, 1, 3], fov: [0.8, 0.8], width: 512, height: 512 });
       const dev = this.device;
       const t = this.drawer.target(cam.width, cam.height, 'bench');
       const out = dev.createTexture({ size: [cam.width, cam.height], format: 'rgba8unorm', usage: GPUTextureUsage.RENDER_ATTACHMENT });

@@ -9,7 +9,7 @@ import {
 export const CODE_WORDS = 6; // u32 per Gaussian in the codes buffer
 export const GAUSS_VEC4 = 4; // vec4<f32> per Gaussian in the float buffer
 export const GAUSS_BYTES = GAUSS_VEC4 * 16;
-const PX_PER_WG = 1024;
+const PX_PER_WG = 2048;
 const X_SPAN = 65279;
 const YZ_SPAN = 65535;
 const f32 = Math.fround;

@@ -1,7 +1,7 @@
 // Multi-level exclusive scan of a u32 storage buffer (shaders/wgsl/scan.wgsl).
 import { bindGroup, createBuffer, createShaderModule, dispatch, layout, STORAGE, UNIFORM } from './util.js';
 
-export const SCAN_BLOCK = 512;
+export const SCAN_BLOCK = 1024;
 
 export class Scanner {
   /** Scans `data` (a GPUBuffer of >= capacity u32) in place. Level buffers are sized for

@@ -4,7 +4,7 @@
 import { Scanner } from './scan.js';
 import { bindGroup, createBuffer, createShaderModule, dispatch, layout, STORAGE, UNIFORM } from './util.js';
 
-const PER_WG = 1024;
+const PER_WG = 2048;
 const BITS = 4;
 const PASSES = 32 / BITS;
 
