@@ -284,6 +284,11 @@ class ServerDecoder:
     def running(self) -> bool:
         return not self._stopped
 
+    @property
+    def backlog(self) -> int:
+        """Source frames waiting to be decoded."""
+        return sum(1 for i in list(self._inq) if isinstance(i, Item))
+
     def rates(self) -> tuple[float, float]:
         """Decoded output (frames per second, bits per second) over the last few seconds."""
         now = time.monotonic()
@@ -300,7 +305,7 @@ class ServerDecoder:
             "stream": self.source.id, "viewers": len(self.fanout.viewers), "running": self.running,
             "frames_in": self.frames_in, "frames_decoded": self.frames_decoded,
             "frames_published": self.frames_published, "frames_dropped": self.frames_dropped,
-            "gops_dropped": self.gops_dropped, "backlog": sum(1 for i in list(self._inq) if isinstance(i, Item)),
+            "gops_dropped": self.gops_dropped, "backlog": self.backlog,
             "output_fps": round(fps, 2), "output_bitrate_bps": round(bps), "bytes_out": self.bytes_out,
             "ms_per_frame": {"decode": round(1e3 * self.decode_s / n, 2), "pack": round(1e3 * self.pack_s / n, 2),
                              "compress": round(1e3 * self.compress_s / n, 2)},

@@ -28,6 +28,7 @@ from typing import AsyncIterator, Iterable, Iterator
 import aioice.ice
 from aiortc import RTCConfiguration, RTCPeerConnection, RTCSessionDescription
 
+from ..format.records import DEFAULT_MAX_PAYLOAD, ENVELOPE_SIZE
 from .ws_client import DEFAULT_MAX_QUEUE, ClientStats, RecordQueue, _ThreadedIterator
 
 # ---- chunking (docs/FORMAT.md section 5.2) --------------------------------------------
@@ -63,7 +64,7 @@ class ChunkAssembler:
     A chunk of a different record id before the current record is complete discards the
     partial record (counted in ``discarded``) and starts the new one at its chunk 0."""
 
-    def __init__(self, max_record_bytes: int = 64 << 20):
+    def __init__(self, max_record_bytes: int = DEFAULT_MAX_PAYLOAD + ENVELOPE_SIZE):
         self.max_record_bytes = max_record_bytes
         self._id: int | None = None
         self._parts: list[bytes] = []
@@ -152,8 +153,10 @@ class SignalingError(ConnectionError):
 
 def _post_json(url: str, body: dict, timeout: float) -> dict:
     req = urllib.request.Request(url, json.dumps(body).encode(), {"Content-Type": "application/json"}, method="POST")
+    # A loopback server is never reached through an HTTP proxy from the environment.
+    handlers = [urllib.request.ProxyHandler({})] if _is_loopback(urlsplit(url).hostname or "") else []
     try:
-        with urllib.request.urlopen(req, timeout=timeout) as r:
+        with urllib.request.build_opener(*handlers).open(req, timeout=timeout) as r:
             return json.loads(r.read())
     except urllib.error.HTTPError as e:
         try:
@@ -171,12 +174,14 @@ def client_hosts(base_url: str, hosts: "str | Iterable[str] | None" = None) -> "
     env = os.environ.get(ENV_HOSTS)
     if env:
         return env
-    host = urlsplit(base_url).hostname or ""
+    return ["127.0.0.1"] if _is_loopback(urlsplit(base_url).hostname or "") else "*"
+
+
+def _is_loopback(host: str) -> bool:
     try:
-        loop = host == "localhost" or ipaddress.ip_address(host).is_loopback
+        return host == "localhost" or ipaddress.ip_address(host.strip("[]")).is_loopback
     except ValueError:
-        loop = False
-    return ["127.0.0.1"] if loop else "*"
+        return False
 
 
 async def connect(base_url: str, stream: str, *, decoded: bool = False, timeout: float = 15.0,
