@@ -24,12 +24,37 @@ import numpy as np
 import pytest
 
 from tests.browser_support import (  # noqa: F401  (fixtures)
-    browser, png_from_data_url, run_js, save_artifact,
+    png_from_data_url, run_js, save_artifact,
 )
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(300)]
 
 GOLDEN = Path(__file__).resolve().parent / "golden"
+
+
+# ---- one Playwright per process ---------------------------------------------------------------
+# tests/browser_support.py's `browser` fixture is session-scoped per importing module, and a
+# second sync Playwright in one process fails ("Sync API inside the asyncio loop"). So these
+# tests reuse a Browser that another module already started, or start one for this module
+# and close it at the module's end.
+@pytest.fixture(scope="module")
+def browser():
+    import gc
+
+    from tests.browser_support import Browser, launch_browser
+
+    for o in gc.get_objects():
+        try:
+            if isinstance(o, Browser) and o.browser.is_connected():
+                yield o
+                return
+        except Exception:  # noqa: BLE001 - a half-closed Browser
+            continue
+    b = launch_browser()
+    try:
+        yield b
+    finally:
+        b.close()
 VIEWPORT = (240, 180)
 
 
@@ -280,7 +305,7 @@ def test_server_gone_then_back(new_page, tmp_path, monkeypatch):
 
 # ---- WebRTC data channel (?transport=webrtc) ---------------------------------------------------
 @pytest.fixture(scope="module")
-def netns_webrtc(tmp_path_factory):
+def netns_webrtc(browser, tmp_path_factory):
     """Headless Chromium in a private network namespace joined to this one by a veth pair
     the fixture makes (design notes section 8: Chromium offers no loopback candidates), and
     the server bound to the host end of the pair, its ICE restricted to that address. All
@@ -293,7 +318,7 @@ def netns_webrtc(tmp_path_factory):
 
     from server.app import create_app
     from server.config import ServerConfig
-    from tests.browser_support import Browser, require_chromium
+    from tests.browser_support import CHROMIUM_FLAGS, Browser, require_chromium
     from tests.server_fixtures import free_port
 
     chromium = require_chromium()
@@ -334,12 +359,23 @@ def netns_webrtc(tmp_path_factory):
         wrapper.chmod(0o755)
         origin = f"http://{host_ip}:{port}"
         # not loopback, so not a secure context by itself: WebGPU and WebCodecs need one
-        browser_ = Browser(str(wrapper), extra_flags=["--disable-features=WebRtcHideLocalIpsWithMdns",
-                                                      f"--unsafely-treat-insecure-origin-as-secure={origin}"])
+        # a second Chromium from the same Playwright (one sync Playwright per process)
+        browser_ = Browser.__new__(Browser)
+        browser_._pw = browser._pw
+        browser_.contexts = []
+        browser_.browser = browser._pw.chromium.launch(
+            executable_path=str(wrapper), headless=True,
+            args=CHROMIUM_FLAGS + ["--disable-features=WebRtcHideLocalIpsWithMdns",
+                                   f"--unsafely-treat-insecure-origin-as-secure={origin}"])
         yield browser_, origin
     finally:
         if browser_ is not None:
-            browser_.close()
+            for c in browser_.contexts:
+                try:
+                    c.close()
+                except Exception:  # noqa: BLE001
+                    pass
+            browser_.browser.close()
         if server is not None:
             server.should_exit = True
             thread.join(10)
