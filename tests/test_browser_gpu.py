@@ -556,3 +556,35 @@ def test_render_to_canvas_and_time_stages(gpu_page, static_server):
     print("stage times (ms/frame, SwiftShader):", {k: round(t[k], 2) for k in ("reassemble", "preprocess", "sort", "draw", "frame")})
     errors = [m for m in gpu_page.tele360_log if "error" in m.lower() and "404" not in m]
     assert not errors, errors
+
+
+def test_render_real_3dgs_scene_matches_python(gpu_page, static_server, shared_assets):
+    """A real trained scene (../shared/assets/donut_3dgs.ply, 45,624 Gaussians) packed into
+    one 256 x 192 map, quantized, reassembled and drawn by both viewers."""
+    from viewer_py.format.ply import read_ply
+
+    g = read_ply(shared_assets / "donut_3dgs.ply")
+    n, h, w = 1, 192, 256
+    mask = np.zeros(n * h * w, bool)
+    mask[: len(g)] = True
+    mask = mask.reshape(n, h, w)
+    ranges = compute_ranges(g.positions, np.log(g.scales))
+    codes = quantize(g.positions, g.scales, g.rotations, g.colors, g.opacities, ranges)
+    msb, lsb = pack(codes, mask, True)
+    planes = np.ascontiguousarray(np.moveaxis(lsb, -1, 0))
+    center = (g.positions.min(0) + g.positions.max(0)) / 2
+    cam = Camera.look_at(center + np.array([0.05, -0.25, 0.2]), center, up=(0, 0, 1), fov_y=math.radians(45),
+                         width=128, height=128)
+    bg = (1.0, 1.0, 1.0)
+    ref, m = _python_render(msb, planes, n, True, ranges, cam, bg)
+    out = run_js(gpu_page, JS_PIPELINE_PLANES + JS_CAPTURE,
+                 planes_args(static_server, "donut", msb, planes, n, h, w, True, ranges=ranges, cam=cam.to_json(),
+                             bg=list(bg)))
+    img = png_from_data_url(out["url"])
+    save_artifact("browser_gpu_donut.png", img)
+    save_artifact("python_gl_donut.png", ref)
+    assert out["count"] == m == len(g)
+    p = psnr(img, ref)
+    print(f"PSNR browser vs Python (donut, {m} Gaussians): {p:.1f} dB")
+    assert p >= 35, p
+    assert (img != 255).any(axis=2).mean() > 0.2  # the donut fills a good part of the view
