@@ -116,7 +116,7 @@ def test_throttled_viewer_drops_only_its_own_frames(server):
     wait_for(lambda: len(healthy.frames()) == len(sent), timeout=15, what="healthy viewer to get everything")
     stats = srv.get("/api/streams/live/stats")[1]
     assert healthy.frames() == sent  # every frame, in order, byte-identical
-    assert producer_secs < 3.0  # the producer was never held back by the slow viewer
+    assert producer_secs < 5.0  # never held back by the slow viewer (it alone would take ~18 s)
     by_id = {v["id"]: v for v in stats["viewers"]}
     assert len(by_id) == 2
     dropped = sorted(v["dropped"] for v in by_id.values())

@@ -14,7 +14,6 @@ DEFAULT_PORT = 8360
 def register(sub) -> None:
     p = sub.add_parser(
         "serve", help="run the Tele360 server (demo stream, ingest, viewers, recordings)",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
         description="Run the Tele360 Live server: the browser viewer at /view/STREAM, viewer WebSockets at "
                     "/ws/STREAM, producer ingest at /ingest/STREAM, the JSON API at /api (docs at /docs). "
                     "Environment: TELE360_INGEST_TOKEN, TELE360_DATA_DIR, TELE360_HOST, TELE360_PORT, "
@@ -28,11 +27,11 @@ def register(sub) -> None:
                    help="serve a .t360 recording as the stream named after the file (repeatable)")
     p.add_argument("--once", action="store_true", help="play --recording files once instead of looping")
     p.add_argument("--no-demo", action="store_true", help="do not serve the built-in synthetic demo stream")
-    p.add_argument("--demo-profile", default="default", help="synthetic performer profile of the demo (tiny, default, paper)")
-    p.add_argument("--demo-frames", type=int, default=90, help="frames in the demo loop (90 = 3 s at 30 fps)")
+    p.add_argument("--demo-profile", default="default", help="synthetic performer profile of the demo: tiny, default, paper (default: %(default)s)")
+    p.add_argument("--demo-frames", type=int, default=90, help="frames in the demo loop (default: %(default)s = 3 s at 30 fps)")
     p.add_argument("--demo-codec", choices=("hevc", "vp9"), default="hevc",
-                   help="demo codec; vp9 decodes in browsers without HEVC (WebCodecs)")
-    p.add_argument("--demo-qp", type=int, default=28, help="demo LSB QP (0 = lossless)")
+                   help="demo codec (default: %(default)s); vp9 decodes in browsers without HEVC (WebCodecs)")
+    p.add_argument("--demo-qp", type=int, default=28, help="demo LSB QP, 0 = lossless (default: %(default)s)")
     p.add_argument("--ingest-token", default=None,
                    help="bearer token producers must send (default $TELE360_INGEST_TOKEN); enables ingest")
     p.add_argument("--insecure-local-ingest", action="store_true",
@@ -41,21 +40,20 @@ def register(sub) -> None:
                    help="require /ingest: refuse to start unless a token is set (or --insecure-local-ingest)")
     p.add_argument("--no-ingest", action="store_true", help="disable /ingest even when a token is set")
     p.add_argument("--record", action="store_true", help="record every ingest stream into DATA_DIR/recordings")
-    p.add_argument("--max-record-mb", type=float, default=64.0, help="largest record (payload) accepted, MiB")
-    p.add_argument("--max-viewers", type=int, default=64, help="viewers per stream (more get close code 1013)")
+    p.add_argument("--max-record-mb", type=float, default=64.0, help="largest record (payload) accepted, MiB (default: %(default)s)")
+    p.add_argument("--max-viewers", type=int, default=64, help="viewers per stream; more get close code 1013 (default: %(default)s)")
     p.add_argument("--queue-frames", type=int, default=90,
-                   help="per-viewer queue length in frames; on overflow a viewer skips to the next keyframe")
+                   help="per-viewer queue length in frames; on overflow a viewer skips to the next keyframe (default: %(default)s)")
     p.add_argument("--allowed-origin", action="append", default=None, metavar="ORIGIN",
                    help="extra origin (scheme://host[:port]) allowed to open WebSockets, or '*' (repeatable); "
                         "the server's own origin and localhost are always allowed")
     p.add_argument("--local-only", action="store_true", help="refuse to bind anything but loopback")
-    p.add_argument("--log-format", choices=("kv", "json"), default="kv", help="log lines as key=value or JSON")
+    p.add_argument("--log-format", choices=("kv", "json"), default="kv", help="log lines as key=value or JSON (default: %(default)s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar while the demo encodes (log lines only)")
     p.set_defaults(handler=cmd_serve)
 
     q = sub.add_parser(
         "push", help="replay a recording to a server as a live producer",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
         description="Send a .t360 recording to a server's ingest endpoint at the recording's frame rate, as a "
                     "live producer would. The server's refusals (bad records) are printed; the push goes on.")
     q.add_argument("recording", type=Path, help=".t360 recording to send")
