@@ -550,6 +550,15 @@ def test_pages_render(server):
     cfg = json.loads(html.split('id="tele360-config">', 1)[1].split("</script>", 1)[0])
     assert cfg["stream"] == "live" and cfg["ws"] == "/ws/live" and cfg["header"]["views"] == 2
     assert srv.get("/view/nosuch")[0] == 404
+    import urllib.request
+
+    opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))
+    for rel, url, ctype in (("web/main.js", "/static/web/main.js", "javascript"),
+                            ("shaders/glsl/splat.vert", "/static/shaders/glsl/splat.vert", "text/plain")):
+        if (ROOT / rel).is_file():
+            with opener.open(srv.http + url, timeout=10) as r:
+                assert r.status == 200 and ctype in r.headers["content-type"]
+                assert r.read() == (ROOT / rel).read_bytes()
 
 
 def test_push_cli(server, tmp_path):
