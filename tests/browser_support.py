@@ -215,8 +215,11 @@ def static_server():
     s.close()
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def browser():
+    # Module scope, not session: Playwright's sync API keeps an event loop running in the
+    # main thread while it is started, which breaks every later test that calls
+    # asyncio.run() (the server and WebRTC tests) and any second sync_playwright().
     b = launch_browser()
     yield b
     b.close()
