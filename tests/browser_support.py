@@ -215,14 +215,38 @@ def static_server():
     s.close()
 
 
+# One Playwright (and one Chromium) per process: a second sync_playwright() while one runs
+# fails ("Sync API inside the asyncio loop"), and a running one breaks later asyncio.run()
+# calls (the server and WebRTC tests). Every module's `browser` fixture shares this one,
+# reference-counted, and the last release stops Playwright.
+_SHARED: dict = {"browser": None, "refs": 0}
+
+
+def acquire_browser() -> Browser:
+    b = _SHARED["browser"]
+    if b is None or not b.browser.is_connected():
+        b = _SHARED["browser"] = launch_browser()
+        _SHARED["refs"] = 0
+    _SHARED["refs"] += 1
+    return b
+
+
+def release_browser(b: Browser) -> None:
+    if _SHARED["browser"] is not b:
+        return
+    _SHARED["refs"] -= 1
+    if _SHARED["refs"] <= 0:
+        _SHARED["browser"] = None
+        _SHARED["refs"] = 0
+        b.close()
+
+
 @pytest.fixture(scope="module")
 def browser():
-    # Module scope, not session: Playwright's sync API keeps an event loop running in the
-    # main thread while it is started, which breaks every later test that calls
-    # asyncio.run() (the server and WebRTC tests) and any second sync_playwright().
-    b = launch_browser()
+    """Module scope (see above): Playwright stops between modules that use it."""
+    b = acquire_browser()
     yield b
-    b.close()
+    release_browser(b)
 
 
 @pytest.fixture
@@ -314,6 +338,6 @@ def save_artifact(name: str, data: bytes | np.ndarray) -> Path:
 
 __all__ = [
     "ARTIFACTS", "BLANK_PATH", "CHROMIUM_FLAGS", "JSError", "JS_B64", "REPO_ROOT", "StaticServer", "Browser",
-    "b64", "browser", "chromium_path", "gpu_page", "launch_browser", "page", "png_bytes_from_data_url",
+    "acquire_browser", "release_browser", "b64", "browser", "chromium_path", "gpu_page", "launch_browser", "page", "png_bytes_from_data_url",
     "png_from_data_url", "require_chromium", "run_js", "save_artifact", "static_server", "webgpu_info",
 ]
