@@ -215,6 +215,22 @@ def test_camera_api_and_snapshot_button(new_page, rec_server):
     no_page_errors(page)
 
 
+def test_lost_gpu_device_is_replaced_once(new_page, rec_server):
+    """?present=canvas in headless Chromium: the WebGPU canvas present loses the device; the
+    viewer makes a new one, draws through the read-back path and keeps showing frames."""
+    page = new_page()
+    page.goto(f"{rec_server.http}/view/tiny_vp9?present=canvas")
+    page.wait_for_function("window.tele360 && window.tele360.state.notices.some((n) => n.kind === 'gpu-recovered')",
+                           timeout=60000)
+    shown = state(page)["framesShown"]
+    wait_shown(page, shown + 3)
+    s = state(page)
+    assert s["present"] == "readback" and s["message"] is None, s
+    assert "device was lost" in notices(page)["gpu-recovered"]
+    img = png_from_data_url(run_js(page, "return await window.tele360.capture();"))
+    assert (img.max(axis=2) > 8).mean() > 0.02
+
+
 # ---- clear messages -------------------------------------------------------------------------
 def test_webgpu_missing_message(new_page, rec_server):
     page = new_page(init_script="delete Navigator.prototype.gpu; delete navigator.gpu;")

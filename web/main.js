@@ -13,13 +13,15 @@
 //
 // URL parameters: stream=ID, transport=ws|webrtc, decoded=1 (server-decoded from the start),
 // worker=0 (decode on the main thread), camera=orbit:AZ,EL,DIST | view:I | camera JSON,
-// bg=#rrggbb.
+// bg=#rrggbb, present=canvas|readback (WebGPU canvas, or offscreen render + 2D canvas; the
+// default is readback in headless Chromium, whose WebGPU canvas present loses the device),
+// offer=PATH (WebRTC signaling endpoint, default /offer).
 //
 // window.tele360 (for tests and people, e.g. from the console):
 //   state            {frameIndex, framesShown, framesReceived, framesDropped, gaussians,
 //                     mode: 'webcodecs'|'server-decoded', transport: 'ws'|'webrtc',
 //                     connection, header, codec, message: {kind,title,text}|null, notices,
-//                     held, fps, gaps, recordErrors, reconnects, ...}
+//                     held, fps, gaps, recordErrors, reconnects, present, ...}
 //   capture(opts?)   Promise<PNG data URL>: renders offscreen (canvas size by default);
 //                    opts: a camera (JSON or "orbit:..."/"view:I") or {camera, width, height}
 //   setCamera(spec), getCamera()     camera JSON / "orbit:AZ,EL,DIST" / "view:I" / "default"

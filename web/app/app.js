@@ -144,8 +144,9 @@ export class ViewerApp {
     this.lastFrame = null;
     this.deviceRecoveries = 0;
     // "canvas": the pipeline draws into the WebGPU canvas. "readback": it renders offscreen
-    // and the pixels are put into a 2D canvas (headless Chromium loses the device on any
-    // WebGPU canvas present, so it starts in this mode; ?present= overrides).
+    // and puts the pixels into the canvas's 2D context (the pipeline's present: "2d";
+    // headless Chromium loses the device on any WebGPU canvas present, so it starts in this
+    // mode; ?present=canvas|readback overrides).
     this.present = config.present || (/HeadlessChrome/.test(navigator.userAgent) ? "readback" : "canvas");
     this.state.present = this.present;
   }
@@ -237,19 +238,30 @@ export class ViewerApp {
     const wasCanvas = this.present === "canvas";
     this.present = "readback";
     this.state.present = this.present;
-    this.notice("gpu", `The GPU device was lost (${why}). Restarted the GPU pipeline` +
-      (wasCanvas ? ", drawing through an offscreen read-back (slower)." : "."));
     this.pipeline = null;
     this.pipelineKey = "";
     this.pipelinePromise = null;
     this.gpuChain = Promise.resolve();
     if (wasCanvas) this.replaceCanvas();
-    try {
-      await this.createGpuDevice();
-    } catch (e) {
-      this.fatal("error", "The GPU device was lost", `${why}; a new one could not be created: ${errText(e)}`);
+    // The GPU process may be restarting: try a few times before giving up.
+    let lastErr = null;
+    for (const waitMs of [0, 300, 1000, 2500]) {
+      if (waitMs) await new Promise((r) => setTimeout(r, waitMs));
+      try {
+        await this.createGpuDevice();
+        lastErr = null;
+        break;
+      } catch (e) {
+        lastErr = e;
+      }
+    }
+    if (lastErr) {
+      this.fatal("error", "The GPU device was lost", `${why}; a new one could not be created: ${errText(lastErr)}`);
       return;
     }
+    this.notice("gpu", null); // the old pipeline's "device lost" message
+    this.notice("gpu-recovered", `The GPU device was lost (${why}). Restarted the GPU pipeline` +
+      (wasCanvas ? ", drawing through an offscreen read-back (slower)." : "."));
     if (this.state.header) {
       if (!this.latest && this.lastFrame) this.latest = this.lastFrame;
       this.ensurePipeline(this.state.header);
@@ -265,7 +277,6 @@ export class ViewerApp {
     old.replaceWith(c);
     this.canvas = c;
     this.ui.canvas = c;
-    this.ctx2d = null;
     this.cam.attach(c, () => this.requestRender());
     if (this.resizeObserver) {
       this.resizeObserver.disconnect();
@@ -432,7 +443,7 @@ export class ViewerApp {
         try { old.destroy(); } catch (_) { /* already gone */ }
       }
       const p = await this.createPipeline({
-        device: this.device, canvas: this.present === "canvas" ? this.canvas : null, views: h.views, tileWidth: h.tile_width,
+        device: this.device, canvas: this.canvas, present: this.present === "canvas" ? "webgpu" : "2d", views: h.views, tileWidth: h.tile_width,
         tileHeight: h.tile_height, fold: h.fold, background: this.config.background,
         shaderBase: this.config.shaders ? new URL(this.config.shaders, location.href).href : undefined,
         onMessage: (text) => this.notice("gpu", text),
@@ -516,24 +527,9 @@ export class ViewerApp {
   }
 
   async draw(p, cam) {
-    if (this.present === "canvas") {
-      p.render(cam);
-      return;
-    }
-    const w = this.canvas.width;
-    const h = this.canvas.height;
-    if (!this.ctx2d) this.ctx2d = this.canvas.getContext("2d");
-    if (typeof p.capturePixels === "function") {
-      const { width, height, rgba } = await p.capturePixels(cam, w, h);
-      if (this.canvas.width === width && this.canvas.height === height) {
-        this.ctx2d.putImageData(new ImageData(new Uint8ClampedArray(rgba.buffer, rgba.byteOffset, rgba.length), width, height), 0, 0);
-      }
-    } else {
-      const img = new Image();
-      img.src = await p.capture(cam, w, h);
-      await img.decode();
-      this.ctx2d.drawImage(img, 0, 0);
-    }
+    // present "2d" (read-back mode): the pipeline renders offscreen and puts the pixels
+    // into the canvas's 2D context itself.
+    p.render(cam);
   }
 
   resolveWaiters(meta) {
