@@ -185,15 +185,18 @@ async def _channel_one_process(size: int, seconds: float) -> dict:
     chb.on("message", on_msg)
     msg = os.urandom(size)
     t0 = time.perf_counter()
+    c0 = time.process_time()
     n, sent, _ = await _send_for(ch, [msg], seconds)
     # drain: wait until everything sent arrived
     while got["msgs"] < n and time.perf_counter() - t0 < seconds + 30:
         await asyncio.sleep(0.01)
     dt = got["t_last"] - t0
+    cpu = time.process_time() - c0
     await a.close()
     await b.close()
     return {"message_bytes": size, "mbit_s": round(got["bytes"] * 8 / dt / 1e6, 1), "messages": got["msgs"],
-            "seconds": round(dt, 2)}
+            "seconds": round(dt, 2), "cpu_s": round(cpu, 2),
+            "mbit_per_cpu_s": round(got["bytes"] * 8 / max(cpu, 1e-9) / 1e6, 1)}
 
 
 def _child_sender(conn, size: int, seconds: float):
@@ -213,8 +216,9 @@ def _child_sender(conn, size: int, seconds: float):
         ans = await asyncio.get_running_loop().run_in_executor(None, conn.recv)
         await pc.setRemoteDescription(RTCSessionDescription(**ans))
         await asyncio.wait_for(opened.wait(), 20)
+        c0 = time.process_time()
         n, sent, dt = await _send_for(ch, [os.urandom(size)], seconds)
-        conn.send({"n": n, "sent": sent})
+        conn.send({"n": n, "sent": sent, "cpu": time.process_time() - c0})
         await asyncio.get_running_loop().run_in_executor(None, conn.recv)  # receiver done
         await pc.close()
 
@@ -247,6 +251,7 @@ async def _channel_two_processes(size: int, seconds: float) -> dict:
             got["t_last"] = now
 
     pc.on("datachannel", on_dc)
+    c0 = time.process_time()
     await pc.setRemoteDescription(RTCSessionDescription(**offer))
     await pc.setLocalDescription(await pc.createAnswer())
     parent.send({"sdp": pc.localDescription.sdp, "type": "answer"})
@@ -254,12 +259,16 @@ async def _channel_two_processes(size: int, seconds: float) -> dict:
     t_end = time.perf_counter() + 30
     while got["msgs"] < done["n"] and time.perf_counter() < t_end:
         await asyncio.sleep(0.01)
+    cpu_recv = time.process_time() - c0
     parent.send("ok")
     dt = got["t_last"] - (got["t0"] or got["t_last"])
     await pc.close()
     proc.join(10)
     return {"message_bytes": size, "mbit_s": round(got["bytes"] * 8 / max(dt, 1e-9) / 1e6, 1),
-            "messages": got["msgs"], "seconds": round(dt, 2)}
+            "messages": got["msgs"], "seconds": round(dt, 2), "cpu_s_sender": round(done["cpu"], 2),
+            "cpu_s_receiver": round(cpu_recv, 2),
+            "mbit_per_cpu_s_sender": round(got["bytes"] * 8 / max(done["cpu"], 1e-9) / 1e6, 1),
+            "mbit_per_cpu_s_receiver": round(got["bytes"] * 8 / max(cpu_recv, 1e-9) / 1e6, 1)}
 
 
 def section_channel(seconds: float) -> dict:
@@ -291,6 +300,7 @@ async def _records_max(raws: list[bytes], seconds: float) -> dict:
 
     chb.on("message", on_msg)
     t0 = time.perf_counter()
+    c0 = time.process_time()
     sent_records = 0
     rid = 0
     while time.perf_counter() - t0 < seconds:
@@ -301,10 +311,13 @@ async def _records_max(raws: list[bytes], seconds: float) -> dict:
     while got["records"] < sent_records and time.perf_counter() - t0 < seconds + 30:
         await asyncio.sleep(0.01)
     dt = got["t_last"] - t0
+    cpu = time.process_time() - c0
     await a.close()
     await b.close()
     return {"records": got["records"], "record_kb_mean": round(got["bytes"] / max(got["records"], 1) / 1e3, 1),
-            "records_per_s": round(got["records"] / dt, 1), "mbit_s": round(got["bytes"] * 8 / dt / 1e6, 1)}
+            "records_per_s": round(got["records"] / dt, 1), "mbit_s": round(got["bytes"] * 8 / dt / 1e6, 1),
+            "cpu_s": round(cpu, 2), "records_per_cpu_s": round(got["records"] / max(cpu, 1e-9), 1),
+            "mbit_per_cpu_s": round(got["bytes"] * 8 / max(cpu, 1e-9) / 1e6, 1)}
 
 
 def section_records(cache: Path, seconds: float) -> dict:
@@ -317,7 +330,18 @@ def section_records(cache: Path, seconds: float) -> dict:
     return res
 
 
-# ---- through the real server ------------------------------------------------------------------
+# ---- through the real server ----
+CLK = os.sysconf("SC_CLK_TCK")
+
+
+def cpu_seconds(pid: int) -> float:
+    """utime + stime of a process (all its threads), seconds."""
+    with open(f"/proc/{pid}/stat") as f:
+        parts = f.read().rsplit(")", 1)[1].split()
+    return (int(parts[11]) + int(parts[12])) / CLK
+
+
+# ------------------------------------------------------------------
 def start_server(rec: Path, data_dir: Path):
     env = dict(os.environ, TELE360_WEBRTC_HOSTS="127.0.0.1")
     proc = subprocess.Popen(
@@ -388,7 +412,12 @@ def section_server(cache: Path, seconds: float) -> dict:
             "webrtc_decoded": lambda: webrtc_records(f"http://127.0.0.1:{port}", stream, decoded=True),
         }
         for name, factory in cases.items():
+            s0, c0 = cpu_seconds(proc.pid), time.process_time()
+            t0 = time.perf_counter()
             res[name] = asyncio.run(_view(factory, 2.0, seconds))
+            wall = time.perf_counter() - t0
+            res[name]["server_cores"] = round((cpu_seconds(proc.pid) - s0) / wall, 2)
+            res[name]["client_cores"] = round((time.process_time() - c0) / wall, 2)
             log(f"server {name}: {res[name]}")
     finally:
         proc.terminate()
@@ -514,6 +543,7 @@ async def _decoder_run(header, raws, seconds: float, live: bool) -> dict:
 
     task = asyncio.ensure_future(consume())
     t0 = time.perf_counter()
+    c0 = time.process_time()
     i = 0
     loops = 0
     fed = 0
@@ -538,13 +568,15 @@ async def _decoder_run(header, raws, seconds: float, live: bool) -> dict:
     await task
     st = dec.stats()
     dt = time.perf_counter() - t0
+    cpu = time.process_time() - c0
     viewer.stream.unsubscribe(viewer)
     return {"mode": "live 30 fps" if live else "as fast as it decodes", "fed": fed,
             "frames_out": out["frames"], "fps_out": round(out["frames"] / dt, 1),
             "mbit_s_out": round(out["bytes"] * 8 / dt / 1e6, 1),
             "frames_dropped": st["frames_dropped"], "gops_dropped": st["gops_dropped"],
             "latency_ms_p50": pct(out["lat"], 50), "latency_ms_p95": pct(out["lat"], 95),
-            "ms_per_frame": st["ms_per_frame"]}
+            "ms_per_frame": st["ms_per_frame"], "cores_used": round(cpu / dt, 2),
+            "cpu_ms_per_frame_out": round(1e3 * cpu / max(out["frames"], 1), 1)}
 
 
 def section_decoder(cache: Path, profiles: list[str], seconds: float) -> dict:

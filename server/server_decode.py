@@ -42,12 +42,13 @@ from typing import Any
 
 from viewer_py.codec.decoder import StreamDecoder
 from viewer_py.decode.reassemble import planes_to_decoded_record
-from viewer_py.format.records import DecodedRecord, FrameRecord, RecordError, StreamHeader, parse_record
+from viewer_py.format.records import DecodedRecord, FrameRecord, StreamHeader, parse_record
 
 from .hub import Hub, Item, Stream, Viewer
 
 log = logging.getLogger(__name__)
 
+DECODED_QUEUE_MIN = 30  # frames; see subscribe_decoded
 ZLIB_LEVEL = 1  # level 1: ~2x smaller than raw for ~40 ms per 2 MB frame (default profile)
 
 
@@ -223,7 +224,7 @@ class ServerDecoder:
                 self.decode_s += t1 - t0
                 self.pack_s += t2 - t1
                 self.frames_decoded += len(out)
-            except (RecordError, RuntimeError, ValueError) as e:
+            except Exception as e:  # noqa: BLE001 - a bad record must not kill the decoder
                 # A broken access unit: resynchronise at the next keyframe.
                 self._error(f"frame {item.frame_index}: {e}")
                 dec.reset()
@@ -242,7 +243,11 @@ class ServerDecoder:
                 continue
             rec, ingest_ns = job
             t0 = time.perf_counter()
-            data = rec.to_bytes(compress=True, level=ZLIB_LEVEL)
+            try:
+                data = rec.to_bytes(compress=True, level=ZLIB_LEVEL)
+            except Exception as e:  # noqa: BLE001
+                self._error(f"frame {rec.frame_index}: packing failed: {e}")
+                continue
             self.compress_s += time.perf_counter() - t0
             self.bytes_out += len(data)
             self._recent.append((time.monotonic(), len(data)))
@@ -287,7 +292,8 @@ class ServerDecoder:
     @property
     def backlog(self) -> int:
         """Source frames waiting to be decoded."""
-        return sum(1 for i in list(self._inq) if isinstance(i, Item))
+        with self._cond:
+            return sum(1 for i in self._inq if isinstance(i, Item))
 
     def rates(self) -> tuple[float, float]:
         """Decoded output (frames per second, bits per second) over the last few seconds."""
@@ -380,6 +386,10 @@ async def subscribe_decoded(app_state_or_hub: Any, stream: "Stream | str", maxsi
     if source is None:
         raise KeyError(f"no stream {stream!r}")
     dec = registry(hub).get_or_start(source)
+    # Decoded records are large (~1 MB at the default profile, ~5 MB at paper): a viewer's
+    # queue holds at most two GOPs of them (a late joiner's replay, one GOP, still fits).
+    cap = max(2 * int(source.header.gop), DECODED_QUEUE_MIN)
+    maxsize = min(maxsize or dec.fanout.queue_frames, cap)
     return dec.fanout.subscribe(transport=transport, maxsize=maxsize, decoded=True)
 
 

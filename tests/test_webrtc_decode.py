@@ -219,9 +219,16 @@ def test_dtls_handshake_completes_on_loopback(live_server, tiny_records):
                 for ln in cands:
                     assert ln.split()[4] == "127.0.0.1", f"ICE left loopback: {ln}"
                 assert "typ srflx" not in desc and "typ relay" not in desc
-            return secs
         finally:
             await pc.close()
+        # the server notices the peer leaving and drops its session and hub viewer
+        m = live_server.app.state.webrtc
+        for _ in range(100):
+            if not m.sessions and not live_server.hub.get("dtls").viewers:
+                break
+            await asyncio.sleep(0.05)
+        assert not m.sessions and not live_server.hub.get("dtls").viewers
+        return secs
 
     try:
         secs = run(go(), 40)
@@ -380,9 +387,12 @@ def test_unknown_stream_is_refused(live_server):
         return e.value.status
 
     assert run(go()) == 404
-    with pytest.raises(LiveError):
-        with open_live(f"webrtc+http://127.0.0.1:{live_server.port}/nope", retries=3) as live:
-            live.next_frame(10)
+    for url in (f"webrtc+http://127.0.0.1:{live_server.port}/nope", f"ws://127.0.0.1:{live_server.port}/ws/nope"):
+        t0 = time.monotonic()
+        with pytest.raises(LiveError):  # at once: retrying cannot help
+            with open_live(url, retries=3) as live:
+                live.next_frame(10)
+        assert time.monotonic() - t0 < 5, url
 
 
 def test_decoder_falling_behind_drops_whole_gops(tiny_records):
