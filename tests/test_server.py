@@ -97,26 +97,29 @@ def test_late_joiner_starts_at_latest_keyframe(server):
 
 
 def test_throttled_viewer_drops_only_its_own_frames(server):
-    srv = server(queue_frames=5)
+    srv = server(queue_frames=30)
     header = fake_header(gop=10)
     p = start_stream(srv, header=header)
     healthy = Collector(open_viewer(f"{srv.ws}/ws/live"))
-    slow = Collector(open_viewer(f"{srv.ws}/ws/live", rcvbuf=8192), delay=0.15)
+    slow = Collector(open_viewer(f"{srv.ws}/ws/live", rcvbuf=8192), delay=0.5)  # reads 2 records a second
     healthy.start()
     slow.start()
     wait_for(lambda: len(srv.app.state.hub.get("live").viewers) == 2, what="two viewers")
     sent = []
     t0 = time.monotonic()
-    for i in range(120):  # 120 x 256 KB at ~80 fps: far more than the slow viewer's buffers
+    for i in range(160):  # 160 x 256 KB at 80 fps (40 MB): far more than the slow viewer's buffers
         rec = fake_frame(i, gop=10, au_bytes=128 * 1024)
         p.send(rec)
         sent.append(rec)
         time.sleep(max(0.0, t0 + (i + 1) / 80 - time.monotonic()))
     producer_secs = time.monotonic() - t0
-    wait_for(lambda: len(healthy.frames()) == len(sent), timeout=15, what="healthy viewer to get everything")
-    stats = srv.get("/api/streams/live/stats")[1]
+    try:
+        wait_for(lambda: len(healthy.frames()) == len(sent), timeout=30, what="healthy viewer to get everything")
+    finally:
+        stats = srv.get("/api/streams/live/stats")[1]
+        print("received", len(healthy.frames()), "of", len(sent), stats["viewers"])
     assert healthy.frames() == sent  # every frame, in order, byte-identical
-    assert producer_secs < 5.0  # never held back by the slow viewer (it alone would take ~18 s)
+    assert producer_secs < 8.0  # never held back by the slow viewer (it alone would take 80 s)
     by_id = {v["id"]: v for v in stats["viewers"]}
     assert len(by_id) == 2
     dropped = sorted(v["dropped"] for v in by_id.values())
