@@ -285,6 +285,7 @@ export class ViewerApp {
   }
 
   fatal(kind, title, text) {
+    if (kind === "webgpu-missing") this.ui.setMode(null);
     this.state.message = { kind, title, text };
     this.ui.showMessage(kind, title, text);
     this.ui.setStatus(title);

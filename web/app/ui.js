@@ -101,6 +101,9 @@ export class ViewerUI {
       el("span", { class: "tele360-notice-text" }, n);
     }
     n.querySelector(".tele360-notice-text").textContent = text;
+    n.classList.remove("tele360-notice-old");
+    clearTimeout(n._fade);
+    n._fade = setTimeout(() => n.classList.add("tele360-notice-old"), 15000); // stays, but quieter
   }
 }
 
