@@ -24,37 +24,13 @@ import numpy as np
 import pytest
 
 from tests.browser_support import (  # noqa: F401  (fixtures)
-    png_from_data_url, run_js, save_artifact,
+    browser, png_from_data_url, run_js, save_artifact,
 )
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(300)]
 
 GOLDEN = Path(__file__).resolve().parent / "golden"
 
-
-# ---- one Playwright per process ---------------------------------------------------------------
-# tests/browser_support.py's `browser` fixture is session-scoped per importing module, and a
-# second sync Playwright in one process fails ("Sync API inside the asyncio loop"). So these
-# tests reuse a Browser that another module already started, or start one for this module
-# and close it at the module's end.
-@pytest.fixture(scope="module")
-def browser():
-    import gc
-
-    from tests.browser_support import Browser, launch_browser
-
-    for o in gc.get_objects():
-        try:
-            if isinstance(o, Browser) and o.browser.is_connected():
-                yield o
-                return
-        except Exception:  # noqa: BLE001 - a half-closed Browser
-            continue
-    b = launch_browser()
-    try:
-        yield b
-    finally:
-        b.close()
 VIEWPORT = (240, 180)
 
 

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from tests.browser_support import (  # noqa: F401  (fixtures)
-    JS_B64, b64, gpu_page, page, run_js, static_server,
+    JS_B64, b64, browser, gpu_page, page, run_js, static_server,
 )
 from viewer_py.codec.decoder import StreamDecoder
 from viewer_py.decode.reassemble import planes_to_decoded_record
@@ -36,30 +36,6 @@ pytestmark = [pytest.mark.browser, pytest.mark.timeout(300)]
 
 GOLDEN = Path(__file__).resolve().parent / "golden"
 
-
-# ---- one Playwright per process ---------------------------------------------------------------
-# tests/browser_support.py's `browser` fixture is session-scoped per importing module, and a
-# second sync Playwright in one process fails ("Sync API inside the asyncio loop"). So these
-# tests reuse a Browser that another module already started, or start one for this module
-# and close it at the module's end.
-@pytest.fixture(scope="module")
-def browser():
-    import gc
-
-    from tests.browser_support import Browser, launch_browser
-
-    for o in gc.get_objects():
-        try:
-            if isinstance(o, Browser) and o.browser.is_connected():
-                yield o
-                return
-        except Exception:  # noqa: BLE001 - a half-closed Browser
-            continue
-    b = launch_browser()
-    try:
-        yield b
-    finally:
-        b.close()
 
 
 def golden(codec: str) -> Path:
