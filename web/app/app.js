@@ -64,8 +64,10 @@ export function readConfig() {
     stream,
     ws: sameStream && cfg.ws ? cfg.ws : `/ws/${enc}`,
     ws_decoded: sameStream && cfg.ws_decoded ? cfg.ws_decoded : `/ws/${enc}?decoded=1`,
-    // server/routers/webrtc.py: POST /offer with the stream id in the body
-    webrtc_offer: p.get("offer") || "/offer",
+    // server/routers/webrtc.py: POST /offer with the stream id in the body; the page's
+    // config says null when the server has no WebRTC
+    webrtc_offer: p.get("offer") || cfg.webrtc_offer || "/offer",
+    webrtc_available: !!p.get("offer") || cfg.webrtc_offer !== null,
     transport: (p.get("transport") || cfg.transport || "ws").toLowerCase() === "webrtc" ? "webrtc" : "ws",
     decoded: truthy(p.get("decoded")) || cfg.decoded === true,
     worker: p.get("worker") === null ? cfg.worker !== false : truthy(p.get("worker")),
@@ -317,6 +319,11 @@ export class ViewerApp {
   makeTransport() {
     const onRecord = (buf) => this.decoder.push(buf);
     const onState = (s, info) => this.onTransportState(s, info);
+    if (this.config.transport === "webrtc" && !this.config.webrtc_available) {
+      this.notice("transport", "This server offers no WebRTC (its signaling endpoint is off): using the WebSocket instead.");
+      this.config.transport = "ws";
+      this.state.transport = "ws";
+    }
     if (this.config.transport === "webrtc") {
       return new WebRTCTransport({ offerUrl: this.config.webrtc_offer, stream: this.config.stream,
         decoded: this.state.mode === "server-decoded", onRecord, onState });
