@@ -116,10 +116,10 @@ async def lifespan(app: FastAPI):
         yield
     finally:
         log.info("server shutting down", extra={"kv": {"streams": len(hub.streams)}})
+        for src in list(app.state.sources.values()):
+            await src.stop()  # (a demo still encoding stops at its next frame)
         for t in tasks:
             t.cancel()
-        for src in list(app.state.sources.values()):
-            await src.stop()
         for rec in list(app.state.recorders):
             rec.close()
         app.state.recorders.clear()

@@ -31,6 +31,7 @@ import json
 import logging
 import os
 import struct
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -293,8 +294,14 @@ def demo_cache_key(config: ServerConfig) -> tuple[str, dict]:
     return name, key
 
 
-def ensure_demo_recording(config: ServerConfig, on_progress=None) -> tuple[Path, dict]:
-    """The cached demo recording, encoding it first if needed. Runs in a worker thread.
+class EncodeCancelled(Exception):
+    """The server stopped while the demo was being encoded."""
+
+
+def ensure_demo_recording(config: ServerConfig, on_progress=None, cancel: threading.Event | None = None
+                          ) -> tuple[Path, dict]:
+    """The cached demo recording, encoding it first if needed. Runs in a worker thread;
+    setting ``cancel`` stops an encode between frames (raising EncodeCancelled).
 
     The encode goes to a temporary name and is renamed into place only when complete
     (index first, then the file), so a killed encode never leaves a broken cache entry."""
@@ -337,6 +344,8 @@ def ensure_demo_recording(config: ServerConfig, on_progress=None) -> tuple[Path,
     last_logged = -1
     try:
         for i in range(n):
+            if cancel is not None and cancel.is_set():
+                raise EncodeCancelled(f"demo encode cancelled after {i} of {n} frames")
             for rec in enc.encode(performer.frame(i)):
                 writer.append(rec)
             if bar is not None:
@@ -375,6 +384,11 @@ class DemoSource(Source):
     def __init__(self, config: ServerConfig, stream_id: str = "demo"):
         super().__init__(stream_id)
         self.config = config
+        self._cancel = threading.Event()
+
+    async def stop(self) -> None:
+        self._cancel.set()  # an encode still running stops at the next frame
+        await super().stop()
 
     def _progress(self, frac: float) -> None:
         self.progress = frac
@@ -382,10 +396,15 @@ class DemoSource(Source):
     async def start(self, hub: Hub) -> None:
         self.state = "preparing"
         try:
-            path, info = await asyncio.to_thread(ensure_demo_recording, self.config, self._progress)
+            path, info = await asyncio.to_thread(ensure_demo_recording, self.config, self._progress, self._cancel)
             self.progress = 1.0
             self.info.update(info)
             player = RecordingPlayer(self.id, path, source="demo", loop=True, queue_frames=self.config.queue_frames)
+        except EncodeCancelled as e:
+            self.state, self.error = "failed", str(e)
+            log.info("demo encode cancelled", extra={"kv": {"stream": self.id}})
+            self.ready.set()
+            return
         except Exception as e:
             self.state, self.error = "failed", f"{type(e).__name__}: {e}"
             log.exception("demo source failed", extra={"kv": {"stream": self.id}})
