@@ -139,7 +139,7 @@ async def ingest(ws: WebSocket, stream_id: str):
                 await refuse_record(e, rec.frame_index)
     except WebSocketDisconnect:
         pass
-    except RuntimeError as e:  # send on a closing connection
+    except (RuntimeError, OSError) as e:  # send on a closing connection
         log.info("producer connection error", extra={"kv": {"stream": stream_id, "error": str(e)}})
     finally:
         app.state.producers.pop(stream_id, None)

@@ -52,9 +52,12 @@ async def refuse(ws: WebSocket, code: int, reason: str) -> None:
     handshake would reach the browser as a bare 403 without either)."""
     from starlette.websockets import WebSocketState
 
-    if ws.client_state == WebSocketState.CONNECTING:
-        await ws.accept()
-    await ws.close(code=code, reason=reason[:120])  # close reasons are limited to 123 bytes
+    try:
+        if ws.client_state == WebSocketState.CONNECTING:
+            await ws.accept()
+        await ws.close(code=code, reason=reason[:120])  # close reasons are limited to 123 bytes
+    except (RuntimeError, OSError, WebSocketDisconnect):
+        pass  # the client is already gone
 
 
 def viewer_count(app, stream) -> int:
@@ -154,7 +157,7 @@ async def view_stream(ws: WebSocket, stream_id: str):
                 secs = round(time.monotonic() - app.state.started_at, 3)
                 app.state.first_served[stream_id] = secs
                 log.info("first frame served", extra={"kv": {"stream": stream_id, "since_startup_s": secs}})
-    except (WebSocketDisconnect, RuntimeError, ConnectionError) as e:
+    except (WebSocketDisconnect, RuntimeError, OSError) as e:
         reason = f"send failed: {type(e).__name__}"
     finally:
         reader.cancel()
