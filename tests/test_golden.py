@@ -11,7 +11,7 @@ from viewer_py.format.recording import RecordingReader
 GOLDEN = Path(__file__).resolve().parent / "golden"
 
 
-@pytest.mark.parametrize("codec", ["hevc", "vp9"])
+@pytest.mark.parametrize("codec", ["hevc", "vp9", "av1"])
 def test_python_decoding_matches_golden(codec):
     exp = np.load(GOLDEN / f"tiny_{codec}_expected.npz")
     with RecordingReader(GOLDEN / f"tiny_{codec}.t360") as r:

@@ -1,6 +1,7 @@
 """Regenerate the golden vectors (run when the format version changes, then commit):
 
-    python tests/golden/make_golden.py
+    python tests/golden/make_golden.py                 # all codecs
+    python tests/golden/make_golden.py --codecs av1    # only these (the others stay as committed)
 
 For each codec: a tiny recording (synthetic performer, tiny profile, 4 frames, GOP 2,
 LSB QP 28, fold on) and an .npz with what decoding it must give, per frame i:
@@ -9,6 +10,7 @@ f{i}_scale, f{i}_rotation (wxyz), f{i}_color, f{i}_opacity uint8 codes; f{i}_vie
 f{i}_pixel uint32; f{i}_positions, f{i}_scales, f{i}_rotations, f{i}_colors,
 f{i}_opacities float32 dequantized; f{i}_frame_index.
 """
+import argparse
 from pathlib import Path
 import sys
 
@@ -23,7 +25,7 @@ from viewer_py.decode.reassemble import reassemble  # noqa: E402
 from viewer_py.format.recording import RecordingReader  # noqa: E402
 from viewer_py.synth.performer import SyntheticPerformer  # noqa: E402
 
-CODECS = ("hevc", "vp9")
+CODECS = ("hevc", "vp9", "av1")  # av1: ffmpeg CLI with libaom-av1 (viewer_py/codec/av1_ffmpeg.py)
 FRAMES = 4
 
 
@@ -46,9 +48,16 @@ def expected_arrays(path: Path) -> dict:
     return out
 
 
-def main() -> None:
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description="Regenerate the golden vectors.")
+    ap.add_argument("--codecs", default=",".join(CODECS),
+                    help=f"comma-separated codecs to regenerate (default: all of {','.join(CODECS)})")
+    codecs = [c.strip() for c in ap.parse_args(argv).codecs.split(",") if c.strip()]
+    unknown = sorted(set(codecs) - set(CODECS))
+    if unknown or not codecs:
+        ap.error(f"unknown codec(s) {', '.join(unknown) or '(none given)'}; choose from {', '.join(CODECS)}")
     perf = SyntheticPerformer("tiny")
-    for codec in CODECS:
+    for codec in codecs:
         rec = HERE / f"tiny_{codec}.t360"
         for p in (rec, Path(str(rec) + ".idx")):
             p.unlink(missing_ok=True)

@@ -20,6 +20,8 @@ log = logging.getLogger(__name__)
 # encoders' own interval is set beyond any stream so they never add one of their own.
 NO_AUTO_KEYFRAMES = 1 << 30
 
+AV1_CPU_USED = 6  # libaom's fastest speed in "good" usage; see Backend.options
+
 
 @dataclass(frozen=True)
 class Backend:
@@ -29,13 +31,16 @@ class Backend:
     msb_pix_fmt: str  # lossless plane (the MSB canvas as luma)
     lsb_pix_fmt: str  # 4:4:4, the three LSB channels as the three planes
 
-    def codec_strings(self, width: int, height: int) -> dict:
-        """WebCodecs codec strings for the two streams."""
+    def codec_strings(self, width: int, height: int, fps: float = 30.0) -> dict:
+        """WebCodecs codec strings for the two streams (``width`` x ``height``: the MSB canvas)."""
         if self.codec == "vp9":
             # vp09.PP.LL.DD[.CC]: profile 0 (4:2:0) for MSB, profile 1 with 4:4:4 (CC=03) for LSB
             return {"msb": "vp09.00.41.08", "lsb": "vp09.01.41.08.03"}
         if self.codec == "av1":
-            return {"msb": "av01.0.08M.08", "lsb": "av01.1.08M.08"}
+            # av01.P.LLT.DD: profile 0 (main, 4:2:0) for MSB, 1 (high, 4:4:4) for LSB; the level
+            # is the smallest that holds each canvas (the LSB canvas is 5/3 as tall as the MSB's).
+            from .av1_ffmpeg import codec_string
+            return {"msb": codec_string(0, width, height, fps), "lsb": codec_string(1, width, height * 5 // 3, fps)}
         # HEVC: MSB is 4:0:0 and LSB 4:4:4, both need the Range Extensions profile (4).
         return {"msb": "hev1.4.10.L186.B0", "lsb": "hev1.4.10.L186.B0"}
 
@@ -63,10 +68,31 @@ class Backend:
                 # VP9's quantizer scale is 0..63; the stream's "QP" is used on that scale.
                 opts.update({"qmin": str(qp), "qmax": str(qp), "crf": str(qp), "b": "0"})
             return opts
+        if self.encoder == "libaom-av1":
+            # ffmpeg command-line options (viewer_py/codec/av1_ffmpeg.py runs ffmpeg). One-pass
+            # "good" usage at its fastest speed with no look-ahead: no alt-ref/hidden frames, one
+            # temporal unit per frame, out before the next frame goes in. Not "realtime" usage:
+            # libaom 3.6 (Debian 12) realtime, at every speed, skips the residual of blocks whose
+            # source changed little ("zero-mv skip on low source SAD"), which breaks lossless
+            # and leaves thousands of wrong bytes (errors up to 255) per lossy 4:4:4 frame of
+            # these canvases; tests/test_codec_av1.py would catch a return of that.
+            opts = {"usage": "good", "cpu-used": str(AV1_CPU_USED), "lag-in-frames": "0", "auto-alt-ref": "0",
+                    "row-mt": "1", "g": str(NO_AUTO_KEYFRAMES), "aq-mode": "0"}
+            if lossless:
+                opts["aom-params"] = "lossless=1"
+            else:
+                # libaom's quantizer scale is 0..63 (like VP9's); the stream's "QP" is used on that
+                # scale, pinned (qmin = qmax) in constant-quality mode, no adaptive quantization.
+                opts.update({"qmin": str(qp), "qmax": str(qp), "crf": str(qp), "b:v": "0"})
+            return opts
         raise ValueError(f"no options for encoder {self.encoder}")
 
 
 CODECS = ("hevc", "vp9", "av1")
+
+
+class EncoderUnavailable(ValueError):
+    """The codec's encoder is missing on this machine (the message says how to install it)."""
 
 
 @functools.lru_cache(maxsize=None)
@@ -103,7 +129,11 @@ def select_backend(codec: str, hardware: str = "auto") -> Backend:
     if codec == "vp9":
         # Browsers' VP9 profile 0 is the most widely decodable lossless luma carrier.
         return Backend("vp9", "libvpx-vp9", "vp9", "yuv420p", "yuv444p")
-    raise ValueError(
-        "AV1 encoding needs a 4:4:4-capable AV1 encoder (libaom-av1); this build of PyAV only has "
-        "SVT-AV1, which is 4:2:0 only. Use --codec vp9 for browsers without HEVC."
-    )
+    # AV1: PyAV's FFmpeg has only SVT-AV1 (4:2:0, no lossless), so the ffmpeg command-line
+    # tool's libaom-av1 runs as a subprocess (av1_ffmpeg.py). MSB as luma of yuv420p (main
+    # profile, the most widely decodable lossless carrier), LSB yuv444p (high profile).
+    from .av1_ffmpeg import ENCODER, unavailable_reason
+    reason = unavailable_reason()
+    if reason is not None:
+        raise EncoderUnavailable(reason)
+    return Backend("av1", ENCODER, "libdav1d", "yuv420p", "yuv444p")

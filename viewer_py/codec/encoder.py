@@ -56,6 +56,14 @@ class PlaneEncoder:
         return list(self.ctx.encode(None))
 
 
+def make_plane_encoder(backend: Backend, *args, **kwargs):
+    """PlaneEncoder (PyAV, in process) or, for libaom-av1, the ffmpeg-subprocess encoder."""
+    if backend.encoder == "libaom-av1":
+        from .av1_ffmpeg import AV1PlaneEncoder
+        return AV1PlaneEncoder(backend, *args, **kwargs)
+    return PlaneEncoder(backend, *args, **kwargs)
+
+
 class StreamEncoder:
     """Gaussian maps -> frame records, with aligned keyframes in both streams.
 
@@ -80,13 +88,13 @@ class StreamEncoder:
         self.qp, self.gop, self.fold, self.range_mode = qp, gop, fold, range_mode
         self.range_margin = range_margin
         (mh, mw), (lh, lw, _) = canvas_shapes(views, height, width)
-        self.msb_encoder = PlaneEncoder(self.backend, self.backend.msb_pix_fmt, mw, mh, fps, True, 0)
-        self.lsb_encoder = PlaneEncoder(self.backend, self.backend.lsb_pix_fmt, lw, lh, fps, qp == 0, qp)
+        self.msb_encoder = make_plane_encoder(self.backend, self.backend.msb_pix_fmt, mw, mh, fps, True, 0)
+        self.lsb_encoder = make_plane_encoder(self.backend, self.backend.lsb_pix_fmt, lw, lh, fps, qp == 0, qp)
         self.header = StreamHeader(
             codec=self.backend.codec, views=views, tile_width=width, tile_height=height, fps=float(fps),
             gop=gop, fold=fold, range_mode=range_mode, lsb_qp=qp, encoder=self.backend.encoder,
             msb_pix_fmt=self.backend.msb_pix_fmt, lsb_pix_fmt=self.backend.lsb_pix_fmt,
-            codec_strings=self.backend.codec_strings(mw, mh), profile=profile,
+            codec_strings=self.backend.codec_strings(mw, mh, fps), profile=profile,
         )
         self._ranges: Ranges | None = None
         self._since_key = 0
@@ -129,8 +137,15 @@ class StreamEncoder:
             "index": maps.frame_index, "ts": maps.timestamp if timestamp is None else timestamp,
             "key": key, "ranges": ranges, "cameras": maps.cameras.astype(np.float32),
         }
-        self._collect("msb", self.msb_encoder.encode(msb, pts, key))
-        self._collect("lsb", self.lsb_encoder.encode(lsb, pts, key))
+        if hasattr(self.msb_encoder, "send"):
+            # out-of-process encoders (AV1 through ffmpeg): both streams encode in parallel
+            self.msb_encoder.send(msb, pts, key)
+            self.lsb_encoder.send(lsb, pts, key)
+            self._collect("msb", self.msb_encoder.receive())
+            self._collect("lsb", self.lsb_encoder.receive())
+        else:
+            self._collect("msb", self.msb_encoder.encode(msb, pts, key))
+            self._collect("lsb", self.lsb_encoder.encode(lsb, pts, key))
         return self._drain()
 
     def flush(self) -> list[bytes]:
