@@ -48,7 +48,7 @@ def test_errors_are_clear_and_nothing_is_overwritten(tmp_path):
         assert "usage" in tele360(cmd, "--help", cwd=tmp_path).stdout
 
 
-@pytest.mark.parametrize("codec", ["hevc", "vp9"])
+@pytest.mark.parametrize("codec", ["hevc", "vp9", "av1"])
 def test_export_mp4_is_standard_and_imports_back(tmp_path, codec):
     tele360("encode", "synth:tiny:6", "-o", "a.t360", "--codec", codec, "--gop", "3", "--no-progress", cwd=tmp_path)
     tele360("export-mp4", "a.t360", "-o", "exp", cwd=tmp_path)
@@ -64,6 +64,13 @@ def test_export_mp4_is_standard_and_imports_back(tmp_path, codec):
     lines = (tmp_path / "exp" / "frames.jsonl").read_text().splitlines()
     assert json.loads(lines[0])["header"]["codec"] == codec and len(lines) == 7
     tele360("import-mp4", "exp", "-o", "b.t360", cwd=tmp_path)
+    from viewer_py.format.recording import RecordingReader
+
+    def nal_units(unit: bytes):  # Annex B start codes may be 3 or 4 bytes: compare the NALs
+        return [n.lstrip(b"\x00") for n in unit.split(b"\x00\x00\x01")] if codec == "hevc" else unit
+
+    with RecordingReader(tmp_path / "a.t360") as ra, RecordingReader(tmp_path / "b.t360") as rb:
+        assert [(nal_units(x.msb), nal_units(x.lsb)) for x in ra] == [(nal_units(y.msb), nal_units(y.lsb)) for y in rb]
     a, b = list(iter_recording(tmp_path / "a.t360")), list(iter_recording(tmp_path / "b.t360"))
     assert len(a) == len(b) == 6
     for x, y in zip(a, b):

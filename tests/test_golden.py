@@ -32,3 +32,12 @@ def test_python_decoding_matches_golden(codec):
             want = exp[f"f{i}_{name}"]
             assert got.dtype == want.dtype and np.array_equal(got, want), f"frame {i} {name}"
         assert len(fr) > 500  # a real performer, not an empty frame
+
+
+@pytest.mark.parametrize("codec", ["hevc", "vp9", "av1"])
+def test_live_decoding_has_no_frame_delay(codec):
+    """A live viewer gets each frame's planes from that frame's record, not later."""
+    with RecordingReader(GOLDEN / f"tiny_{codec}.t360") as r:
+        dec = StreamDecoder(r.header, threads="slice")
+        for rec in r:
+            assert len(dec.decode(rec)) == 1

@@ -50,6 +50,10 @@ class PlaneDecoder:
         self.ctx = av.CodecContext.create(DECODERS[codec], "r")
         self.ctx.thread_type = {"slice": "SLICE", "frame": "FRAME", "auto": "AUTO"}[threads]
         self.ctx.thread_count = thread_count
+        if codec == "av1" and threads == "slice":
+            # dav1d pipelines frames across its threads (2+ frames of delay): one frame out
+            # per packet is what live viewing needs.
+            self.ctx.options = {"max_frame_delay": "1"}
 
     def decode(self, data: bytes | None, pts: int) -> list[av.VideoFrame]:
         try:

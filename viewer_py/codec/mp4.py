@@ -24,7 +24,6 @@ from ..format.records import FrameRecord, StreamHeader
 from ..format.recording import RecordingReader, RecordingWriter
 
 ES_FORMATS = {"hevc": ("hevc", ".hevc"), "vp9": ("ivf", ".ivf"), "av1": ("obu", ".obu")}
-TO_ANNEXB = {"hevc": "hevc_mp4toannexb"}
 
 
 def _write_ivf(path: Path, frames: list[bytes], width: int, height: int, fps: Fraction) -> None:
@@ -38,7 +37,7 @@ def _write_ivf(path: Path, frames: list[bytes], width: int, height: int, fps: Fr
 def _remux_to_mp4(es_path: Path, es_format: str, out_path: Path, fps: Fraction, n: int) -> None:
     with av.open(str(es_path), format=es_format) as src, av.open(str(out_path), "w", format="mp4") as dst:
         ist = src.streams.video[0]
-        ost = dst.add_stream_from_template(ist)
+        ost = dst.add_stream_from_template(ist, opaque=True)  # opaque: no decoder needed to remux
         ost.time_base = 1 / fps
         for i, pkt in enumerate(p for p in src.demux(ist) if p.size):
             pkt.stream = ost
@@ -82,18 +81,34 @@ def export_mp4(recording: str | Path, out_dir: str | Path, progress: bool = True
     return {"frames": len(msb_units), "files": [str(out / n) for n in ("msb.mp4", "lsb.mp4", "frames.jsonl")]}
 
 
+def _length_prefixed_to_annexb(sample: bytes, length_size: int = 4) -> bytes:
+    """MP4 (hvcC) samples hold NAL units behind big-endian lengths; records hold Annex B.
+    Written by hand rather than with FFmpeg's hevc_mp4toannexb filter: that filter also
+    prepends the extradata's parameter sets at keyframes, which our streams already carry
+    in-band, so the access units would not come back byte-identical."""
+    out, off = [], 0
+    while off + length_size <= len(sample):
+        n = int.from_bytes(sample[off:off + length_size], "big")
+        off += length_size
+        if n == 0 or off + n > len(sample):
+            raise ValueError(f"MP4 sample has a NAL length of {n} past its end: not an export of ours?")
+        out.append(b"\x00\x00\x00\x01" + sample[off:off + n])
+        off += n
+    return b"".join(out)
+
+
 def _mp4_units(path: Path, codec: str) -> list[bytes]:
     with av.open(str(path)) as src:
         st = src.streams.video[0]
-        bsf = None
-        if codec in TO_ANNEXB:
-            bsf = av.bitstream.BitStreamFilterContext(TO_ANNEXB[codec], st)
-        units = []
-        for pkt in src.demux(st):
-            pkts = bsf.filter(pkt) if bsf is not None else ([pkt] if pkt.size else [])
-            units.extend(bytes(p) for p in pkts if p.size)
-        if bsf is not None:
-            units.extend(bytes(p) for p in bsf.filter(None) if p.size)
+        units = [bytes(p) for p in src.demux(st) if p.size]
+        if codec == "hevc":
+            extradata = st.codec_context.extradata or b""
+            length_size = (extradata[21] & 3) + 1 if len(extradata) > 21 and extradata[0] == 1 else 4
+            units = [_length_prefixed_to_annexb(u, length_size) for u in units]
+        if codec == "av1":
+            # MP4 samples carry no temporal delimiter OBU; records (low-overhead AV1 temporal
+            # units) start with one, so put it back.
+            units = [u if u.startswith(b"\x12\x00") else b"\x12\x00" + u for u in units]
         return units
 
 
