@@ -527,7 +527,7 @@ async def _decoder_run(header, raws, seconds: float, live: bool) -> dict:
     viewer = await subscribe_decoded(hub, "b", maxsize=1000)
     dec = registry(hub).decoders["b"]
     parsed = [parse_record(r)[0] for r in raws]
-    out = {"frames": 0, "bytes": 0, "lat": []}
+    out = {"frames": 0, "bytes": 0, "lat": [], "t": []}
     stop = asyncio.Event()
 
     async def consume():
@@ -540,6 +540,7 @@ async def _decoder_run(header, raws, seconds: float, live: bool) -> dict:
                 out["frames"] += 1
                 out["bytes"] += len(item.data)
                 out["lat"].append((time.monotonic_ns() - item.ingest_ns) / 1e6)
+                out["t"].append(time.perf_counter())
 
     task = asyncio.ensure_future(consume())
     t0 = time.perf_counter()
@@ -570,20 +571,59 @@ async def _decoder_run(header, raws, seconds: float, live: bool) -> dict:
     dt = time.perf_counter() - t0
     cpu = time.process_time() - c0
     viewer.stream.unsubscribe(viewer)
+    span = (out["t"][-1] - out["t"][0]) if len(out["t"]) > 1 else dt
+    n_out = max(out["frames"] - 1, 1)
     return {"mode": "live 30 fps" if live else "as fast as it decodes", "fed": fed,
-            "frames_out": out["frames"], "fps_out": round(out["frames"] / dt, 1),
-            "mbit_s_out": round(out["bytes"] * 8 / dt / 1e6, 1),
+            "frames_out": out["frames"], "fps_out": round(n_out / span, 1),
+            "mbit_s_out": round(out["bytes"] * (n_out / max(out["frames"], 1)) * 8 / span / 1e6, 1),
             "frames_dropped": st["frames_dropped"], "gops_dropped": st["gops_dropped"],
             "latency_ms_p50": pct(out["lat"], 50), "latency_ms_p95": pct(out["lat"], 95),
             "ms_per_frame": st["ms_per_frame"], "cores_used": round(cpu / dt, 2),
             "cpu_ms_per_frame_out": round(1e3 * cpu / max(out["frames"], 1), 1)}
 
 
+def _decoder_cpu_profile(header, raws) -> dict:
+    """CPU time (all threads of this process, so FFmpeg's too) per frame of each stage, run
+    one after the other: robust to other load on the machine, unlike wall-clock rates."""
+    from viewer_py.codec.decoder import StreamDecoder
+    from viewer_py.decode.reassemble import planes_to_decoded_record
+    from viewer_py.format.records import parse_record
+
+    dec = StreamDecoder(header)
+    cpu = {"decode": 0.0, "pack": 0.0, "compress": 0.0}
+    wall = {"decode": 0.0, "pack": 0.0, "compress": 0.0}
+    n = 0
+    for raw in raws:
+        c0, w0 = time.process_time(), time.perf_counter()
+        planes = dec.decode(parse_record(raw)[0])
+        c1, w1 = time.process_time(), time.perf_counter()
+        recs = [planes_to_decoded_record(p, header) for p in planes]
+        c2, w2 = time.process_time(), time.perf_counter()
+        for r in recs:
+            r.to_bytes(compress=True, level=1)
+        c3, w3 = time.process_time(), time.perf_counter()
+        n += len(planes)
+        for k, a, b in (("decode", c0, c1), ("pack", c1, c2), ("compress", c2, c3)):
+            cpu[k] += b - a
+        for k, a, b in (("decode", w0, w1), ("pack", w1, w2), ("compress", w2, w3)):
+            wall[k] += b - a
+    cpu_ms = {k: round(1e3 * v / n, 1) for k, v in cpu.items()}
+    total = sum(cpu.values()) / n
+    stage_a = cpu["decode"] / n  # the decoder thread
+    stage_b = (cpu["pack"] + cpu["compress"]) / n  # the packing + compressing thread
+    return {"frames": n, "cpu_ms_per_frame": cpu_ms, "wall_ms_per_frame": {k: round(1e3 * v / n, 1) for k, v in wall.items()},
+            "cpu_ms_total": round(1e3 * total, 1),
+            # two idle cores: at best both are busy (total / 2), and the slower of the two
+            # pipeline stages (decode | pack + compress) bounds it too
+            "fps_bound_2_cores": round(min(2.0 / total, 1.0 / max(stage_a, stage_b)), 1)}
+
+
 def section_decoder(cache: Path, profiles: list[str], seconds: float) -> dict:
     res = {}
     for prof in profiles:
         header, raws = load(ensure_recording(cache, prof))
-        res[prof] = {}
+        res[prof] = {"cpu_profile": _decoder_cpu_profile(header, raws)}
+        log(f"decoder {prof} cpu profile {res[prof]['cpu_profile']}")
         for live in (False, True):
             r = asyncio.run(_decoder_run(header, raws, seconds, live))
             res[prof]["live" if live else "max"] = r

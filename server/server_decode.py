@@ -20,9 +20,9 @@ One ``ServerDecoder`` per stream, shared by every decoded viewer of that stream:
   late joiners replayed from the decoded GOP, which is kept).
 - Decoding never blocks the event loop: the source stream's listener only appends the record
   to this decoder's input queue; a worker thread per stream parses and decodes (PyAV,
-  ``StreamDecoder`` with slice threads) and packs the Gaussians' canvas bytes, a second
-  thread compresses (zlib releases the GIL, so the two stages overlap), and the results are
-  published on the event loop in order.
+  ``StreamDecoder`` with slice threads); a second thread gathers the valid Gaussians' canvas
+  bytes and compresses them (PyAV and zlib release the GIL, so the two stages overlap, and
+  they take about the same time), and the results are published on the event loop in order.
 - Falling behind: when a new keyframe arrives while a whole not-yet-started GOP is still
   waiting in the input queue, that waiting GOP is dropped as a whole (the GOP being decoded is
   always finished: a P-frame is never decoded without its reference, and no GOP is cut in
@@ -101,7 +101,7 @@ class ServerDecoder:
         self.fanout = DecodedFanout(self, source.header, queue_frames or source.queue_frames)
         self._cond = threading.Condition()
         self._inq: collections.deque = collections.deque()  # source Items and _Markers
-        self._stage2: queue.Queue = queue.Queue(maxsize=2)  # (DecodedRecord, ingest_ns) | marker
+        self._stage2: queue.Queue = queue.Queue(maxsize=2)  # (DecodedPlanes, header, ingest_ns) | marker
         self._last_in: int | None = None
         self._stopped = False
         # statistics
@@ -218,19 +218,15 @@ class ServerDecoder:
                 if not isinstance(rec, FrameRecord):
                     continue
                 out = dec.decode(rec)
-                t1 = time.perf_counter()
-                packed = [planes_to_decoded_record(p, dec.header) for p in out]
-                t2 = time.perf_counter()
-                self.decode_s += t1 - t0
-                self.pack_s += t2 - t1
+                self.decode_s += time.perf_counter() - t0
                 self.frames_decoded += len(out)
             except Exception as e:  # noqa: BLE001 - a bad record must not kill the decoder
                 # A broken access unit: resynchronise at the next keyframe.
                 self._error(f"frame {item.frame_index}: {e}")
                 dec.reset()
                 continue
-            for d in packed:
-                self._stage2.put((d, item.ingest_ns))
+            for planes in out:  # packing goes to the second thread: the stages then take
+                self._stage2.put((planes, dec.header, item.ingest_ns))  # about the same time
         self._stage2.put(_Marker("stop"))
 
     def _compress_loop(self) -> None:
@@ -241,14 +237,17 @@ class ServerDecoder:
                     return
                 self._call(self._set_header, job.header)
                 continue
-            rec, ingest_ns = job
+            planes, header, ingest_ns = job
             t0 = time.perf_counter()
             try:
+                rec = planes_to_decoded_record(planes, header)
+                t1 = time.perf_counter()
                 data = rec.to_bytes(compress=True, level=ZLIB_LEVEL)
             except Exception as e:  # noqa: BLE001
-                self._error(f"frame {rec.frame_index}: packing failed: {e}")
+                self._error(f"frame {planes.record.frame_index}: packing failed: {e}")
                 continue
-            self.compress_s += time.perf_counter() - t0
+            self.pack_s += t1 - t0
+            self.compress_s += time.perf_counter() - t1
             self.bytes_out += len(data)
             self._recent.append((time.monotonic(), len(data)))
             self._call(self._publish, data, rec, ingest_ns)
