@@ -67,7 +67,7 @@ def test_export_mp4_is_standard_and_imports_back(tmp_path, codec):
     from viewer_py.format.recording import RecordingReader
 
     def nal_units(unit: bytes):  # Annex B start codes may be 3 or 4 bytes: compare the NALs
-        return [n.lstrip(b"\x00") for n in unit.split(b"\x00\x00\x01")] if codec == "hevc" else unit
+        return [n.rstrip(b"\x00") for n in unit.split(b"\x00\x00\x01")] if codec == "hevc" else unit
 
     with RecordingReader(tmp_path / "a.t360") as ra, RecordingReader(tmp_path / "b.t360") as rb:
         assert [(nal_units(x.msb), nal_units(x.lsb)) for x in ra] == [(nal_units(y.msb), nal_units(y.lsb)) for y in rb]
