@@ -238,6 +238,30 @@ def test_dtls_handshake_completes_on_loopback(live_server, tiny_records):
     assert secs < 15
 
 
+def test_ice_hosts_are_per_peer_connection(live_server, tiny_records):
+    """Each peer connection gathers on its own list (server: its config; client: its
+    argument), whatever the process-wide default says; here the default is an address this
+    machine does not have, so using it anywhere would fail."""
+    header, _ = tiny_records
+    live_server.add_stream("hosts", header)
+
+    async def go():
+        pc, _ = await connect(live_server.http, "hosts", timeout=20, hosts=["127.0.0.1"])
+        try:
+            assert pc.connectionState == "connected"
+            for desc in (pc.localDescription.sdp, pc.remoteDescription.sdp):
+                assert {ln.split()[4] for ln in desc.splitlines() if ln.startswith("a=candidate:")} == {"127.0.0.1"}
+        finally:
+            await pc.close()
+
+    old = webrtc_client._hosts
+    webrtc_client.set_ice_hosts("203.0.113.7")  # TEST-NET-3: never local
+    try:
+        run(go(), 40)
+    finally:
+        webrtc_client.set_ice_hosts(old if old is not None else "*")
+
+
 def test_webrtc_records_identical_to_websocket(live_server, tiny_records):
     header, records = tiny_records
     stream = live_server.add_stream("same", header)

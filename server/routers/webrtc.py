@@ -41,7 +41,7 @@ from pydantic import BaseModel
 
 from viewer_py.transport.webrtc_client import (  # noqa: F401  (re-exported)
     CHUNK_HEADER, CHUNK_HEADER_SIZE, DEFAULT_CHUNK_BYTES, ENV_HOSTS, ChunkAssembler, ChunkError, chunk_record,
-    rtc_configuration, set_ice_hosts,
+    ice_hosts, parse_hosts, rtc_configuration, set_ice_hosts,
 )
 
 log = logging.getLogger("tele360.webrtc")
@@ -181,7 +181,7 @@ class WebRTCManager:
         self.config = config
         self.chunk_bytes = int(getattr(config, "webrtc_chunk_bytes", None) or DEFAULT_CHUNK_BYTES)
         self.sessions: dict[int, Session] = {}
-        self.hosts = set_ice_hosts(ice_hosts_from(config))
+        self.hosts = parse_hosts(ice_hosts_from(config))
 
     async def answer(self, sdp: str, type_: str, stream_id: str, decoded: bool) -> RTCSessionDescription:
         pc = RTCPeerConnection(rtc_configuration())
@@ -209,7 +209,8 @@ class WebRTCManager:
 
         try:
             await pc.setRemoteDescription(RTCSessionDescription(sdp=sdp, type=type_))
-            await pc.setLocalDescription(await pc.createAnswer())
+            with ice_hosts(self.hosts):  # aiortc gathers in setLocalDescription
+                await pc.setLocalDescription(await pc.createAnswer())
         except Exception:
             await session.close()
             raise

@@ -8,14 +8,15 @@ records (docs/FORMAT.md section 5.2), reassembled into whole records.
         ...
 
 The chunk format and the ICE host restriction live here and the server imports them, so both
-ends agree. ICE: only the addresses given to :func:`set_ice_hosts` are gathered (default
-127.0.0.1; aioice itself would gather on every interface except loopback) and no STUN/TURN
-server is contacted.
+ends agree. ICE: only the addresses given to :func:`ice_hosts` (per peer connection being
+set up) or :func:`set_ice_hosts` (the process default: 127.0.0.1) are gathered (aioice itself
+would gather on every interface except loopback) and no STUN/TURN server is contacted.
 """
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import contextvars
 import ipaddress
 import json
 import os
@@ -107,13 +108,20 @@ class ChunkAssembler:
 
 # ---- ICE host restriction ----------------------------------------------------------------
 _original_get_host_addresses = aioice.ice.get_host_addresses
-_hosts: list[str] | None = list(DEFAULT_HOSTS)
+_hosts: list[str] | None = list(DEFAULT_HOSTS)  # the process-wide default
+_UNSET = object()
+# Per task (context): the addresses of the peer connection being set up in this task. A
+# server and clients in one process (tests) can so each gather where they must.
+_hosts_ctx: contextvars.ContextVar = contextvars.ContextVar("tele360_ice_hosts", default=_UNSET)
 
 
 def _restricted_get_host_addresses(use_ipv4: bool, use_ipv6: bool) -> list[str]:
-    if _hosts is None:
+    hosts = _hosts_ctx.get()
+    if hosts is _UNSET:
+        hosts = _hosts
+    if hosts is None:
         return _original_get_host_addresses(use_ipv4=use_ipv4, use_ipv6=use_ipv6)
-    return [h for h in _hosts if (use_ipv6 if ":" in h else use_ipv4)]
+    return [h for h in hosts if (use_ipv6 if ":" in h else use_ipv4)]
 
 
 def parse_hosts(value: "str | Iterable[str] | None") -> list[str] | None:
@@ -128,11 +136,24 @@ def parse_hosts(value: "str | Iterable[str] | None") -> list[str] | None:
 
 
 def set_ice_hosts(hosts: "str | Iterable[str] | None") -> list[str] | None:
-    """Restrict the host addresses aioice gathers on (process wide, client and server)."""
+    """Restrict the host addresses aioice gathers on: the process-wide default (used where
+    no :func:`ice_hosts` block says otherwise). Returns the parsed list (None: all)."""
     global _hosts
     _hosts = parse_hosts(hosts)
     aioice.ice.get_host_addresses = _restricted_get_host_addresses
     return _hosts
+
+
+@contextlib.contextmanager
+def ice_hosts(hosts: "str | Iterable[str] | None"):
+    """Within this block (this task and the tasks it starts) ICE gathers on ``hosts`` only:
+    wrap ``setLocalDescription`` (where aiortc gathers) in it."""
+    aioice.ice.get_host_addresses = _restricted_get_host_addresses
+    token = _hosts_ctx.set(parse_hosts(hosts))
+    try:
+        yield
+    finally:
+        _hosts_ctx.reset(token)
 
 
 
@@ -189,10 +210,10 @@ async def connect(base_url: str, stream: str, *, decoded: bool = False, timeout:
                   on_message=None) -> tuple[RTCPeerConnection, object]:
     """Open a peer connection to ``base_url`` (``http://HOST:PORT``) for ``stream``; return
     (pc, channel) once the data channel is open. Raises TimeoutError / SignalingError.
-    ``hosts``: the local addresses ICE may use (see :func:`client_hosts`; process wide).
+    ``hosts``: the local addresses ICE may use (see :func:`client_hosts`).
     ``on_message``: the channel's message handler, registered before the channel opens (the
     server sends the header at once: a handler added after ``open`` can miss it)."""
-    set_ice_hosts(client_hosts(base_url, hosts))
+    gather_on = client_hosts(base_url, hosts)
     pc = RTCPeerConnection(rtc_configuration())
     channel = pc.createDataChannel(label, ordered=True)
     if on_message is not None:
@@ -200,7 +221,8 @@ async def connect(base_url: str, stream: str, *, decoded: bool = False, timeout:
     opened = asyncio.Event()
     channel.on("open", opened.set)
     try:
-        await pc.setLocalDescription(await pc.createOffer())
+        with ice_hosts(gather_on):
+            await pc.setLocalDescription(await pc.createOffer())
         body = {"sdp": pc.localDescription.sdp, "type": pc.localDescription.type, "stream": stream, "decoded": bool(decoded)}
         answer = await asyncio.to_thread(_post_json, base_url.rstrip("/") + "/offer", body, timeout)
         await pc.setRemoteDescription(RTCSessionDescription(sdp=answer["sdp"], type=answer["type"]))
