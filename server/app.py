@@ -27,6 +27,8 @@ from pathlib import Path
 from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 
+from viewer_py.assets import shaders_dir, web_dir
+
 from .config import ConfigError, ServerConfig
 from .hub import Hub
 from .sources import DemoSource, RecordingSource
@@ -34,8 +36,8 @@ from .sources import DemoSource, RecordingSource
 log = logging.getLogger("tele360.server")
 
 ROOT = Path(__file__).resolve().parent.parent
-WEB_DIR = ROOT / "web"
-SHADERS_DIR = ROOT / "shaders"
+WEB_DIR = web_dir()
+SHADERS_DIR = shaders_dir()
 
 for _ext, _type in ((".js", "text/javascript"), (".mjs", "text/javascript"), (".wgsl", "text/wgsl"),
                     (".glsl", "text/plain"), (".frag", "text/plain"), (".vert", "text/plain"),

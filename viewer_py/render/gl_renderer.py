@@ -60,14 +60,17 @@ def _missing_library_report() -> str:
 
 
 def shader_dir() -> Path:
-    """Folder holding splat.vert / splat.frag: $TELE360_SHADER_DIR, then the repository's
-    shaders/glsl (viewer_py/render/../../shaders/glsl), then viewer_py/render/glsl (a copy
-    shipped inside an installed package)."""
-    here = Path(__file__).resolve()
+    """Folder holding splat.vert / splat.frag: $TELE360_SHADER_DIR, then shaders/glsl
+    (the repository's, or the installed package's copy: viewer_py/assets.py)."""
+    from ..assets import shaders_dir
+
     candidates = []
     if os.environ.get("TELE360_SHADER_DIR"):
         candidates.append(Path(os.environ["TELE360_SHADER_DIR"]))
-    candidates += [here.parents[2] / "shaders" / "glsl", here.parent / "glsl"]
+    try:
+        candidates.append(shaders_dir() / "glsl")
+    except FileNotFoundError:
+        pass
     for c in candidates:
         if (c / "splat.vert").is_file() and (c / "splat.frag").is_file():
             return c
