@@ -15,7 +15,7 @@
 
 struct Uniforms {
   size: vec2<f32>,      // W, H
-  _p: vec2<f32>,
+  origin: vec2<f32>,    // composite: the viewport's top-left pixel in the output (stereo)
   background: vec4<f32>,
 }
 
@@ -72,6 +72,6 @@ fn vs_full(@builtin(vertex_index) vi: u32) -> @builtin(position) vec4<f32> {
 
 @fragment
 fn fs_composite(@builtin(position) pos: vec4<f32>) -> @location(0) vec4<f32> {
-  let c = textureLoad(accum, vec2<i32>(pos.xy), 0);
+  let c = textureLoad(accum, vec2<i32>(pos.xy - U.origin), 0);
   return vec4<f32>(c.rgb + (1.0 - c.a) * U.background.rgb, 1.0);
 }

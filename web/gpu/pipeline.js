@@ -231,61 +231,106 @@ export class SplatPipeline {
   }
 
   /** Draw the current frame for `camera` (camera.js JSON) into the canvas (its size wins:
-   *  the camera is resized to it, fov_y kept). No canvas: does nothing, returns false. */
-  render(camera) {
+   *  the camera is resized to it, fov_y kept). No canvas: does nothing, returns false.
+   *  opts.views: [{camera, x, width}] draws several cameras side by side instead (each
+   *  resized to width x canvas height, at column x: the viewer's stereo mode).
+   *  opts.onTimes(t): time the GPU work of this frame: the preprocess + sort and the draw
+   *  (splats + composite, + the copy in 2d mode) go in separate submissions, each followed
+   *  by queue.onSubmittedWorkDone(); t = {sort, draw, present (2d: map + putImageData),
+   *  total} in ms, wall clock from the first submission (call it with the queue idle). */
+  render(camera, opts = {}) {
     if (!this.context) return false;
     const w = this.canvas.width, h = this.canvas.height;
-    const cam = this._camera(camera, w, h);
-    if (this.presentMode === '2d') return this._render2d(cam, w, h);
-    const t = this.drawer.target(w, h, 'screen');
-    const enc = this.device.createCommandEncoder({ label: 'frame' });
-    this._encodeFrame(enc, cam, t);
-    this.drawer.encodeComposite(enc, t, this.context.getCurrentTexture().createView(), this.canvasFormat, this.background);
-    const track = !this.drawnBusy;
-    if (track) enc.copyBufferToBuffer(this.drawArgs, 0, this.drawnStaging, 0, 16);
-    this.device.queue.submit([enc.finish()]);
-    if (track) {
-      this.drawnBusy = true;
-      this.drawnStaging.mapAsync(GPUMapMode.READ).then(() => {
-        this.stats.drawn = new Uint32Array(this.drawnStaging.getMappedRange())[1];
-        this.drawnStaging.unmap();
-        this.drawnBusy = false;
-      }, () => { this.drawnBusy = false; });
+    const views = opts.views ?? [{ camera, x: 0, width: w }];
+    if (this.presentMode === '2d' && this.presentBusy) { this.stats.dropped = (this.stats.dropped ?? 0) + 1; return false; }
+    const is2d = this.presentMode === '2d';
+    let outView, format;
+    if (is2d) {
+      this.presentBusy = true;
+      if (!this.presentTex || this.presentTex.width !== w || this.presentTex.height !== h) {
+        this.presentTex?.destroy();
+        this.presentTex = this.device.createTexture({
+          size: [w, h], format: 'rgba8unorm', usage: GPUTextureUsage.RENDER_ATTACHMENT | GPUTextureUsage.COPY_SRC,
+        });
+      }
+      outView = this.presentTex.createView();
+      format = 'rgba8unorm';
+    } else {
+      outView = this.context.getCurrentTexture().createView();
+      format = this.canvasFormat;
     }
-    return true;
-  }
-
-  /** 'present: 2d': render offscreen, composite to rgba8unorm on the GPU, read back and
-   *  putImageData into the canvas's 2D context. A frame arriving while the previous one is
-   *  still being read back is dropped (stats.dropped counts them). */
-  _render2d(cam, w, h) {
-    if (this.presentBusy) { this.stats.dropped = (this.stats.dropped ?? 0) + 1; return false; }
-    this.presentBusy = true;
-    const t = this.drawer.target(w, h, 'screen');
-    if (!this.presentTex || this.presentTex.width !== w || this.presentTex.height !== h) {
-      this.presentTex?.destroy();
-      this.presentTex = this.device.createTexture({
-        size: [w, h], format: 'rgba8unorm', usage: GPUTextureUsage.RENDER_ATTACHMENT | GPUTextureUsage.COPY_SRC,
-      });
+    const q = this.device.queue;
+    const timed = typeof opts.onTimes === 'function';
+    const t0 = performance.now();
+    const marks = { sort: [], draw: [] };
+    const n = this.count;
+    let staging = null, bytesPerRow = 0;
+    views.forEach((v, i) => {
+      // one submission (at least) per view: the preprocess camera is a queue.writeBuffer
+      const cam = this._camera(v.camera, v.width, h);
+      const t = this.drawer.target(v.width, h, views.length > 1 ? `screen${i}` : 'screen');
+      let enc = this.device.createCommandEncoder({ label: `frame view ${i}` });
+      enc.clearBuffer(this.drawArgs, 4, 4);
+      this.pre.encode(enc, cam, n);
+      this.sorter.encode(enc, n);
+      if (timed) {
+        q.submit([enc.finish()]);
+        marks.sort.push(q.onSubmittedWorkDone().then(() => performance.now()));
+        enc = this.device.createCommandEncoder({ label: `draw view ${i}` });
+      }
+      this.drawer.encodeSplats(enc, t, {
+        order: this.sorter.values, splats: this.pre.splats, drawArgs: n ? this.drawArgs : null, generation: this.generation,
+      }, this.background);
+      this.drawer.encodeComposite(enc, t, outView, format, this.background, { x: v.x ?? 0, load: i > 0, outWidth: w, outHeight: h });
+      const last = i === views.length - 1;
+      if (last && is2d) {
+        bytesPerRow = roundUp(w * 4, 256);
+        staging = this.device.createBuffer({ size: bytesPerRow * h + 16, usage: GPUBufferUsage.COPY_DST | GPUBufferUsage.MAP_READ });
+        enc.copyTextureToBuffer({ texture: this.presentTex }, { buffer: staging, bytesPerRow, rowsPerImage: h }, [w, h]);
+        enc.copyBufferToBuffer(this.drawArgs, 0, staging, bytesPerRow * h, 16);
+      }
+      const track = last && !is2d && !this.drawnBusy;
+      if (track) enc.copyBufferToBuffer(this.drawArgs, 0, this.drawnStaging, 0, 16);
+      q.submit([enc.finish()]);
+      if (timed) marks.draw.push(q.onSubmittedWorkDone().then(() => performance.now()));
+      if (track) {
+        this.drawnBusy = true;
+        this.drawnStaging.mapAsync(GPUMapMode.READ).then(() => {
+          this.stats.drawn = new Uint32Array(this.drawnStaging.getMappedRange())[1];
+          this.drawnStaging.unmap();
+          this.drawnBusy = false;
+        }, () => { this.drawnBusy = false; });
+      }
+    });
+    let presented = Promise.resolve(null);
+    if (is2d) {
+      presented = staging.mapAsync(GPUMapMode.READ).then(() => {
+        const raw = new Uint8Array(staging.getMappedRange());
+        const img = new ImageData(w, h);
+        for (let y = 0; y < h; y++) img.data.set(raw.subarray(y * bytesPerRow, y * bytesPerRow + 4 * w), 4 * w * y);
+        this.stats.drawn = new Uint32Array(raw.buffer, bytesPerRow * h, 4)[1];
+        staging.unmap();
+        staging.destroy();
+        if (this.canvas.width === w && this.canvas.height === h) this.context.putImageData(img, 0, 0);
+        this.presentBusy = false;
+        return performance.now();
+      }, () => { staging.destroy(); this.presentBusy = false; return null; });
     }
-    const bytesPerRow = roundUp(w * 4, 256);
-    const staging = this.device.createBuffer({ size: bytesPerRow * h + 16, usage: GPUBufferUsage.COPY_DST | GPUBufferUsage.MAP_READ });
-    const enc = this.device.createCommandEncoder({ label: 'frame (2d present)' });
-    this._encodeFrame(enc, cam, t);
-    this.drawer.encodeComposite(enc, t, this.presentTex.createView(), 'rgba8unorm', this.background);
-    enc.copyTextureToBuffer({ texture: this.presentTex }, { buffer: staging, bytesPerRow, rowsPerImage: h }, [w, h]);
-    enc.copyBufferToBuffer(this.drawArgs, 0, staging, bytesPerRow * h, 16);
-    this.device.queue.submit([enc.finish()]);
-    staging.mapAsync(GPUMapMode.READ).then(() => {
-      const raw = new Uint8Array(staging.getMappedRange());
-      const img = new ImageData(w, h);
-      for (let y = 0; y < h; y++) img.data.set(raw.subarray(y * bytesPerRow, y * bytesPerRow + 4 * w), 4 * w * y);
-      this.stats.drawn = new Uint32Array(raw.buffer, bytesPerRow * h, 4)[1];
-      staging.unmap();
-      staging.destroy();
-      if (this.canvas.width === w && this.canvas.height === h) this.context.putImageData(img, 0, 0);
-      this.presentBusy = false;
-    }, () => { staging.destroy(); this.presentBusy = false; });
+    if (timed) {
+      Promise.all([Promise.all(marks.sort), Promise.all(marks.draw), presented]).then(([ts, td, tp]) => {
+        // per view: sort = its sort submission, draw = its draw submission
+        let sort = 0, draw = 0, prev = t0;
+        for (let i = 0; i < ts.length; i++) {
+          sort += ts[i] - prev;
+          draw += td[i] - ts[i];
+          prev = td[i];
+        }
+        const end = td[td.length - 1];
+        const present = tp ? tp - end : 0;
+        opts.onTimes({ sort, draw, present, total: (tp ?? end) - t0, views: views.length });
+      }, () => {});
+    }
+    this.lastPresented = presented;
     return true;
   }
 
@@ -362,7 +407,7 @@ export class SplatPipeline {
       const k = new Uint32Array(keys);
       const out = {
         count: n, drawn, order, visible: new Uint8Array(n), means: new Float32Array(2 * n), radii: new Float32Array(n),
-        depths: new Float32Array(n), conics: new Float32Array(3 * n),
+        depths: new Float32Array(n), conics: new Float32Array(3 * n), opacities: new Float32Array(n),
       };
       for (let j = 0; j < n; j++) {
         out.visible[j] = k[n - 1 - j] !== 0xffffffff ? 1 : 0;
@@ -370,9 +415,37 @@ export class SplatPipeline {
         out.means[2 * j] = s[o]; out.means[2 * j + 1] = s[o + 1];
         out.radii[j] = s[o + 2]; out.depths[j] = s[o + 3];
         out.conics.set(s.subarray(o + 4, o + 7), 3 * j);
+        out.opacities[j] = s[o + 7];
       }
       return out;
     });
+  }
+
+  /** The depth seen at pixel (u, v) (canvas pixels, x right, y down) for `camera`: the
+   *  Gaussians covering that pixel are composited front to back with the renderer's alpha
+   *  (min(0.99, opacity exp(power)), >= 1/255) and the depth (camera z) at which the
+   *  accumulated alpha reaches 0.5 is returned as {depth, alpha (total coverage), count};
+   *  null when the pixel's coverage stays under 0.5 (nothing solid there). */
+  async pickDepth(camera, u, v, width, height) {
+    const p = await this.readbackProjected(camera, width, height);
+    const hits = [];
+    for (let j = 0; j < p.count; j++) {
+      if (!p.visible[j]) continue;
+      const dx = p.means[2 * j] - u, dy = p.means[2 * j + 1] - v, r = p.radii[j];
+      if (Math.abs(dx) > r || Math.abs(dy) > r) continue;
+      const a = p.conics[3 * j], b = p.conics[3 * j + 1], c = p.conics[3 * j + 2];
+      const power = -0.5 * (a * dx * dx + c * dy * dy) - b * dx * dy;
+      if (power > 0) continue;
+      const alpha = Math.min(0.99, p.opacities[j] * Math.exp(power));
+      if (alpha >= 1 / 255) hits.push([p.depths[j], alpha]);
+    }
+    hits.sort((x, y) => x[0] - y[0]);
+    let T = 1;
+    for (const [z, alpha] of hits) {
+      T *= 1 - alpha;
+      if (1 - T >= 0.5) return { depth: z, alpha: 1 - hits.reduce((t, h) => t * (1 - h[1]), 1), count: hits.length };
+    }
+    return null;
   }
 
   /** GPU time per frame of each stage, ms: each stage is recorded nFrames times into one

@@ -47,15 +47,18 @@ export class SplatDrawer {
     this.targets = new Map();
   }
 
-  _uniform(width, height, background) {
-    const key = `${width}x${height}`;
+  /** Uniforms (size, viewport origin, background), one buffer per size and origin: a
+   *  queue.writeBuffer lands before the submission, so buffers shared by two passes of one
+   *  submission would both see the last values. */
+  _uniform(width, height, background, x = 0, y = 0) {
+    const key = `${width}x${height}@${x},${y}`;
     let u = this.uniforms.get(key);
     if (!u) {
       u = createBuffer(this.device, 32, UNIFORM(), `draw uniforms ${key}`);
       this.uniforms.set(key, u);
     }
     const bg = background ?? [0, 0, 0];
-    this.device.queue.writeBuffer(u, 0, new Float32Array([width, height, 0, 0, bg[0], bg[1], bg[2], 1]));
+    this.device.queue.writeBuffer(u, 0, new Float32Array([width, height, x, y, bg[0], bg[1], bg[2], 1]));
     return u;
   }
 
@@ -100,8 +103,12 @@ export class SplatDrawer {
     pass.end();
   }
 
-  /** Record the composite of target `t` over the background into `outView` (format). */
-  encodeComposite(encoder, t, outView, format, background) {
+  /** Record the composite of target `t` over the background into `outView` (format).
+   *  opts {x, y, load, outWidth, outHeight}: draw into the viewport at (x, y) of an output
+   *  of outWidth x outHeight (stereo: two half-width views), keeping what is there
+   *  (load: true) instead of clearing it. */
+  encodeComposite(encoder, t, outView, format, background, opts = {}) {
+    const x = opts.x ?? 0, y = opts.y ?? 0;
     let pipe = this.compPipes.get(format);
     if (!pipe) {
       pipe = this.device.createRenderPipeline({
@@ -113,15 +120,20 @@ export class SplatDrawer {
       });
       this.compPipes.set(format, pipe);
     }
-    const u = this._uniform(t.width, t.height, background);
+    const u = this._uniform(t.width, t.height, background, x, y);
     const bg = this.device.createBindGroup({
       layout: this.compLayout,
       entries: [{ binding: 0, resource: { buffer: u } }, { binding: 3, resource: t.view }],
     });
     const pass = encoder.beginRenderPass({
       label: 'composite',
-      colorAttachments: [{ view: outView, clearValue: [0, 0, 0, 1], loadOp: 'clear', storeOp: 'store' }],
+      colorAttachments: [{ view: outView, clearValue: [0, 0, 0, 1], loadOp: opts.load ? 'load' : 'clear', storeOp: 'store' }],
     });
+    if (x || y || opts.outWidth) {
+      const ow = opts.outWidth ?? t.width + x, oh = opts.outHeight ?? t.height + y;
+      pass.setViewport(x, y, Math.min(t.width, ow - x), Math.min(t.height, oh - y), 0, 1);
+      pass.setScissorRect(x, y, Math.min(t.width, ow - x), Math.min(t.height, oh - y));
+    }
     pass.setPipeline(pipe);
     pass.setBindGroup(0, bg);
     pass.draw(3);
