@@ -5,7 +5,12 @@ import { WsTransport, wsUrl } from "../transport/ws.js";
 import { WebRTCTransport } from "../transport/webrtc.js";
 import { createDecoder } from "../decode/decoder.js";
 import { ViewerUI, downloadDataUrl } from "./ui.js";
-import { CameraControl } from "./camera_control.js";
+import { CameraControl, unproject } from "./camera_control.js";
+import { cameraFromJSON, cameraToJSON, makeCamera, quatToMatrix, resized } from "../camera.js";
+import { FrameStats } from "./stats.js";
+import { Quality } from "./quality.js";
+import { UrlSync, cameraParam, parseCameraParam, withParam } from "./url_state.js";
+import { PlaybackClient, fetchStreams } from "./playback.js";
 
 const PIPELINE_MODULE = "../gpu/pipeline.js";
 const DEVICE_MODULE = "../gpu/device.js";
@@ -74,8 +79,26 @@ export function readConfig() {
     camera: p.get("camera") || cfg.camera || null,
     background: parseBackground(p.get("bg") || cfg.background),
     present: ["canvas", "readback"].includes(p.get("present")) ? p.get("present") : cfg.present || null,
+    // docs/BROWSER.md "URL parameters"
+    scale: num(p.get("scale")),
+    dpr: num(p.get("dpr")),
+    autoscale: p.get("autoscale") === null ? null : truthy(p.get("autoscale")),
+    stereo: p.get("stereo") === null ? null : (p.get("stereo") === "cross" ? "cross" : truthy(p.get("stereo")) ? "parallel" : null),
+    baseline: num(p.get("baseline")),
+    info: truthy(p.get("info")),
+    autoOrbit: truthy(p.get("autoorbit")),
+    orbitSpeed: num(p.get("orbit_speed")) ?? 20,
+    frameBudgetMs: num(p.get("budget_ms")),
   };
 }
+
+function num(v) {
+  if (v === null || v === undefined || v === "") return null;
+  const x = Number(v);
+  return Number.isFinite(x) ? x : null;
+}
+
+export const DEFAULT_BASELINE = 0.064; // world units (metres for the performer): an adult's eye distance
 
 function parseBackground(v) {
   if (Array.isArray(v) && v.length >= 3) return v.slice(0, 3).map(Number);
@@ -98,13 +121,23 @@ export class ViewerApp {
     this.ui = ui;
     this.canvas = ui.canvas;
     this.cam = new CameraControl();
+    this.cameraTouched = false; // the URL gets ?camera= once the camera was moved or set
     if (config.camera) {
       try {
-        this.cam.set(config.camera);
+        this.cam.set(parseCameraParam(config.camera));
+        this.cameraTouched = true;
       } catch (e) {
         ui.notice("camera", `Ignoring the camera in the URL: ${errText(e)}`);
       }
     }
+    this.frameStats = new FrameStats();
+    this.quality = new Quality({ scale: config.scale, dprCap: config.dpr, auto: config.autoscale });
+    this.stereo = { mode: config.stereo || null, baseline: config.baseline ?? DEFAULT_BASELINE };
+    this.autoOrbit = { on: false, speed: config.orbitSpeed, last: 0, raf: 0 };
+    this.urlSync = new UrlSync(() => (this.cameraTouched ? cameraParam(this.cam, this.cameraJson()) : null));
+    this.decoderStats = null;
+    this.playback = null;
+    this.streamList = [];
     this.state = {
       stream: config.stream,
       frameIndex: -1,
@@ -129,6 +162,14 @@ export class ViewerApp {
       held: false,
       fps: 0,
       ready: false,
+      stats: null, // the overlay's numbers (window.tele360.stats)
+      camera: null, // {kind, spec, view?, azimuth, elevation, distance, target, fovY}
+      stereo: null,
+      quality: null,
+      autoOrbit: false,
+      info: false,
+      playback: null,
+      streams: [],
     };
     this.pipeline = null;
     this.pipelineKey = "";
@@ -160,8 +201,9 @@ export class ViewerApp {
     const gpu = await this.initGpu();
     if (!gpu) return false;
     this.setupCanvas();
-    this.cam.attach(this.canvas, () => this.requestRender());
+    this.attachCamera(this.canvas);
     this.ui.snapshot.addEventListener("click", () => this.saveSnapshot());
+    this.setupControls();
     this.decoder = createDecoder({ onMessage: (m) => this.onDecoderMessage(m), useWorker: this.config.worker });
     this.state.decodeIn = this.decoder.where;
     this.transport = this.makeTransport();
@@ -196,6 +238,7 @@ export class ViewerApp {
     }
     try {
       const mod = await import(PIPELINE_MODULE);
+      this.gpuModule = mod;
       this.createPipeline = mod.createSplatPipeline;
       if (typeof this.createPipeline !== "function") throw new Error(`${PIPELINE_MODULE} has no createSplatPipeline`);
     } catch (e) {
@@ -279,7 +322,7 @@ export class ViewerApp {
     old.replaceWith(c);
     this.canvas = c;
     this.ui.canvas = c;
-    this.cam.attach(c, () => this.requestRender());
+    this.attachCamera(c);
     if (this.resizeObserver) {
       this.resizeObserver.disconnect();
       this.resizeObserver.observe(c);
@@ -295,29 +338,359 @@ export class ViewerApp {
   }
 
   setupCanvas() {
-    const resize = () => {
+    this.resizeCanvas = () => {
       const canvas = this.canvas;
-      const dpr = Math.min(window.devicePixelRatio || 1, 2);
       const max = (this.device && this.device.limits.maxTextureDimension2D) || 4096;
-      const w = Math.max(16, Math.min(max, Math.round((canvas.clientWidth || 640) * dpr)));
-      const h = Math.max(16, Math.min(max, Math.round((canvas.clientHeight || 480) * dpr)));
+      let [w, h] = this.quality.size(canvas.clientWidth || 640, canvas.clientHeight || 480, window.devicePixelRatio || 1, max);
+      w = Math.max(16, w);
+      h = Math.max(16, h);
       if (canvas.width !== w || canvas.height !== h) {
         canvas.width = w;
         canvas.height = h;
         this.requestRender();
+        this.cameraChanged();
       }
+      this.state.quality = { ...this.quality.describe(), width: w, height: h, cssWidth: canvas.clientWidth, cssHeight: canvas.clientHeight,
+        devicePixelRatio: window.devicePixelRatio || 1 };
     };
+    const resize = this.resizeCanvas;
     resize();
     if (typeof ResizeObserver !== "undefined") {
       this.resizeObserver = new ResizeObserver(resize);
       this.resizeObserver.observe(this.canvas);
     }
-    else window.addEventListener("resize", resize);
+    window.addEventListener("resize", resize); // a devicePixelRatio change (zoom, another screen) too
+  }
+
+  // ---- camera and controls -------------------------------------------------------------
+  attachCamera(canvas) {
+    this.cam.onGesture = () => {
+      this.cameraTouched = true;
+      if (this.autoOrbit.on) this.setAutoOrbit(false);
+    };
+    this.cam.onDoubleClick = (x, y) => { this.recentreAt(x, y).catch((e) => console.warn("tele360: re-centre failed:", e)); };
+    this.cam.attach(canvas, () => {
+      this.requestRender();
+      this.cameraChanged();
+    });
+  }
+
+  /** The camera moved or was set: URL (throttled), the view buttons, state.camera. */
+  cameraChanged() {
+    this.state.camera = this.cam.info();
+    this.ui.markView(this.cam.kind === "view" ? this.cam.viewIndex : -1);
+    if (this.cameraTouched) this.urlSync.changed();
+  }
+
+  setCamera(spec) {
+    this.cam.set(typeof spec === "string" ? parseCameraParam(spec) ?? "default" : spec);
+    this.cameraTouched = spec !== "default" && spec !== null && spec !== undefined;
+    if (!this.cameraTouched) this.urlSync.flush();
+    this.requestRender();
+    this.cameraChanged();
+    return this.getCamera();
+  }
+
+  snapView(i) {
+    const n = this.cam.viewCount || (this.state.header ? this.state.header.views : 0);
+    if (!(i >= 0 && i < n)) return false;
+    if (this.autoOrbit.on) this.setAutoOrbit(false);
+    this.setCamera(`view:${i}`);
+    return true;
+  }
+
+  resetView() {
+    if (this.autoOrbit.on) this.setAutoOrbit(false);
+    this.setCamera("default");
+  }
+
+  /** Canvas pixel (u, v) of a client (CSS) position, and which stereo eye it falls in. */
+  canvasPoint(clientX, clientY) {
+    const r = this.canvas.getBoundingClientRect();
+    const u = ((clientX - r.left) * this.canvas.width) / Math.max(1, r.width);
+    const v = ((clientY - r.top) * this.canvas.height) / Math.max(1, r.height);
+    return { u, v };
+  }
+
+  /** Double-click / double-tap: re-centre the orbit on the Gaussian depth under the
+   * pointer (pipeline.pickDepth: where the composited alpha reaches 0.5), or on the
+   * performer centre when nothing solid is there. */
+  async recentreAt(clientX, clientY) {
+    await this.whenReady();
+    const { u, v } = this.canvasPoint(clientX, clientY);
+    let cam = this.cameraJson();
+    let pu = u;
+    if (this.stereo.mode) {
+      const eyes = this.eyeViews(cam);
+      const e = eyes.find((x) => u >= x.x && u < x.x + x.width) || eyes[0];
+      cam = e.camera;
+      pu = u - e.x;
+    }
+    const pick = await this.enqueue(() => this.pipeline.pickDepth(cam, pu, v));
+    const point = pick ? unproject(cameraFromJSON(cam), pu, v, pick.depth) : this.cam.frameOrDefault().target.slice();
+    this.cameraTouched = true;
+    if (this.autoOrbit.on) this.setAutoOrbit(false);
+    const c = this.cameraJson();
+    this.cam.recentre(point, c.width, c.height);
+    this.state.lastRecentre = { u, v, picked: !!pick, depth: pick ? pick.depth : null, point };
+    this.requestRender();
+    this.cameraChanged();
+    return this.state.lastRecentre;
+  }
+
+  setAutoOrbit(on) {
+    const a = this.autoOrbit;
+    a.on = !!on;
+    this.state.autoOrbit = a.on;
+    this.ui.setPressed(this.ui.autoOrbit, a.on);
+    cancelAnimationFrame(a.raf);
+    clearTimeout(a.timer);
+    if (!a.on) return;
+    if (this.cam.kind !== "orbit") this.cam.toOrbit(this.canvas.width, this.canvas.height);
+    this.cameraTouched = true;
+    a.last = performance.now();
+    const tick = () => {
+      if (!a.on) return;
+      const now = performance.now();
+      const dt = Math.min(0.25, (now - a.last) / 1000);
+      a.last = now;
+      this.cam.orbitBy(a.speed * dt, 0);
+      this.requestRender();
+      this.cameraChanged();
+      a.raf = requestAnimationFrame(tick);
+      clearTimeout(a.timer);
+      a.timer = setTimeout(tick, 100); // keeps turning where rAF is throttled
+    };
+    a.raf = requestAnimationFrame(tick);
+    return a.on;
+  }
+
+  /** Side-by-side stereo: null (off), "parallel" (left eye on the left) or "cross". */
+  setStereo(mode, baseline) {
+    if (mode === true) mode = "parallel";
+    this.stereo.mode = mode === "parallel" || mode === "cross" ? mode : null;
+    if (Number.isFinite(baseline)) this.stereo.baseline = Math.max(0, baseline);
+    this.state.stereo = this.stereo.mode ? { mode: this.stereo.mode, baseline: this.stereo.baseline } : null;
+    this.ui.setPressed(this.ui.stereo, !!this.stereo.mode);
+    this.ui.baseline.value = String(this.stereo.baseline);
+    this.ui.baselineValue.textContent = `${this.stereo.baseline.toFixed(3)}`;
+    if (this.stereo.mode) this.ui.stereoMode.value = this.stereo.mode;
+    this.requestRender();
+    return this.state.stereo;
+  }
+
+  /** The two eye cameras for a centre camera (JSON) at the canvas size: each half as wide,
+   * fov_y kept, centres +-baseline/2 along the camera's x axis (parallel axes).
+   * Returns [{camera, x, width, eye}] in screen order. */
+  eyeViews(center, baseline = this.stereo.baseline, mode = this.stereo.mode || "parallel") {
+    const c = cameraFromJSON(center);
+    const W = c.width, H = c.height;
+    const wl = Math.max(1, Math.floor(W / 2)), wr = Math.max(1, W - wl);
+    const r = quatToMatrix(c.rotation);
+    const xAxis = [r[0], r[3], r[6]];
+    const eye = (sign, w) => {
+      const half = resized(c, w, H);
+      const ctr = c.center.map((v, i) => v + sign * (baseline / 2) * xAxis[i]);
+      return cameraToJSON(makeCamera(half.rotation, ctr, half.fov, w, H));
+    };
+    const left = eye(-1, wl), right = eye(+1, wr);
+    return mode === "cross"
+      ? [{ camera: right, x: 0, width: wl, eye: "right" }, { camera: left, x: wl, width: wr, eye: "left" }]
+      : [{ camera: left, x: 0, width: wl, eye: "left" }, { camera: right, x: wl, width: wr, eye: "right" }];
+  }
+
+  setQuality({ scale, dprCap, auto } = {}) {
+    if (scale !== undefined && scale !== null) this.quality.setScale(scale);
+    if (dprCap !== undefined && dprCap !== null) this.quality.setDprCap(dprCap);
+    if (auto !== undefined && auto !== null) this.quality.setAuto(auto);
+    this.syncQualityUI();
+    if (this.resizeCanvas) this.resizeCanvas();
+    return this.state.quality;
+  }
+
+  syncQualityUI() {
+    const q = this.quality;
+    this.ui.scale.value = String(q.scale);
+    this.ui.scaleValue.textContent = `${Math.round(q.scale * 100)}%`;
+    this.ui.scaleAuto.checked = q.auto;
+    this.ui.scaleAutoValue.textContent = q.auto ? "on" : "off";
+    const opts = [...this.ui.dpr.options].map((o) => o.value);
+    if (!opts.includes(String(q.dprCap))) {
+      const o = document.createElement("option");
+      o.value = String(q.dprCap);
+      o.textContent = `${q.dprCap}x`;
+      this.ui.dpr.appendChild(o);
+    }
+    this.ui.dpr.value = String(q.dprCap);
+    this.ui.dprValue.textContent = `device ${window.devicePixelRatio || 1}`;
+  }
+
+  setInfo(on) {
+    this.state.info = !!on;
+    this.ui.info.hidden = !on;
+    this.ui.setPressed(this.ui.infoToggle, !!on);
+    if (on) this.updateInfo();
+    return this.state.info;
+  }
+
+  /** The page URL with the current camera (what 'Copy link' copies). */
+  link() {
+    const v = cameraParam(this.cam, this.cameraJson());
+    return `${location.origin}${location.pathname}${withParam(location.search, "camera", v)}${location.hash}`;
+  }
+
+  async copyLink() {
+    this.cameraTouched = true;
+    this.urlSync.flush();
+    const url = this.link();
+    const field = this.ui.link;
+    field.value = url;
+    let copied = false;
+    try {
+      if (navigator.clipboard && window.isSecureContext) {
+        await navigator.clipboard.writeText(url);
+        copied = true;
+      }
+    } catch (_) { /* permission refused: select the text instead */ }
+    if (!copied) {
+      field.hidden = false;
+      field.focus();
+      field.select();
+      try { copied = document.execCommand && document.execCommand("copy"); } catch (_) { copied = false; }
+    }
+    this.notice("link", copied ? "Link to this view copied." : "Copy this link (selected below).");
+    clearTimeout(this.linkTimer);
+    this.linkTimer = setTimeout(() => { field.hidden = true; this.notice("link", null); }, copied ? 3000 : 20000);
+    return url;
+  }
+
+  setupControls() {
+    const ui = this.ui;
+    ui.reset.addEventListener("click", () => this.resetView());
+    ui.autoOrbit.addEventListener("click", () => this.setAutoOrbit(!this.autoOrbit.on));
+    ui.stereo.addEventListener("click", () => this.setStereo(this.stereo.mode ? null : ui.stereoMode.value || "parallel"));
+    ui.infoToggle.addEventListener("click", () => this.setInfo(!this.state.info));
+    ui.copyLink.addEventListener("click", () => { this.copyLink(); });
+    ui.settingsToggle.addEventListener("click", () => {
+      ui.settings.hidden = !ui.settings.hidden;
+      ui.setPressed(ui.settingsToggle, !ui.settings.hidden);
+    });
+    ui.fullscreen.addEventListener("click", () => this.toggleFullscreen());
+    ui.scale.addEventListener("input", () => this.setQuality({ scale: Number(ui.scale.value), auto: false }));
+    ui.scaleAuto.addEventListener("change", () => this.setQuality({ auto: ui.scaleAuto.checked }));
+    ui.dpr.addEventListener("change", () => this.setQuality({ dprCap: Number(ui.dpr.value) }));
+    ui.baseline.addEventListener("input", () => this.setStereo(this.stereo.mode || ui.stereoMode.value, Number(ui.baseline.value)));
+    ui.stereoMode.addEventListener("change", () => { if (this.stereo.mode) this.setStereo(ui.stereoMode.value); });
+    ui.play.addEventListener("click", () => this.playbackAction("toggle"));
+    ui.step.addEventListener("click", () => this.playbackAction("step"));
+    ui.seek.addEventListener("input", () => { this.seekDragging = true; ui.playbackLabel.textContent = `seek to ${ui.seek.value}`; });
+    ui.seek.addEventListener("change", () => {
+      this.seekDragging = false;
+      this.playbackAction("seek", Number(ui.seek.value));
+    });
+    window.addEventListener("keydown", (e) => this.onKey(e));
+    this.syncQualityUI();
+    this.setStereo(this.stereo.mode, this.stereo.baseline);
+    this.setInfo(this.config.info);
+    if (this.config.autoOrbit) this.setAutoOrbit(true);
+    this.cameraChanged();
+    this.setupPlayback();
+    this.refreshStreams();
+    this.streamsTimer = setInterval(() => this.refreshStreams(), 15000);
+  }
+
+  toggleFullscreen() {
+    const root = this.ui.root;
+    try {
+      if (document.fullscreenElement) document.exitFullscreen();
+      else if (root.requestFullscreen) root.requestFullscreen();
+      else if (root.webkitRequestFullscreen) root.webkitRequestFullscreen();
+    } catch (_) { /* refused */ }
+  }
+
+  onKey(e) {
+    if (e.defaultPrevented || e.ctrlKey || e.metaKey || e.altKey) return;
+    const t = e.target;
+    if (t && (t.tagName === "INPUT" || t.tagName === "SELECT" || t.tagName === "TEXTAREA" || t.isContentEditable)) return;
+    const k = e.key;
+    let handled = true;
+    if (/^[1-9]$/.test(k)) handled = this.snapView(Number(k) - 1);
+    else if (k === "0" || k === "r" || k === "R") this.resetView();
+    else if (k === "o" || k === "O") this.setAutoOrbit(!this.autoOrbit.on);
+    else if (k === "i" || k === "I") this.setInfo(!this.state.info);
+    else if (k === "v" || k === "V") this.setStereo(this.stereo.mode ? null : this.ui.stereoMode.value || "parallel");
+    else if (k === "l" || k === "L") this.copyLink();
+    else if (k === "f" || k === "F") this.toggleFullscreen();
+    else if (k === " " && this.playback) this.playbackAction("toggle");
+    else if (k === "." && this.playback) this.playbackAction("step");
+    else if (k === "," && this.playback && this.state.frameIndex > 0) this.playbackAction("seek", this.state.frameIndex - 1);
+    else if (k.startsWith("Arrow") || k === "+" || k === "=" || k === "-" || k === "_") {
+      if (this.cam.kind !== "orbit") this.cam.toOrbit(this.canvas.width, this.canvas.height);
+      else this.cam.orbit = this.cam.resolvedOrbit();
+      this.cameraTouched = true;
+      if (this.autoOrbit.on) this.setAutoOrbit(false);
+      const step = e.shiftKey ? 20 : 5;
+      if (k === "ArrowLeft") this.cam.orbitBy(step, 0);
+      else if (k === "ArrowRight") this.cam.orbitBy(-step, 0);
+      else if (k === "ArrowUp") this.cam.orbitBy(0, step);
+      else if (k === "ArrowDown") this.cam.orbitBy(0, -step);
+      else if (k === "+" || k === "=") this.cam.zoomBy(0.9);
+      else this.cam.zoomBy(1 / 0.9);
+      this.requestRender();
+      this.cameraChanged();
+    } else handled = false;
+    if (handled) e.preventDefault();
+  }
+
+  // ---- playback and streams ------------------------------------------------------------
+  setupPlayback() {
+    const c = this.config;
+    if (!c.control || c.controls === false) return;
+    this.playback = new PlaybackClient(c.control, {
+      initial: c.playback || null,
+      onState: (st) => {
+        this.state.playback = st;
+        this.ui.setPlayback(st, this.state.frameIndex, this.seekDragging);
+      },
+      onError: (msg) => this.notice("playback", msg),
+    });
+    if (c.playback) {
+      this.state.playback = c.playback;
+      this.ui.setPlayback(c.playback, -1, false);
+    }
+    this.playback.start();
+  }
+
+  /** "play" | "pause" | "toggle" | "step" | "seek" (frame): the server's playback control. */
+  async playbackAction(action, frame) {
+    if (!this.playback) throw new Error("this stream has no playback controls (it is live)");
+    this.notice("playback", null);
+    if (action === "toggle") return this.playback.toggle();
+    return this.playback.send(action, frame);
+  }
+
+  async refreshStreams() {
+    const url = this.config.streams || "/api/streams";
+    const list = await fetchStreams(url);
+    this.streamList = list;
+    this.state.streams = list.map((s) => s.id);
+    this.ui.setStreams(list, this.config.stream, (id) => this.switchStream(id));
+  }
+
+  /** Open another stream (the stream picker): its viewer page, keeping the URL's settings
+   * but not the camera (another scene). */
+  switchStream(id) {
+    if (id === this.config.stream) return;
+    const search = withParam(withParam(location.search, "camera", null), "stream", null);
+    location.assign(`/view/${encodeURIComponent(id)}${search}`);
   }
 
   // ---- transport -----------------------------------------------------------------------
   makeTransport() {
-    const onRecord = (buf) => this.decoder.push(buf);
+    const onRecord = (buf) => {
+      this.frameStats.onRecord(buf); // before the buffer moves to the worker
+      this.decoder.push(buf);
+    };
     const onState = (s, info) => this.onTransportState(s, info);
     if (this.config.transport === "webrtc" && !this.config.webrtc_available) {
       this.notice("transport", "This server offers no WebRTC (its signaling endpoint is off): using the WebSocket instead.");
@@ -407,6 +780,8 @@ export class ViewerApp {
       case "header": {
         this.state.header = m.header;
         this.state.codec = m.header.codec;
+        this.cam.headerTarget = m.header.extra && Array.isArray(m.header.extra.target) ? m.header.extra.target.map(Number) : null;
+        this.ui.setViews(m.header.views, (i) => this.snapView(i));
         if (this.state.connection !== "closed") this.state.connection = "open";
         const k = this.state.message && this.state.message.kind;
         if (k === "server-gone" || k === "stream-missing") this.setMessage(null);
@@ -418,6 +793,8 @@ export class ViewerApp {
         break;
       case "planes":
       case "decoded":
+        this.frameStats.onDecoded(m.meta);
+        if (m.stats) this.decoderStats = m.stats;
         this.state.framesReceived++;
         if (this.latest) this.state.framesDropped++; // replaced before it was shown: dropped whole
         this.latest = m;
@@ -476,14 +853,18 @@ export class ViewerApp {
 
   requestRender() {
     this.dirty = true;
-    if (this.scheduled) return;
+    if (this.scheduled || this.rendering) return; // the tick in flight looks at `dirty` when it ends
     this.scheduled = true;
     const run = () => {
       if (!this.scheduled) return;
       this.scheduled = false;
+      this.rendering = true;
       this.enqueue(() => this.renderTick()).catch((e) => {
         console.error("tele360: render failed:", e);
         this.state.lastError = `render: ${errText(e)}`;
+      }).finally(() => {
+        this.rendering = false;
+        if ((this.dirty || this.latest) && this.pipeline && !this.closed) this.requestRender();
       });
     };
     requestAnimationFrame(run);
@@ -503,10 +884,13 @@ export class ViewerApp {
       this.latest = null;
       if (m.type === "planes") await p.setPlanes(m.msb, m.lsb, m.meta);
       else await p.setDecoded({ count: m.count, maskBits: m.maskBits, planes: m.planes }, m.meta);
+      this.frameStats.onReassembled(p.stats.setMs);
       this.current = m.meta;
       this.lastFrame = m;
+      const fresh = !this.cam.frame;
       this.cam.learn(m.meta.cameras, m.meta.ranges);
       this.cam.updateStreamCameras(m.meta.cameras);
+      if (fresh) this.cameraChanged();
       if (m.type === "decoded") this.state.gaussians = m.count;
       shown = m.meta;
       this.dirty = true;
@@ -514,7 +898,7 @@ export class ViewerApp {
     if (!this.dirty || !this.current) return;
     this.dirty = false;
     const cam = this.cameraJson();
-    if (cam) await this.draw(p, cam);
+    if (cam) await this.draw(p, cam, shown);
     if (shown) {
       const st = p.stats || {};
       const g = st.gaussians ?? st.count ?? st.numGaussians;
@@ -525,6 +909,7 @@ export class ViewerApp {
       this.shownTimes.push(now);
       while (this.shownTimes.length > 1 && now - this.shownTimes[0] > 2000) this.shownTimes.shift();
       this.ui.setFrame(shown.frameIndex, this.state.framesShown);
+      if (this.state.playback) this.ui.setPlayback(this.state.playback, shown.frameIndex, this.seekDragging);
       this.ui.snapshot.disabled = false;
       if (this.holdAt !== null && shown.frameIndex === this.holdAt) {
         this.state.held = true;
@@ -534,10 +919,24 @@ export class ViewerApp {
     }
   }
 
-  async draw(p, cam) {
+  /** Draw the current frame (mono, or the two stereo eyes), timing its GPU work for the
+   * overlay (stats.js) and the automatic render scale (quality.js). */
+  async draw(p, cam, shown) {
+    const q = this.device.queue;
+    // the previous read-back present must finish first (its canvas write), and timing
+    // needs the queue idle
+    if (p.lastPresented) await p.lastPresented;
+    await q.onSubmittedWorkDone();
+    const views = this.stereo.mode ? this.eyeViews(cam) : null;
+    const budget = this.config.frameBudgetMs || 1000 / Math.max(1, (this.state.header && this.state.header.fps) || 30);
+    const meta = shown;
+    const onTimes = (t) => {
+      this.frameStats.onDrawn(t, meta);
+      if (this.quality.observe(t.sort + t.draw, budget) && this.resizeCanvas) this.resizeCanvas();
+    };
     // present "2d" (read-back mode): the pipeline renders offscreen and puts the pixels
     // into the canvas's 2D context itself.
-    p.render(cam);
+    p.render(cam, { views, onTimes });
   }
 
   resolveWaiters(meta) {
@@ -567,6 +966,69 @@ export class ViewerApp {
     parts.push(`${s.fps.toFixed(1)} fps`);
     if (s.held) parts.push("held");
     this.ui.setStatus(parts.join(" · "));
+    s.stats = this.computeStats();
+    if (s.info) this.updateInfo(s.stats);
+  }
+
+  /** The overlay's numbers (docs/BROWSER.md "Overlay"; stages in stats.js). */
+  computeStats() {
+    const s = this.state;
+    const f = this.frameStats.snapshot();
+    const d = this.decoderStats || {};
+    const pst = (this.pipeline && this.pipeline.stats) || {};
+    const n = this.shownTimes.length;
+    const fps = n > 1 ? (1000 * (n - 1)) / Math.max(1, this.shownTimes[n - 1] - this.shownTimes[0]) : 0;
+    const dropped = {
+      replaced: s.framesDropped, // decoded but replaced by a newer one before it was drawn
+      decoderBehind: d.droppedBehind || 0, // dropped by the decoder to catch up (to the next keyframe)
+      incomplete: d.incompleteDropped || 0, // one half of the frame never came out
+      present: pst.dropped || 0, // read-back present still busy
+    };
+    dropped.total = dropped.replaced + dropped.decoderBehind + dropped.incomplete;
+    return {
+      fps: Math.round((n && performance.now() - this.shownTimes[n - 1] > 2000 ? 0 : fps) * 10) / 10,
+      frameIndex: s.frameIndex,
+      framesShown: s.framesShown,
+      framesReceived: s.framesReceived,
+      gaussians: s.gaussians,
+      drawn: pst.drawn ?? 0,
+      stages: f.stages,
+      latencyMs: f.latencyMs,
+      gpuFrameMs: f.gpuFrameMs,
+      bitrateBps: f.bitrateBps,
+      bytesReceived: f.bytesReceived,
+      transport: s.transport,
+      connection: s.connection,
+      mode: s.mode,
+      decodeIn: s.decodeIn,
+      codec: s.codec,
+      dropped,
+      render: { width: this.canvas.width, height: this.canvas.height, scale: this.quality.scale, dprCap: this.quality.dprCap,
+        auto: this.quality.auto, stereo: this.stereo.mode, present: this.present },
+      camera: this.cam.describe(),
+      playback: s.playback ? s.playback.state : null,
+      last: f.last,
+    };
+  }
+
+  updateInfo(st = this.computeStats()) {
+    const ms = (v) => (v === null || v === undefined ? "–" : `${v < 10 ? v.toFixed(1) : Math.round(v)} ms`);
+    const g = st.stages;
+    const rate = st.bitrateBps >= 1e6 ? `${(st.bitrateBps / 1e6).toFixed(1)} Mbit/s` : `${Math.round(st.bitrateBps / 1e3)} kbit/s`;
+    const mode = st.mode === "server-decoded" ? "server-decoded" : `WebCodecs (${st.decodeIn})`;
+    this.ui.setInfo([
+      ["fps", "fps", st.fps.toFixed(1)],
+      ["frame", "frame", `${st.frameIndex < 0 ? "–" : st.frameIndex}${st.playback ? ` (${st.playback})` : ""} · shown ${st.framesShown}`],
+      ["stages", "receive / decode / reassemble", `${ms(g.receive)} / ${ms(g.decode)} / ${ms(g.reassemble)}`],
+      ["gpu", "sort / draw", `${ms(g.sort)} / ${ms(g.draw)}${g.present ? ` (+ present ${ms(g.present)})` : ""}`],
+      ["latency", "latency", ms(st.latencyMs)],
+      ["gaussians", "Gaussians", `${st.gaussians.toLocaleString("en-US")} (drawn ${st.drawn.toLocaleString("en-US")})`],
+      ["bitrate", "received", rate],
+      ["transport", "transport / decoder", `${st.transport === "webrtc" ? "WebRTC" : "WebSocket"} (${st.connection}) / ${mode}`],
+      ["dropped", "dropped", `${st.dropped.total}${st.dropped.present ? ` (+${st.dropped.present} not presented)` : ""}`],
+      ["render", "render", `${st.render.width}×${st.render.height} · scale ${Math.round(st.render.scale * 100)}%${st.render.auto ? " auto" : ""} · dpr ≤ ${st.render.dprCap}${st.render.stereo ? ` · stereo ${st.render.stereo}` : ""}`],
+      ["camera", "camera", st.camera],
+    ]);
   }
 
   // ---- API -------------------------------------------------------------------------------
@@ -576,7 +1038,7 @@ export class ViewerApp {
     let camera = null;
     let w = null;
     let h = null;
-    if (opts && typeof opts === "object" && !("rotation" in opts) && ("camera" in opts || "width" in opts || "height" in opts)) {
+    if (opts && typeof opts === "object" && !("rotation" in opts) && ("camera" in opts || "width" in opts || "height" in opts || "stereo" in opts)) {
       if (opts.width) w = Math.trunc(opts.width);
       if (opts.height) h = Math.trunc(opts.height);
       if (opts.camera) camera = opts.camera;
@@ -599,7 +1061,16 @@ export class ViewerApp {
       } else {
         cam = this.cam.camera(w || this.canvas.width, h || this.canvas.height);
       }
-      return this.pipeline.capture(cam, cam.width, cam.height);
+      const stereo = opts && typeof opts === "object" && "stereo" in opts ? opts.stereo : this.stereo.mode;
+      if (!stereo) return this.pipeline.capture(cam, cam.width, cam.height);
+      // stereo: the two eyes side by side, as on screen
+      const eyes = this.eyeViews(cam, this.stereo.baseline, stereo === true ? "parallel" : stereo);
+      const rgba = new Uint8ClampedArray(cam.width * cam.height * 4);
+      for (const e of eyes) {
+        const px = await this.pipeline.capturePixels(e.camera, e.width, cam.height);
+        for (let y = 0; y < cam.height; y++) rgba.set(px.rgba.subarray(y * e.width * 4, (y + 1) * e.width * 4), (y * cam.width + e.x) * 4);
+      }
+      return this.gpuModule.encodePNG(rgba, cam.width, cam.height);
     });
   }
 
@@ -643,12 +1114,6 @@ export class ViewerApp {
     this.requestRender();
   }
 
-  setCamera(spec) {
-    this.cam.set(spec);
-    this.requestRender();
-    return this.getCamera();
-  }
-
   getCamera() {
     return this.cameraJson();
   }
@@ -665,6 +1130,9 @@ export class ViewerApp {
   close() {
     this.closed = true;
     clearInterval(this.statusTimer);
+    clearInterval(this.streamsTimer);
+    if (this.playback) this.playback.stop();
+    this.setAutoOrbit(false);
     if (this.transport) this.transport.close();
     if (this.decoder) this.decoder.close();
   }
@@ -677,8 +1145,22 @@ export class ViewerApp {
       get state() { return app.state; },
       get config() { return app.config; },
       capture: (opts) => app.capture(opts),
+      get stats() { return app.computeStats(); },
       setCamera: (spec) => app.setCamera(spec),
       getCamera: () => app.getCamera(),
+      cameraInfo: () => app.cam.info(),
+      snapView: (i) => app.snapView(i),
+      resetView: () => app.resetView(),
+      setAutoOrbit: (on) => app.setAutoOrbit(on),
+      setStereo: (mode, baseline) => app.setStereo(mode, baseline),
+      eyeViews: (camera) => app.eyeViews(camera || app.getCamera()),
+      setQuality: (q) => app.setQuality(q),
+      setInfo: (on) => app.setInfo(on),
+      link: () => app.link(),
+      copyLink: () => app.copyLink(),
+      recentreAt: (x, y) => app.recentreAt(x, y),
+      playback: (action, frame) => app.playbackAction(action, frame),
+      refreshStreams: () => app.refreshStreams(),
       readbackCodes: () => app.readbackCodes(),
       waitForFrame: (index, opts) => app.waitForFrame(index, opts),
       hold: () => app.hold(),

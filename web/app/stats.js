@@ -1,0 +1,142 @@
+// Per-frame numbers for the overlay and window.tele360.stats (docs/BROWSER.md "Overlay").
+//
+// Stages of one frame, in milliseconds (means over the last WINDOW frames):
+//   receive     capture timestamp -> record arrived at the page (server + network; the
+//               capture timestamp is the producer's wall clock, the server's for recordings
+//               and the demo, so this needs the two clocks to agree)
+//   decode      record arrived -> complete frame out of the decoder (worker: WebCodecs
+//               decode of both streams + plane copies, or inflating a server-decoded record;
+//               includes the hops to and from the worker)
+//   reassemble  upload + GPU reassembly of the frame (pipeline setPlanes / setDecoded, until
+//               its Gaussian count is read back)
+//   sort        GPU preprocess (projection, culling, keys) + radix sort of the frame drawn
+//   draw        GPU splat draw + composite (+ the copy for the read-back present)
+//   present     read-back present only (headless): map + putImageData
+// latency: capture timestamp -> the frame's draw finished on the GPU (end to end).
+// Sort and draw are measured on every drawn picture (camera moves included): the two
+// halves go in separate GPU submissions, each timed with queue.onSubmittedWorkDone().
+
+export const WINDOW = 30;
+const RATE_WINDOW_MS = 2000;
+
+function mean(a) {
+  if (!a.length) return null;
+  let s = 0;
+  for (const v of a) s += v;
+  return s / a.length;
+}
+
+function push(a, v) {
+  if (!Number.isFinite(v)) return;
+  a.push(v);
+  if (a.length > WINDOW) a.shift();
+}
+
+const round = (v, k = 100) => (v === null || v === undefined ? null : Math.round(v * k) / k);
+
+/** Epoch seconds now (performance clock, same base as capture timestamps). */
+export function nowEpoch(tPerf = performance.now()) {
+  return (performance.timeOrigin + tPerf) / 1000;
+}
+
+/** {kind: "header" | "frame" | "decoded" | null, frameIndex, timestamp} of a raw record. */
+export function peekRecord(buf) {
+  try {
+    const u8 = buf instanceof Uint8Array ? buf : new Uint8Array(buf);
+    if (u8.length < 16 || u8[0] !== 0x54 || u8[1] !== 0x33) return { kind: null };
+    const k = u8[4];
+    if (k === 0x48) return { kind: "header" };
+    if ((k !== 0x46 && k !== 0x44) || u8.length < 16 + 16) return { kind: null };
+    const dv = new DataView(u8.buffer, u8.byteOffset + 16, 16);
+    return { kind: k === 0x46 ? "frame" : "decoded", frameIndex: dv.getUint32(0, true), timestamp: dv.getFloat64(8, true) };
+  } catch (_) {
+    return { kind: null };
+  }
+}
+
+export class FrameStats {
+  constructor() {
+    this.arrivals = new Map(); // frameIndex -> performance.now() at arrival
+    this.bytes = []; // [t, bytes] over the last RATE_WINDOW_MS
+    this.totalBytes = 0;
+    this.records = 0;
+    this.stage = { receive: [], decode: [], reassemble: [], sort: [], draw: [], present: [], latency: [], total: [] };
+    this.last = {};
+    this.drawnPictures = 0;
+  }
+
+  /** A record as it arrived from the transport. */
+  onRecord(buf) {
+    const now = performance.now();
+    const n = buf.byteLength ?? buf.length ?? 0;
+    this.records++;
+    this.totalBytes += n;
+    this.bytes.push([now, n]);
+    while (this.bytes.length && now - this.bytes[0][0] > RATE_WINDOW_MS) this.bytes.shift();
+    const r = peekRecord(buf);
+    if (r.kind === "frame" || r.kind === "decoded") {
+      this.arrivals.set(r.frameIndex, now);
+      if (this.arrivals.size > 512) this.arrivals.delete(this.arrivals.keys().next().value);
+      const receive = (nowEpoch(now) - r.timestamp) * 1000;
+      push(this.stage.receive, receive);
+      this.last.receive = receive;
+    }
+  }
+
+  /** A complete frame out of the decoder. */
+  onDecoded(meta) {
+    const t = this.arrivals.get(meta.frameIndex);
+    if (t === undefined) return;
+    this.arrivals.delete(meta.frameIndex);
+    const ms = performance.now() - t;
+    push(this.stage.decode, ms);
+    this.last.decode = ms;
+  }
+
+  onReassembled(ms) {
+    push(this.stage.reassemble, ms);
+    this.last.reassemble = ms;
+  }
+
+  /** A picture drawn: GPU times (pipeline render onTimes) and, for a new frame, its meta. */
+  onDrawn(times, meta, doneAt = performance.now()) {
+    this.drawnPictures++;
+    for (const k of ["sort", "draw", "present", "total"]) {
+      if (times && Number.isFinite(times[k])) {
+        push(this.stage[k], times[k]);
+        this.last[k] = times[k];
+      }
+    }
+    if (meta && Number.isFinite(meta.timestamp)) {
+      const lat = (nowEpoch(doneAt) - meta.timestamp) * 1000;
+      push(this.stage.latency, lat);
+      this.last.latency = lat;
+    }
+  }
+
+  bitrateBps() {
+    const now = performance.now();
+    while (this.bytes.length && now - this.bytes[0][0] > RATE_WINDOW_MS) this.bytes.shift();
+    if (!this.bytes.length) return 0;
+    let s = 0;
+    for (const [, n] of this.bytes) s += n;
+    const span = Math.max(500, now - this.bytes[0][0]);
+    return (8 * s * 1000) / span;
+  }
+
+  /** {stages: {receive, decode, reassemble, sort, draw, present}, latencyMs, frameMs, bitrateBps, ...}. */
+  snapshot() {
+    const st = {};
+    for (const k of ["receive", "decode", "reassemble", "sort", "draw", "present"]) st[k] = round(mean(this.stage[k]));
+    return {
+      stages: st,
+      latencyMs: round(mean(this.stage.latency)),
+      gpuFrameMs: round(mean(this.stage.total)),
+      bitrateBps: Math.round(this.bitrateBps()),
+      bytesReceived: this.totalBytes,
+      recordsReceived: this.records,
+      picturesDrawn: this.drawnPictures,
+      last: Object.fromEntries(Object.entries(this.last).map(([k, v]) => [k, round(v)])),
+    };
+  }
+}
