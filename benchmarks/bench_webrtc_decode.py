@@ -396,21 +396,29 @@ async def _view(agen_factory, warmup: float, seconds: float) -> dict:
             "frames_missing": gaps}
 
 
-def section_server(cache: Path, seconds: float) -> dict:
+def section_server(cache: Path, seconds: float, paper: bool = True) -> dict:
     from viewer_py.transport.webrtc_client import webrtc_records
     from viewer_py.transport.ws_client import ws_records
 
-    rec = ensure_recording(cache, "default")
+    res = {}
+    for prof in ["default"] + (["paper"] if paper else []):
+        res.update(_server_cases(cache, seconds, prof, ws_records, webrtc_records))
+    return res
+
+
+def _server_cases(cache, seconds, prof, ws_records, webrtc_records) -> dict:
+    rec = ensure_recording(cache, prof)
     stream = rec.stem
     proc, port = start_server(rec, cache / "server")
     res = {}
     try:
         cases = {
-            "ws_frames": lambda: ws_records(f"ws://127.0.0.1:{port}/ws/{stream}"),
-            "webrtc_frames": lambda: webrtc_records(f"http://127.0.0.1:{port}", stream),
-            "ws_decoded": lambda: ws_records(f"ws://127.0.0.1:{port}/ws/{stream}?decoded=1"),
-            "webrtc_decoded": lambda: webrtc_records(f"http://127.0.0.1:{port}", stream, decoded=True),
+            f"{prof}_ws_frames": lambda: ws_records(f"ws://127.0.0.1:{port}/ws/{stream}"),
+            f"{prof}_webrtc_frames": lambda: webrtc_records(f"http://127.0.0.1:{port}", stream),
         }
+        if prof == "default":  # decoded paper runs at ~2 fps: see the decoder section
+            cases[f"{prof}_ws_decoded"] = lambda: ws_records(f"ws://127.0.0.1:{port}/ws/{stream}?decoded=1")
+            cases[f"{prof}_webrtc_decoded"] = lambda: webrtc_records(f"http://127.0.0.1:{port}", stream, decoded=True)
         for name, factory in cases.items():
             s0, c0 = cpu_seconds(proc.pid), time.process_time()
             t0 = time.perf_counter()
@@ -465,7 +473,7 @@ def chromium_child(base: str, stream: str, seconds: float, decoded: bool) -> Non
         b.close()
 
 
-def section_browser(cache: Path, seconds: float) -> dict:
+def section_browser(cache: Path, seconds: float, paper: bool = True) -> dict:
     """aiortc server -> headless Chromium over WebRTC, both inside a private network
     namespace (design notes 8; docs/WEBRTC_AND_DECODE.md has the recipe). Needs root."""
     import shutil
@@ -476,7 +484,7 @@ def section_browser(cache: Path, seconds: float) -> dict:
         f"t3b{os.getpid() % 10000}b", "10.213.9.1", "10.213.9.2"
     sh = lambda *cmd: subprocess.run(cmd, check=True, capture_output=True)  # noqa: E731
     res = {}
-    rec = ensure_recording(cache, "default")
+    recs = {p: ensure_recording(cache, p) for p in ["default"] + (["paper"] if paper else [])}
     try:
         sh("ip", "netns", "add", ns)
         sh("ip", "netns", "exec", ns, "ip", "link", "set", "lo", "up")
@@ -490,23 +498,25 @@ def section_browser(cache: Path, seconds: float) -> dict:
         port = 8391
         srv = subprocess.Popen(
             ["ip", "netns", "exec", ns, "env", f"TELE360_WEBRTC_HOSTS={ns_ip}", sys.executable, "-m", "viewer_py.cli",
-             "serve", "--host", ns_ip, "--port", str(port), "--no-demo", "--recording", str(rec),
+             "serve", "--host", ns_ip, "--port", str(port), "--no-demo",
+             *[a for r in recs.values() for a in ("--recording", str(r))],
              "--data-dir", str(cache / "server_ns"), "--no-progress"],
             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
             time.sleep(6)
-            for decoded in (False, True):
+            cases = [(p, False) for p in recs] + [("default", True)]
+            for prof, decoded in cases:
                 out = subprocess.run(
                     ["ip", "netns", "exec", ns, sys.executable, __file__, "--chromium-child",
-                     f"http://{ns_ip}:{port}", rec.stem, str(seconds), "1" if decoded else "0"],
+                     f"http://{ns_ip}:{port}", recs[prof].stem, str(seconds), "1" if decoded else "0"],
                     cwd=ROOT, capture_output=True, text=True, timeout=120)
                 line = [ln for ln in out.stdout.splitlines() if ln.startswith("{")]
                 r = json.loads(line[-1]) if line else {"error": out.stderr[-500:]}
                 for k in ("mbit_s", "records_per_s"):
                     if k in r:
                         r[k] = round(r[k], 1)
-                res["default_frames" if not decoded else "default_decoded"] = r
-                log(f"browser {'decoded' if decoded else 'frames'}: {r}")
+                res[f"{prof}_{'decoded' if decoded else 'frames'}"] = r
+                log(f"browser {prof} {'decoded' if decoded else 'frames'}: {r}")
         finally:
             srv.terminate()
             srv.wait(20)
@@ -673,9 +683,9 @@ def main(argv=None) -> int:
     if "records" in args.sections:
         res["records"] = section_records(args.cache, args.seconds)
     if "server" in args.sections:
-        res["server"] = section_server(args.cache, args.seconds)
+        res["server"] = section_server(args.cache, args.seconds, not args.no_paper)
     if "browser" in args.sections:
-        res["browser"] = section_browser(args.cache, args.seconds)
+        res["browser"] = section_browser(args.cache, args.seconds, not args.no_paper)
     if "decoder" in args.sections:
         res["decoder"] = section_decoder(args.cache, [p for p in profiles if p != "tiny"], args.seconds)
     res["load_average_at_end"] = os.getloadavg()

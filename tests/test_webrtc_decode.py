@@ -93,28 +93,10 @@ class LiveServer:
         self.call(pub, timeout=30)
 
 
-def _make_app():
-    try:
-        from server.app import create_app
-        from server.config import ServerConfig
-    except ImportError:  # the app is not there: a minimal one with just this router
-        from fastapi import FastAPI
-
-        from server.hub import Hub
-        from server.routers import webrtc
-
-        app = FastAPI()
-        app.state.hub = Hub()
-        app.include_router(webrtc.router)
-        return app
-    return create_app(ServerConfig(demo=False, host="127.0.0.1", port=0, progress=False))
-
-
-@pytest.fixture(scope="module")
-def live_server():
+def _own_server(app):
+    """A minimal uvicorn-in-a-thread, for when tests/server_fixtures.py is not there."""
     import uvicorn
 
-    app = _make_app()
     s = socket.socket()
     s.bind(("127.0.0.1", 0))
     port = s.getsockname()[1]
@@ -126,14 +108,51 @@ def live_server():
     t0 = time.monotonic()
     while not server.started:
         if not th.is_alive() or time.monotonic() - t0 > 20:
-            pytest.fail("uvicorn did not start")
+            raise RuntimeError("uvicorn did not start")
         time.sleep(0.02)
+
+    def stop():
+        server.should_exit = True
+        th.join(15)
+        assert not th.is_alive(), "uvicorn did not shut down (a peer connection or decoder kept it alive?)"
+
+    return loop, port, stop
+
+
+@pytest.fixture(scope="module")
+def live_server(tmp_path_factory):
+    """The real app (create_app) under uvicorn on 127.0.0.1, through the server tests'
+    ServerThread when it exists; the streams are added by the tests themselves."""
+    try:
+        from server.config import ServerConfig
+        from tests.server_fixtures import ServerThread
+    except ImportError:
+        ServerThread = None
+    if ServerThread is not None:
+        st = ServerThread(ServerConfig(demo=False, progress=False, data_dir=tmp_path_factory.mktemp("rtc"))).start()
+        app, loop, port, stop = st.app, st.server.servers[0].get_loop(), st.port, st.stop
+    else:
+        try:
+            from server.app import create_app
+            from server.config import ServerConfig
+
+            app = create_app(ServerConfig(demo=False, progress=False, data_dir=tmp_path_factory.mktemp("rtc")))
+        except ImportError:  # no app at all: just this router
+            from fastapi import FastAPI
+
+            from server.hub import Hub
+            from server.routers import webrtc
+
+            app = FastAPI()
+            app.state.hub = Hub()
+            app.include_router(webrtc.router)
+        loop, port, stop = _own_server(app)
     yield LiveServer(app, loop, port)
-    server.should_exit = True
-    th.join(15)
-    assert not th.is_alive(), "uvicorn did not shut down (a peer connection or decoder kept it alive?)"
+    stop()
     m = getattr(app.state, "webrtc", None)
     assert m is None or not m.sessions, "peer connections left open at shutdown"
+    reg = getattr(app.state.hub, "server_decoders", None)
+    assert reg is None or not reg.decoders, "server decoders left running at shutdown"
 
 
 def run(coro, timeout=60):
