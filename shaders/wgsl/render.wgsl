@@ -11,7 +11,7 @@
 // Pixel coordinates: x right, y down, pixel (i, j) centre at (i + 0.5, j + 0.5). WebGPU's
 // framebuffer is y-down with clip y up, so clip y = 1 - 2 v / H and @builtin(position).xy
 // is that image coordinate (GL: no flip, clip y = 2 v / H - 1; the same pixels).
-// Instance i draws Gaussian order[i] (the sorted values of sort.wgsl, far to near).
+// Splat i (vertices 6i..6i+5) draws Gaussian order[i] (the sorted values of sort.wgsl, far to near).
 
 struct Uniforms {
   size: vec2<f32>,      // W, H
@@ -31,14 +31,21 @@ struct VOut {
   @location(3) @interpolate(flat) color: vec3<f32>,
 }
 
+// Not instanced: six vertices (two triangles) per splat, splat = vertex_index / 6 (the
+// draw's vertex count is 6 x the preprocess pass's visible count, written by expand_args).
+// Many 4-vertex instances are slow to set up (SwiftShader, and small instances waste GPU
+// vertex batches); the triangles cover exactly the strip's quad, so the pixels are the same.
 @vertex
-fn vs_splat(@builtin(vertex_index) vi: u32, @builtin(instance_index) ii: u32) -> VOut {
-  let g = order[ii];
+fn vs_splat(@builtin(vertex_index) vi: u32) -> VOut {
+  let g = order[vi / 6u];
   let s0 = splats[3u * g];
   let s1 = splats[3u * g + 1u];
   let s2 = splats[3u * g + 2u];
-  // triangle strip corners (-1,-1), (1,-1), (-1,1), (1,1)
-  let corner = vec2<f32>(f32(vi & 1u) * 2.0 - 1.0, f32(vi >> 1u) * 2.0 - 1.0);
+  // corners (-1,-1), (1,-1), (-1,1) | (-1,1), (1,-1), (1,1)
+  let k = vi % 6u;
+  let cx = select(-1.0, 1.0, k == 1u || k == 4u || k == 5u);
+  let cy = select(-1.0, 1.0, k == 2u || k == 3u || k == 5u);
+  let corner = vec2<f32>(cx, cy);
   let p = s0.xy + corner * (s0.z + 0.5);
   var o: VOut;
   o.pos = vec4<f32>(p.x / U.size.x * 2.0 - 1.0, 1.0 - p.y / U.size.y * 2.0, 0.0, 1.0);
@@ -47,6 +54,19 @@ fn vs_splat(@builtin(vertex_index) vi: u32, @builtin(instance_index) ii: u32) ->
   o.conic = s1;
   o.color = s2.xyz;
   return o;
+}
+
+// drawIndirect arguments of the splat draw from the preprocess pass's (vertex_count 4,
+// instance_count = visible splats): [6 x visible, 1, 0, 0].
+@group(0) @binding(4) var<storage, read> args_in: array<u32, 4>;
+@group(0) @binding(5) var<storage, read_write> args_out: array<u32, 4>;
+
+@compute @workgroup_size(1)
+fn expand_args() {
+  args_out[0] = 6u * args_in[1];
+  args_out[1] = 1u;
+  args_out[2] = 0u;
+  args_out[3] = 0u;
 }
 
 @fragment

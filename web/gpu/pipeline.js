@@ -1,7 +1,7 @@
 // The browser viewer's GPU pipeline, one facade over the passes (web/gpu/README.md):
 //   reassemble (planes or server-decoded record -> codes + float Gaussians)
-//   -> preprocess (project, cull, sort keys) -> radix sort (far to near) -> draw (instanced
-//   quads, drawIndirect, premultiplied blending into a float target) -> composite.
+//   -> preprocess (project, cull, sort keys) -> radix sort (far to near) -> draw (one
+//   quad per splat, non-instanced drawIndirect, premultiplied blending into a float target) -> composite.
 // Mirrors the Python viewer (viewer_py/decode/reassemble.py, viewer_py/render/gl_renderer.py):
 // the same frame and camera give the same picture (tests/test_browser_gpu.py: PSNR >= 35 dB).
 //
@@ -71,7 +71,7 @@ export class SplatPipeline {
     const base = o.shaderBase;
     const [reasm, pre, sortModules, drawer] = await Promise.all([
       Reassembler.create(device, { views: this.views, tileWidth: this.tileWidth, tileHeight: this.tileHeight, fold: this.fold, capacity: cap, shaderBase: base }),
-      Preprocessor.create(device, base), RadixSort.loadModules(device, base), SplatDrawer.create(device, base)]);
+      Preprocessor.create(device, base), RadixSort.loadModules(device, base), SplatDrawer.create(device, base, o.accumFormat)]);
     this.reasm = reasm;
     this.pre = pre;
     this.sortModules = sortModules;
@@ -452,8 +452,8 @@ export class SplatPipeline {
    *  submission and timed with queue.onSubmittedWorkDone() (rAF is capped here). The camera
    *  defaults to the last one rendered or captured. Stages:
    *  reassemble (of the last uploaded frame), preprocess, sort, draw (splats + composite),
-   *  frame (preprocess + sort + draw). */
-  timeStages(nFrames = 10, camera = null, width, height) {
+   *  frame (preprocess + sort + draw). `only`: a list of these names to time (default all). */
+  timeStages(nFrames = 10, camera = null, width, height, only = null) {
     return this._enqueue(async () => {
       if (!this.reasm.mode) throw new Error('timeStages: no frame uploaded');
       const cam = camera ? this._camera(camera, width, height) : this.lastCamera
@@ -474,6 +474,7 @@ export class SplatPipeline {
       stages.frame = (enc) => { stages.preprocess(enc); stages.sort(enc); stages.draw(enc); };
       const result = { nFrames, count: this.count, width: cam.width, height: cam.height, accumFormat: this.drawer.accumFormat };
       for (const [name, fn] of Object.entries(stages)) {
+        if (only && !only.includes(name)) continue;
         const warm = dev.createCommandEncoder();
         fn(warm);
         dev.queue.submit([warm.finish()]);

@@ -1,4 +1,4 @@
-// Splat draw (shaders/wgsl/render.wgsl): instanced quads, drawIndirect with the instance
+// Splat draw (shaders/wgsl/render.wgsl): one quad (two triangles) per splat, drawIndirect with the
 // count written by the preprocess pass, premultiplied alpha ONE / ONE_MINUS_SRC_ALPHA far to
 // near into a float target (rgba32float when float32-blendable, like the Python renderer's
 // RGBA32F; else rgba16float), then a composite over the background into a canvas.
@@ -6,15 +6,17 @@
 import { createBuffer, createShaderModule, UNIFORM } from './util.js';
 
 export class SplatDrawer {
-  static async create(device, shaderBase) {
+  /** accumFormat: override the accumulation format (benchmarks only: 'rgba16float'; the
+   *  default, rgba32float where blendable, is what matches the Python renderer). */
+  static async create(device, shaderBase, accumFormat = null) {
     const module = await createShaderModule(device, 'render.wgsl', shaderBase);
-    return new SplatDrawer(device, module);
+    return new SplatDrawer(device, module, accumFormat);
   }
 
-  constructor(device, module) {
+  constructor(device, module, accumFormat = null) {
     this.device = device;
     this.module = module;
-    this.accumFormat = device.features.has('float32-blendable') ? 'rgba32float' : 'rgba16float';
+    this.accumFormat = accumFormat || (device.features.has('float32-blendable') ? 'rgba32float' : 'rgba16float');
     const V = GPUShaderStage.VERTEX, F = GPUShaderStage.FRAGMENT;
     this.splatLayout = device.createBindGroupLayout({
       label: 'splat draw',
@@ -40,8 +42,24 @@ export class SplatDrawer {
       layout: device.createPipelineLayout({ bindGroupLayouts: [this.splatLayout] }),
       vertex: { module, entryPoint: 'vs_splat' },
       fragment: { module, entryPoint: 'fs_splat', targets: [{ format: this.accumFormat, blend }] },
-      primitive: { topology: 'triangle-strip', cullMode: 'none' },
+      primitive: { topology: 'triangle-list', cullMode: 'none' },
     });
+    // [6 x visible, 1, 0, 0] from the preprocess pass's instance count (render.wgsl expand_args)
+    this.argsLayout = device.createBindGroupLayout({
+      label: 'expand draw args',
+      entries: [
+        { binding: 4, visibility: GPUShaderStage.COMPUTE, buffer: { type: 'read-only-storage' } },
+        { binding: 5, visibility: GPUShaderStage.COMPUTE, buffer: { type: 'storage' } },
+      ],
+    });
+    this.argsPipe = device.createComputePipeline({
+      label: 'expand draw args',
+      layout: device.createPipelineLayout({ bindGroupLayouts: [this.argsLayout] }),
+      compute: { module, entryPoint: 'expand_args' },
+    });
+    this.flatArgs = device.createBuffer({ label: 'splat draw args', size: 16,
+      usage: GPUBufferUsage.STORAGE | GPUBufferUsage.INDIRECT | GPUBufferUsage.COPY_DST });
+    this.argsGroups = new WeakMap();
     this.compPipes = new Map();
     this.uniforms = new Map(); // per target size
     this.targets = new Map();
@@ -91,6 +109,21 @@ export class SplatDrawer {
       t.bgs.clear();
       t.bgs.set(key, bg);
     }
+    if (bufs.drawArgs) {
+      let ag = this.argsGroups.get(bufs.drawArgs);
+      if (!ag) {
+        ag = this.device.createBindGroup({
+          layout: this.argsLayout,
+          entries: [{ binding: 4, resource: { buffer: bufs.drawArgs, size: 16 } }, { binding: 5, resource: { buffer: this.flatArgs } }],
+        });
+        this.argsGroups.set(bufs.drawArgs, ag);
+      }
+      const cp = encoder.beginComputePass({ label: 'expand draw args' });
+      cp.setPipeline(this.argsPipe);
+      cp.setBindGroup(0, ag);
+      cp.dispatchWorkgroups(1);
+      cp.end();
+    }
     const pass = encoder.beginRenderPass({
       label: 'splats',
       colorAttachments: [{ view: t.view, clearValue: [0, 0, 0, 0], loadOp: 'clear', storeOp: 'store' }],
@@ -98,7 +131,7 @@ export class SplatDrawer {
     if (bufs.drawArgs) {
       pass.setPipeline(this.splatPipe);
       pass.setBindGroup(0, bg);
-      pass.drawIndirect(bufs.drawArgs, 0);
+      pass.drawIndirect(this.flatArgs, 0);
     }
     pass.end();
   }
@@ -141,6 +174,7 @@ export class SplatDrawer {
   }
 
   destroy() {
+    this.flatArgs?.destroy();
     for (const t of this.targets.values()) t.texture.destroy();
     for (const u of this.uniforms.values()) u.destroy();
   }
