@@ -23,8 +23,8 @@ with whatever else runs, which only ever adds time):
 Peer: aitviewer's moderngl Gaussian splat renderer (``aitviewer.renderables.gaussian_splats.
 GaussianSplats``, PyPI aitviewer) through its ``HeadlessRenderer``, run in a separate
 interpreter (--peer-python, a virtual environment where ``pip install aitviewer`` was run:
-it pins its own moderngl). Two shims are needed on this machine, both printed in the
-report: moderngl-window's headless window is asked for the EGL backend (its default is X11),
+it pins its own moderngl). Two shims are needed on this machine, both in PEER_SCRIPT
+below: moderngl-window's headless window is asked for the EGL backend (its default is X11),
 and aitviewer's GPU radix sort (FidelityFX parallel sort) needs GL_KHR_shader_subgroup_* which
 Mesa llvmpipe does not offer, so its sort is replaced by the same CPU sort (numpy, stable
 16-bit two-pass radix) our renderer uses, uploading the order to the GPU. The Gaussians
@@ -32,6 +32,7 @@ reach it as an INRIA PLY written by viewer_py.format.ply (its own ``from_ply`` r
 gsplat 1.5.3's pure-torch path is tried too: its projection runs on CPU torch, its
 rasterizer needs gsplat's CUDA extension (reported as such).
 
+    python -m venv --system-site-packages /tmp/aitvenv && /tmp/aitvenv/bin/pip install aitviewer==1.14.2
     python benchmarks/bench_render.py --peer-python /tmp/aitvenv/bin/python
 """
 from __future__ import annotations
