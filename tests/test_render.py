@@ -550,3 +550,21 @@ def test_projection_matches_gsplat_torch(seed):
     # the clamp (1.3 tan) was exercised: some valid Gaussians lie outside it
     lim = 1.3 * math.tan(cam.fov[0] / 2)
     assert (v & (np.abs(ours.means_view[:, 0] / ours.depths) > lim)).any()
+
+
+def test_two_renderers_in_one_process_do_not_disturb_each_other():
+    """Each SplatRenderer makes its own GL context current while it draws."""
+    from viewer_py.render.gl_renderer import SplatRenderer
+    from viewer_py.synth.performer import SyntheticPerformer
+
+    perf = SyntheticPerformer("tiny")
+    g = Gaussians.from_maps(perf.frame(0))
+    cam = Camera.orbit(30, 10, 3.0, target=perf.center(), width=96, height=96)
+    a = SplatRenderer(96, 96)
+    b = SplatRenderer(96, 96)  # created last: its context is the current one
+    from_a = a.render(g, cam)
+    from_b = b.render(g, cam)
+    assert np.array_equal(from_a, from_b) and from_a.max() > 100
+    assert np.array_equal(a.render(g, cam), from_a)
+    a.release()
+    b.release()

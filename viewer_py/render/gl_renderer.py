@@ -171,6 +171,12 @@ class SplatRenderer:
         if (int(camera.width), int(camera.height)) != (self.width, self.height):
             raise ValueError(f"camera is {camera.width}x{camera.height} but the renderer is "
                              f"{self.width}x{self.height}: use camera.resized({self.width}, {self.height})")
+        # Each renderer owns a standalone context: make it current, or a second renderer in
+        # the same process would leave its own context current and this one draws garbage.
+        with self.ctx:
+            return self._render_float(gaussians, camera)
+
+    def _render_float(self, gaussians, camera) -> np.ndarray:
         tm = {}
         t_start = time.perf_counter()
         n = len(gaussians)
