@@ -561,10 +561,11 @@ def test_two_renderers_in_one_process_do_not_disturb_each_other():
     g = Gaussians.from_maps(perf.frame(0))
     cam = Camera.orbit(30, 10, 3.0, target=perf.center(), width=96, height=96)
     a = SplatRenderer(96, 96)
-    b = SplatRenderer(96, 96)  # created last: its context is the current one
+    b = SplatRenderer(128, 128)  # created last: its context is the current one
     from_a = a.render(g, cam)
-    from_b = b.render(g, cam)
-    assert np.array_equal(from_a, from_b) and from_a.max() > 100
+    b.render(g, cam.resized(128, 128))
+    _, _, want = render_reference(g, cam, (0, 0, 0))
+    assert psnr(from_a, want) >= 40
     assert np.array_equal(a.render(g, cam), from_a)
     a.release()
     b.release()
