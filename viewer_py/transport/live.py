@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import contextlib
 import logging
 import random
 import time
@@ -153,9 +154,10 @@ class LiveStream:
             delivered = 0
             err: BaseException | None = None
             try:
-                async for data in self._connect():
-                    delivered += 1
-                    yield data
+                async with contextlib.aclosing(self._connect()) as records:
+                    async for data in records:
+                        delivered += 1
+                        yield data
             except asyncio.CancelledError:
                 raise
             except Exception as e:  # noqa: BLE001 - every connection error is retried or raised

@@ -19,6 +19,7 @@ import contextlib
 import contextvars
 import ipaddress
 import json
+import logging
 import os
 import struct
 import urllib.error
@@ -37,6 +38,10 @@ CHUNK_HEADER = struct.Struct("<IHHII")  # record id, chunk index, chunk count, t
 CHUNK_HEADER_SIZE = CHUNK_HEADER.size  # 16
 DEFAULT_CHUNK_BYTES = 16384  # whole chunk message (header + payload); the safe interop size
 MAX_CHUNK_COUNT = 0xFFFF
+
+# aioice logs every ICE check at INFO; keep that out of our logs unless someone asked for it.
+if logging.getLogger("aioice").level == logging.NOTSET:
+    logging.getLogger("aioice").setLevel(logging.WARNING)
 
 DEFAULT_HOSTS = ("127.0.0.1",)
 ENV_HOSTS = "TELE360_WEBRTC_HOSTS"

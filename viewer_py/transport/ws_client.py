@@ -136,10 +136,14 @@ async def ws_records(url: str, *, decoded: bool | None = None, max_queue: int = 
                     await rq._event.wait()
                     continue
                 yield rq.q.popleft()
-            if task.done() and task.exception() is not None:
+            if task.done() and not task.cancelled() and task.exception() is not None:
                 raise task.exception()
         finally:
-            task.cancel()
+            task.cancel()  # and let it finish before the connection closes under it
+            try:
+                await asyncio.shield(asyncio.wait({task}, timeout=5))
+            except BaseException:  # noqa: BLE001 - we may be being cancelled ourselves
+                pass
 
 
 class _ThreadedIterator:
@@ -164,8 +168,9 @@ class _ThreadedIterator:
 
         async def main():
             n = 0
+            agen = self._factory()
             try:
-                async for item in self._factory():
+                async for item in agen:
                     while not self._stop.is_set():  # hand over without ever blocking the loop
                         try:
                             self._q.put_nowait(item)
@@ -178,16 +183,32 @@ class _ThreadedIterator:
                     if self._max is not None and n >= self._max:
                         return
             except asyncio.CancelledError:
-                pass
+                return
             except BaseException as e:  # delivered to the consumer
                 self._put_final(e)
                 return
+            finally:
+                # close the generator chain here, in order (outer first), rather than leave it
+                # to the loop's shutdown, which would close every generator at once
+                try:
+                    await agen.aclose()
+                except BaseException:  # noqa: BLE001
+                    pass
             self._put_final(self._END)
 
         try:
             self._task = loop.create_task(main())
             loop.run_until_complete(self._task)
-            loop.run_until_complete(loop.shutdown_asyncgens())
+            # like asyncio.run: finish what is left (reader tasks, peer connections) first
+            for _ in range(5):  # closing generators can start tasks of their own
+                loop.run_until_complete(loop.shutdown_asyncgens())
+                pending = asyncio.all_tasks(loop)
+                if not pending:
+                    break
+                for t in pending:
+                    t.cancel()
+                loop.run_until_complete(asyncio.gather(*pending, return_exceptions=True))
+            loop.run_until_complete(loop.shutdown_default_executor())
         finally:
             loop.close()
 
