@@ -8,14 +8,20 @@
 //   web/decode/core.js         WebCodecs decoding / server-decoded records -> complete frames
 //   web/decode/decoder_worker.js, web/decode/decoder.js   the same, in a worker (default)
 //   web/app/app.js             the application: wiring, rendering, messages, window.tele360
-//   web/app/ui.js              DOM (ids listed there), web/app/camera_control.js  camera
+//   web/app/ui.js              DOM (ids listed there), web/app/camera_control.js  camera + gestures
+//   web/app/stats.js           the overlay's numbers, web/app/quality.js  render scale / DPR cap
+//   web/app/url_state.js       ?camera= links, web/app/playback.js  playback control, stream list
 //   web/gpu/pipeline.js        the WebGPU pipeline (reassembly, sort, splat)
 //
+// Controls, links, overlay, playback, stereo, quality: docs/BROWSER.md.
+//
 // URL parameters: stream=ID, transport=ws|webrtc, decoded=1 (server-decoded from the start),
-// worker=0 (decode on the main thread), camera=orbit:AZ,EL,DIST | view:I | camera JSON,
+// worker=0 (decode on the main thread), camera=orbit:AZ,EL[,DIST[,FOVY]] | view:I | camera
+// JSON | b64:<base64url camera JSON> (kept up to date as the camera moves),
 // bg=#rrggbb, present=canvas|readback (WebGPU canvas, or offscreen render + 2D canvas; the
 // default is readback in headless Chromium, whose WebGPU canvas present loses the device),
-// offer=PATH (WebRTC signaling endpoint, default /offer).
+// offer=PATH (WebRTC signaling endpoint, default /offer), scale=S, dpr=CAP, autoscale=0|1,
+// budget_ms=MS, stereo=1|cross, baseline=B, info=1, autoorbit=1, orbit_speed=DEG_PER_S.
 //
 // window.tele360 (for tests and people, e.g. from the console):
 //   state            {frameIndex, framesShown, framesReceived, framesDropped, gaussians,
@@ -31,6 +37,12 @@
 //                    hold: true the viewer keeps that frame on screen until release()
 //   hold(), release()               freeze / unfreeze the frame on screen
 //   saveSnapshot()   download capture() as a PNG (the 'Save snapshot' button)
+//   stats            the overlay's numbers: {fps, frameIndex, framesShown, gaussians, drawn,
+//                     stages: {receive, decode, reassemble, sort, draw, present} (ms),
+//                     latencyMs, bitrateBps, transport, mode, dropped: {total, ...}, render, camera}
+//   cameraInfo(), snapView(i), resetView(), setAutoOrbit(on), setStereo(mode|null, baseline),
+//   eyeViews(camera?), setQuality({scale, dprCap, auto}), setInfo(on), link(), copyLink(),
+//   recentreAt(clientX, clientY), playback(action, frame), refreshStreams()
 //   timeStages(n), transportStats(), pipeline, app
 
 import { ViewerApp, readConfig } from "./app/app.js";

@@ -348,7 +348,7 @@ export class ViewerApp {
         canvas.width = w;
         canvas.height = h;
         this.requestRender();
-        this.cameraChanged();
+        this.cameraChanged(false);
       }
       this.state.quality = { ...this.quality.describe(), width: w, height: h, cssWidth: canvas.clientWidth, cssHeight: canvas.clientHeight,
         devicePixelRatio: window.devicePixelRatio || 1 };
@@ -375,11 +375,13 @@ export class ViewerApp {
     });
   }
 
-  /** The camera moved or was set: URL (throttled), the view buttons, state.camera. */
-  cameraChanged() {
+  /** The camera moved or was set: the view buttons, state.camera and, for a change made by
+   * the user or the API (not a resize, not the first frame), the URL (throttled). A link
+   * stays as it was opened until the camera moves. */
+  cameraChanged(byUser = true) {
     this.state.camera = this.cam.info();
     this.ui.markView(this.cam.kind === "view" ? this.cam.viewIndex : -1);
-    if (this.cameraTouched) this.urlSync.changed();
+    if (byUser && this.cameraTouched) this.urlSync.changed();
   }
 
   setCamera(spec) {
@@ -593,7 +595,7 @@ export class ViewerApp {
     this.setStereo(this.stereo.mode, this.stereo.baseline);
     this.setInfo(this.config.info);
     if (this.config.autoOrbit) this.setAutoOrbit(true);
-    this.cameraChanged();
+    this.cameraChanged(false);
     this.setupPlayback();
     this.refreshStreams();
     this.streamsTimer = setInterval(() => this.refreshStreams(), 15000);
@@ -890,7 +892,7 @@ export class ViewerApp {
       const fresh = !this.cam.frame;
       this.cam.learn(m.meta.cameras, m.meta.ranges);
       this.cam.updateStreamCameras(m.meta.cameras);
-      if (fresh) this.cameraChanged();
+      if (fresh) this.cameraChanged(false);
       if (m.type === "decoded") this.state.gaussians = m.count;
       shown = m.meta;
       this.dirty = true;

@@ -115,7 +115,10 @@ export class SplatPipeline {
   _ensureCapacity(needed) {
     const want = Math.min(this.maxGaussians, needed);
     if (want <= this.capacity) return false;
-    const grown = Math.min(this.maxGaussians, Math.max(roundUp(want, 1024), Math.ceil(this.capacity * 1.5)));
+    // 25% headroom: the next frames of a stream hold a few more Gaussians, and each growth
+    // reallocates and reassembles the frame again
+    const limit = Math.min(this.maxGaussians, this.plan.pixels ?? Infinity);
+    const grown = Math.min(limit, Math.max(roundUp(Math.ceil(want * 1.25), 1024), Math.ceil(this.capacity * 1.5)));
     this._allocate(grown);
     return true;
   }

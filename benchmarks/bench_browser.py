@@ -1,0 +1,360 @@
+"""Browser benchmark: the viewer's per-stage frame times in headless Chromium, and the
+PlayCanvas engine drawing the same Gaussians as a static splat, in the same run
+(docs/BROWSER.md, "Benchmark").
+
+Data (encoded once into cache/bench_browser/): the synthetic performer, VP9 (WebCodecs decodes
+it in this Chromium; HEVC it does not), LSB QP 28, a few frames (one keyframe, then P-frames):
+
+* ``default`` profile: 4 views of 512 x 512 (about 100K Gaussians);
+* ``paper`` profile: 6 views of 1024 x 1024 (about 640K Gaussians).
+
+Ours, per profile (benchmarks/bench_browser_page.js ``benchOurs``):
+
+* decode: the viewer's decoder worker (web/decode/), WebCodecs VP9, one record at a time:
+  record pushed -> both streams' planes back on the main thread (mean of the P-frames);
+* reassemble: ``pipeline.setPlanes`` wall time (upload of the planes, GPU reassembly, the
+  Gaussian count read back; mean after the first frame), and its GPU part alone (timeStages);
+* sort (preprocess: projection, culling, keys; then the radix sort) and draw (splats +
+  composite) from ``pipeline.timeStages`` at each canvas size, on the exported frame's Gaussians.
+
+Peer: PlayCanvas (npm ``playcanvas``, installed by this script into benchmarks/.node/,
+gitignored; nothing of it is committed), its WebGPU device and unified gsplat renderer (GPU
+sort on WebGPU), loading the same frame written by ``tele360 export-ply``, from the same
+camera at the same canvas size. Headless Chromium loses the device whenever a canvas
+context presents, so PlayCanvas draws into its ``externalBackbuffer`` (its hook for headless
+hosts) with a canvas stand-in. Its frame = one ``app.tick`` (update, sort, draw); the camera
+turns by 0.05 degrees between frames so every frame sorts.
+
+Timing, both sides: nFrames frames recorded, then one ``device.queue.onSubmittedWorkDone()``;
+time per frame = elapsed / nFrames (rAF is capped at the display rate). The WebGPU adapter is
+SwiftShader, a CPU renderer on this machine's 2 cores: read ratios, not frame rates.
+
+Repetitions (--reps, default 2): ours and PlayCanvas alternate, and each stage reports the best
+of the runs (the machine is shared: other jobs only ever add time).
+
+Ratio: our full dynamic frame (decode + reassemble + sort + draw: what a new frame of the
+stream costs) over PlayCanvas' static frame (sort + draw of a loaded splat).
+
+    python benchmarks/bench_browser.py                     # default + paper, 1024^2 and 2048^2
+    python benchmarks/bench_browser.py --profiles default --sizes 1024 --frames 3
+"""
+from __future__ import annotations
+
+import argparse
+import base64
+import json
+import math
+import platform
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+CACHE = ROOT / "cache" / "bench_browser"
+NODE_DIR = ROOT / "benchmarks" / ".node"
+PLAYCANVAS_VERSION = "2.24.3"
+PC_MODULE = NODE_DIR / "node_modules" / "playcanvas" / "build" / "playcanvas.mjs"
+RESULTS = ROOT / "benchmarks" / "results" / "bench_browser.json"
+DOC = ROOT / "docs" / "BROWSER.md"
+DOC_START, DOC_END = "<!-- BENCH_BROWSER_START -->", "<!-- BENCH_BROWSER_END -->"
+EXPORT_FRAME = 1
+CAMERA = dict(azimuth=30.0, elevation=10.0, distance=3.6, target=(0.0, 0.9, 0.0), fov_y_deg=40.0)
+
+
+def log(msg: str) -> None:
+    print(f"[bench_browser {time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+# ---- data ---------------------------------------------------------------------------------------
+def ensure_recording(profile: str, frames: int) -> Path:
+    path = CACHE / f"{profile}_vp9_{frames}f.t360"
+    if path.exists():
+        return path
+    from viewer_py.codec.encoder import StreamEncoder
+    from viewer_py.format.recording import RecordingWriter
+    from viewer_py.synth.performer import SyntheticPerformer
+
+    CACHE.mkdir(parents=True, exist_ok=True)
+    perf = SyntheticPerformer(profile)
+    p = perf.profile
+    log(f"encoding {frames} frames of the {profile} profile ({p.views} x {p.width}x{p.height}, VP9) -> {path.name}")
+    enc = StreamEncoder(p.views, p.width, p.height, p.fps, codec="vp9", qp=28, gop=max(30, frames), profile=profile)
+    tmp = path.with_suffix(".tmp.t360")
+    with RecordingWriter(tmp, enc.header) as w:
+        for i in range(frames):
+            for rec in enc.encode(perf.frame(i)):
+                w.append(rec)
+        for rec in enc.flush():
+            w.append(rec)
+    idx = Path(str(tmp) + ".idx")
+    if idx.exists():
+        idx.replace(Path(str(path) + ".idx"))
+    tmp.replace(path)
+    return path
+
+
+def ensure_ply(recording: Path, frame: int) -> Path:
+    """The frame as an INRIA PLY, written by the CLI the issue names (`tele360 export-ply`)."""
+    out = recording.with_name(f"{recording.stem}_f{frame}.ply")
+    if not out.exists():
+        r = subprocess.run([sys.executable, "-m", "viewer_py.cli", "export-ply", str(recording), "--frame", str(frame),
+                            "-o", str(out)], cwd=ROOT, capture_output=True, text=True)
+        if r.returncode != 0:
+            raise SystemExit(f"export-ply failed: {r.stderr or r.stdout}")
+        log(r.stdout.strip())
+    return out
+
+
+def ensure_playcanvas(version: str) -> str:
+    """npm install playcanvas@VERSION into benchmarks/.node/ (gitignored); the version installed."""
+    pkg = NODE_DIR / "node_modules" / "playcanvas" / "package.json"
+    if pkg.exists() and json.loads(pkg.read_text()).get("version") == version and PC_MODULE.exists():
+        return version
+    npm = shutil.which("npm")
+    if npm is None:
+        raise SystemExit("the PlayCanvas peer needs npm (node 18+): install it, or pass --skip-playcanvas")
+    NODE_DIR.mkdir(parents=True, exist_ok=True)
+    pj = NODE_DIR / "package.json"
+    if not pj.exists():
+        pj.write_text(json.dumps({"name": "tele360-bench-node", "private": True}) + "\n")
+    log(f"npm install playcanvas@{version} into {NODE_DIR.relative_to(ROOT)}/")
+    r = subprocess.run([npm, "install", "--no-audit", "--no-fund", f"playcanvas@{version}"], cwd=NODE_DIR,
+                       capture_output=True, text=True)
+    if r.returncode != 0 or not PC_MODULE.exists():
+        raise SystemExit(f"npm install playcanvas failed:\n{r.stdout}\n{r.stderr}")
+    return json.loads(pkg.read_text())["version"]
+
+
+def camera_json(size: int) -> dict:
+    from viewer_py.render.camera import Camera
+
+    c = CAMERA
+    return Camera.orbit(c["azimuth"], c["elevation"], c["distance"], c["target"], math.radians(c["fov_y_deg"]),
+                        size, size).to_json()
+
+
+def rgba_from_b64(d: dict) -> np.ndarray:
+    a = np.frombuffer(base64.b64decode(d["rgba"]), np.uint8).reshape(d["height"], d["width"], 4)
+    if d.get("bgra"):
+        a = a[..., [2, 1, 0, 3]]
+    return a[..., :3].copy()
+
+
+def psnr(a: np.ndarray, b: np.ndarray) -> float:
+    mse = np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2)
+    return float("inf") if mse == 0 else 10 * math.log10(255.0 ** 2 / mse)
+
+
+# ---- the run ------------------------------------------------------------------------------------
+def run(args) -> dict:
+    from tests.browser_support import StaticServer, launch_browser, run_js, save_artifact
+
+    profiles = [p.strip() for p in args.profiles.split(",") if p.strip()]
+    sizes = [int(s) for s in args.sizes.split(",")]
+    pc_version = None if args.skip_playcanvas else ensure_playcanvas(args.playcanvas_version)
+    data = {}
+    for prof in profiles:
+        rec = ensure_recording(prof, args.record_frames)
+        data[prof] = (rec, ensure_ply(rec, EXPORT_FRAME))
+    srv = StaticServer(ROOT)
+    browser = launch_browser()
+    page = browser.new_page(viewport=(640, 480))
+    page.goto(srv.url())
+    out = {"machine": {"platform": platform.platform(), "python": platform.python_version(),
+                       "chromium": browser.browser.version, "cores": __import__("os").cpu_count()},
+           "camera": CAMERA, "playcanvas": pc_version, "profiles": {}}
+    rel = lambda p: "/" + str(Path(p).resolve().relative_to(ROOT))  # noqa: E731
+    try:
+        for prof in profiles:
+            rec, ply = data[prof]
+            frames = args.paper_frames if prof == "paper" else args.frames
+            stages = None if prof != "paper" else ["reassemble", "preprocess", "sort", "draw"]
+            entry = out["profiles"][prof] = {"nFrames": frames, "reps": args.reps, "runs": {"ours": [], "playcanvas": []}}
+            ours_img = None
+            for rep in range(args.reps):
+                # ours and PlayCanvas alternate, so a busy spell of the shared machine hits both
+                t = time.time()
+                log(f"{prof} [{rep + 1}/{args.reps}]: ours ({frames} frames per stage, sizes {sizes})")
+                ours = run_js(page, """
+                    const m = await import('/benchmarks/bench_browser_page.js');
+                    return await m.benchOurs(arg);
+                """, {"recording": rel(rec), "sizes": [[s, s] for s in sizes], "nFrames": frames,
+                      "camera": camera_json(sizes[0]), "frame": EXPORT_FRAME, "stages": stages, "capture": rep == 0})
+                if rep == 0:
+                    ours_img = rgba_from_b64(ours.pop("capture"))
+                    save_artifact(f"bench_browser_{prof}_ours_{sizes[0]}.png", ours_img)
+                entry["runs"]["ours"].append(ours)
+                log(f"{prof}: ours done in {time.time() - t:.0f} s: {ours['count']:,} Gaussians")
+                if pc_version:
+                    t = time.time()
+                    log(f"{prof} [{rep + 1}/{args.reps}]: PlayCanvas {pc_version} (WebGPU)")
+                    pc = run_js(page, """
+                        const m = await import('/benchmarks/bench_browser_page.js');
+                        return await m.benchPlayCanvas(arg);
+                    """, {"module": rel(PC_MODULE), "ply": rel(ply), "sizes": [[s, s] for s in sizes], "nFrames": frames,
+                          "camera": camera_json(sizes[0]), "capture": rep == 0})
+                    cap = pc.pop("capture", None)
+                    if cap:
+                        pc_img = rgba_from_b64(cap)
+                        save_artifact(f"bench_browser_{prof}_playcanvas_{cap['width']}.png", pc_img)
+                        pc["psnr_vs_ours_db"] = round(psnr(pc_img, ours_img), 2)
+                    entry["runs"]["playcanvas"].append(pc)
+                    log(f"{prof}: PlayCanvas done in {time.time() - t:.0f} s")
+            entry["ours"] = best_ours(entry["runs"]["ours"])
+            if entry["runs"]["playcanvas"]:
+                entry["playcanvas"] = best_pc(entry["runs"]["playcanvas"])
+            if args.attribution and prof == "default":
+                t = time.time()
+                log(f"{prof}: ours with rgba16float accumulation (attribution)")
+                a = run_js(page, """
+                    const m = await import('/benchmarks/bench_browser_page.js');
+                    return await m.benchOurs(arg);
+                """, {"recording": rel(rec), "sizes": [[s, s] for s in sizes], "nFrames": frames,
+                      "camera": camera_json(sizes[0]), "frame": EXPORT_FRAME, "stages": ["draw"],
+                      "accumFormat": "rgba16float", "framesToUse": 2})
+                entry["ours_rgba16float"] = {"sizes": [{"width": s["width"], "draw": s["draw"]} for s in a["sizes"]]}
+                log(f"{prof}: attribution done in {time.time() - t:.0f} s")
+    finally:
+        page.context.close()
+        browser.close()
+        srv.close()
+    summarize(out)
+    return out
+
+
+STAGE_KEYS = ("reassemble", "preprocess", "sort", "draw", "frame")
+
+
+def best_ours(runs: list[dict]) -> dict:
+    """Per stage the best (lowest) of the repetitions: the shared machine only ever adds time."""
+    best = dict(runs[0])
+    for k in ("decodeMs", "setPlanesMs"):
+        best[k] = min(r[k] for r in runs)
+    best["sizes"] = []
+    for i, s0 in enumerate(runs[0]["sizes"]):
+        s = dict(s0)
+        for k in STAGE_KEYS:
+            vals = [r["sizes"][i][k] for r in runs if r["sizes"][i].get(k) is not None]
+            if vals:
+                s[k] = min(vals)
+        best["sizes"].append(s)
+    return best
+
+
+def best_pc(runs: list[dict]) -> dict:
+    best = dict(runs[0])
+    best["sizes"] = [{**s0, "frame": min(r["sizes"][i]["frame"] for r in runs)} for i, s0 in enumerate(runs[0]["sizes"])]
+    return best
+
+
+def summarize(out: dict) -> None:
+    """Per profile and size: our dynamic frame, its parts, PlayCanvas' static frame, ratios."""
+    for prof, e in out["profiles"].items():
+        o = e["ours"]
+        rows = []
+        pcs = {s["width"]: s for s in e.get("playcanvas", {}).get("sizes", [])}
+        for s in o["sizes"]:
+            sort = s["preprocess"] + s["sort"]
+            static = s.get("frame") or (sort + s["draw"])
+            dyn = o["decodeMs"] + o["setPlanesMs"] + sort + s["draw"]
+            row = {"size": s["width"], "decode": o["decodeMs"], "reassemble": o["setPlanesMs"], "reassemble_gpu": s["reassemble"],
+                   "sort": sort, "draw": s["draw"], "ours_static": static, "ours_dynamic": dyn}
+            p = pcs.get(s["width"])
+            if p:
+                row["playcanvas_static"] = p["frame"]
+                row["ratio_dynamic_over_pc_static"] = dyn / p["frame"]
+                row["ratio_static_over_pc_static"] = static / p["frame"]
+            rows.append(row)
+        e["summary"] = rows
+
+
+def table(out: dict) -> str:
+    lines = ["| profile (Gaussians) | canvas | decode | reassemble (GPU) | sort | draw | ours static (sort + draw) "
+             "| ours dynamic (all four) | PlayCanvas static | dynamic / PlayCanvas | static / PlayCanvas |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    f = lambda v: "–" if v is None else (f"{v:,.0f}" if v >= 100 else f"{v:.1f}")  # noqa: E731
+    for prof, e in out["profiles"].items():
+        n = e["ours"]["count"]
+        for r in e["summary"]:
+            lines.append(
+                f"| {prof} ({n:,}) | {r['size']}² | {f(r['decode'])} | {f(r['reassemble'])} ({f(r['reassemble_gpu'])}) "
+                f"| {f(r['sort'])} | {f(r['draw'])} | {f(r['ours_static'])} | {f(r['ours_dynamic'])} "
+                f"| {f(r.get('playcanvas_static'))} | {r['ratio_dynamic_over_pc_static']:.2f} | {r['ratio_static_over_pc_static']:.2f} |"
+                if "playcanvas_static" in r else
+                f"| {prof} ({n:,}) | {r['size']}² | {f(r['decode'])} | {f(r['reassemble'])} ({f(r['reassemble_gpu'])}) "
+                f"| {f(r['sort'])} | {f(r['draw'])} | {f(r['ours_static'])} | {f(r['ours_dynamic'])} | – | – | – |")
+    return "\n".join(lines)
+
+
+def short_table(out: dict) -> str:
+    """The README's version: ratios only."""
+    lines = ["| profile | canvas | ours dynamic / PlayCanvas static | ours static / PlayCanvas static |", "|---|---|---|---|"]
+    for prof, e in out["profiles"].items():
+        for r in e["summary"]:
+            if "playcanvas_static" in r:
+                lines.append(f"| {prof} ({e['ours']['count'] / 1000:.0f}K Gaussians) | {r['size']}² "
+                             f"| {r['ratio_dynamic_over_pc_static']:.2f} | {r['ratio_static_over_pc_static']:.2f} |")
+    return "\n".join(lines)
+
+
+def write_doc(out: dict) -> None:
+    if not DOC.exists():
+        return
+    text = DOC.read_text()
+    if DOC_START not in text or DOC_END not in text:
+        return
+    m = out["machine"]
+    body = (f"{DOC_START}\n{table(out)}\n\nms per frame, best of {max(e.get('reps', 1) for e in out['profiles'].values())} runs; Chromium {m['chromium']}, WebGPU on SwiftShader (CPU, {m['cores']} cores), "
+            f"PlayCanvas {out['playcanvas']}; frames per stage: "
+            + ", ".join(f"{p} {e['nFrames']}" for p, e in out["profiles"].items())
+            + f"; run {time.strftime('%Y-%m-%d')}, {out.get('wall_s', '?')} s.\n\nFor the README (ratios, same device, same run):\n\n"
+            + f"{short_table(out)}\n{DOC_END}")
+    a, b = text.index(DOC_START), text.index(DOC_END) + len(DOC_END)
+    DOC.write_text(text[:a] + body + text[b:])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--profiles", default="default,paper", help="synthetic performer profiles (default default,paper)")
+    ap.add_argument("--sizes", default="1024,2048", help="square canvas sizes (default 1024,2048)")
+    ap.add_argument("--frames", type=int, default=3, help="timed frames per stage and size (default 3)")
+    ap.add_argument("--paper-frames", type=int, default=2, help="the same for the paper profile (default 2: SwiftShader)")
+    ap.add_argument("--record-frames", type=int, default=6, help="frames encoded per profile (default 6: 1 key + 5 P)")
+    ap.add_argument("--reps", type=int, default=2, help="repetitions (ours and PlayCanvas alternating); best of them (default 2)")
+    ap.add_argument("--playcanvas-version", default=PLAYCANVAS_VERSION)
+    ap.add_argument("--skip-playcanvas", action="store_true", help="ours only")
+    ap.add_argument("--no-attribution", dest="attribution", action="store_false",
+                    help="skip the extra draw timing with rgba16float accumulation")
+    ap.add_argument("--json", default=str(RESULTS), help=f"results JSON (default {RESULTS.relative_to(ROOT)})")
+    ap.add_argument("--write-doc", action="store_true", help="put the table into docs/BROWSER.md (between its markers)")
+    ap.add_argument("--from-json", default=None, help="no run: print (and --write-doc) the tables of a results JSON")
+    args = ap.parse_args(argv)
+    if args.from_json:
+        out = json.loads(Path(args.from_json).read_text())
+        summarize(out)
+        print(table(out) + "\n\n" + short_table(out))
+        if args.write_doc:
+            write_doc(out)
+        return 0
+    t0 = time.time()
+    out = run(args)
+    out["wall_s"] = round(time.time() - t0, 1)
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(out, indent=1) + "\n")
+    print(table(out))
+    print()
+    print(short_table(out))
+    print(f"\nwall {out['wall_s']} s; results in {args.json}")
+    if args.write_doc:
+        write_doc(out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
