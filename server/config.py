@@ -62,6 +62,9 @@ class ServerConfig:
     allowed_origins: list[str] = field(default_factory=list)  # besides same host and localhost
     queue_frames: int = DEFAULT_QUEUE_FRAMES
     local_only: bool = False  # refuse to bind anything but loopback
+    # WebRTC ICE host addresses (server/routers/webrtc.py): None = TELE360_WEBRTC_HOSTS or
+    # 127.0.0.1; ["*"] = every interface; inside a network namespace, its veth address.
+    webrtc_hosts: list[str] | None = None
     # sources
     demo: bool = True
     demo_profile: str = "default"
@@ -148,6 +151,8 @@ class ServerConfig:
             kw["port"] = int(env["TELE360_PORT"])
         if env.get("TELE360_ALLOWED_ORIGINS"):
             kw["allowed_origins"] = [o.strip() for o in env["TELE360_ALLOWED_ORIGINS"].split(",") if o.strip()]
+        if env.get("TELE360_WEBRTC_HOSTS"):
+            kw["webrtc_hosts"] = [h.strip() for h in env["TELE360_WEBRTC_HOSTS"].split(",") if h.strip()]
         kw.update({k: v for k, v in overrides.items() if v is not None})
         return cls(**kw)
 

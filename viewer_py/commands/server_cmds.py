@@ -48,6 +48,9 @@ def register(sub) -> None:
                    help="extra origin (scheme://host[:port]) allowed to open WebSockets, or '*' (repeatable); "
                         "the server's own origin and localhost are always allowed")
     p.add_argument("--local-only", action="store_true", help="refuse to bind anything but loopback")
+    p.add_argument("--webrtc-host", action="append", default=None, metavar="ADDR", dest="webrtc_hosts",
+                   help="address WebRTC ICE may use (repeatable; default 127.0.0.1, or TELE360_WEBRTC_HOSTS; "
+                        "'*' = every interface)")
     p.add_argument("--log-format", choices=("kv", "json"), default="kv", help="log lines as key=value or JSON (default: %(default)s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar while the demo encodes (log lines only)")
     p.set_defaults(handler=cmd_serve)
@@ -79,6 +82,7 @@ def build_config(args):
         insecure_local_ingest=args.insecure_local_ingest or None, record=args.record or None,
         max_record_bytes=int(args.max_record_mb * 1024 * 1024), max_viewers_per_stream=args.max_viewers,
         queue_frames=args.queue_frames, allowed_origins=args.allowed_origin, local_only=args.local_only or None,
+        webrtc_hosts=args.webrtc_hosts,
         demo=not args.no_demo, demo_profile=args.demo_profile, demo_frames=args.demo_frames,
         demo_codec=args.demo_codec, demo_qp=args.demo_qp, recordings=list(args.recording),
         loop_recordings=not args.once, log_format=args.log_format, progress=not args.no_progress,
