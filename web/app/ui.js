@@ -111,7 +111,10 @@ export class ViewerUI {
     this.infoList = el("dl", { class: "tele360-info-list" }, this.info);
     this.infoFields = new Map();
 
-    const pb = (this.playback = el("div", { id: "tele360-playback", class: "tele360-playback", role: "group", "aria-label": "Playback" }, root));
+    // the playback bar and the status line stack at the bottom (whatever their heights)
+    this.bottom = el("div", { id: "tele360-bottom", class: "tele360-bottom" }, root);
+    const pb = (this.playback = el("div", { id: "tele360-playback", class: "tele360-playback", role: "group", "aria-label": "Playback" }, this.bottom));
+    this.bottom.appendChild(this.hud);
     pb.hidden = true;
     this.play = btn("tele360-play", "Pause", "Play / pause the recording (Space)", pb);
     this.step = btn("tele360-step", "Step", "Next frame (.)", pb);
