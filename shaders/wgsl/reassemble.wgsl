@@ -62,8 +62,7 @@ const PER_THREAD: u32 = 8u;   // consecutive pixels per thread (8 mask bits: one
 const PER_WG: u32 = 2048u;
 const X_CODE_MIN: f32 = 256.0;
 
-var<workgroup> temp: array<u32, 256>;
-var<workgroup> part: array<u32, 16>;
+//!include chunks/workgroup_scan.wgsl
 var<workgroup> wg_count: atomic<u32>;
 
 fn byteA(i: u32) -> u32 { return (srcA[i >> 2u] >> ((i & 3u) * 8u)) & 0xffu; }
@@ -154,32 +153,6 @@ fn emit_mask(g: u32, j: u32) {
   let col = vec3<u32>(byteB(12u * m + j), byteB(13u * m + j), byteB(14u * m + j));
   let op = byteB(16u * m + j);
   emit(j, l.x, l.y * P.width + l.z, pos, sc, rot, col, op);
-}
-
-// Exclusive scan of one value per thread across the workgroup, 3 barriers (see scan.wgsl).
-fn wg_exclusive(t: u32, v: u32) -> u32 {
-  temp[t] = v;
-  workgroupBarrier();
-  if (t < 16u) {
-    var acc = 0u;
-    for (var i = 0u; i < 16u; i++) {
-      let x = temp[16u * t + i];
-      temp[16u * t + i] = acc;
-      acc += x;
-    }
-    part[t] = acc;
-  }
-  workgroupBarrier();
-  if (t == 0u) {
-    var acc = 0u;
-    for (var i = 0u; i < 16u; i++) {
-      let x = part[i];
-      part[i] = acc;
-      acc += x;
-    }
-  }
-  workgroupBarrier();
-  return temp[t] + part[t / 16u];
 }
 
 // Block count: a workgroup atomic (a sum does not depend on the order of the additions).

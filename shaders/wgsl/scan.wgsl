@@ -22,38 +22,7 @@ const WG: u32 = 256u;
 const PER_THREAD: u32 = 4u;
 const PER_WG: u32 = 1024u;
 
-var<workgroup> temp: array<u32, 256>;
-var<workgroup> part: array<u32, 16>;
-var<workgroup> wg_total: u32;
-
-// Exclusive scan of one value per thread across the workgroup with 3 barriers: 16 threads
-// scan 16 values each serially, one thread scans the 16 partial sums. (A Hillis-Steele
-// scan needs 16 barriers; SwiftShader, and GPUs generally, pay per barrier.)
-fn wg_exclusive(t: u32, v: u32) -> u32 {
-  temp[t] = v;
-  workgroupBarrier();
-  if (t < 16u) {
-    var acc = 0u;
-    for (var i = 0u; i < 16u; i++) {
-      let x = temp[16u * t + i];
-      temp[16u * t + i] = acc;
-      acc += x;
-    }
-    part[t] = acc;
-  }
-  workgroupBarrier();
-  if (t == 0u) {
-    var acc = 0u;
-    for (var i = 0u; i < 16u; i++) {
-      let x = part[i];
-      part[i] = acc;
-      acc += x;
-    }
-    wg_total = acc;
-  }
-  workgroupBarrier();
-  return temp[t] + part[t / 16u];
-}
+//!include chunks/workgroup_scan.wgsl
 
 @compute @workgroup_size(256)
 fn scan_blocks(@builtin(local_invocation_index) t: u32,

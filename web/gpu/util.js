@@ -13,9 +13,21 @@ export async function loadShaderSource(name, base = DEFAULT_SHADER_BASE) {
     shaderCache.set(url, fetch(url).then((r) => {
       if (!r.ok) throw new Error(`cannot load shader ${url}: HTTP ${r.status}`);
       return r.text();
-    }));
+    }).then((code) => resolveIncludes(code, base)));
   }
   return shaderCache.get(url);
+}
+
+/** Shader chunks (PlayCanvas style): a line `//!include chunks/NAME.wgsl` is replaced by
+ *  that file, so logic two passes share (the workgroup scan) is written once. */
+async function resolveIncludes(code, base) {
+  const re = /^\/\/!include (\S+)\s*$/m;
+  for (let guard = 0; re.test(code); guard++) {
+    if (guard > 16) throw new Error('shader includes nest too deeply');
+    const chunk = await loadShaderSource(code.match(re)[1], base);
+    code = code.replace(re, () => chunk);
+  }
+  return code;
 }
 
 /** Create a shader module and fail loudly on WGSL compile errors. */
