@@ -37,22 +37,13 @@ from viewer_py.render.camera import Camera  # noqa: E402
 from viewer_py.synth.performer import SyntheticPerformer  # noqa: E402
 from viewer_py.synth.profiles import get_profile  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import describe  # noqa: E402
+
 
 def psnr(a: np.ndarray, b: np.ndarray) -> float:
     mse = np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2)
     return float("inf") if mse == 0 else 10 * math.log10(255.0 ** 2 / mse)
-
-
-def machine() -> str:
-    cpu = platform.processor() or "cpu"
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{os.cpu_count()} cores ({cpu}), no GPU, Python {platform.python_version()}"
 
 
 def speed(profile: str, frames: int, codec: str) -> dict:
@@ -148,7 +139,7 @@ def main() -> None:
     ap.add_argument("--out", default="benchmarks/results/codec.json")
     ap.add_argument("--skip-paper", action="store_true")
     args = ap.parse_args()
-    res = {"machine": machine(), "date": time.strftime("%Y-%m-%d"), "speed": [], "rd": None}
+    res = {"machine": describe(), "date": time.strftime("%Y-%m-%d"), "speed": [], "rd": None}
     n_default, n_paper, n_rd = (6, 3, 10) if args.quick else (30, 8, 30)
     for codec in ("hevc", "vp9"):
         for profile, n in (("default", n_default), ("paper", n_paper)):

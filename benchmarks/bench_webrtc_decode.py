@@ -648,15 +648,10 @@ def machine() -> dict:
     import cryptography
     import OpenSSL
 
-    cpu = ""
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"cpus": os.cpu_count(), "cpu": cpu, "python": platform.python_version(), "aiortc": aiortc.__version__,
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from machine import cpu_model
+
+    return {"cpus": os.cpu_count(), "cpu": cpu_model(), "python": platform.python_version(), "aiortc": aiortc.__version__,
             "pyOpenSSL": OpenSSL.__version__, "cryptography": cryptography.__version__, "pyav": av.__version__}
 
 
