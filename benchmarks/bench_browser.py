@@ -261,8 +261,10 @@ def summarize(out: dict) -> None:
         pcs = {s["width"]: s for s in e.get("playcanvas", {}).get("sizes", [])}
         for s in o["sizes"]:
             sort = s["preprocess"] + s["sort"]
+            # static: the 'frame' stage (preprocess + sort + draw in one batch) where measured,
+            # else the sum of the stages; dynamic: decode + reassemble + static
             static = s.get("frame") or (sort + s["draw"])
-            dyn = o["decodeMs"] + o["setPlanesMs"] + sort + s["draw"]
+            dyn = o["decodeMs"] + o["setPlanesMs"] + static
             row = {"size": s["width"], "decode": o["decodeMs"], "reassemble": o["setPlanesMs"], "reassemble_gpu": s["reassemble"],
                    "sort": sort, "draw": s["draw"], "ours_static": static, "ours_dynamic": dyn}
             p = pcs.get(s["width"])
@@ -275,8 +277,8 @@ def summarize(out: dict) -> None:
 
 
 def table(out: dict) -> str:
-    lines = ["| profile (Gaussians) | canvas | decode | reassemble (GPU) | sort | draw | ours static (sort + draw) "
-             "| ours dynamic (all four) | PlayCanvas static | dynamic / PlayCanvas | static / PlayCanvas |",
+    lines = ["| profile (Gaussians) | canvas | decode | reassemble (GPU) | sort | draw | ours static | ours dynamic "
+             "| PlayCanvas static | dynamic / PlayCanvas | static / PlayCanvas |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     f = lambda v: "–" if v is None else (f"{v:,.0f}" if v >= 100 else f"{v:.1f}")  # noqa: E731
     for prof, e in out["profiles"].items():
