@@ -36,6 +36,11 @@ def test_round_trip_header_and_frame():
     assert np.array_equal(g.cameras, f.cameras)
 
 
+def test_integral_json_numbers_are_integers_as_in_the_browser_parser():
+    h, _ = parse_record(envelope(0x48, b'{"format": "tele360", "codec": "vp9", "views": 2.0, "tile_width": 8, "tile_height": 8, "fps": 30}'))
+    assert h.views == 2 and isinstance(h.views, int)
+
+
 def test_stream_of_records_and_truncated_tail():
     data = header().to_bytes() + b"".join(frame(i, i == 0).to_bytes() for i in range(4))
     assert len(list(iter_records(data))) == 5
@@ -87,6 +92,8 @@ def test_malformed_frame_payloads(payload, match):
     (b'{"codec": "hevc"}', MalformedRecord, "not a tele360 header"),
     (b'{"format": "tele360", "codec": "mpeg2", "views": 1, "tile_width": 8, "tile_height": 8, "fps": 30}', MalformedRecord, "unknown codec"),
     (b'{"format": "tele360", "codec": "vp9", "views": -1, "tile_width": 8, "tile_height": 8, "fps": 30}', MalformedRecord, "views"),
+    (b'{"format": "tele360", "codec": "vp9", "views": 1, "tile_width": 8, "tile_height": 8, "fps": true}', MalformedRecord, "fps"),
+    (b'{"format": "tele360", "codec": "vp9", "views": 1.5, "tile_width": 8, "tile_height": 8, "fps": 30}', MalformedRecord, "views"),
     (b'{"format": "tele360", "format_version": 2, "codec": "vp9", "views": 1, "tile_width": 8, "tile_height": 8, "fps": 30}', UnsupportedVersion, "format version 2"),
 ])
 def test_malformed_headers(d, err, match):

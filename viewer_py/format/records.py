@@ -125,13 +125,16 @@ class StreamHeader:
             bad(f"unknown codec {self.codec!r} (expected hevc, vp9 or av1)")
         for name in ("views", "tile_width", "tile_height", "gop"):
             v = getattr(self, name)
+            if isinstance(v, float) and v.is_integer():  # JSON 4.0 == 4, as in web/transport/records.js
+                v = int(v)
+                setattr(self, name, v)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 bad(f"{name} must be a positive integer, got {v!r}")
         if self.views > MAX_VIEWS:
             bad(f"views {self.views} exceeds {MAX_VIEWS}")
         if self.tile_width > 4096 or self.tile_height > 4096:
             bad(f"tile size {self.tile_width}x{self.tile_height} exceeds 4096")
-        if not isinstance(self.fps, (int, float)) or not (0 < self.fps <= 240):
+        if isinstance(self.fps, bool) or not isinstance(self.fps, (int, float)) or not (0 < self.fps <= 240):
             bad(f"fps must be in (0, 240], got {self.fps!r}")
         if self.range_mode not in ("keyframe", "frame"):
             bad(f"range_mode must be 'keyframe' or 'frame', got {self.range_mode!r}")
