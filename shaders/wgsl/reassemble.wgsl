@@ -164,72 +164,65 @@ fn wg_sum(t: u32, v: u32) -> u32 {
   return atomicLoad(&wg_count);
 }
 
+// The two inputs (decoded planes, or a server-decoded mask + planes) share the count and
+// scatter passes; `from_mask` is a constant per entry point, so the branches are uniform.
+fn is_valid(g: u32, from_mask: bool) -> bool {
+  if (g >= P.pixels) { return false; }
+  if (from_mask) { return valid_mask(g); }
+  return valid_planes(g);
+}
+
+// This thread's PER_THREAD pixels: (bit k set where pixel base + k is valid, their count).
+fn thread_flags(base: u32, from_mask: bool) -> vec2<u32> {
+  var flags = 0u;
+  var cnt = 0u;
+  for (var k = 0u; k < PER_THREAD; k++) {
+    if (is_valid(base + k, from_mask)) { flags |= 1u << k; cnt += 1u; }
+  }
+  return vec2<u32>(flags, cnt);
+}
+
+fn count_block(t: u32, b: u32, from_mask: bool) {
+  let s = wg_sum(t, thread_flags(b * PER_WG + t * PER_THREAD, from_mask).y);
+  if (t == 0u && b < P.num_blocks) { block_counts[b] = s; }
+}
+
+fn scatter_block(t: u32, b: u32, from_mask: bool) {
+  let base = b * PER_WG + t * PER_THREAD;
+  let fc = thread_flags(base, from_mask);
+  let excl = wg_exclusive(t, fc.y);
+  if (b >= P.num_blocks) { return; }
+  let offset = block_counts[b];
+  var j = offset + excl;
+  for (var k = 0u; k < PER_THREAD; k++) {
+    if ((fc.x & (1u << k)) != 0u) {
+      if (from_mask) { emit_mask(base + k, j); } else { emit_planes(base + k, j); }
+      j += 1u;
+    }
+  }
+  if (t == WG - 1u && b == P.num_blocks - 1u) { total[0] = offset + excl + fc.y; }
+}
+
 @compute @workgroup_size(256)
 fn count_planes(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
                 @builtin(num_workgroups) nwg: vec3<u32>) {
-  let b = wid.x + wid.y * nwg.x;
-  let base = b * PER_WG + t * PER_THREAD;
-  var cnt = 0u;
-  for (var k = 0u; k < PER_THREAD; k++) {
-    let g = base + k;
-    if (g < P.pixels && valid_planes(g)) { cnt += 1u; }
-  }
-  let s = wg_sum(t, cnt);
-  if (t == 0u && b < P.num_blocks) { block_counts[b] = s; }
+  count_block(t, wid.x + wid.y * nwg.x, false);
 }
 
 @compute @workgroup_size(256)
 fn count_mask(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
               @builtin(num_workgroups) nwg: vec3<u32>) {
-  let b = wid.x + wid.y * nwg.x;
-  let base = b * PER_WG + t * PER_THREAD;
-  var cnt = 0u;
-  for (var k = 0u; k < PER_THREAD; k++) {
-    let g = base + k;
-    if (g < P.pixels && valid_mask(g)) { cnt += 1u; }
-  }
-  let s = wg_sum(t, cnt);
-  if (t == 0u && b < P.num_blocks) { block_counts[b] = s; }
+  count_block(t, wid.x + wid.y * nwg.x, true);
 }
 
 @compute @workgroup_size(256)
 fn scatter_planes(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
                   @builtin(num_workgroups) nwg: vec3<u32>) {
-  let b = wid.x + wid.y * nwg.x;
-  let base = b * PER_WG + t * PER_THREAD;
-  var flags = 0u;
-  var cnt = 0u;
-  for (var k = 0u; k < PER_THREAD; k++) {
-    let g = base + k;
-    if (g < P.pixels && valid_planes(g)) { flags |= 1u << k; cnt += 1u; }
-  }
-  let excl = wg_exclusive(t, cnt);
-  if (b >= P.num_blocks) { return; }
-  let offset = block_counts[b];
-  var j = offset + excl;
-  for (var k = 0u; k < PER_THREAD; k++) {
-    if ((flags & (1u << k)) != 0u) { emit_planes(base + k, j); j += 1u; }
-  }
-  if (t == WG - 1u && b == P.num_blocks - 1u) { total[0] = offset + excl + cnt; }
+  scatter_block(t, wid.x + wid.y * nwg.x, false);
 }
 
 @compute @workgroup_size(256)
 fn scatter_mask(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
                 @builtin(num_workgroups) nwg: vec3<u32>) {
-  let b = wid.x + wid.y * nwg.x;
-  let base = b * PER_WG + t * PER_THREAD;
-  var flags = 0u;
-  var cnt = 0u;
-  for (var k = 0u; k < PER_THREAD; k++) {
-    let g = base + k;
-    if (g < P.pixels && valid_mask(g)) { flags |= 1u << k; cnt += 1u; }
-  }
-  let excl = wg_exclusive(t, cnt);
-  if (b >= P.num_blocks) { return; }
-  let offset = block_counts[b];
-  var j = offset + excl;
-  for (var k = 0u; k < PER_THREAD; k++) {
-    if ((flags & (1u << k)) != 0u) { emit_mask(base + k, j); j += 1u; }
-  }
-  if (t == WG - 1u && b == P.num_blocks - 1u) { total[0] = offset + excl + cnt; }
+  scatter_block(t, wid.x + wid.y * nwg.x, true);
 }
