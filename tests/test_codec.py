@@ -45,9 +45,9 @@ def test_lossless_lsb_decodes_every_code_exactly(codec, fold, performer_frames):
         assert np.array_equal(fr.view, v) and np.array_equal(fr.pixel, y * m.width + x)
 
 
-@pytest.mark.parametrize("codec", ["hevc", "vp9"])
-def test_lossy_lsb_keeps_the_set_of_gaussians_and_bounds_position_error(codec, performer_frames):
-    enc, out = run(performer_frames, codec=codec, qp=28, gop=3)
+def check_lossy_round_trip(out) -> None:
+    """Lossy LSB: the same Gaussians (the MSB is exact), position error bounded by the low
+    byte's codec error. Shared by every codec's tests."""
     worst = 0
     for m, codes, msb, rec, planes, fr in out:
         assert np.array_equal(planes.msb, msb), "the MSB plane is lossless"
@@ -60,6 +60,12 @@ def test_lossy_lsb_keeps_the_set_of_gaussians_and_bounds_position_error(codec, p
         world_err = np.abs(g.positions - m.positions[m.mask]).max(axis=0)
         assert (world_err <= (err.max() + 0.5) * position_step(rec.ranges) + 1e-6).all()
     assert worst > 0, "QP 28 is lossy: some error is expected (else the test is not testing)"
+
+
+@pytest.mark.parametrize("codec", ["hevc", "vp9"])
+def test_lossy_lsb_keeps_the_set_of_gaussians_and_bounds_position_error(codec, performer_frames):
+    enc, out = run(performer_frames, codec=codec, qp=28, gop=3)
+    check_lossy_round_trip(out)
 
 
 def test_keyframes_are_aligned_and_ranges_change_only_at_keyframes(performer_frames):

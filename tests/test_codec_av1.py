@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from tests.maps_factory import smooth_maps
+from tests.test_codec import check_lossy_round_trip
 from viewer_py.codec import av1_ffmpeg
 from viewer_py.codec.av1_ffmpeg import AV1FormatError, level_for, split_obus, unit_info
 from viewer_py.codec.backends import EncoderUnavailable, select_backend
@@ -14,7 +15,6 @@ from viewer_py.codec.decoder import StreamDecoder, frame_planes
 from viewer_py.codec.encoder import StreamEncoder
 from viewer_py.decode.reassemble import reassemble
 from viewer_py.format.canvas import pack
-from viewer_py.format.quantize import position_step
 from viewer_py.format.records import parse_record
 from viewer_py.synth.performer import SyntheticPerformer
 
@@ -63,21 +63,11 @@ def test_lossless_lsb_decodes_every_code_exactly(fold, performer_frames):
 @needs_libaom
 def test_lossy_lsb_keeps_the_set_of_gaussians_and_the_msb_exact(performer_frames):
     enc, out = run(performer_frames, qp=28, gop=3)
-    worst = 0
+    check_lossy_round_trip(out)
     for m, codes, msb, rec, planes, fr in out:
-        assert np.array_equal(planes.msb, msb), "the MSB plane is lossless"
-        v, y, x = np.nonzero(m.mask)
-        assert np.array_equal(fr.view, v) and np.array_equal(fr.pixel, y * m.width + x)
-        err = np.abs(fr.codes.position.astype(int) - codes.position.astype(int))
-        assert err.max() <= 255, "the high byte is exact, so the error stays within one low byte"
-        worst = max(worst, int(err.max()))
-        g = fr.gaussians()
-        world_err = np.abs(g.positions - m.positions[m.mask]).max(axis=0)
-        assert (world_err <= (err.max() + 0.5) * position_step(rec.ranges) + 1e-6).all()
         # quantization noise, not garbage (libaom 3.6's realtime usage at speed >= 7 gave mean
         # errors twice as large and maxima near 250 on these canvases)
         assert np.abs(planes.lsb.astype(int) - pack(codes, m.mask, enc.fold)[1].transpose(2, 0, 1)).mean() < 1.5
-    assert worst > 0, "QP 28 is lossy: some error is expected (else the test is not testing)"
 
 
 @needs_libaom
