@@ -2,9 +2,13 @@
 # Installs what Tele360 needs on a fresh Debian machine: system packages (Debian's chromium
 # for the browser tests, ffmpeg/ffprobe, EGL/Mesa for headless moderngl) and the Python
 # package with its test extras. Safe to re-run: it skips what is already there.
+# Every step says what it does; any failure stops the script with a message and exit code 1.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WITH_TESTS="${1:-}"
+
+fail() { echo "install: FAILED: $*" >&2; exit 1; }
+step() { echo "install: $*"; }
 
 need_apt=()
 command -v ffprobe >/dev/null || need_apt+=(ffmpeg)
@@ -14,17 +18,31 @@ if [ "$WITH_TESTS" = "--tests" ]; then
   command -v ip >/dev/null || need_apt+=(iproute2)
 fi
 if [ ${#need_apt[@]} -gt 0 ]; then
-  echo "install: apt-get install ${need_apt[*]}"
   SUDO=""; [ "$(id -u)" = 0 ] || SUDO="sudo"
-  $SUDO apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need_apt[@]}" >/dev/null
+  step "apt-get update (system packages: ${need_apt[*]})"
+  $SUDO apt-get update -qq || fail "apt-get update; check the network and the apt sources"
+  step "apt-get install ${need_apt[*]} (a minute or two on a fresh machine)"
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -q "${need_apt[@]}" \
+    | grep -E "^(Setting up|E:)" || true
+  for p in "${need_apt[@]}"; do
+    dpkg -s "$p" >/dev/null 2>&1 || fail "apt-get did not install $p; run: apt-get install $p"
+  done
+else
+  step "system packages already present"
 fi
 
 PY="${PYTHON:-python3}"
-if [ "$WITH_TESTS" = "--tests" ]; then
-  # torch==2.13.0 is a CPU build here; an unpinned torch would pull a multi-GB CUDA build.
-  "$PY" -m pip install -q --disable-pip-version-check -e ".[test]" 2>&1 | grep -v -E "^WARNING: (Location|Running pip)" || true
-else
-  "$PY" -m pip install -q --disable-pip-version-check -e . 2>&1 | grep -v -E "^WARNING: (Location|Running pip)" || true
+extras=""
+[ "$WITH_TESTS" = "--tests" ] && extras="[test]"
+# torch==2.13.0 (a test extra) is a CPU build on this disk; an unpinned torch would pull a
+# multi-GB CUDA build.
+step "pip install -e .${extras} with $("$PY" --version 2>&1) (first run: 1-2 minutes)"
+log="$(mktemp)"
+if ! "$PY" -m pip install --disable-pip-version-check --progress-bar off -e ".${extras}" >"$log" 2>&1; then
+  tail -n 30 "$log" >&2
+  fail "pip install -e .${extras} (full log: $log)"
 fi
-"$PY" -c "import viewer_py, server" || { echo "install: the tele360 package did not install" >&2; exit 1; }
+grep -E "^(Successfully installed|Requirement already satisfied: tele360)" "$log" | cut -c1-300 || true
+rm -f "$log"
+"$PY" -c "import viewer_py, server" || fail "the tele360 package does not import after pip install"
+step "done"

@@ -1,11 +1,12 @@
-import os
 import sys
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared"
+# Test scenes live in the repository (tests/assets, each with its licence): a fresh clone
+# needs nothing outside it.
+ASSETS = ROOT / "tests" / "assets"
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
@@ -20,8 +21,6 @@ def artifacts_dir() -> Path:
 
 
 @pytest.fixture(scope="session")
-def shared_assets() -> Path:
-    p = Path(os.environ.get("TELE360_SHARED", SHARED)) / "assets"
-    if not p.is_dir():
-        pytest.fail(f"shared test assets not found at {p}: set TELE360_SHARED to the shared/ folder")
-    return p
+def test_assets() -> Path:
+    """tests/assets: the real 3DGS scene (donut_3dgs.ply, MIT, licence beside it)."""
+    return ASSETS

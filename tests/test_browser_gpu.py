@@ -558,12 +558,12 @@ def test_render_to_canvas_and_time_stages(gpu_page, static_server):
     assert not errors, errors
 
 
-def test_render_real_3dgs_scene_matches_python(gpu_page, static_server, shared_assets):
-    """A real trained scene (../shared/assets/donut_3dgs.ply, 45,624 Gaussians) packed into
+def test_render_real_3dgs_scene_matches_python(gpu_page, static_server, test_assets):
+    """A real trained scene (tests/assets/donut_3dgs.ply, 45,624 Gaussians) packed into
     one 256 x 192 map, quantized, reassembled and drawn by both viewers."""
     from viewer_py.format.ply import read_ply
 
-    g = read_ply(shared_assets / "donut_3dgs.ply")
+    g = read_ply(test_assets / "donut_3dgs.ply")
     n, h, w = 1, 192, 256
     mask = np.zeros(n * h * w, bool)
     mask[: len(g)] = True

@@ -344,9 +344,9 @@ def test_gl_matches_reference_dense_disc(gl):
     _compare(gl, scene_disc(rng), Camera.orbit(15, 25, 2.6, width=160, height=144), (0.2, 0.2, 0.2))
 
 
-def test_gl_matches_reference_trained_donut(gl, shared_assets):
-    """A real trained 3DGS scene (45,624 Gaussians, shared/assets)."""
-    g = read_ply(shared_assets / "donut_3dgs.ply")
+def test_gl_matches_reference_trained_donut(gl, test_assets):
+    """A real trained 3DGS scene (45,624 Gaussians, tests/assets)."""
+    g = read_ply(test_assets / "donut_3dgs.ply")
     assert len(g) == 45624
     ctr = np.median(g.positions, axis=0)
     cam = Camera.look_at(ctr + np.array([0.0, -0.3, 0.2]), ctr, up=(0, 0, 1), width=128, height=128)

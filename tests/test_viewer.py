@@ -59,15 +59,15 @@ def tiny_rec(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def donut(shared_assets) -> Gaussians:
-    return read_ply(shared_assets / "donut_3dgs.ply")
+def donut(test_assets) -> Gaussians:
+    return read_ply(test_assets / "donut_3dgs.ply")
 
 
 @pytest.fixture(scope="module")
-def donut_rec(shared_assets, tmp_path_factory) -> Path:
+def donut_rec(test_assets, tmp_path_factory) -> Path:
     """The shared donut through import-ply, lossless (--qp 0), 2 frames."""
     out = tmp_path_factory.mktemp("donut") / "donut.t360"
-    cli("import-ply", str(shared_assets / "donut_3dgs.ply"), "-o", str(out), "--qp", "0", "--frames", "2",
+    cli("import-ply", str(test_assets / "donut_3dgs.ply"), "-o", str(out), "--qp", "0", "--frames", "2",
         "--up", "z", "--no-progress")
     return out
 
@@ -330,9 +330,9 @@ def _assert_gaussians_close(a: Gaussians, b: Gaussians, rtol=1e-5, atol=1e-6):
         np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=rtol, atol=atol, err_msg=name)
 
 
-def test_ply_reads_the_donut(donut, shared_assets):
+def test_ply_reads_the_donut(donut, test_assets):
     assert len(donut) == 45624
-    raw = (shared_assets / "donut_3dgs.ply").read_bytes()
+    raw = (test_assets / "donut_3dgs.ply").read_bytes()
     end = raw.index(b"end_header\n") + 11
     a = np.frombuffer(raw, "<f4", offset=end).reshape(-1, 14).astype(np.float64)
     np.testing.assert_allclose(donut.positions, a[:, 0:3], rtol=0, atol=0)
@@ -479,12 +479,12 @@ def test_import_ply_donut_matches_reference(donut, donut_rec, tmp_path, artifact
         Image.fromarray(np.concatenate([ref, img], axis=1)).save(artifacts_dir / f"viewer_donut_{i}.png")
 
 
-def test_import_ply_lossy_and_options(shared_assets, tmp_path, donut):
+def test_import_ply_lossy_and_options(test_assets, tmp_path, donut):
     """Default QP 28: still close to the file; --views/--size lay out as asked."""
     from viewer_py.viewer import open_source, render, resolve_camera
 
     out = tmp_path / "lossy.t360"
-    r = cli("import-ply", str(shared_assets / "donut_3dgs.ply"), "-o", str(out), "--views", "2", "--size", "152",
+    r = cli("import-ply", str(test_assets / "donut_3dgs.ply"), "-o", str(out), "--views", "2", "--size", "152",
             "--up", "z", "--no-progress")
     assert "45624 Gaussians in 2 tiles of 152x152" in r.stdout
     with open_source(out) as src:
@@ -494,9 +494,9 @@ def test_import_ply_lossy_and_options(shared_assets, tmp_path, donut):
         img = render(fr, cam, background=(1, 1, 1))
     _, _, ref = render_reference(donut, cam, background=(1, 1, 1))
     assert psnr(img, ref) >= 35
-    r = cli("import-ply", str(shared_assets / "donut_3dgs.ply"), "-o", str(out), check=False)
+    r = cli("import-ply", str(test_assets / "donut_3dgs.ply"), "-o", str(out), check=False)
     assert r.returncode == 1 and "exists" in r.stderr
-    r = cli("import-ply", str(shared_assets / "donut_3dgs.ply"), "-o", str(tmp_path / "s.t360"), "--size", "50",
+    r = cli("import-ply", str(test_assets / "donut_3dgs.ply"), "-o", str(tmp_path / "s.t360"), "--size", "50",
             check=False)
     assert r.returncode == 1 and "--size" in r.stderr
 
