@@ -7,10 +7,8 @@
 //   web/transport/webrtc.js    WebRTC data channel transport + chunk reassembly (?transport=webrtc)
 //   web/decode/core.js         WebCodecs decoding / server-decoded records -> complete frames
 //   web/decode/decoder_worker.js, web/decode/decoder.js   the same, in a worker (default)
-//   web/app/app.js             the application: wiring, rendering, messages, window.tele360
-//   web/app/ui.js              DOM (ids listed there), web/app/camera_control.js  camera + gestures
-//   web/app/stats.js           the overlay's numbers, web/app/quality.js  render scale / DPR cap
-//   web/app/url_state.js       ?camera= links, web/app/playback.js  playback control, stream list
+//   web/app/*                  the application (code map: docs/BROWSER.md): app.js wires
+//                              config, session, gpu_session, render_loop, controls, overlay, api
 //   web/gpu/pipeline.js        the WebGPU pipeline (reassembly, sort, splat)
 //
 // Controls, links, overlay, playback, stereo, quality: docs/BROWSER.md.
@@ -44,8 +42,11 @@
 //   eyeViews(camera?), setQuality({scale, dprCap, auto}), setInfo(on), link(), copyLink(),
 //   recentreAt(clientX, clientY), playback(action, frame), refreshStreams()
 //   timeStages(n), transportStats(), pipeline, app
+//   debug            {orbitChains (auto-orbit ticks pending: 0 or 1), orbitTicks (run so far)}
 
-import { ViewerApp, readConfig } from "./app/app.js";
+import { ViewerApp } from "./app/app.js";
+import { pageApi } from "./app/api.js";
+import { readConfig } from "./app/config.js";
 import { ViewerUI } from "./app/ui.js";
 
 function loadStyle() {
@@ -62,7 +63,7 @@ async function main() {
   const config = readConfig();
   const ui = new ViewerUI(document.getElementById("tele360"));
   const app = new ViewerApp(config, ui);
-  window.tele360 = app.api();
+  window.tele360 = pageApi(app);
   try {
     await app.start();
   } catch (e) {

@@ -15,9 +15,13 @@
 // latency: capture timestamp -> the frame's draw finished on the GPU (end to end).
 // Sort and draw are measured on every drawn picture (camera moves included): the two
 // halves go in separate GPU submissions, each timed with queue.onSubmittedWorkDone().
+// fps (FpsMeter): new stream frames presented on screen per second, over the last
+// FPS_WINDOW_MS.
 
 export const WINDOW = 30;
 const RATE_WINDOW_MS = 2000;
+export const FPS_WINDOW_MS = 2000;
+export const FPS_STALL_MS = 10000;
 
 function mean(a) {
   if (!a.length) return null;
@@ -138,5 +142,35 @@ export class FrameStats {
       picturesDrawn: this.drawnPictures,
       last: Object.fromEntries(Object.entries(this.last).map(([k, v]) => [k, round(v)])),
     };
+  }
+}
+
+/** Frames presented per second: the presents of the last FPS_WINDOW_MS, at least the last
+ * two (a stream slower than one frame per window still reads its rate, not 0), over their
+ * span, or over the time since the last present when that is longer (a stall lowers the
+ * rate as it lasts); 0 after FPS_STALL_MS without a present. */
+export class FpsMeter {
+  constructor({ windowMs = FPS_WINDOW_MS, stallMs = FPS_STALL_MS } = {}) {
+    this.windowMs = windowMs;
+    this.stallMs = stallMs;
+    this.times = [];
+  }
+
+  onPresented(t = performance.now()) {
+    this.times.push(t);
+    this.trim(t);
+  }
+
+  trim(now) {
+    while (this.times.length > 2 && now - this.times[0] > this.windowMs) this.times.shift();
+  }
+
+  fps(now = performance.now()) {
+    this.trim(now);
+    const n = this.times.length;
+    if (n < 2) return 0;
+    const last = this.times[n - 1];
+    if (now - last > this.stallMs) return 0;
+    return ((n - 1) * 1000) / Math.max(1, last - this.times[0], now - last);
   }
 }

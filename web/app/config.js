@@ -1,0 +1,74 @@
+// The page's settings (docs/BROWSER.md "URL parameters"): the template's #tele360-config
+// JSON (server/routers/pages.py viewer_config), window.TELE360_CONFIG for embedders,
+// data-stream on #tele360, the /view/{stream} path, then URL parameters, later ones winning.
+
+export const DEFAULT_BASELINE = 0.064; // world units (metres for the performer): an adult's eye distance
+
+function truthy(v) {
+  return v !== null && v !== undefined && ["1", "true", "yes", "on"].includes(String(v).toLowerCase());
+}
+
+function num(v) {
+  if (v === null || v === undefined || v === "") return null;
+  const x = Number(v);
+  return Number.isFinite(x) ? x : null;
+}
+
+/** [r, g, b] in [0, 1] from [r, g, b], "#rrggbb" or "r,g,b" (0..1 or 0..255); black otherwise. */
+export function parseBackground(v) {
+  if (Array.isArray(v) && v.length >= 3) return v.slice(0, 3).map(Number);
+  if (typeof v === "string") {
+    const m = /^#?([0-9a-f]{6})$/i.exec(v.trim());
+    if (m) return [0, 2, 4].map((i) => parseInt(m[1].slice(i, i + 2), 16) / 255);
+    const parts = v.split(",").map(Number);
+    if (parts.length === 3 && parts.every((x) => Number.isFinite(x))) return parts.map((x) => (x > 1 ? x / 255 : x));
+  }
+  return [0, 0, 0];
+}
+
+export function readConfig() {
+  let cfg = {};
+  const node = document.getElementById("tele360-config");
+  if (node) {
+    try {
+      cfg = JSON.parse(node.textContent || "{}") || {};
+    } catch (e) {
+      console.warn("tele360: #tele360-config is not JSON:", e);
+    }
+  }
+  if (typeof window.TELE360_CONFIG === "object" && window.TELE360_CONFIG) cfg = { ...cfg, ...window.TELE360_CONFIG };
+  const p = new URLSearchParams(location.search);
+  const root = document.getElementById("tele360");
+  let stream = p.get("stream") || cfg.stream || (root && root.dataset.stream) || "";
+  if (!stream) {
+    const m = /\/view\/([^/?#]+)/.exec(location.pathname);
+    stream = m ? decodeURIComponent(m[1]) : "demo";
+  }
+  const enc = encodeURIComponent(stream);
+  const sameStream = cfg.stream === stream;
+  return {
+    ...cfg,
+    stream,
+    ws: sameStream && cfg.ws ? cfg.ws : `/ws/${enc}`,
+    ws_decoded: sameStream && cfg.ws_decoded ? cfg.ws_decoded : `/ws/${enc}?decoded=1`,
+    // server/routers/webrtc.py: POST /offer with the stream id in the body; the page's
+    // config says null when the server has no WebRTC
+    webrtc_offer: p.get("offer") || cfg.webrtc_offer || "/offer",
+    webrtc_available: !!p.get("offer") || cfg.webrtc_offer !== null,
+    transport: (p.get("transport") || cfg.transport || "ws").toLowerCase() === "webrtc" ? "webrtc" : "ws",
+    decoded: truthy(p.get("decoded")) || cfg.decoded === true,
+    worker: p.get("worker") === null ? cfg.worker !== false : truthy(p.get("worker")),
+    camera: p.get("camera") || cfg.camera || null,
+    background: parseBackground(p.get("bg") || cfg.background),
+    present: ["canvas", "readback"].includes(p.get("present")) ? p.get("present") : cfg.present || null,
+    scale: num(p.get("scale")),
+    dpr: num(p.get("dpr")),
+    autoscale: p.get("autoscale") === null ? null : truthy(p.get("autoscale")),
+    stereo: p.get("stereo") === null ? null : (p.get("stereo") === "cross" ? "cross" : truthy(p.get("stereo")) ? "parallel" : null),
+    baseline: num(p.get("baseline")),
+    info: truthy(p.get("info")),
+    autoOrbit: truthy(p.get("autoorbit")),
+    orbitSpeed: num(p.get("orbit_speed")) ?? 20,
+    frameBudgetMs: num(p.get("budget_ms")),
+  };
+}

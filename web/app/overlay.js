@@ -1,0 +1,76 @@
+// The HUD status line and the overlay of numbers ('i'; docs/BROWSER.md "Overlay"), both
+// from one stats object (window.tele360.stats; the stages are stats.js's).
+
+/** The overlay's numbers. app: the ViewerApp (state, frame stats, pipeline, canvas...). */
+export function computeStats(app) {
+  const s = app.state;
+  const f = app.frameStats.snapshot();
+  const d = app.decoderStats || {};
+  const pst = (app.gpu.pipeline && app.gpu.pipeline.stats) || {};
+  const dropped = {
+    replaced: s.framesDropped, // decoded but replaced by a newer one before it was drawn
+    decoderBehind: d.droppedBehind || 0, // dropped by the decoder to catch up (to the next keyframe)
+    incomplete: d.incompleteDropped || 0, // one half of the frame never came out
+    present: pst.dropped || 0, // read-back present still busy
+  };
+  dropped.total = dropped.replaced + dropped.decoderBehind + dropped.incomplete;
+  return {
+    fps: Math.round(app.renderLoop.fps.fps() * 10) / 10,
+    frameIndex: s.frameIndex,
+    framesShown: s.framesShown,
+    framesReceived: s.framesReceived,
+    gaussians: s.gaussians,
+    drawn: pst.drawn ?? 0,
+    stages: f.stages,
+    latencyMs: f.latencyMs,
+    gpuFrameMs: f.gpuFrameMs,
+    bitrateBps: f.bitrateBps,
+    bytesReceived: f.bytesReceived,
+    transport: s.transport,
+    connection: s.connection,
+    mode: s.mode,
+    decodeIn: s.decodeIn,
+    codec: s.codec,
+    dropped,
+    render: { width: app.canvas.width, height: app.canvas.height, scale: app.quality.scale, dprCap: app.quality.dprCap,
+      auto: app.quality.auto, stereo: app.stereo.mode, present: app.gpu.present },
+    camera: app.cam.describe(),
+    playback: s.playback ? s.playback.state : null,
+    last: f.last,
+  };
+}
+
+const modeText = (mode, decodeIn) => (mode === "server-decoded" ? "server-decoded" : `WebCodecs (${decodeIn})`);
+
+/** The HUD's status line: connection, stream, codec and layout, decoder, Gaussians, fps. */
+export function statusLine(state, st) {
+  const h = state.header;
+  const parts = [`${state.transport === "webrtc" ? "WebRTC" : "WebSocket"} ${state.connection}`, `"${state.stream}"`];
+  if (h) parts.push(`${h.codec.toUpperCase()} ${h.views}×${h.tile_width}×${h.tile_height}`);
+  parts.push(modeText(state.mode, state.decodeIn));
+  if (state.gaussians) parts.push(`${state.gaussians.toLocaleString("en-US")} Gaussians`);
+  parts.push(`${st.fps.toFixed(1)} fps`);
+  if (state.held) parts.push("held");
+  return parts.join(" · ");
+}
+
+/** The overlay's rows: [[field, label, text]...] (ui.js setInfo). */
+export function infoRows(st) {
+  const ms = (v) => (v === null || v === undefined ? "–" : `${v < 10 ? v.toFixed(1) : Math.round(v)} ms`);
+  const g = st.stages;
+  const rate = st.bitrateBps >= 1e6 ? `${(st.bitrateBps / 1e6).toFixed(1)} Mbit/s` : `${Math.round(st.bitrateBps / 1e3)} kbit/s`;
+  const r = st.render;
+  return [
+    ["fps", "fps", st.fps.toFixed(1)],
+    ["frame", "frame", `${st.frameIndex < 0 ? "–" : st.frameIndex}${st.playback ? ` (${st.playback})` : ""} · shown ${st.framesShown}`],
+    ["stages", "receive / decode / reassemble", `${ms(g.receive)} / ${ms(g.decode)} / ${ms(g.reassemble)}`],
+    ["gpu", "sort / draw", `${ms(g.sort)} / ${ms(g.draw)}${g.present ? ` (+ present ${ms(g.present)})` : ""}`],
+    ["latency", "latency", ms(st.latencyMs)],
+    ["gaussians", "Gaussians", `${st.gaussians.toLocaleString("en-US")} (drawn ${st.drawn.toLocaleString("en-US")})`],
+    ["bitrate", "received", rate],
+    ["transport", "transport / decoder", `${st.transport === "webrtc" ? "WebRTC" : "WebSocket"} (${st.connection}) / ${modeText(st.mode, st.decodeIn)}`],
+    ["dropped", "dropped", `${st.dropped.total}${st.dropped.present ? ` (+${st.dropped.present} not presented)` : ""}`],
+    ["render", "render", `${r.width}×${r.height} · scale ${Math.round(r.scale * 100)}%${r.auto ? " auto" : ""} · dpr ≤ ${r.dprCap}${r.stereo ? ` · stereo ${r.stereo}` : ""}`],
+    ["camera", "camera", st.camera],
+  ];
+}

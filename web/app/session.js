@@ -1,0 +1,102 @@
+// The stream session: the transport (WebSocket, or WebRTC with ?transport=webrtc) feeding
+// the decoder (web/decode, in a worker by default), and the choice of who decodes: the
+// browser's WebCodecs, or the server ("server-decoded" records) when asked for or when the
+// browser cannot decode the codec (the decoder's "fallback" message).
+
+import { WsTransport, wsUrl } from "../transport/ws.js";
+import { WebRTCTransport } from "../transport/webrtc.js";
+import { createDecoder } from "../decode/decoder.js";
+
+/** Who decodes at start: {mode: "webcodecs" | "server-decoded", reason}. The decoder
+ * switches to server-decoded later by itself when WebCodecs cannot decode the stream. */
+export function chooseDecoding(config) {
+  return config.decoded
+    ? { mode: "server-decoded", reason: "requested with ?decoded=1" }
+    : { mode: "webcodecs", reason: "" };
+}
+
+export class StreamSession {
+  /** onRecord(buf): each record as it arrives (before it moves to the worker);
+   * onDecoderMessage(m): web/decode's messages; onConnection(): the connection changed. */
+  constructor({ config, state, ui, messages, onRecord, onDecoderMessage, onConnection }) {
+    this.config = config;
+    this.state = state;
+    this.ui = ui;
+    this.messages = messages;
+    this.onRecord = onRecord;
+    this.onDecoderMessage = onDecoderMessage;
+    this.onConnection = onConnection;
+    this.decoder = null;
+    this.transport = null;
+  }
+
+  start() {
+    this.decoder = createDecoder({
+      useWorker: this.config.worker,
+      onMessage: (m) => (m.type === "fallback" ? this.switchToServerDecoded(m.reason, m.detail) : this.onDecoderMessage(m)),
+    });
+    this.state.decodeIn = this.decoder.where;
+    this.transport = this.makeTransport();
+    this.transport.start();
+  }
+
+  makeTransport() {
+    const cfg = this.config;
+    const onRecord = (buf) => {
+      this.onRecord(buf);
+      this.decoder.push(buf);
+    };
+    const onState = (s, info) => this.onTransportState(s, info);
+    if (cfg.transport === "webrtc" && !cfg.webrtc_available) {
+      this.messages.notice("transport", "This server offers no WebRTC (its signaling endpoint is off): using the WebSocket instead.");
+      cfg.transport = "ws";
+      this.state.transport = "ws";
+    }
+    const decoded = this.state.mode === "server-decoded";
+    if (cfg.transport === "webrtc") {
+      return new WebRTCTransport({ offerUrl: cfg.webrtc_offer, stream: cfg.stream, decoded, onRecord, onState });
+    }
+    return new WsTransport({ url: wsUrl(decoded ? cfg.ws_decoded : cfg.ws), onRecord, onState });
+  }
+
+  onTransportState(s, info) {
+    this.state.connection = s;
+    if (s === "retrying") {
+      this.state.reconnects++;
+      this.decoder.gap(`transport ${info.why}`);
+    }
+    this.messages.transport(s, info, this.config.stream, this.codecName());
+    this.onConnection();
+  }
+
+  codecName() {
+    const h = this.state.header;
+    return h ? `${h.codec.toUpperCase()} (${(h.codec_strings && h.codec_strings.msb) || "?"})` : "this codec";
+  }
+
+  /** The browser cannot decode the stream (reason "codec-missing", or its decoder failed):
+   * ask the server for decoded records instead, and say so. */
+  switchToServerDecoded(reason, detail) {
+    if (this.state.mode === "server-decoded") {
+      this.messages.show("error", "Decoding failed", `${detail}`);
+      return;
+    }
+    this.state.mode = "server-decoded";
+    this.state.modeReason = detail;
+    const h = this.state.header;
+    const what = reason === "codec-missing" ? `${detail}.` : `The browser's video decoder failed (${detail}).`;
+    const text = `${what} Switched to server-decoded mode: the server decodes ${h ? h.codec.toUpperCase() : "the video"} ` +
+      "and sends the decoded Gaussians (more bandwidth, same picture).";
+    this.messages.notice("codec-missing", text);
+    this.ui.setMode("server-decoded", detail);
+    console.warn("tele360:", text);
+    this.decoder.gap("switching to server-decoded mode");
+    if (this.transport.kind === "webrtc") this.transport.setDecoded(true);
+    else this.transport.setUrl(wsUrl(this.config.ws_decoded));
+  }
+
+  close() {
+    if (this.transport) this.transport.close();
+    if (this.decoder) this.decoder.close();
+  }
+}
