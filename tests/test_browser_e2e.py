@@ -96,6 +96,16 @@ def no_page_errors(page):
     assert not errs, "\n".join(page.tele360_log[-30:])
 
 
+def hud_fps(page) -> float:
+    """The fps the status line shows ("... · 12.3 fps")."""
+    import re
+
+    text = page.locator("#tele360-status").inner_text()
+    m = re.search(r"([\d.]+) fps", text)
+    assert m, text
+    return float(m.group(1))
+
+
 def psnr(a: np.ndarray, b: np.ndarray) -> float:
     mse = np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2)
     return float("inf") if mse == 0 else 10 * math.log10(255.0 ** 2 / mse)
@@ -126,8 +136,12 @@ def test_demo_page_shows_performer_and_keeps_receiving(browser, new_page, tmp_pa
         assert s2["gaussians"] > 100 and s2["transport"] == "ws"
         assert message(page)["hidden"], message(page)
         assert "WebSocket open" in page.locator("#tele360-status").inner_text()
+        # the HUD's fps: the frames presented (the counter advanced, so it is not 0.0)
+        page.wait_for_function("window.tele360.state.fps > 0", timeout=5000)
+        hud = hud_fps(page)
+        assert hud > 0, page.locator("#tele360-status").inner_text()
         no_page_errors(page)
-        print(f"first frame after {first:.1f} s, mode {s2['mode']}")
+        print(f"first frame after {first:.1f} s, mode {s2['mode']}, {hud} fps")
     finally:
         srv.stop()
 
@@ -205,6 +219,26 @@ def test_lost_gpu_device_is_replaced_once(new_page, rec_server):
     assert "device was lost" in notices(page)["gpu-recovered"]
     img = png_from_data_url(run_js(page, "return await window.tele360.capture();"))
     assert (img.max(axis=2) > 8).mean() > 0.02
+
+
+def test_page_load_makes_no_failed_requests_and_has_a_favicon(new_page, rec_server):
+    """Every request of the viewer page succeeds (no /favicon.ico 404): the pages link the
+    icon, and /favicon.ico serves it to browsers that ask for it anyway."""
+    page = new_page()
+    failed = []
+    page.on("response", lambda r: failed.append(f"{r.status} {r.url}") if r.status >= 400 else None)
+    page.on("requestfailed", lambda r: failed.append(f"failed {r.url} {r.failure}"))
+    page.goto(f"{rec_server.http}/view/tiny_vp9")
+    wait_shown(page, 2)
+    href = page.locator("link[rel=icon]").get_attribute("href")
+    icon = page.request.get(f"{rec_server.http}{href}")
+    assert icon.status == 200 and icon.headers["content-type"].startswith("image/svg+xml"), (href, icon.status, icon.headers)
+    assert b"<svg" in icon.body()
+    ico = page.request.get(f"{rec_server.http}/favicon.ico")
+    assert ico.status == 200 and ico.body() == icon.body()
+    page.goto(f"{rec_server.http}/")  # the stream list links it too
+    assert page.locator("link[rel=icon]").get_attribute("href") == href
+    assert not failed, failed
 
 
 # ---- clear messages -------------------------------------------------------------------------

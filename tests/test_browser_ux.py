@@ -33,6 +33,7 @@ import pytest
 from tests.browser_support import (  # noqa: F401  (fixtures)
     REPO_ROOT, browser, png_from_data_url, run_js, save_artifact,
 )
+from tests.test_browser_e2e import hud_fps
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(300)]
 
@@ -381,6 +382,7 @@ def test_overlay_numbers(new_page, ux_server):
     time.sleep(2.0)
     s2 = stats(page)
     assert s2["framesShown"] > s1["framesShown"] and s2["fps"] > 0, (s1, s2)
+    assert float(page.locator("#tele360-info dd[data-field='fps']").inner_text()) > 0 and hud_fps(page) > 0
     frame = 4
     run_js(page, "await window.tele360.waitForFrame(arg, {hold: true});", frame)
     run_js(page, "await new Promise((r) => setTimeout(r, 700));")  # the overlay refreshes every 500 ms
@@ -442,6 +444,30 @@ def test_playback_pause_seek_step_play(new_page, ux_server):
     no_page_errors(page)
 
 
+def test_fps_of_a_slow_stream_is_not_zero(new_page, ux_server):
+    """A stream slower than the 2 s fps window (here: paused, one step every 2.5 s) still
+    reads its rate in the HUD and the overlay, not 0.0, while the frame counter advances."""
+    page = open_viewer(new_page(), ux_server, "?info=1")
+    try:
+        page.click("#tele360-play")  # pause
+        page.wait_for_function("window.tele360.state.playback && window.tele360.state.playback.state === 'paused'", timeout=10000)
+        time.sleep(0.8)  # frames in flight
+        readings = []
+        for _ in range(3):
+            n = st(page)["framesShown"]
+            page.click("#tele360-step")
+            wait_shown(page, n + 1, timeout_ms=30000)
+            time.sleep(0.7)  # the HUD and the overlay refresh every 500 ms
+            field = float(page.locator("#tele360-info dd[data-field='fps']").inner_text())
+            readings.append((stats(page)["fps"], hud_fps(page), field))
+            time.sleep(1.8)  # 2.5 s between steps
+        for fps, hud, field in readings[1:]:  # from the second step on there are two presents 2.5 s apart
+            assert 0 < fps < 3 and 0 < hud < 3 and 0 < field < 3, readings
+    finally:
+        ux_server.post(f"/api/streams/{STREAM}/control", {"action": "play"})
+    no_page_errors(page)
+
+
 # ---- stream picker ---------------------------------------------------------------------------
 def test_stream_picker_lists_the_servers_streams(new_page, ux_server):
     page = open_viewer(new_page(), ux_server)
@@ -494,6 +520,75 @@ def test_stereo_renders_two_views(new_page, ux_server):
     wait_shown(page, n + 2)
     page.keyboard.press("v")
     assert st(page)["stereo"] is None
+    no_page_errors(page)
+
+
+# A hidden tab, as the browser makes one: document.hidden, a visibilitychange event, and no
+# animation frames: their callbacks wait (timers still run) until the tab is shown, when
+# they all run at its first frame.
+HIDDEN_TAB_JS = """
+const realRaf = window.requestAnimationFrame.bind(window), realCaf = window.cancelAnimationFrame.bind(window);
+const waiting = new Map();
+let nextId = 1e9;
+window.cancelAnimationFrame = (id) => (waiting.has(id) ? waiting.delete(id) : realCaf(id));
+window.__tab = {
+  waiting: () => waiting.size,
+  hide() {
+    Object.defineProperty(document, 'hidden', {configurable: true, get: () => true});
+    Object.defineProperty(document, 'visibilityState', {configurable: true, get: () => 'hidden'});
+    window.requestAnimationFrame = (cb) => { const id = nextId++; waiting.set(id, cb); return id; };
+    document.dispatchEvent(new Event('visibilitychange'));
+  },
+  show() {
+    delete document.hidden;
+    delete document.visibilityState;
+    window.requestAnimationFrame = realRaf;
+    document.dispatchEvent(new Event('visibilitychange'));
+    realRaf((t) => { const cbs = [...waiting.values()]; waiting.clear(); for (const cb of cbs) cb(t); });
+  },
+  // over ms: animation frames, auto-orbit ticks, the most auto-orbit ticks pending at once
+  count(ms) {
+    const d = window.tele360.debug, t0 = performance.now(), ticks0 = d.orbitTicks;
+    let frames = 0, chains = d.orbitChains;
+    return new Promise((resolve) => {
+      const step = () => {
+        frames++;
+        chains = Math.max(chains, d.orbitChains);
+        if (performance.now() - t0 < ms) realRaf(step);
+        else resolve({frames, ticks: d.orbitTicks - ticks0, chains});
+      };
+      realRaf(step);
+    });
+  },
+};
+"""
+
+
+def test_auto_orbit_runs_one_chain_after_the_tab_was_hidden(new_page, ux_server):
+    """While the tab is hidden the auto-orbit keeps turning on its timer path without piling
+    up animation-frame callbacks; shown again, one chain of ticks runs (not one per timer
+    tick that ran while hidden)."""
+    page = open_viewer(new_page(), ux_server, shown=1)
+    run_js(page, HIDDEN_TAB_JS)
+    run_js(page, "window.tele360.setAutoOrbit(true);")
+    before = run_js(page, "return await window.__tab.count(600);")
+    assert before["frames"] > 3 and before["ticks"] > 0 and before["chains"] == 1, before
+    run_js(page, "window.__tab.hide();")
+    a0 = cam_info(page)["azimuth"]
+    waiting = []
+    for _ in range(6):
+        time.sleep(0.2)
+        waiting.append(run_js(page, "return [window.__tab.waiting(), window.tele360.debug.orbitChains];"))
+    turned = (cam_info(page)["azimuth"] - a0) % 360
+    assert turned > 5, f"the camera did not turn while hidden ({turned} deg)"
+    # at most one waiting callback each for the auto-orbit and the render loop
+    assert all(w <= 2 and c == 1 for w, c in waiting), waiting
+    run_js(page, "window.__tab.show();")
+    after = run_js(page, "return await window.__tab.count(1000);")
+    # one chain: at most one tick per animation frame (+ a timer tick where a frame came late)
+    assert after["chains"] == 1 and 0 < after["ticks"] <= 1.5 * after["frames"] + 3, after
+    assert run_js(page, "return window.tele360.setAutoOrbit(false);") is False
+    assert run_js(page, "return window.tele360.debug.orbitChains;") == 0
     no_page_errors(page)
 
 

@@ -10,8 +10,10 @@ import json
 from pathlib import Path
 
 from fastapi import APIRouter, Request
-from fastapi.responses import HTMLResponse
+from fastapi.responses import FileResponse, HTMLResponse
 from fastapi.templating import Jinja2Templates
+
+from viewer_py.assets import web_dir
 
 from ..config import valid_name
 from .api import describe_stream
@@ -27,6 +29,12 @@ def _streams(app) -> list[dict]:
             out.append({"id": sid, "source": src.kind, "state": src.state, "progress": src.progress,
                         "error": src.error, "view_url": f"/view/{sid}"})
     return out
+
+
+@router.get("/favicon.ico", include_in_schema=False)
+async def favicon():
+    # the pages link it (<link rel="icon">); browsers that ask /favicon.ico anyway get it too
+    return FileResponse(web_dir() / "favicon.svg", media_type="image/svg+xml")
 
 
 @router.get("/", response_class=HTMLResponse, include_in_schema=False)
