@@ -230,6 +230,7 @@ def test_page_load_makes_no_failed_requests_and_has_a_favicon(new_page, rec_serv
     page.on("requestfailed", lambda r: failed.append(f"failed {r.url} {r.failure}"))
     page.goto(f"{rec_server.http}/view/tiny_vp9")
     wait_shown(page, 2)
+    assert page.locator("link[rel=icon]").count() == 1
     href = page.locator("link[rel=icon]").get_attribute("href")
     icon = page.request.get(f"{rec_server.http}{href}")
     assert icon.status == 200 and icon.headers["content-type"].startswith("image/svg+xml"), (href, icon.status, icon.headers)
