@@ -57,7 +57,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 CACHE = ROOT / "cache" / "bench_browser"
-NODE_DIR = ROOT / "benchmarks" / ".node"
+from viewer_py.node_tools import NODE_DIR  # noqa: E402 (after the sys.path line)
 PLAYCANVAS_VERSION = "2.24.3"
 PC_MODULE = NODE_DIR / "node_modules" / "playcanvas" / "build" / "playcanvas.mjs"
 RESULTS = ROOT / "benchmarks" / "results" / "bench_browser.json"
@@ -113,22 +113,15 @@ def ensure_ply(recording: Path, frame: int) -> Path:
 
 def ensure_playcanvas(version: str) -> str:
     """npm install playcanvas@VERSION into benchmarks/.node/ (gitignored); the version installed."""
-    pkg = NODE_DIR / "node_modules" / "playcanvas" / "package.json"
-    if pkg.exists() and json.loads(pkg.read_text()).get("version") == version and PC_MODULE.exists():
-        return version
-    npm = shutil.which("npm")
-    if npm is None:
-        raise SystemExit("the PlayCanvas peer needs npm (node 18+): install it, or pass --skip-playcanvas")
-    NODE_DIR.mkdir(parents=True, exist_ok=True)
-    pj = NODE_DIR / "package.json"
-    if not pj.exists():
-        pj.write_text(json.dumps({"name": "tele360-bench-node", "private": True}) + "\n")
-    log(f"npm install playcanvas@{version} into {NODE_DIR.relative_to(ROOT)}/")
-    r = subprocess.run([npm, "install", "--no-audit", "--no-fund", f"playcanvas@{version}"], cwd=NODE_DIR,
-                       capture_output=True, text=True)
-    if r.returncode != 0 or not PC_MODULE.exists():
-        raise SystemExit(f"npm install playcanvas failed:\n{r.stdout}\n{r.stderr}")
-    return json.loads(pkg.read_text())["version"]
+    from viewer_py.node_tools import NodeToolMissing, ensure_npm_package
+
+    try:
+        got = ensure_npm_package("playcanvas", version, log=log)
+    except NodeToolMissing as e:
+        raise SystemExit(f"the PlayCanvas peer: {e} (or pass --skip-playcanvas)") from None
+    if not PC_MODULE.exists():
+        raise SystemExit(f"npm installed playcanvas {got} without {PC_MODULE.relative_to(ROOT)}")
+    return got
 
 
 def camera_json(size: int) -> dict:

@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 
 from viewer_py.format.gaussians import Gaussians
-from viewer_py.format.ply import PlyError, SH_C0, gaussians_to_maps, read_ply, write_ply
+from viewer_py.format.layout import gaussians_to_maps
+from viewer_py.format.ply import PlyError, SH_C0, read_ply, write_ply
 from viewer_py.render.camera import Camera
 from viewer_py.render.cameras_spec import (
     CameraSpecError, interpolate_cameras, parse_background, parse_camera_path, parse_camera_spec, parse_size,

@@ -12,7 +12,7 @@ import sys
 
 from .format.records import RecordError
 
-COMMAND_MODULES = ("format_cmds", "render_cmds", "server_cmds")
+COMMAND_MODULES = ("format_cmds", "render_cmds", "interop_cmds", "server_cmds")
 
 
 def build_parser() -> argparse.ArgumentParser:

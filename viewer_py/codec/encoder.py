@@ -70,11 +70,14 @@ class StreamEncoder:
     Keyframes: every ``gop`` frames, and also whenever a frame leaves the keyframe's
     quantization ranges (``range_mode="keyframe"``): ranges change only at keyframes, so
     inter-frame prediction within a GOP sees stable codes. ``range_mode="frame"`` recomputes
-    tight ranges every frame (for measuring the difference)."""
+    tight ranges every frame (for measuring the difference). ``ranges`` fixes them for the
+    whole stream (importers that surveyed a whole sequence first, viewer_py/interop.py);
+    keyframes then come every ``gop`` frames only."""
 
     def __init__(self, views: int, width: int, height: int, fps: float = 30.0, *, codec: str = "hevc",
                  qp: int = 28, gop: int = 30, fold: bool = True, range_mode: str = "keyframe",
-                 hardware: str = "auto", profile: str = "", range_margin: float = DEFAULT_RANGE_MARGIN):
+                 hardware: str = "auto", profile: str = "", range_margin: float = DEFAULT_RANGE_MARGIN,
+                 ranges: Ranges | None = None):
         if not 0 <= qp <= MAX_QP:
             raise ValueError(f"LSB QP must be in 0..{MAX_QP} (0 = lossless), got {qp}")
         if gop < 1:
@@ -97,6 +100,7 @@ class StreamEncoder:
             codec_strings=self.backend.codec_strings(mw, mh, fps), profile=profile,
         )
         self._ranges: Ranges | None = None
+        self.fixed_ranges = ranges
         self._since_key = 0
         self._count = 0
         self._pending: dict[int, dict] = {}  # pts -> metadata + packets, until both streams deliver
@@ -108,6 +112,9 @@ class StreamEncoder:
         pos = maps.positions[m]
         logs = np.log(maps.scales[m].astype(np.float64))
         key = self._ranges is None or self._since_key >= self.gop
+        if self.fixed_ranges is not None:
+            self._ranges = self.fixed_ranges
+            return self.fixed_ranges, key
         if self.range_mode == "frame":
             return compute_ranges(pos, logs, margin=0.0), key
         if not key and not self._ranges.contains(pos, logs):

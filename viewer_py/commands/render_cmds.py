@@ -1,4 +1,4 @@
-"""``tele360 snapshot | render | import-ply | export-ply`` (docs/VIEWER.md)."""
+"""``tele360 snapshot | render`` (docs/VIEWER.md; import-ply / export-ply: interop_cmds.py)."""
 from __future__ import annotations
 
 import argparse
@@ -59,36 +59,6 @@ def register(sub) -> None:
     p.add_argument("--crf", type=int, default=18, help="x264 constant rate factor (default 18)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(handler=cmd_render)
-
-    p = sub.add_parser(
-        "import-ply", help="pack a static 3DGS scene (INRIA PLY) into a recording",
-        description="Lay the Gaussians of an INRIA 3DGS PLY into Gaussian-map tiles (3D Morton order -> 2D "
-                    "Morton order, N views of S x S slots) with a ring of virtual cameras, and encode F "
-                    "identical frames so the scene streams like any frame.")
-    p.add_argument("ply", help="INRIA 3DGS .ply (binary little endian)")
-    p.add_argument("-o", "--output", required=True, help="recording file to write (.t360); must not exist")
-    p.add_argument("--views", type=int, default=4, help="number of tiles / virtual ring cameras (default 4)")
-    p.add_argument("--size", type=int, default=None, help="tile size S, even (default: smallest with views x S^2 >= count)")
-    p.add_argument("--frames", type=int, default=1, help="frames to write, all the same scene (default 1)")
-    p.add_argument("--fps", type=float, default=30.0, help="frame rate (default 30)")
-    p.add_argument("--gop", type=int, default=30, help="frames per GOP (default 30)")
-    p.add_argument("--codec", default="hevc", choices=["hevc", "vp9", "av1"], help="video codec (default hevc)")
-    p.add_argument("--qp", type=int, default=28,
-                   help="LSB quantizer 0..51, 0 = lossless (default 28, as tele360 encode)")
-    p.add_argument("--up", default="y", choices=["x", "y", "z", "-x", "-y", "-z"],
-                   help="the scene's up axis, for the ring of virtual cameras (default y; z for z-up scenes)")
-    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    p.set_defaults(handler=cmd_import_ply)
-
-    p = sub.add_parser(
-        "export-ply", help="write one frame of a recording as an INRIA 3DGS PLY",
-        description="Decode one frame and write its Gaussians as a binary INRIA 3DGS PLY (f_dc colours, "
-                    "logit opacities, log scales, wxyz rotations; no f_rest), which other splat tools open.")
-    p.add_argument("recording")
-    p.add_argument("--frame", type=int, default=None, help="frame index (default: the first frame)")
-    p.add_argument("-o", "--output", required=True, help="PLY file to write")
-    p.add_argument("--normals", action="store_true", help="also write zero nx, ny, nz (as the reference's save_ply)")
-    p.set_defaults(handler=cmd_export_ply)
 
 
 def _fail(cmd: str, msg: str) -> int:
@@ -262,28 +232,4 @@ def cmd_render(args) -> int:
         src.close()
     secs = time.perf_counter() - t0
     print(f"{out}: {n_out} frames, {w}x{h} at {fps:g} fps ({n_out / fps:.2f} s), rendered in {secs:.1f} s")
-    return 0
-
-
-# ---- import-ply / export-ply ----------------------------------------------------------------
-def cmd_import_ply(args) -> int:
-    from ..viewer import import_ply
-
-    try:
-        s = import_ply(args.ply, args.output, views=args.views, size=args.size, frames=args.frames, fps=args.fps,
-                       up=args.up, codec=args.codec, qp=args.qp, gop=args.gop, progress=not args.no_progress)
-    except FileExistsError as e:
-        return _fail("import-ply", str(e))
-    print(f"{args.output}: {s['gaussians']} Gaussians in {s['views']} tiles of {s['tile']}x{s['tile']}, "
-          f"{s['frames']} frame(s), {s['codec']} via {s['encoder']} QP {s['qp']}"
-          f"{' (lossless)' if s['qp'] == 0 else ''}, {s['bytes'] / 1e6:.2f} MB, orbit target "
-          f"({', '.join(f'{v:.4g}' for v in s['target'])})")
-    return 0
-
-
-def cmd_export_ply(args) -> int:
-    from ..viewer import export_ply
-
-    n = export_ply(args.recording, args.output, args.frame, normals=args.normals)
-    print(f"{args.output}: {n} Gaussians")
     return 0

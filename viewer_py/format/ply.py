@@ -12,7 +12,8 @@ Reading (binary little endian; one ``vertex`` element; scalar properties of any 
 * rotation = (``rot_0``, ``rot_1``, ``rot_2``, ``rot_3``) = (w, x, y, z), normalised (a zero
   quaternion becomes the identity, with a warning);
 * ``nx, ny, nz`` (unused normals) and any other extra property are ignored;
-* rows holding NaN or Inf in a used property are dropped, with a warning.
+* rows holding NaN or Inf in a used property are dropped, with a warning (an opacity logit of
+  +-inf is kept: it is opacity 1 or 0).
 
 Writing produces the same layout: ``x y z [nx ny nz] f_dc_0 f_dc_1 f_dc_2 opacity scale_0
 scale_1 scale_2 rot_0 rot_1 rot_2 rot_3``, all float32, binary little endian, with
@@ -158,7 +159,9 @@ def read_ply(path: str | os.PathLike) -> Gaussians:
     logit = v["opacity"].astype(np.float64)
     log_s = cols(("scale_0", "scale_1", "scale_2"))
     q = cols(("rot_0", "rot_1", "rot_2", "rot_3"))
-    finite = (np.isfinite(pos).all(1) & np.isfinite(dc).all(1) & np.isfinite(logit)
+    # an opacity logit of +-inf is opacity 1 or 0 (what 8-bit opacity decoders such as
+    # splat-transform's compressed-PLY reader write for 255 and 0): kept
+    finite = (np.isfinite(pos).all(1) & np.isfinite(dc).all(1) & ~np.isnan(logit)
               & np.isfinite(log_s).all(1) & np.isfinite(q).all(1))
     if not finite.all():
         warnings.warn(f"{path.name}: {int((~finite).sum())} Gaussians with NaN/Inf values dropped", stacklevel=2)
@@ -231,130 +234,3 @@ def write_ply(path: str | os.PathLike, g: Gaussians, *, normals: bool = False,
     tmp.write_bytes(data)
     os.replace(tmp, path)
     return path
-
-
-# ---- static scenes as Gaussian maps (tele360 import-ply) ---------------------------------------
-# A trained scene has no input views: its Gaussians are not pixel-aligned. To stream it like
-# any frame, each Gaussian gets a *slot* (view v, pixel y, x) in N square tiles of S x S
-# (N S^2 >= count); the "pixel" is only a slot. Slots are assigned to keep neighbours in
-# space neighbours in the canvas (what the video codec's prediction likes): the Gaussians are
-# sorted by the 3D Morton (Z-order) code of their position over the scene's bounding box
-# (10 bits per axis), cut into N consecutive, equal runs (one per view: each tile holds one
-# compact region of the scene), and run k-th Gaussian goes to the tile pixel with the k-th
-# smallest 2D Morton code of (y, x). Unused slots at the end of each tile are empty (mask
-# False). The cameras are a ring of N virtual cameras around the scene (see ring_cameras).
-UP_AXES = {"x": (1, 0, 0), "y": (0, 1, 0), "z": (0, 0, 1), "-x": (-1, 0, 0), "-y": (0, -1, 0), "-z": (0, 0, -1)}
-RING_ELEVATION_DEG = 20.0
-RING_FOV_Y_DEG = 40.0
-
-
-def _spread_bits(v: np.ndarray, dims: int) -> np.ndarray:
-    """Spread the bits of v (< 2^10 for dims 3, < 2^16 for dims 2) apart by dims."""
-    v = v.astype(np.uint64)
-    out = np.zeros_like(v)
-    for b in range(16 if dims == 2 else 10):
-        out |= ((v >> np.uint64(b)) & np.uint64(1)) << np.uint64(dims * b)
-    return out
-
-
-def morton3(positions: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    ext = np.maximum(hi - lo, 1e-12)
-    q = np.clip(((np.asarray(positions, np.float64) - lo) / ext * 1023).astype(np.int64), 0, 1023)
-    return _spread_bits(q[:, 0], 3) | (_spread_bits(q[:, 1], 3) << np.uint64(1)) | (_spread_bits(q[:, 2], 3) << np.uint64(2))
-
-
-def morton2_slots(size: int) -> np.ndarray:
-    """Pixel indices y * size + x of a size x size tile in 2D Morton order."""
-    y, x = np.mgrid[0:size, 0:size]
-    code = _spread_bits(x.reshape(-1), 2) | (_spread_bits(y.reshape(-1), 2) << np.uint64(1))
-    return np.argsort(code, kind="stable")
-
-
-def tile_size_for(count: int, views: int) -> int:
-    """The smallest even S with views * S * S >= count."""
-    s = max(2, int(np.ceil(np.sqrt(max(count, 1) / views))))
-    return s + (s % 2)
-
-
-def scene_bounds(positions: np.ndarray):
-    """(centre, radius) of the scene: the centre of the 0.5th..99.5th percentile box of the
-    positions (robust to floaters) and half that box's diagonal."""
-    p = np.asarray(positions, np.float64)
-    lo, hi = np.percentile(p, [0.5, 99.5], axis=0)
-    return (lo + hi) / 2, max(float(np.linalg.norm(hi - lo)) / 2, 1e-6)
-
-
-def ring_cameras(views: int, size: int, centre, radius: float, up: str = "y",
-                 elevation_deg: float = RING_ELEVATION_DEG, fov_y_deg: float = RING_FOV_Y_DEG) -> np.ndarray:
-    """(views, 9) stream camera rows: a ring around ``up`` through ``centre``, elevated
-    ``elevation_deg``, far enough for a sphere of ``radius`` to fit the field of view;
-    camera 0 at azimuth 0 (from +z for up y, as orbit cameras), then every 360/views degrees
-    (towards +x for up y)."""
-    from ..render.camera import Camera
-
-    if up not in UP_AXES:
-        raise ValueError(f"up axis must be one of {', '.join(UP_AXES)}, got {up!r}")
-    u = np.array(UP_AXES[up], np.float64)
-    # (e1, e2): azimuth 90 and azimuth 0 directions, right-handed with u (e1 x u = e2)
-    e2 = {"y": (0, 0, 1), "-y": (0, 0, 1), "z": (0, -1, 0), "-z": (0, 1, 0), "x": (0, 0, 1), "-x": (0, 0, 1)}[up]
-    e2 = np.array(e2, np.float64)
-    e1 = np.cross(u, e2)
-    fov = np.radians(fov_y_deg)
-    dist = radius / np.sin(fov / 2) * 1.05
-    el = np.radians(elevation_deg)
-    rows = []
-    c = np.asarray(centre, np.float64)
-    for i in range(views):
-        az = 2 * np.pi * i / views
-        d = np.cos(el) * (np.sin(az) * e1 + np.cos(az) * e2) + np.sin(el) * u
-        cam = Camera.look_at(c + dist * d, c, up=tuple(u), fov_y=fov, width=size, height=size)
-        rows.append(np.concatenate([cam.rotation, cam.center, cam.fov]))
-    return np.asarray(rows, np.float32)
-
-
-def gaussians_to_maps(g: Gaussians, views: int = 4, size: int | None = None, up: str = "y",
-                      frame_index: int = 0, timestamp: float = 0.0):
-    """Lay arbitrary Gaussians into ``views`` tiles of ``size`` x ``size`` (see above) ->
-    (GaussianMaps, slot order): ``order[k]`` is the input row held by the k-th valid pixel
-    in decode order (view-major, row-major)."""
-    from .maps import GaussianMaps
-
-    m = len(g)
-    if m == 0:
-        raise ValueError("no Gaussians to lay out")
-    if views < 1 or views > 64:
-        raise ValueError(f"views must be in 1..64, got {views}")
-    s = tile_size_for(m, views) if size is None else int(size)
-    if s % 2:
-        raise ValueError(f"tile size must be even (4:2:0 video carriers), got {s}")
-    if views * s * s < m:
-        raise ValueError(f"{views} tiles of {s}x{s} hold {views * s * s} Gaussians, the scene has {m}: "
-                         f"use --size {tile_size_for(m, views)} or more views")
-    pos = np.asarray(g.positions, np.float64)
-    lo, hi = pos.min(axis=0), pos.max(axis=0)
-    by_space = np.argsort(morton3(pos, lo, hi), kind="stable")
-    slots = morton2_slots(s)
-    mask = np.zeros((views, s * s), bool)
-    src = np.full((views, s * s), -1, np.int64)
-    for v, run in enumerate(np.array_split(by_space, views)):
-        px = slots[:len(run)]
-        mask[v, px] = True
-        src[v, px] = run
-    flat_src = src.reshape(-1)
-    valid = flat_src >= 0
-    rows = flat_src[valid]
-
-    def grid(arr, c, fill=0.0):
-        out = np.full((views * s * s, c) if c else (views * s * s,), fill, np.float32)
-        out[valid] = np.asarray(arr, np.float32)[rows]
-        return out.reshape((views, s, s, c) if c else (views, s, s))
-
-    rot = grid(g.rotations, 4)
-    rot[~mask.reshape(views, s, s)] = (1, 0, 0, 0)
-    sc = grid(g.scales, 3)
-    sc[~mask.reshape(views, s, s)] = 1.0
-    centre, radius = scene_bounds(pos)
-    maps = GaussianMaps(grid(g.positions, 3), sc, rot, grid(g.colors, 3), grid(g.opacities, 0),
-                        mask.reshape(views, s, s), ring_cameras(views, s, centre, radius, up),
-                        frame_index=frame_index, timestamp=timestamp)
-    return maps, rows
