@@ -16,6 +16,7 @@ ldconfig -p 2>/dev/null | grep -q libEGL.so.1 || need_apt+=(libegl1 libegl-mesa0
 if [ "$WITH_TESTS" = "--tests" ]; then
   command -v chromium >/dev/null || need_apt+=(chromium)
   command -v ip >/dev/null || need_apt+=(iproute2)
+  command -v npm >/dev/null || need_apt+=(nodejs npm)
 fi
 if [ ${#need_apt[@]} -gt 0 ]; then
   SUDO=""; [ "$(id -u)" = 0 ] || SUDO="sudo"
@@ -48,7 +49,6 @@ rm -f "$log"
 if [ "$WITH_TESTS" = "--tests" ]; then
   # npm tools the interop tests and `tele360 import` (.spz/.sog/...) use: @playcanvas/splat-transform
   # and Khronos's gltf-validator, pinned, into the gitignored benchmarks/.node/ (viewer_py/node_tools.py)
-  command -v npm >/dev/null || fail "npm (node 18+) is needed for the interop tests: apt-get install nodejs npm"
   step "npm install @playcanvas/splat-transform, gltf-validator into benchmarks/.node/"
   "$PY" -m viewer_py.node_tools || fail "npm install of the node tools (see the message above)"
 fi

@@ -144,7 +144,7 @@ def import_scenes(inputs, out_path: str | os.PathLike, *, formats=ALL_FORMATS, v
     from tqdm import tqdm
 
     from .codec.encoder import StreamEncoder
-    from .format.layout import SequenceLayout, SequenceSurvey, gaussians_to_maps, up_frame
+    from .format.layout import CELL_LEVEL, SequenceLayout, SequenceSurvey, gaussians_to_maps, up_frame
     from .format.recording import RecordingWriter
 
     out = Path(out_path)
@@ -202,7 +202,7 @@ def import_scenes(inputs, out_path: str | os.PathLike, *, formats=ALL_FORMATS, v
             "source": source, "ply": names[0], "files": n, "gaussians": survey.max_count,
             "target": [float(v) for v in centre], "radius": radius, "up": up,
             "layout": "morton-sequence-grid" if seq else "morton3d-to-morton2d",
-            **({"cell_level": seq.level} if seq else {}),
+            **({"cell_level": CELL_LEVEL} if seq else {}),
         }
         total = n * frames
         with RecordingWriter(out, enc.header) as w:
@@ -210,7 +210,7 @@ def import_scenes(inputs, out_path: str | os.PathLike, *, formats=ALL_FORMATS, v
             for k in tqdm(range(total), desc="encoding", unit="frame", disable=not progress):
                 if n > 1 or g is None:
                     g = _read_frame(files[k], k, n) if n > 1 else _read_frame(files[0], 0, 1)
-                    maps, _ = (seq.maps(g, k, k / fps, names[min(k, n - 1)]) if seq
+                    maps, _ = (seq.maps(g, k, k / fps) if seq
                                else gaussians_to_maps(g, views, s, up, k, k / fps, cameras=cameras))
                     maps.validate()
                 maps.frame_index, maps.timestamp = k, k / fps
@@ -224,7 +224,7 @@ def import_scenes(inputs, out_path: str | os.PathLike, *, formats=ALL_FORMATS, v
             "bytes": size_b, "seconds": secs, "frames_per_s": total / secs if secs else 0.0,
             "mbit_per_s": 8 * size_b / (total / fps) / 1e6, "codec": enc.header.codec,
             "encoder": enc.header.encoder, "qp": qp, "target": [float(v) for v in centre], "layout": layout,
-            "cell_level": seq.level if seq else None, "fill": survey.max_count / (views * s * s)}
+            "cell_level": CELL_LEVEL if seq else None, "fill": survey.max_count / (views * s * s)}
 
 
 def frame_and_header(source, frame: int | None):

@@ -35,7 +35,7 @@ _AZIMUTH0 = {"y": (0, 0, 1), "-y": (0, 0, 1), "z": (0, -1, 0), "-z": (0, 1, 0), 
 RING_ELEVATION_DEG = 20.0
 RING_FOV_Y_DEG = 40.0
 MORTON_BITS = 10  # per axis, 3D codes
-MAX_CELL_LEVEL = 7  # 8^7 cells: finest sequence grid (2M cells; a histogram is 8 MB)
+CELL_LEVEL = 6  # the sequence grid: 8^6 = 262,144 Morton cells over the sequence's box
 SEQUENCE_HEADROOM = 0.25  # extra slots over the largest frame, for the sequence grid's cells
 
 
@@ -186,7 +186,7 @@ class SequenceSurvey:
         self.log_scale_min, self.log_scale_max = np.inf, -np.inf
         self.max_count = 0
         self.frames = 0
-        self.cell_max: list[np.ndarray] | None = None  # [level] -> (8^level,) int64
+        self.cell_max: np.ndarray | None = None  # (8^CELL_LEVEL,) most Gaussians of any frame per cell
 
     def add_bounds(self, g: Gaussians) -> None:
         p = np.asarray(g.positions, np.float64)
@@ -208,16 +208,9 @@ class SequenceSurvey:
     def add_cells(self, g: Gaussians) -> None:
         if self.lo is None:
             raise RuntimeError("add_bounds must see every frame before add_cells")
-        cell = (morton3(g.positions, self.lo, self.hi) >> np.uint64(3 * (MORTON_BITS - MAX_CELL_LEVEL))).astype(np.int64)
-        h = np.bincount(cell, minlength=8 ** MAX_CELL_LEVEL)
-        levels = [h]
-        for _ in range(MAX_CELL_LEVEL):
-            levels.append(levels[-1].reshape(-1, 8).sum(axis=1))
-        levels = levels[::-1]  # [0] = one cell ... [MAX_CELL_LEVEL] = finest
-        if self.cell_max is None:
-            self.cell_max = levels
-        else:
-            self.cell_max = [np.maximum(a, b) for a, b in zip(self.cell_max, levels)]
+        cell = (morton3(g.positions, self.lo, self.hi) >> np.uint64(3 * (MORTON_BITS - CELL_LEVEL))).astype(np.int64)
+        h = np.bincount(cell, minlength=8 ** CELL_LEVEL)
+        self.cell_max = h if self.cell_max is None else np.maximum(self.cell_max, h)
 
     def ranges(self):
         """Quantization ranges covering every frame (the stream keeps them throughout)."""
@@ -239,29 +232,39 @@ class SequenceLayout:
         m = survey.max_count
         s = tile_size_for(int(np.ceil(m * (1 + SEQUENCE_HEADROOM))), views) if size is None else int(size)
         _check_views_size(m, views, s)
-        total = views * s * s
-        fits = [lv for lv in range(MAX_CELL_LEVEL + 1) if int(survey.cell_max[lv].sum()) <= total]
-        self.level = max(fits)  # level 0 (one cell holding the largest frame) always fits
-        self.capacity = survey.cell_max[self.level]
-        self.start = np.concatenate([[0], np.cumsum(self.capacity)[:-1]])
+        self.total = views * s * s
+        # each cell's run of slots: its largest count, scaled so that all runs fill the canvas
+        # (the headroom is spread over every cell, where a frame's local excess needs it)
+        cap = survey.cell_max.astype(np.float64) * (self.total / max(int(survey.cell_max.sum()), 1))
+        edges = np.concatenate([[0.0], np.cumsum(cap)])
+        self.start = np.floor(edges[:-1]).astype(np.int64)
+        self.scale = cap / np.maximum(survey.cell_max, 1)  # slots per Gaussian in each cell
         self.lo, self.hi = survey.lo, survey.hi
         self.views, self.size, self.up = views, s, up
         tile = morton2_slots(s)
         self.slots = (np.arange(views)[:, None] * (s * s) + tile[None, :]).reshape(-1)  # canvas Morton order
         centre, radius = survey.centre_radius()
         self.cameras = ring_cameras(views, s, centre, radius, up)
-        self.used = int(self.capacity.sum())
 
-    def maps(self, g: Gaussians, frame_index: int = 0, timestamp: float = 0.0, source: str = "frame"):
-        """(GaussianMaps, order) as gaussians_to_maps, on the sequence's grid."""
-        code = morton3(g.positions, self.lo, self.hi)
+    def slot_indices(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(order, a): the Gaussians in 3D Morton order and the canvas-order slot of each,
+        strictly increasing: each aims at its cell's run (start + rank x the cell's slots per
+        Gaussian) and is pushed on past any slot already taken (a = i + cummax(target - i)),
+        then pulled back from the canvas end (a <= total - n + i)."""
+        code = morton3(positions, self.lo, self.hi)
         order = np.argsort(code, kind="stable")
-        cell = (code[order] >> np.uint64(3 * (MORTON_BITS - self.level))).astype(np.int64)
+        cell = (code[order] >> np.uint64(3 * (MORTON_BITS - CELL_LEVEL))).astype(np.int64)
         rank = np.arange(len(order)) - np.searchsorted(cell, cell, side="left")
-        over = rank >= self.capacity[cell]
-        if over.any():
-            raise ValueError(f"{source}: {int(over.sum())} Gaussians exceed their cells' capacity: "
-                             "the frame was not part of the surveyed sequence")
-        src = np.full(self.views * self.size * self.size, -1, np.int64)
-        src[self.slots[self.start[cell] + rank]] = order
+        target = self.start[cell] + np.floor(rank * self.scale[cell]).astype(np.int64)
+        i = np.arange(len(order))
+        a = i + np.maximum.accumulate(target - i)
+        return order, np.minimum(a, self.total - len(order) + i)
+
+    def maps(self, g: Gaussians, frame_index: int = 0, timestamp: float = 0.0):
+        """(GaussianMaps, order) as gaussians_to_maps, on the sequence's grid."""
+        if len(g) > self.total:
+            raise ValueError(f"{len(g)} Gaussians do not fit the sequence's {self.total} slots")
+        order, a = self.slot_indices(g.positions)
+        src = np.full(self.total, -1, np.int64)
+        src[self.slots[a]] = order
         return maps_from_slots(g, src, self.views, self.size, self.cameras, frame_index, timestamp)
