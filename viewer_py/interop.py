@@ -10,9 +10,9 @@ reader of all of them; there is no maintained Python reader of SOG, and PyPI ``s
 
 One input file is a static scene (laid out by layout.gaussians_to_maps and repeated
 ``frames`` times). Several (a folder, a glob, a list) are a 4D sequence, one frame per file in
-natural name order (frame_2 before frame_10), laid out on one grid for the whole sequence
-(layout.SequenceLayout) with quantization ranges fixed for the whole stream. Frames are
-streamed: the survey reads every file twice (bounds, then cells) and the encoder once more,
+natural name order (frame_2 before frame_10), laid out on one Morton grid for the whole
+sequence (layout.SequenceLayout) with quantization ranges fixed for the whole stream. Frames are
+streamed: the survey reads every file once (twice for the anchored layout) and the encoder once more,
 one frame in memory at a time; a file that fails to parse stops the import during the survey,
 before anything is written, with the file and the reason.
 """
@@ -32,7 +32,7 @@ from .format.gaussians import Gaussians
 NATIVE = (".ply", ".glb", ".gltf")
 CONVERTED = (".compressed.ply", ".spz", ".sog", ".splat", ".ksplat", ".lcc")
 ALL_FORMATS = NATIVE + CONVERTED
-LAYOUTS = ("auto", "sequence", "frame")
+LAYOUTS = ("auto", "sequence", "anchored", "frame")
 
 
 class SceneError(ValueError):
@@ -135,16 +135,17 @@ def import_scenes(inputs, out_path: str | os.PathLike, *, formats=ALL_FORMATS, v
                   size: int | None = None, frames: int = 1, fps: float = 30.0, up: str = "y",
                   codec: str = "hevc", qp: int = 28, gop: int = 30, layout: str = "auto",
                   progress: bool = False, source: str = "import", **encoder_kwargs) -> dict:
-    """Scene files (see list_scenes) -> one recording; returns a summary dict. ``layout``:
-    "sequence" (one grid for all frames), "frame" (each frame laid out on its own: for
-    measuring), "auto" (one file: its own layout; several: sequence). ``frames`` repeats a
+    """Scene files (see list_scenes) -> one recording; returns a summary dict. ``layout``
+    (viewer_py/format/layout.py): "sequence" (one Morton grid for all frames), "anchored"
+    (that grid with regions pinned to slots), "frame" (each frame laid out on its own),
+    "auto" (one file: frame; several: sequence). ``frames`` repeats a
     single scene. ``qp=0`` is lossless (the Gaussians then differ from the files only by the
     16/8-bit quantization). The header's ``extra`` records the source, the count, the scene
     centre (``target``, the orbit target), ``up`` and the layout."""
     from tqdm import tqdm
 
     from .codec.encoder import StreamEncoder
-    from .format.layout import CELL_LEVEL, SequenceLayout, SequenceSurvey, gaussians_to_maps, up_frame
+    from .format.layout import SequenceLayout, SequenceSurvey, gaussians_to_maps, up_frame
     from .format.recording import RecordingWriter
 
     out = Path(out_path)
@@ -181,10 +182,11 @@ def import_scenes(inputs, out_path: str | os.PathLike, *, formats=ALL_FORMATS, v
         for i, f in enumerate(tqdm(files, desc="surveying", unit="frame", disable=not progress or n == 1)):
             survey.add_bounds(_read_frame(f, i, n))
         seq = None
-        if layout == "sequence":
-            for i, f in enumerate(tqdm(files, desc="surveying cells", unit="frame", disable=not progress or n == 1)):
-                survey.add_cells(_read_frame(f, i, n))
-            seq = SequenceLayout(survey, views, size, up)
+        if layout in ("sequence", "anchored"):
+            if layout == "anchored":
+                for i, f in enumerate(tqdm(files, desc="surveying cells", unit="frame", disable=not progress or n == 1)):
+                    survey.add_cells(_read_frame(f, i, n))
+            seq = SequenceLayout(survey, views, size, up, anchored=layout == "anchored")
             s, cameras = seq.size, seq.cameras
         else:
             from .format.layout import ring_cameras, tile_size_for
@@ -201,8 +203,8 @@ def import_scenes(inputs, out_path: str | os.PathLike, *, formats=ALL_FORMATS, v
         enc.header.extra = {
             "source": source, "ply": names[0], "files": n, "gaussians": survey.max_count,
             "target": [float(v) for v in centre], "radius": radius, "up": up,
-            "layout": "morton-sequence-grid" if seq else "morton3d-to-morton2d",
-            **({"cell_level": CELL_LEVEL} if seq else {}),
+            "layout": {"sequence": "morton-sequence", "anchored": "morton-sequence-anchored"}.get(
+                layout, "morton3d-to-morton2d"),
         }
         total = n * frames
         with RecordingWriter(out, enc.header) as w:
@@ -224,7 +226,7 @@ def import_scenes(inputs, out_path: str | os.PathLike, *, formats=ALL_FORMATS, v
             "bytes": size_b, "seconds": secs, "frames_per_s": total / secs if secs else 0.0,
             "mbit_per_s": 8 * size_b / (total / fps) / 1e6, "codec": enc.header.codec,
             "encoder": enc.header.encoder, "qp": qp, "target": [float(v) for v in centre], "layout": layout,
-            "cell_level": CELL_LEVEL if seq else None, "fill": survey.max_count / (views * s * s)}
+            "fill": survey.max_count / (views * s * s)}
 
 
 def frame_and_header(source, frame: int | None):

@@ -14,16 +14,17 @@ def _import_args(p, what: str, up_help: str) -> None:
     p.add_argument("-o", "--output", required=True, help="recording file to write (.t360); must not exist")
     p.add_argument("--views", type=int, default=4, help="number of tiles / virtual ring cameras (default 4)")
     p.add_argument("--size", type=int, default=None,
-                   help="tile size S, even (default: the smallest that fits; sequences: +25%% headroom)")
+                   help="tile size S, even (default: the smallest that fits; anchored: +5%% headroom)")
     p.add_argument("--frames", type=int, default=1, help="one scene: frames to write, all the same (default 1)")
     p.add_argument("--fps", type=float, default=30.0, help="frame rate (default 30)")
     p.add_argument("--gop", type=int, default=30, help="frames per GOP (default 30)")
     p.add_argument("--codec", default="hevc", choices=["hevc", "vp9", "av1"], help="video codec (default hevc)")
     p.add_argument("--qp", type=int, default=28, help="LSB quantizer 0..51, 0 = lossless (default 28, as tele360 encode)")
     p.add_argument("--up", default="y", choices=UP_CHOICES, help=up_help)
-    p.add_argument("--layout", default="auto", choices=["auto", "sequence", "frame"],
-                   help="sequence: one Morton grid for all frames (neighbours stay on the same pixels); "
-                        "frame: each frame laid out alone; auto (default): frame for one file, sequence otherwise")
+    p.add_argument("--layout", default="auto", choices=["auto", "sequence", "anchored", "frame"],
+                   help="sequence: one Morton order over one grid for all frames; anchored: that grid with "
+                        "regions pinned to slots (static content); frame: each frame laid out alone; "
+                        "auto (default): frame for one file, sequence for several")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
 
 
@@ -86,10 +87,8 @@ def cmd_import(args) -> int:
         print(f"tele360 {args.command}: error: {e}", file=sys.stderr)
         return 1
     what = f"{s['files']} files as {s['frames']} frames" if s["files"] > 1 else f"{s['frames']} frame(s)"
-    level = f" (cell level {s['cell_level']})" if s["cell_level"] is not None else ""
     print(f"{args.output}: {s['gaussians']} Gaussians{' (largest frame)' if s['files'] > 1 else ''} in "
-          f"{s['views']} tiles of {s['tile']}x{s['tile']}, {what}, {s['layout']} layout"
-          f"{level}, "
+          f"{s['views']} tiles of {s['tile']}x{s['tile']}, {what}, {s['layout']} layout, "
           f"{s['codec']} via {s['encoder']} QP {s['qp']}{' (lossless)' if s['qp'] == 0 else ''}, "
           f"{s['bytes'] / 1e6:.2f} MB, {s['mbit_per_s']:.2f} Mbit/s at {args.fps:g} fps, "
           f"orbit target ({', '.join(f'{v:.4g}' for v in s['target'])})")

@@ -11,15 +11,21 @@ keep neighbours in space neighbours in the canvas (what the video codec's predic
   and the run's k-th Gaussian goes to the tile pixel with the k-th smallest 2D Morton code of
   (y, x). Unused slots at the end of each tile are empty (mask False).
 * A sequence of independently trained frames (:class:`SequenceLayout`): no Gaussian of one
-  frame corresponds to one of the next, and the per-scene layout moves a region of space to
-  other pixels whenever the bounding box or the count changes (every frame), which defeats
-  inter prediction. So the sequence gets ONE grid: a bounding box over all frames, Morton
-  cells of 8^L cubes over it, and each cell a fixed run of slots along the 2D Morton order
-  of the tiles, as long as the most Gaussians that cell holds in any frame. A region of space
-  then lands on the same pixels frame after frame; within a cell, Gaussians take its slots in
-  3D Morton order. L is the finest level whose runs fit the canvas, which is sized for the
-  largest frame plus SEQUENCE_HEADROOM. Surveying needs the whole sequence once
-  (:class:`SequenceSurvey`: bounds, then per-cell maxima), frame by frame.
+  frame corresponds to one of the next, and the per-scene layout re-fits the Morton grid to
+  each frame's bounding box, so a region of space moves to other pixels whenever the box
+  changes. The sequence layout uses ONE grid, the bounding box of all frames, and one Morton
+  order over it: the k-th Gaussian of a frame in that order takes the k-th slot of the
+  canvas in 2D Morton order (tile after tile). A region of space then drifts only by the
+  change in the number of Gaussians before it.
+* ``anchored=True`` also pins regions: Morton cells of 8^6 cubes over that box each get a
+  fixed run of slots as long as the most Gaussians the cell holds in any frame (scaled to a
+  canvas ANCHORED_HEADROOM larger than the largest frame, so the spare slots are spread over
+  every cell); a Gaussian aims at its cell's run and is pushed past slots already taken.
+  Measured (docs/VIEWER.md): better for static content re-trained frame by frame, worse for
+  a moving performer, whose cells empty and fill.
+
+Surveying needs the whole sequence once, frame by frame (:class:`SequenceSurvey`: bounds,
+then for the anchored layout per-cell maxima); nothing of a frame is kept.
 
 The cameras are a ring of N virtual cameras around the scene (:func:`ring_cameras`).
 """
@@ -36,7 +42,7 @@ RING_ELEVATION_DEG = 20.0
 RING_FOV_Y_DEG = 40.0
 MORTON_BITS = 10  # per axis, 3D codes
 CELL_LEVEL = 6  # the sequence grid: 8^6 = 262,144 Morton cells over the sequence's box
-SEQUENCE_HEADROOM = 0.25  # extra slots over the largest frame, for the sequence grid's cells
+ANCHORED_HEADROOM = 0.05  # anchored layout: extra slots over the largest frame, spread over the cells
 
 
 def _spread_bits(v: np.ndarray, dims: int) -> np.ndarray:
@@ -226,19 +232,22 @@ class SequenceSurvey:
 class SequenceLayout:
     """The fixed grid of a surveyed sequence (module doc): ``maps(g)`` lays one frame."""
 
-    def __init__(self, survey: SequenceSurvey, views: int = 4, size: int | None = None, up: str = "y"):
-        if survey.cell_max is None:
-            raise ValueError("the survey has not seen the frames' cells (add_cells)")
+    def __init__(self, survey: SequenceSurvey, views: int = 4, size: int | None = None, up: str = "y",
+                 anchored: bool = False):
+        if anchored and survey.cell_max is None:
+            raise ValueError("an anchored layout needs the survey of the frames' cells (add_cells)")
         m = survey.max_count
-        s = tile_size_for(int(np.ceil(m * (1 + SEQUENCE_HEADROOM))), views) if size is None else int(size)
+        headroom = ANCHORED_HEADROOM if anchored else 0.0
+        s = tile_size_for(int(np.ceil(m * (1 + headroom))), views) if size is None else int(size)
         _check_views_size(m, views, s)
         self.total = views * s * s
-        # each cell's run of slots: its largest count, scaled so that all runs fill the canvas
-        # (the headroom is spread over every cell, where a frame's local excess needs it)
-        cap = survey.cell_max.astype(np.float64) * (self.total / max(int(survey.cell_max.sum()), 1))
-        edges = np.concatenate([[0.0], np.cumsum(cap)])
-        self.start = np.floor(edges[:-1]).astype(np.int64)
-        self.scale = cap / np.maximum(survey.cell_max, 1)  # slots per Gaussian in each cell
+        self.anchored = anchored
+        if anchored:
+            # each cell's run of slots: its largest count, scaled so that all runs fill the
+            # canvas (the headroom is spread over every cell, where a frame's local excess needs it)
+            cap = survey.cell_max.astype(np.float64) * (self.total / max(int(survey.cell_max.sum()), 1))
+            self.start = np.floor(np.concatenate([[0.0], np.cumsum(cap)[:-1]])).astype(np.int64)
+            self.scale = cap / np.maximum(survey.cell_max, 1)  # slots per Gaussian in each cell
         self.lo, self.hi = survey.lo, survey.hi
         self.views, self.size, self.up = views, s, up
         tile = morton2_slots(s)
@@ -247,16 +256,18 @@ class SequenceLayout:
         self.cameras = ring_cameras(views, s, centre, radius, up)
 
     def slot_indices(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(order, a): the Gaussians in 3D Morton order and the canvas-order slot of each,
-        strictly increasing: each aims at its cell's run (start + rank x the cell's slots per
+        """(order, a): the Gaussians in 3D Morton order over the sequence's box and the
+        canvas-order slot of each, strictly increasing. Not anchored: a = rank. Anchored: each aims at its cell's run (start + rank x the cell's slots per
         Gaussian) and is pushed on past any slot already taken (a = i + cummax(target - i)),
         then pulled back from the canvas end (a <= total - n + i)."""
         code = morton3(positions, self.lo, self.hi)
         order = np.argsort(code, kind="stable")
+        i = np.arange(len(order))
+        if not self.anchored:
+            return order, i
         cell = (code[order] >> np.uint64(3 * (MORTON_BITS - CELL_LEVEL))).astype(np.int64)
         rank = np.arange(len(order)) - np.searchsorted(cell, cell, side="left")
         target = self.start[cell] + np.floor(rank * self.scale[cell]).astype(np.int64)
-        i = np.arange(len(order))
         a = i + np.maximum.accumulate(target - i)
         return order, np.minimum(a, self.total - len(order) + i)
 
