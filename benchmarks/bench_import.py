@@ -9,9 +9,9 @@ re-training gives a different count every time):
   encoded from their original, pixel-aligned maps with ``tele360 encode``'s encoder;
 * donut: the donut (tests/assets, 45,624 Gaussians) re-"trained" every frame: static content.
 
-Each is imported with the three layouts (viewer_py/format/layout.py: ``sequence`` anchored
-grid, the default; ``morton`` one Morton order over the sequence's grid; ``frame`` each frame
-laid out alone), HEVC QP 28, GOP 30, 30 fps. Import speed is the whole import (PLY parsing,
+Each is imported with the three layouts (viewer_py/format/layout.py: ``sequence`` one Morton
+order over the sequence's grid, the default; ``anchored`` that grid with regions anchored to
+slots; ``frame`` each frame laid out alone), HEVC QP 28, GOP 30, 30 fps. Import speed is the whole import (PLY parsing,
 survey, layout, encoding) in frames per second; the PLY parse alone is reported too. Bitrates
 are deterministic (libx265 with fixed settings); speeds are noisy on the shared 2 cores.
 
@@ -39,7 +39,7 @@ CACHE = ROOT / "cache" / "bench_import"
 RESULTS = ROOT / "benchmarks" / "results" / "bench_import.json"
 DOC = ROOT / "docs" / "VIEWER.md"
 DOC_START, DOC_END = "<!-- BENCH_IMPORT_START -->", "<!-- BENCH_IMPORT_END -->"
-LAYOUTS = ("sequence", "morton", "frame")
+LAYOUTS = ("sequence", "anchored", "frame")
 ENCODE = dict(codec="hevc", qp=28, gop=30, fps=30.0)
 
 

@@ -41,7 +41,7 @@ def _files(seq_dir):
     return [seq_dir / f"frame_{n}.ply" for n in FRAME_NUMBERS]
 
 
-def _expected(files, views=4, anchored=True):
+def _expected(files, anchored: bool, views=4):
     """What each decoded frame must hold: the file's Gaussians in the layout's slot order."""
     sv = SequenceSurvey()
     gs = [read_ply(f) for f in files]
@@ -75,10 +75,10 @@ def test_import_ply_folder_is_one_multi_frame_recording(seq_dir, tmp_path, artif
     with RecordingReader(rec) as rr:
         h = rr.header
         assert len(rr) == 5 and h.fps == FPS and h.extra["files"] == 5
-        assert h.extra["layout"] == "morton-sequence-anchored" and h.extra["ply"] == "frame_8.ply"
+        assert h.extra["layout"] == "morton-sequence" and h.extra["ply"] == "frame_8.ply"
         keys = [bool(row["flags"] & 1) for row in rr.index]
     assert keys == [True, False, False, True, False]  # GOP 3, ranges fixed: no forced keyframes
-    want, sv = _expected(_files(seq_dir))
+    want, sv = _expected(_files(seq_dir), anchored=False)
     ext = sv.hi - sv.lo
     with open_source(rec) as src:
         for k, fr in enumerate(src):
@@ -96,20 +96,20 @@ def test_import_ply_folder_is_one_multi_frame_recording(seq_dir, tmp_path, artif
 
 
 def test_glob_and_layouts(seq_dir, tmp_path):
-    """A quoted glob; --layout morton and frame hold the same Gaussians per frame."""
+    """A quoted glob; --layout anchored and frame hold the same Gaussians per frame."""
     from viewer_py.viewer import open_source
 
     counts = [len(read_ply(f)) for f in _files(seq_dir)]
-    for layout in ("morton", "frame"):
+    for layout in ("anchored", "frame"):
         rec = tmp_path / f"{layout}.t360"
         r = cli("import-ply", str(seq_dir / "frame_*.ply"), "-o", str(rec), "--layout", layout, "--qp", "0",
                 "--no-progress")
         assert f"{layout} layout" in r.stdout
         with open_source(rec) as src:
             assert [len(fr) for fr in src] == counts, layout
-    want, sv = _expected(_files(seq_dir), anchored=False)
-    with open_source(tmp_path / "morton.t360") as src:
-        _check_frame(want[2], src.frame(2).gaussians(), sv.hi - sv.lo, "morton frame 2")
+    want, sv = _expected(_files(seq_dir), anchored=True)
+    with open_source(tmp_path / "anchored.t360") as src:
+        _check_frame(want[2], src.frame(2).gaussians(), sv.hi - sv.lo, "anchored frame 2")
 
 
 def test_bad_frame_is_named_and_nothing_is_written(seq_dir, tmp_path):
@@ -133,9 +133,9 @@ def test_bad_frame_is_named_and_nothing_is_written(seq_dir, tmp_path):
 
 
 def test_anchored_layout_keeps_shared_gaussians_on_their_pixels(test_assets):
-    """Two re-trainings of the donut (97% and 91% of its Gaussians): the sequence layout puts
+    """Two re-trainings of the donut (97% and 91% of its Gaussians): the anchored layout puts
     a Gaussian both keep on (nearly) the same pixel in both frames; the per-frame and the
-    unanchored layouts do not (neighbours shift along the Morton curve)."""
+    plain sequence layouts do not (neighbours shift along the Morton curve)."""
     g = read_ply(test_assets / "donut_3dgs.ply")
     rng = np.random.default_rng(0)
     subs = [np.sort(rng.permutation(len(g))[:int(len(g) * f)]) for f in (0.97, 0.91)]
@@ -153,13 +153,13 @@ def test_anchored_layout_keeps_shared_gaussians_on_their_pixels(test_assets):
         return out
 
     within = {}
-    for name in ("frame", "morton", "sequence"):
+    for name in ("frame", "sequence", "anchored"):
         px = []
         for f, rows in zip(frames, subs):
             if name == "frame":
                 maps, order = gaussians_to_maps(f, 4, s, "z")
             else:
-                maps, order = SequenceLayout(sv, 4, s, "z", anchored=name == "sequence").maps(f)
+                maps, order = SequenceLayout(sv, 4, s, "z", anchored=name == "anchored").maps(f)
             maps.validate()
             assert maps.n_valid == len(f)
             px.append(pixels(maps, order, rows))
@@ -168,7 +168,7 @@ def test_anchored_layout_keeps_shared_gaussians_on_their_pixels(test_assets):
         same_tile = a // (s * s) == b // (s * s)
         dist = np.hypot((a % (s * s)) // s - (b % (s * s)) // s, a % s - b % s)
         within[name] = float((same_tile & (dist <= 2)).mean())
-    assert within["sequence"] > 0.9, within
-    assert within["frame"] < 0.05 and within["morton"] < 0.05, within
+    assert within["anchored"] > 0.9, within
+    assert within["frame"] < 0.05 and within["sequence"] < 0.05, within
     with pytest.raises(ValueError, match="do not fit"):  # a frame larger than any surveyed
         SequenceLayout(sv, 4, 106, "z").maps(g)

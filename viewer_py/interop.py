@@ -11,9 +11,9 @@ reader of all of them; there is no maintained Python reader of SOG, and PyPI ``s
 One input file is a static scene (laid out by layout.gaussians_to_maps and repeated
 ``frames`` times). Several (a folder, a glob, a list) are a 4D sequence, one frame per file in
 natural name order (frame_2 before frame_10), laid out on one Morton grid for the whole
-sequence with regions anchored to slots (layout.SequenceLayout), with quantization ranges
+sequence (layout.SequenceLayout), with quantization ranges
 fixed for the whole stream. Frames are streamed, one in memory at a time: the survey reads
-every file twice (bounds, then cells; once for "morton"), the encoder once more. A file that
+every file once (twice for "anchored": bounds, then cells), the encoder once more. A file that
 fails to parse stops the import during the survey, before anything is written, naming the
 file and the reason.
 """
@@ -33,7 +33,7 @@ from .format.gaussians import Gaussians
 NATIVE = (".ply", ".glb", ".gltf")
 CONVERTED = (".compressed.ply", ".spz", ".sog", ".splat", ".ksplat", ".lcc")
 ALL_FORMATS = NATIVE + CONVERTED
-LAYOUTS = ("auto", "sequence", "morton", "frame")
+LAYOUTS = ("auto", "sequence", "anchored", "frame")
 
 
 class SceneError(ValueError):
@@ -137,9 +137,9 @@ def import_scenes(inputs, out_path: str | os.PathLike, *, formats=ALL_FORMATS, v
                   codec: str = "hevc", qp: int = 28, gop: int = 30, layout: str = "auto",
                   progress: bool = False, source: str = "import", **encoder_kwargs) -> dict:
     """Scene files (see list_scenes) -> one recording; returns a summary dict. ``layout``
-    (viewer_py/format/layout.py): "sequence" (one Morton grid for all frames, regions
-    anchored to slots), "morton" (one Morton order over that grid, not anchored), "frame"
-    (each frame laid out on its own), "auto" (one file: frame; several: sequence). ``frames`` repeats a
+    (viewer_py/format/layout.py): "sequence" (one Morton order over one grid for all
+    frames), "anchored" (that grid with regions anchored to slots), "frame" (each frame laid
+    out on its own), "auto" (one file: frame; several: sequence). ``frames`` repeats a
     single scene. ``qp=0`` is lossless (the Gaussians then differ from the files only by the
     16/8-bit quantization). The header's ``extra`` records the source, the count, the scene
     centre (``target``, the orbit target), ``up`` and the layout."""
@@ -183,11 +183,11 @@ def import_scenes(inputs, out_path: str | os.PathLike, *, formats=ALL_FORMATS, v
         for i, f in enumerate(tqdm(files, desc="surveying", unit="frame", disable=not progress or n == 1)):
             survey.add_bounds(_read_frame(f, i, n))
         seq = None
-        if layout in ("sequence", "morton"):
-            if layout == "sequence":
+        if layout in ("sequence", "anchored"):
+            if layout == "anchored":
                 for i, f in enumerate(tqdm(files, desc="surveying cells", unit="frame", disable=not progress or n == 1)):
                     survey.add_cells(_read_frame(f, i, n))
-            seq = SequenceLayout(survey, views, size, up, anchored=layout == "sequence")
+            seq = SequenceLayout(survey, views, size, up, anchored=layout == "anchored")
             s, cameras = seq.size, seq.cameras
         else:
             from .format.layout import ring_cameras, tile_size_for
@@ -204,7 +204,7 @@ def import_scenes(inputs, out_path: str | os.PathLike, *, formats=ALL_FORMATS, v
         enc.header.extra = {
             "source": source, "ply": names[0], "files": n, "gaussians": survey.max_count,
             "target": [float(v) for v in centre], "radius": radius, "up": up,
-            "layout": {"sequence": "morton-sequence-anchored", "morton": "morton-sequence"}.get(
+            "layout": {"sequence": "morton-sequence", "anchored": "morton-sequence-anchored"}.get(
                 layout, "morton3d-to-morton2d"),
         }
         total = n * frames

@@ -14,17 +14,17 @@ def _import_args(p, what: str, up_help: str) -> None:
     p.add_argument("-o", "--output", required=True, help="recording file to write (.t360); must not exist")
     p.add_argument("--views", type=int, default=4, help="number of tiles / virtual ring cameras (default 4)")
     p.add_argument("--size", type=int, default=None,
-                   help="tile size S, even (default: the smallest that fits; a sequence: +5%% headroom)")
+                   help="tile size S, even (default: the smallest that fits; anchored: +5%% headroom)")
     p.add_argument("--frames", type=int, default=1, help="one scene: frames to write, all the same (default 1)")
     p.add_argument("--fps", type=float, default=30.0, help="frame rate (default 30)")
     p.add_argument("--gop", type=int, default=30, help="frames per GOP (default 30)")
     p.add_argument("--codec", default="hevc", choices=["hevc", "vp9", "av1"], help="video codec (default hevc)")
     p.add_argument("--qp", type=int, default=28, help="LSB quantizer 0..51, 0 = lossless (default 28, as tele360 encode)")
     p.add_argument("--up", default="y", choices=UP_CHOICES, help=up_help)
-    p.add_argument("--layout", default="auto", choices=["auto", "sequence", "morton", "frame"],
-                   help="sequence: one Morton grid for all frames, regions anchored to the same pixels; "
-                        "morton: one Morton order over that grid, not anchored; frame: each frame laid out "
-                        "alone; auto (default): frame for one file, sequence for several")
+    p.add_argument("--layout", default="auto", choices=["auto", "sequence", "anchored", "frame"],
+                   help="sequence: one Morton order over one grid for all frames; anchored: that grid with "
+                        "regions anchored to the same pixels (fewer bits for static content, more for motion); "
+                        "frame: each frame laid out alone; auto (default): frame for one file, sequence for several")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
 
 

@@ -11,20 +11,22 @@ keep neighbours in space neighbours in the canvas (what the video codec's predic
   and the run's k-th Gaussian goes to the tile pixel with the k-th smallest 2D Morton code of
   (y, x). Unused slots at the end of each tile are empty (mask False).
 * A sequence of independently trained frames (:class:`SequenceLayout`, ``tele360 import-ply
-  --layout morton``, and with anchoring below ``--layout sequence``): no Gaussian of one
+  --layout sequence``, the default for several files): no Gaussian of one
   frame corresponds to one of the next, and the per-scene layout re-fits the Morton grid to
   each frame's bounding box, so a region of space moves to other pixels whenever the box
   changes. The sequence layout uses ONE grid, the bounding box of all frames, and one Morton
   order over it: the k-th Gaussian of a frame in that order takes the k-th slot of the
   canvas in 2D Morton order (tile after tile). A region of space then drifts only by the
   change in the number of Gaussians before it.
-* ``anchored=True`` (the default for sequences) also pins regions: Morton cells of 8^6 cubes over that box each get a
+* ``anchored=True`` (``--layout anchored``) also pins regions: Morton cells of 8^6 cubes over that box each get a
   fixed run of slots as long as the most Gaussians the cell holds in any frame (scaled to a
   canvas ANCHORED_HEADROOM larger than the largest frame, so the spare slots are spread over
   every cell); a Gaussian aims at its cell's run and is pushed past slots already taken.
   95% of the Gaussians two re-trainings share stay within 2 pixels (tested; unanchored and
-  per-frame layouts: 0.2%). Measured (docs/VIEWER.md): 5% fewer bits for static content
-  re-trained frame by frame, 6% more for a moving performer, whose cells empty and fill.
+  per-frame layouts: 0.2%). Measured (docs/VIEWER.md): 4% fewer bits than the unanchored
+  sequence layout for static content re-trained frame by frame, 6% more for a moving
+  performer (its cells empty and fill, and the spread empty slots cost MSB bits), so it is
+  not the default.
 
 Surveying needs the whole sequence once, frame by frame (:class:`SequenceSurvey`: bounds,
 then for the anchored layout per-cell maxima); nothing of a frame is kept.
