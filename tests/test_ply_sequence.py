@@ -75,7 +75,7 @@ def test_import_ply_folder_is_one_multi_frame_recording(seq_dir, tmp_path, artif
     with RecordingReader(rec) as rr:
         h = rr.header
         assert len(rr) == 5 and h.fps == FPS and h.extra["files"] == 5
-        assert h.extra["layout"] == "morton-sequence" and h.extra["ply"] == "frame_8.ply"
+        assert h.extra["layout"] == "morton-sequence" and h.extra["file"] == "frame_8.ply"
         keys = [bool(row["flags"] & 1) for row in rr.index]
     assert keys == [True, False, False, True, False]  # GOP 3, ranges fixed: no forced keyframes
     want, sv = _expected(_files(seq_dir), anchored=False)
@@ -172,3 +172,23 @@ def test_anchored_layout_keeps_shared_gaussians_on_their_pixels(test_assets):
     assert within["frame"] < 0.05 and within["sequence"] < 0.05, within
     with pytest.raises(ValueError, match="do not fit"):  # a frame larger than any surveyed
         SequenceLayout(sv, 4, 106, "z").maps(g)
+
+
+def test_import_glb_sequence(seq_dir, tmp_path):
+    """The same frames as glTF files (written by write_glb): import-glb on the folder gives
+    the frames the PLY sequence gives."""
+    from viewer_py.format.gltf import write_glb
+    from viewer_py.viewer import open_source
+
+    glbs = tmp_path / "glb"
+    glbs.mkdir()
+    for f in _files(seq_dir)[:3]:
+        write_glb(glbs / f.with_suffix(".glb").name, read_ply(f))
+    rec = tmp_path / "glb.t360"
+    r = cli("import-glb", str(glbs), "-o", str(rec), "--qp", "0", "--no-progress")
+    assert "3 files as 3 frames, sequence layout" in r.stdout
+    want, sv = _expected(_files(seq_dir)[:3], anchored=False)
+    with open_source(rec) as src:
+        assert src.header.extra["source"] == "import-glb" and src.header.extra["file"] == "frame_8.glb"
+        for k, fr in enumerate(src):
+            _check_frame(want[k], fr.gaussians(), sv.hi - sv.lo, f"glb frame {k}")

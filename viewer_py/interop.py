@@ -202,7 +202,7 @@ def import_scenes(inputs, out_path: str | os.PathLike, *, formats=ALL_FORMATS, v
         enc = StreamEncoder(views, s, s, fps=fps, codec=codec, qp=qp, gop=gop, profile="ply", **encoder_kwargs)
         centre, radius = survey.centre_radius()
         enc.header.extra = {
-            "source": source, "ply": names[0], "files": n, "gaussians": survey.max_count,
+            "source": source, "file": names[0], "files": n, "gaussians": survey.max_count,
             "target": [float(v) for v in centre], "radius": radius, "up": up,
             "layout": {"sequence": "morton-sequence", "anchored": "morton-sequence-anchored"}.get(
                 layout, "morton3d-to-morton2d"),

@@ -35,7 +35,7 @@ def register(sub) -> None:
                     "S x S slots) with a ring of virtual cameras and encode them: one file is a static scene "
                     "(repeated --frames times), several a 4D sequence played at --fps. f_rest is ignored.")
     _import_args(p, "INRIA 3DGS .ply", "the scene's up axis, for the ring of virtual cameras (default y; z for "
-                                        "z-up scenes, -y for COLMAP-trained ones)")
+                                        "z-up scenes, --up=-y for COLMAP-trained ones)")
     p.set_defaults(handler=cmd_import, formats=(".ply",), source="import-ply")
 
     p = sub.add_parser(
