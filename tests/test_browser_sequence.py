@@ -9,8 +9,8 @@ import time
 import numpy as np
 import pytest
 
-from tests.browser_support import browser, save_artifact  # noqa: F401  (fixtures)
-from tests.test_browser_ux import held_capture, new_page, open_viewer, psnr, st, wait_shown  # noqa: F401
+from tests.browser_support import browser, png_from_data_url, run_js, save_artifact  # noqa: F401  (fixtures)
+from tests.test_browser_ux import new_page, open_viewer, psnr, st, wait_shown  # noqa: F401
 
 from .test_viewer import cli
 
@@ -68,7 +68,10 @@ def test_sequence_recording_plays_pauses_and_seeks(new_page, seq_server):
                               target)
         page.wait_for_function(f"window.tele360.state.frameIndex === {target}", timeout=30000)
         page.click("#tele360-views button[data-view='1']")
-        got = held_capture(page, target, {"width": 64, "height": 64})  # the tile size, as snapshot's
+        page.wait_for_function("window.tele360.cameraInfo().view === 1", timeout=5000)
+        assert st(page)["frameIndex"] == target  # paused: the frame stays, so capture it as it is
+        got = png_from_data_url(run_js(page, "return await window.tele360.capture(arg);",
+                                       {"width": 64, "height": 64}))  # the tile size, as snapshot's
         want = snapshot(seq_server.recording, frame=target, camera="view:1")
         other = snapshot(seq_server.recording, frame=2, camera="view:1")
         save_artifact("seq4d_f7_browser.png", got)
