@@ -319,3 +319,21 @@ def test_glb_reader_errors(tmp_path):
         read_glb(tmp_path / "junk.glb")
     r = cli("import-glb", str(tmp_path / "mode.glb"), "-o", str(tmp_path / "x.t360"), check=False)
     assert r.returncode == 1 and "mode.glb" in r.stderr and "POINTS" in r.stderr
+
+
+def test_ply_opacity_logit_of_infinity_is_kept(tmp_path):
+    """splat-transform's compressed-PLY decoder writes opacity 255 as a logit of +inf: that
+    Gaussian is opaque, not garbage (other non-finite values still drop the row)."""
+    from viewer_py.format.ply import REQUIRED
+
+    rows = np.zeros((3, len(REQUIRED)), np.float32)
+    rows[:, REQUIRED.index("rot_0")] = 1
+    op = REQUIRED.index("opacity")
+    rows[0, op], rows[1, op], rows[2, op] = np.inf, -np.inf, 0.0
+    rows[2, REQUIRED.index("x")] = np.nan
+    head = "ply\nformat binary_little_endian 1.0\nelement vertex 3\n" + "".join(
+        f"property float {n}\n" for n in REQUIRED) + "end_header\n"
+    (tmp_path / "inf.ply").write_bytes(head.encode() + rows.tobytes())
+    with pytest.warns(UserWarning, match="1 Gaussians with NaN/Inf"):
+        g = read_ply(tmp_path / "inf.ply")
+    np.testing.assert_array_equal(g.opacities, [1.0, 0.0])
