@@ -104,6 +104,10 @@ async def lifespan(app: FastAPI):
     if not cfg.ingest_enabled:
         log.info("ingest disabled: set TELE360_INGEST_TOKEN or --ingest-token to accept producers "
                  "(or --insecure-local-ingest on loopback)")
+    if cfg.nats:  # origin or edge of a NATS cluster (server/cluster); ClusterError says why not
+        from .cluster import start_cluster
+
+        await start_cluster(app)
     tasks = []
     for p in cfg.recordings:
         src = RecordingSource(Path(p).stem, Path(p), cfg)
@@ -167,6 +171,10 @@ def create_app(config: ServerConfig | None = None) -> FastAPI:
     app.include_router(ws.router)
     app.include_router(ingest.router)
     app.include_router(pages.router)
+    if config.nats:
+        from .cluster.router import router as cluster_router
+
+        app.include_router(cluster_router)
     # Plug-ins written beside this file: included when present.
     for name in ("webrtc",):
         try:

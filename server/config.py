@@ -7,6 +7,7 @@ Environment variables (a CLI flag wins over its variable):
     TELE360_HOST, TELE360_PORT
     TELE360_ALLOWED_ORIGINS  comma-separated extra origins allowed to open WebSockets
                              ("*" allows every origin)
+    TELE360_NATS           comma-separated NATS servers (origin/edge cluster, docs/SCALING.md)
 
 Security rules enforced by :meth:`ServerConfig.validate` (the server refuses to start):
 - ingest needs a token, unless ``insecure_local_ingest`` is set, which only binds loopback;
@@ -77,6 +78,14 @@ class ServerConfig:
     record: bool = False  # record every ingest stream into data_dir/recordings
     log_format: str = "kv"  # "kv" (key=value) or "json"
     progress: bool = True  # progress bar while the demo encodes
+    # cluster (server/cluster, docs/SCALING.md): NATS servers; empty = one process, no NATS
+    nats: list[str] = field(default_factory=list)
+    edge: bool = False  # no sources of its own: serves the cluster's streams from NATS
+    nats_creds: Path | None = None  # NATS .creds file (or USER:PASS in the URLs)
+    nats_replicas: int = 3  # JetStream replicas of the T360 stream and buckets (1 on a lone node)
+    nats_replay_s: float = 5.0  # JetStream keeps this much of every stream (>= one GOP)
+    edge_name: str | None = None  # this edge's key in the t360_edges bucket (default: random)
+    public_url: str | None = None  # base URL viewers reach this server at (the page's edge list)
 
     # ---- derived ------------------------------------------------------------------
     @property
@@ -133,8 +142,31 @@ class ServerConfig:
                 raise ConfigError(
                     f"recording {p}: its file name (without .t360) becomes the stream id and must match "
                     f"{NAME_RE.pattern}; rename the file")
+        self._validate_cluster()
         self.data_dir = Path(self.data_dir)
         return self
+
+    def _validate_cluster(self) -> None:
+        if isinstance(self.nats, str):
+            self.nats = [u for u in self.nats.split(",") if u.strip()]
+        if self.edge and not self.nats:
+            raise ConfigError("--edge needs --nats nats://HOST:PORT[,...]: an edge serves the cluster's streams")
+        if self.edge:
+            if self.recordings:
+                raise ConfigError("an edge has no sources of its own: serve --recording on the origin")
+            self.demo = False  # the origin serves the demo; edges relay it
+            self.ingest = False  # producers push to the origin
+        if self.nats:
+            from .cluster.link import parse_servers
+
+            try:
+                parse_servers(self.nats)
+            except ValueError as e:
+                raise ConfigError(str(e)) from None
+        if self.nats_replicas < 1 or self.nats_replay_s <= 0:
+            raise ConfigError("nats replicas must be >= 1 and the replay window > 0 s")
+        if self.edge_name is not None and not valid_name(self.edge_name):
+            raise ConfigError(f"edge name {self.edge_name!r} must match {NAME_RE.pattern}")
 
     @classmethod
     def from_env(cls, env: dict | None = None, **overrides) -> "ServerConfig":
@@ -151,6 +183,8 @@ class ServerConfig:
             kw["port"] = int(env["TELE360_PORT"])
         if env.get("TELE360_ALLOWED_ORIGINS"):
             kw["allowed_origins"] = [o.strip() for o in env["TELE360_ALLOWED_ORIGINS"].split(",") if o.strip()]
+        if env.get("TELE360_NATS"):
+            kw["nats"] = [u.strip() for u in env["TELE360_NATS"].split(",") if u.strip()]
         if env.get("TELE360_WEBRTC_HOSTS"):
             kw["webrtc_hosts"] = [h.strip() for h in env["TELE360_WEBRTC_HOSTS"].split(",") if h.strip()]
         kw.update({k: v for k, v in overrides.items() if v is not None})

@@ -52,6 +52,9 @@ def viewer_config(app, stream_id: str) -> dict:
         "source": s.source if s is not None else (src.kind if src is not None else None),
         "controls": bool(s is not None and s.controls is not None) or (src is not None),
     }
+    edges = getattr(getattr(app.state, "cluster", None), "edge_urls", None)
+    if edges is not None:
+        cfg["edges"] = edges()  # an edge of a cluster: the viewer fails over along this list
     if s is not None:
         cfg["header"] = s.header.to_json()
         if s.controls is not None:

@@ -53,6 +53,18 @@ def register(sub) -> None:
                         "'*' = every interface)")
     p.add_argument("--log-format", choices=("kv", "json"), default="kv", help="log lines as key=value or JSON (default: %(default)s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar while the demo encodes (log lines only)")
+    c = p.add_argument_group("cluster (docs/SCALING.md)")
+    c.add_argument("--nats", default=None, metavar="URLS",
+                   help="NATS servers, nats://[USER:PASS@]HOST:PORT[,...] (or $TELE360_NATS): publish this server's "
+                        "streams to the cluster (origin), or with --edge serve the cluster's streams")
+    c.add_argument("--edge", action="store_true", help="edge server: no demo, ingest or recordings; streams come from NATS")
+    c.add_argument("--nats-creds", type=Path, default=None, help="NATS user credentials file (.creds)")
+    c.add_argument("--nats-replicas", type=int, default=None, help="JetStream replicas (default 3; 1 on a single node)")
+    c.add_argument("--nats-replay-s", type=float, default=None,
+                   help="seconds of every stream JetStream keeps for late-joining edges (default 5; >= one GOP)")
+    c.add_argument("--edge-name", default=None, help="this edge's name in the cluster's viewer counts (default: random)")
+    c.add_argument("--public-url", default=None,
+                   help="base URL viewers reach this server at (default http://HOST:PORT); edges list it for failover")
     p.set_defaults(handler=cmd_serve)
 
     q = sub.add_parser(
@@ -87,6 +99,10 @@ def build_config(args):
         demo_codec=args.demo_codec, demo_qp=args.demo_qp, recordings=list(args.recording),
         loop_recordings=not args.once, log_format=args.log_format, progress=not args.no_progress,
         ingest=False if args.no_ingest else (True if args.ingest else None),
+        nats=args.nats.split(",") if getattr(args, "nats", None) else None, edge=getattr(args, "edge", False) or None,
+        nats_creds=getattr(args, "nats_creds", None), nats_replicas=getattr(args, "nats_replicas", None),
+        nats_replay_s=getattr(args, "nats_replay_s", None), edge_name=getattr(args, "edge_name", None),
+        public_url=getattr(args, "public_url", None),
     )
     return ServerConfig.from_env(**overrides).validate()
 
@@ -103,6 +119,14 @@ def cmd_serve(args) -> int:
         if not Path(p).is_file():
             raise FileNotFoundError(f"--recording {p}: no such file")
     setup_logging(cfg.log_format, logging.DEBUG if getattr(args, "verbose", False) else logging.INFO)
+    if cfg.nats:
+        from server.cluster.link import ClusterError, probe
+
+        try:  # unreachable NATS or refused credentials: one clear line and exit 2, not a hang
+            asyncio.run(probe(cfg))
+        except ClusterError as e:
+            print(f"tele360 serve: {e}", file=sys.stderr, flush=True)
+            return 2
     app = create_app(cfg)
     ucfg = uvicorn.Config(
         app, host=cfg.host, port=cfg.port, log_config=None, lifespan="on",
