@@ -1,0 +1,262 @@
+"""Origin and edge servers over a real 3-node NATS cluster (nats-server processes on
+loopback, started here from deploy/nats/cluster-node.conf), real `tele360 serve` processes,
+a real producer and real WebSocket viewers; tiny profile (2 views 64x64, GOP 10)."""
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import pytest
+
+from .nats_fixtures import FailoverViewer, NatsCluster
+from .server_fixtures import (
+    ROOT, ServerProcess, frame_index, http_json, is_key, kind, open_producer, open_viewer, recv_n,
+    tiny_sequence, wait_for, write_tiny_recording,
+)
+
+pytestmark = pytest.mark.timeout(90)
+GOP = 10
+
+
+@pytest.fixture(scope="module")
+def nats_cluster():
+    c = NatsCluster(3).start()
+    yield c
+    c.stop()
+
+
+@pytest.fixture(scope="module")
+def tiny_rec(tmp_path_factory):
+    return write_tiny_recording(tmp_path_factory.mktemp("rec") / "tiny.t360", frames=40, gop=GOP)
+
+
+@pytest.fixture
+def procs():
+    started: list[ServerProcess] = []
+
+    def start(*argsets) -> list[ServerProcess]:
+        with ThreadPoolExecutor(len(argsets)) as ex:  # Python start-up dominates: in parallel
+            out = list(ex.map(lambda a: ServerProcess(*a), argsets))
+        started.extend(out)
+        return out
+
+    yield start
+    for p in started:
+        p.kill()
+
+
+def origin_args(c, tmp_path, *extra):
+    return ("--nats", c.url(), "--no-demo", "--data-dir", str(tmp_path / "origin"), *extra)
+
+
+def edge_args(c, tmp_path, name):
+    return ("--nats", c.url(), "--edge", "--edge-name", name, "--data-dir", str(tmp_path / name))
+
+
+def stream_listed(srv, sid):
+    st, body = http_json(f"{srv.http}/api/streams")
+    return st == 200 and any(s["id"] == sid for s in body)
+
+
+def frames_of(msgs):
+    return [m for m in msgs if kind(m) in "FD"]
+
+
+def lost_frames(frames, period: int) -> int:
+    """Frames missing between consecutive frame indices of a looping recording of ``period``."""
+    idx = [frame_index(m) for m in frames]
+    return sum((b - a - 1) % period for a, b in zip(idx, idx[1:]))
+
+
+# ---- records, late join, stream list, viewer counts -------------------------------------------
+def test_edges_relay_byte_identical_records_and_late_join_starts_at_keyframe(nats_cluster, procs, tmp_path):
+    header, recs = tiny_sequence(40, GOP)
+    origin, e1, e2 = procs(origin_args(nats_cluster, tmp_path, "--insecure-local-ingest"),
+                           edge_args(nats_cluster, tmp_path, "e1"), edge_args(nats_cluster, tmp_path, "e2"))
+    prod = open_producer(f"{origin.ws}/ingest/live", token=None)
+    prod.send(header.to_bytes())
+    for srv in (e1, e2):  # the stream list comes from the t360_streams bucket
+        wait_for(lambda: stream_listed(srv, "live"), what="stream listed at the edge")
+    at_origin = open_viewer(f"{origin.ws}/ws/live")
+    v1 = open_viewer(f"{e1.ws}/ws/live")
+    time.sleep(0.3)  # (the edge subscribes on its first viewer)
+    for i, r in enumerate(recs):
+        prod.send(r)
+        time.sleep(1 / 30)
+        if i == 15:  # mid-GOP: e2's first viewer joins now, the stream started 16 frames ago
+            v2 = open_viewer(f"{e2.ws}/ws/live")
+    got_origin = recv_n(at_origin, 1 + len(recs))
+    got1 = recv_n(v1, 1 + len(recs))
+    assert got_origin[0] == header.to_bytes()
+    assert got1 == got_origin, "edge records differ from the origin's"
+    assert got1[1:] == list(recs)  # byte-identical, in order, none lost
+    first = recv_n(v2, 2)
+    assert first[0] == header.to_bytes()
+    assert kind(first[1]) == "F" and is_key(first[1]), "late join at an edge must start at a keyframe"
+    k = frame_index(first[1])
+    assert k == 10  # the keyframe of the GOP frame 15 belongs to: at most one GOP back
+    rest = recv_n(v2, len(recs) - k - 1)
+    assert [first[1], *rest] == list(recs[k:])
+    st, stats = http_json(f"{e2.http}/api/streams/live/stats")
+    assert stats["cluster"]["feed"]["replayed"] > 0, "the late join was not served from JetStream"
+    # per-edge viewer counts in the t360_edges bucket, visible from any server
+    st, cl = wait_for(lambda: (lambda r: r if r[1]["edges"].get("e2", {}).get("viewers", {}).get("live") == 1
+                                          and r[1]["edges"].get("e1", {}).get("viewers", {}).get("live") == 1 else None)(
+        http_json(f"{origin.http}/api/cluster")), what="viewer counts in KV")
+    assert cl["total_viewers"] == 2
+    # the last viewer leaving unsubscribes the edge
+    v1.close()
+    wait_for(lambda: http_json(f"{e1.http}/api/cluster")[1]["self"]["feeds"] == {}, timeout=5,
+             what="edge unsubscribed after its last viewer left")
+    for ws in (prod, at_origin, v2):
+        ws.close()
+
+
+def test_server_decoding_runs_once_at_the_origin(nats_cluster, procs, tmp_path, tiny_rec):
+    origin, e1, e2 = procs(origin_args(nats_cluster, tmp_path, "--recording", str(tiny_rec)),
+                           edge_args(nats_cluster, tmp_path, "e1"), edge_args(nats_cluster, tmp_path, "e2"))
+    for srv in (e1, e2):
+        wait_for(lambda: stream_listed(srv, "tiny"), what="stream listed")
+    d1, d2 = open_viewer(f"{e1.ws}/ws/tiny?decoded=1"), open_viewer(f"{e2.ws}/ws/tiny?decoded=1")
+    m1, m2 = recv_n(d1, 25, timeout=30), recv_n(d2, 25, timeout=30)
+    for m in (m1, m2):
+        assert kind(m[0]) == "H" and b'"delivery":"decoded"' in m[0]
+        f = frames_of(m)
+        assert f and all(kind(x) == "D" for x in f) and is_key(f[0])
+    common = sorted(set(frames_of(m1)) & set(frames_of(m2)), key=frame_index)
+    assert len(common) >= 5  # the same decoded bytes reach both edges
+    st, ost = http_json(f"{origin.http}/api/streams/tiny/stats")
+    assert ost["server_decoder"]["running"]  # decoded at the origin ...
+    for srv in (e1, e2):  # ... and at no edge
+        st, es = http_json(f"{srv.http}/api/streams/tiny/stats")
+        assert es["server_decoder"]["decoded_at"] == "origin"
+        assert es["server_decoder"]["feed"]["applied"] > 0
+    d1.close()
+    d2.close()
+
+
+# ---- faults ---------------------------------------------------------------------------------
+def test_sigkill_one_nats_node_stream_continues_at_both_edges(nats_cluster, procs, tmp_path, tiny_rec):
+    origin, e1, e2 = procs(origin_args(nats_cluster, tmp_path, "--recording", str(tiny_rec)),
+                           edge_args(nats_cluster, tmp_path, "e1"), edge_args(nats_cluster, tmp_path, "e2"))
+    for srv in (e1, e2):
+        wait_for(lambda: stream_listed(srv, "tiny"), what="stream listed")
+    viewers = [FailoverViewer([f"{srv.ws}/ws/tiny"]) for srv in (e1, e2)]
+    for v in viewers:
+        v.start()
+    wait_for(lambda: all(len(v.frames()) > 20 for v in viewers), what="frames at both edges")
+    # kill the node the origin publishes through: every record after it must find another way
+    server = http_json(f"{origin.http}/api/cluster")[1]["self"]["nats"]["server"]
+    node = next(i for i, p in enumerate(nats_cluster.client_ports) if server.endswith(f":{p}"))
+    t_kill = time.monotonic()
+    nats_cluster.kill(node)
+    try:
+        wait_for(lambda: all(len(v.frames(t_kill + 1.0)) >= 30 for v in viewers), timeout=20,
+                 what="the stream continuing at both edges after a NATS node died")
+        lost = []
+        for v in viewers:
+            fr = [m for t, i, m in v.frames() if t_kill - 1.0 <= t]
+            lost.append(lost_frames(fr, 40))
+            assert not v.disconnects, "viewers must keep their connection through a NATS node failure"
+        print(f"\nNATS node n{node + 1} SIGKILLed: frames lost per edge viewer {lost} (GOP {GOP})")
+        assert max(lost) <= 2 * GOP, f"lost {lost} frames (target: at most one GOP of {GOP})"
+        st, o = http_json(f"{origin.http}/api/cluster")
+        assert o["self"]["nats"]["reconnects"] >= 1
+    finally:
+        for v in viewers:
+            v.stop()
+        nats_cluster.start_node(node)
+        nats_cluster.wait_ready()
+
+
+def test_sigkill_an_edge_viewers_fail_over_to_the_other(nats_cluster, procs, tmp_path, tiny_rec):
+    origin, e1, e2 = procs(origin_args(nats_cluster, tmp_path, "--recording", str(tiny_rec)),
+                           edge_args(nats_cluster, tmp_path, "e1"), edge_args(nats_cluster, tmp_path, "e2"))
+    for srv in (e1, e2):
+        wait_for(lambda: stream_listed(srv, "tiny"), what="stream listed")
+    # the page gets the edge list (its own first): what the failover viewers are given here
+    wait_for(lambda: f'"edges": ["{e1.http}", "{e2.http}"]' in http_json(f"{e1.http}/view/tiny")[1], timeout=5,
+             what="the edge list in the page's config")
+    viewers = [FailoverViewer([f"{e1.ws}/ws/tiny", f"{e2.ws}/ws/tiny"]) for _ in range(2)]
+    for v in viewers:
+        v.start()
+    wait_for(lambda: all(len(v.frames()) > 10 for v in viewers), what="frames from edge 1")
+    t_kill = time.monotonic()
+    e1.kill()
+    wait_for(lambda: all(any(i == 1 and is_key(m) for t, i, m in v.frames()) for v in viewers), timeout=10,
+             what="viewers resumed on edge 2")
+    for v in viewers:
+        after = [(t, m) for t, i, m in v.msgs if i == 1]
+        assert kind(after[0][1]) == "H"  # the new edge starts with the header ...
+        first_frame = next(m for t, m in after if kind(m) == "F")
+        assert is_key(first_frame)  # ... and a keyframe
+        resumed = next(t for t, m in after if kind(m) == "F") - t_kill
+        print(f"\nedge SIGKILLed: viewer resumed on the other edge from a keyframe after {resumed:.2f} s")
+        assert resumed < 2.0
+    for v in viewers:
+        v.stop()
+
+
+def test_sigkill_origin_edges_keep_viewers_and_resume(nats_cluster, procs, tmp_path, tiny_rec):
+    origin, e1, e2 = procs(origin_args(nats_cluster, tmp_path, "--insecure-local-ingest"),
+                           edge_args(nats_cluster, tmp_path, "e1"), edge_args(nats_cluster, tmp_path, "e2"))
+
+    def push(srv):
+        return subprocess.Popen([sys.executable, "-m", "viewer_py.cli", "push", str(tiny_rec), f"{srv.ws}/ingest/live",
+                                 "--loop"], cwd=ROOT, env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"},
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    producer = push(origin)
+    try:
+        for srv in (e1, e2):
+            wait_for(lambda: stream_listed(srv, "live"), what="stream listed")
+        viewers = [FailoverViewer([f"{srv.ws}/ws/live"]) for srv in (e1, e2)]
+        for v in viewers:
+            v.start()
+        wait_for(lambda: all(len(v.frames()) > 10 for v in viewers), what="frames at both edges")
+        origin.kill()
+        producer.wait(15)  # the producer's connection died with the origin
+
+        def gone(srv):
+            st, s = http_json(f"{srv.http}/api/streams/live")
+            return st == 200 and s["producer_connected"] is False
+
+        for srv in (e1, e2):  # the edges say so, and keep the stream and its viewers
+            wait_for(lambda: gone(srv), timeout=10, what="edge reporting the producer gone")
+        time.sleep(0.5)
+        assert all(not v.disconnects for v in viewers)
+        t_back = time.monotonic()
+        origin2, = procs(origin_args(nats_cluster, tmp_path, "--insecure-local-ingest"))
+        producer = push(origin2)
+        wait_for(lambda: all(v.frames(t_back) for v in viewers), timeout=20, what="viewers resuming")
+        for v in viewers:
+            assert not v.disconnects and len(v.connects) == 1, "viewers must resume without reconnecting"
+            assert is_key(v.frames(t_back)[0][2]), "resume must start at a keyframe"
+        for srv in (e1, e2):
+            wait_for(lambda: http_json(f"{srv.http}/api/streams/live")[1]["producer_connected"], timeout=10,
+                     what="producer back")
+        for v in viewers:
+            v.stop()
+    finally:
+        producer.kill()
+        producer.wait(5)
+
+
+def test_bad_nats_credentials_or_unreachable_nats_fail_fast(nats_cluster, tmp_path):
+    def serve(*args):
+        t0 = time.monotonic()
+        r = subprocess.run([sys.executable, "-m", "viewer_py.cli", "serve", "--port", "0", "--no-demo",
+                            "--data-dir", str(tmp_path), *args], cwd=ROOT, env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"},
+                           capture_output=True, text=True, timeout=30)
+        return r.returncode, r.stderr, time.monotonic() - t0
+
+    code, err, secs = serve("--nats", nats_cluster.url(password="wrong"))
+    assert code == 2 and "refused our credentials" in err and "wrong" not in err, err
+    assert secs < 15
+    code, err, secs = serve("--nats", "nats://127.0.0.1:1", "--edge")
+    assert code == 2 and "cannot reach NATS" in err, err
+    assert secs < 15
+    code, err, _ = serve("--edge")
+    assert code == 1 and "--edge needs --nats" in err, err
