@@ -13,10 +13,11 @@ async def cluster(request: Request):
     if role is None:
         raise HTTPException(503, "this server is not connected to a NATS cluster yet")
     link = role.link
+    out = {"self": role.stats(), "streams": {}, "edges": {}, "total_viewers": None}
     try:
-        streams = await link.entries(link.kv_streams)
-        edges = await link.entries(link.kv_edges)
-    except Exception as e:  # noqa: BLE001 - NATS reconnecting
-        raise HTTPException(503, f"NATS key-value buckets unavailable: {type(e).__name__}: {e}") from e
-    return {"self": role.stats(), "streams": streams, "edges": edges,
-            "total_viewers": sum(int(e.get("total_viewers", 0)) for e in edges.values())}
+        out["streams"] = await link.entries(link.kv_streams)
+        out["edges"] = await link.entries(link.kv_edges)
+        out["total_viewers"] = sum(int(e.get("total_viewers", 0)) for e in out["edges"].values())
+    except Exception as e:  # noqa: BLE001 - NATS reconnecting, or JetStream electing a leader
+        out["kv_error"] = f"{type(e).__name__}: {e}"
+    return out
