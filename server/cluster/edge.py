@@ -23,8 +23,11 @@
 from __future__ import annotations
 
 import asyncio
+import collections
 import logging
 import time
+
+import numpy as np
 
 from viewer_py.format.records import StreamHeader, parse_record
 
@@ -60,6 +63,7 @@ class Feed:
         self.started_at = time.monotonic()
         self.first_frame_s: float | None = None
         self.task: asyncio.Task | None = None
+        self.hop_ms: collections.deque[float] = collections.deque(maxlen=2000)  # origin ingest -> here (live)
 
     async def start(self) -> None:
         self.sub = await self.link.nc.subscribe(subject(self.kind, self.stream_id), cb=self._on_msg,
@@ -136,7 +140,10 @@ class Feed:
             item = self.target.publish(data, meta)
         wall = headers.get(H_INGEST)
         if wall:  # latency from the origin's ingest (wall clock), not from this edge's receive
-            item.ingest_ns = time.monotonic_ns() - (time.time_ns() - int(wall))
+            age_ns = time.time_ns() - int(wall)
+            item.ingest_ns = time.monotonic_ns() - age_ns
+            if not self.catching_up:
+                self.hop_ms.append(age_ns / 1e6)
         self.applied += 1
         if self.first_frame_s is None:
             self.first_frame_s = round(time.monotonic() - self.started_at, 3)
@@ -152,9 +159,13 @@ class Feed:
             self.sub = None
 
     def stats(self) -> dict:
+        hop = np.array(self.hop_ms) if self.hop_ms else None
         return {"kind": self.kind, "live": not self.catching_up, "replayed": self.replayed, "applied": self.applied,
                 "gaps": self.gaps, "frames_lost": self.lost, "errors": self.errors, "origin": self.origin,
-                "first_frame_s": self.first_frame_s}
+                "first_frame_s": self.first_frame_s,
+                "nats_hop_ms": None if hop is None else {  # origin hub ingest -> this edge's hub publish
+                    "p50": round(float(np.percentile(hop, 50)), 3), "p99": round(float(np.percentile(hop, 99)), 3),
+                    "samples": int(hop.size)}}
 
 
 class EdgeStream(Stream):

@@ -703,7 +703,8 @@ export class ViewerApp {
       return new WebRTCTransport({ offerUrl: this.config.webrtc_offer, stream: this.config.stream,
         decoded: this.state.mode === "server-decoded", onRecord, onState });
     }
-    return new WsTransport({ url: wsUrl(this.state.mode === "server-decoded" ? this.config.ws_decoded : this.config.ws), onRecord, onState });
+    return new WsTransport({ url: wsUrl(this.state.mode === "server-decoded" ? this.config.ws_decoded : this.config.ws), onRecord, onState,
+      alternates: this.config.edges || [] });
   }
 
   onTransportState(s, info) {

@@ -12,6 +12,9 @@
 //   "failed"     {code, reason, why}                     no retry (invalid name, no server decoder)
 //   "closed"     {}                                      close() was called
 // A missing stream (close 4404) keeps retrying slowly: the producer may start it later.
+// `alternates`: base URLs of servers carrying the same streams (the edges of a NATS cluster,
+// the page's config `edges`, docs/SCALING.md). When the server goes away the next attempt
+// goes to the next one on the list at once, with the same path.
 
 export const CLOSE = {
   GOING_AWAY: 1001,
@@ -32,13 +35,24 @@ export function wsUrl(path, base = (typeof location !== "undefined" ? location.h
   return u.toString();
 }
 
+/** `url` moved to the server after its own in `bases` (wrapping around). */
+export function failoverUrl(url, bases) {
+  const u = new URL(url);
+  const hosts = bases.map((b) => new URL(b).host);
+  const next = new URL(bases[(hosts.indexOf(u.host) + 1) % bases.length]);
+  u.host = next.host;
+  u.protocol = next.protocol === "https:" ? "wss:" : "ws:";
+  return u.toString();
+}
+
 export class WsTransport {
-  constructor({ url, onRecord, onState = () => {}, backoff = {} }) {
+  constructor({ url, onRecord, onState = () => {}, backoff = {}, alternates = [] }) {
     this.kind = "ws";
     this.url = url;
     this.onRecord = onRecord;
     this.onState = onState;
     this.backoff = { ...DEFAULT_BACKOFF, ...backoff };
+    this.alternates = alternates;
     this.ws = null;
     this.attempt = 0;
     this.timer = null;
@@ -131,6 +145,10 @@ export class WsTransport {
       delay = b.maxMs;
     } else if (code === 1000 && opened) {
       why = "closed";
+    }
+    if (why === "server-gone" && this.alternates.length > 1) {
+      this.url = failoverUrl(this.url, this.alternates); // another edge has the stream now
+      delay = Math.min(delay, b.initialMs);
     }
     delay = Math.round(delay * (1 + b.jitter * (Math.random() * 2 - 1)));
     this.onState("retrying", { attempt: this.attempt, delayMs: delay, code, reason, why, wasOpen: opened });
