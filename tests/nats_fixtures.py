@@ -19,6 +19,8 @@ from .server_fixtures import ROOT, kind, open_viewer
 
 NATS_CONF = ROOT / "deploy" / "nats" / "cluster-node.conf"
 NATS_USER, NATS_PASSWORD = "tele360", "test-nats-secret"
+# Debian installs it in /usr/sbin, which a non-root PATH may lack
+NATS_SERVER = shutil.which("nats-server") or shutil.which("nats-server", path="/usr/sbin:/usr/local/sbin")
 
 
 def free_ports(n: int) -> list[int]:
@@ -38,7 +40,7 @@ class NatsCluster:
     """``size`` nats-server processes forming one cluster on 127.0.0.1."""
 
     def __init__(self, size: int = 3):
-        if shutil.which("nats-server") is None:
+        if NATS_SERVER is None:
             raise RuntimeError("nats-server is not installed: run scripts/install.sh --tests")
         self.size = size
         ports = free_ports(2 * size)
@@ -57,7 +59,7 @@ class NatsCluster:
 
     def start_node(self, i: int) -> None:
         log = open(self.dir / f"n{i + 1}.log", "ab")
-        self.procs[i] = subprocess.Popen(["nats-server", "-c", str(NATS_CONF)], env=self.envs[i],
+        self.procs[i] = subprocess.Popen([NATS_SERVER, "-c", str(NATS_CONF)], env=self.envs[i],
                                          stdout=log, stderr=subprocess.STDOUT)
 
     def start(self, timeout: float = 20.0) -> "NatsCluster":
