@@ -39,6 +39,7 @@ if str(ROOT) not in sys.path:
 from benchmarks.bench_fanout import cpu_seconds, http_json, pct  # noqa: E402
 
 FANOUT = ROOT / "benchmarks" / "bench_fanout.py"  # its --child mode is the viewer process
+TAIL_S = 2.0
 
 
 def serve(*args: str, data_dir: Path) -> tuple[subprocess.Popen, str]:
@@ -73,9 +74,11 @@ def wait_stream(base: str, sid: str = "demo", timeout: float = 120) -> None:
 
 
 def viewers(base: str, n: int, warmup: float, seconds: float) -> subprocess.Popen:
+    """A viewer process; it reads 2 s past the window, so the servers' latency figures (their
+    last samples) are read while every viewer still reads."""
     url = base.replace("http://", "ws://") + "/ws/demo"
     return subprocess.Popen([sys.executable, str(FANOUT), "--child", "--url", url, "--n", str(n), "--warmup", str(warmup),
-                             "--seconds", str(seconds)], cwd=ROOT, stdout=subprocess.PIPE, text=True,
+                             "--seconds", str(seconds + TAIL_S)], cwd=ROOT, stdout=subprocess.PIPE, text=True,
                             env={**os.environ, "PYTHONPATH": str(ROOT)})
 
 
@@ -93,11 +96,9 @@ def measure(servers: dict[str, tuple[int, str | None]], extra_pids: dict[str, li
     cpu = {k: round(100 * (sum(cpu_seconds(p) for p in v) - cpu0[k]) / dt, 1) for k, v in pids.items()}
     kid_cpu = {k: round(100 * (cpu_seconds(c.pid) - kid0[k]) / dt, 1) for k, c in kids.items()}
     out = {"cpu_pct": cpu, "viewer_proc_cpu_pct": kid_cpu, "servers": {}}
-    for name, (pid, base) in servers.items():
-        if not base:
-            continue
-        st = http_json(f"{base}/api/streams/demo/stats")
-        res = json.loads(kids[name].communicate(timeout=seconds + 60)[0].strip().splitlines()[-1])
+    stats = {name: http_json(f"{base}/api/streams/demo/stats") for name, (pid, base) in servers.items() if base}
+    for name, st in stats.items():
+        res = json.loads(kids[name].communicate(timeout=seconds + TAIL_S + 60)[0].strip().splitlines()[-1])
         fps = [v["fps"] for v in res["viewers"]]
         mbps = sum(v["mbps"] for v in res["viewers"])
         lat = st.get("server_latency_ms") or {}

@@ -63,7 +63,8 @@ class Feed:
         self.started_at = time.monotonic()
         self.first_frame_s: float | None = None
         self.task: asyncio.Task | None = None
-        self.hop_ms: collections.deque[float] = collections.deque(maxlen=2000)  # origin ingest -> here (live)
+        # origin ingest -> this edge's hub, live frames only; the last 300 (10 s at 30 fps)
+        self.hop_ms: collections.deque[float] = collections.deque(maxlen=300)
 
     async def start(self) -> None:
         self.sub = await self.link.nc.subscribe(subject(self.kind, self.stream_id), cb=self._on_msg,

@@ -49,6 +49,7 @@ KV_TTL_S = 15.0  # an entry not refreshed for this long disappears (a dead origi
 REFRESH_S = 1.0  # origins and edges rewrite their entries this often
 STALE_S = 3.5  # an origin entry older than this: the origin is gone
 CONNECT_TIMEOUT_S = 5.0
+JS_READY_S = 20.0  # a restarted cluster may take this long to elect its JetStream leader
 
 
 class ClusterError(RuntimeError):
@@ -159,36 +160,49 @@ class NatsLink:
         the first to start creates them and the others find them."""
         from nats.errors import NoRespondersError
         from nats.errors import TimeoutError as NatsTimeout
+        from nats.js.errors import APIError, ServiceUnavailableError
+
+        where = ", ".join(redact(s) for s in self.servers)
+        replicas = int(cfg.nats_replicas)
+        deadline = asyncio.get_running_loop().time() + JS_READY_S
+        while True:
+            try:
+                await self._ensure_once(float(cfg.nats_replay_s), replicas)
+                self.replicas = replicas
+                return
+            except NoRespondersError:
+                raise ClusterError(f"NATS at {where} has no JetStream: start nats-server with -js, or with the "
+                                   "cluster config in deploy/nats/") from None
+            except (NatsTimeout, ServiceUnavailableError) as e:  # a cluster electing its JetStream leader
+                if asyncio.get_running_loop().time() > deadline:
+                    raise ClusterError(f"NATS JetStream at {where} did not answer within {JS_READY_S:g} s "
+                                       f"({type(e).__name__}): is the cluster up (a majority of its nodes)?") from None
+                await asyncio.sleep(0.5)
+            except APIError as e:
+                text = str(e).lower()
+                if replicas > 1 and ("replica" in text or "insufficient resources" in text or "cluster" in text):
+                    log.info("nats: %d replicas refused (%s); using 1", replicas, e)  # a single node
+                    replicas = 1
+                    continue
+                raise ClusterError(f"NATS JetStream refused the {JS_STREAM} stream or buckets: {e}") from None
+
+    async def _ensure_once(self, age: float, replicas: int) -> None:
         from nats.js.api import KeyValueConfig, StorageType, StreamConfig
         from nats.js.errors import APIError
 
-        age = float(cfg.nats_replay_s)
-        want = int(cfg.nats_replicas)
-        for replicas in dict.fromkeys((want, 1)):  # a single-node NATS only takes R1
+        sc = StreamConfig(name=JS_STREAM, subjects=["t360.s.>", "t360.d.>"], storage=StorageType.MEMORY,
+                          max_age=age, num_replicas=replicas, allow_direct=True,
+                          max_msg_size=self.max_payload, duplicate_window=min(age, 120.0))
+        await self._add_or_update(sc)
+        for bucket in (KV_STREAMS, KV_EDGES):
             try:
-                sc = StreamConfig(name=JS_STREAM, subjects=["t360.s.>", "t360.d.>"], storage=StorageType.MEMORY,
-                                  max_age=age, num_replicas=replicas, allow_direct=True,
-                                  max_msg_size=self.max_payload, duplicate_window=min(age, 120.0))
-                await self._add_or_update(sc)
-                for bucket in (KV_STREAMS, KV_EDGES):
-                    try:
-                        await self.js.create_key_value(KeyValueConfig(
-                            bucket=bucket, ttl=KV_TTL_S, storage=StorageType.MEMORY, replicas=replicas, history=1))
-                    except APIError as e:
-                        if "already in use" not in str(e):
-                            raise
-                self.kv_streams = await self.js.key_value(KV_STREAMS)
-                self.kv_edges = await self.js.key_value(KV_EDGES)
-                self.replicas = replicas
-                return
-            except (NoRespondersError, NatsTimeout) as e:
-                raise ClusterError(
-                    f"NATS at {', '.join(redact(s) for s in self.servers)} has no JetStream ({type(e).__name__}): start "
-                    "nats-server with -js, or with the cluster config in deploy/nats/") from None
+                await self.js.create_key_value(KeyValueConfig(
+                    bucket=bucket, ttl=KV_TTL_S, storage=StorageType.MEMORY, replicas=replicas, history=1))
             except APIError as e:
-                if replicas == 1:
-                    raise ClusterError(f"NATS JetStream refused the T360 stream or buckets: {e}") from None
-                log.info("nats: %d replicas refused (%s); using 1", replicas, e)
+                if "already in use" not in str(e):
+                    raise
+        self.kv_streams = await self.js.key_value(KV_STREAMS)
+        self.kv_edges = await self.js.key_value(KV_EDGES)
 
     async def _add_or_update(self, sc) -> None:
         from nats.js.errors import APIError
