@@ -86,6 +86,8 @@ class Feed:
             seq = last.seq
             while True:
                 m = await js.get_msg(JS_STREAM, seq=seq, subject=subject(self.kind, self.stream_id), next=True, direct=True)
+                if self._reached_live(m.headers or {}):
+                    break  # the live subscription has the rest (reading slower than the stream never ends)
                 self._apply(m.subject, m.data or b"", m.headers or {})
                 self.replayed += 1
                 seq = m.seq + 1
@@ -99,6 +101,18 @@ class Feed:
         self._buffer.clear()
         self.catching_up = False
         log.info("edge feed live", extra={"kv": {"stream": self.stream_id, "kind": self.kind, "replayed": self.replayed}})
+
+    def _reached_live(self, headers: dict) -> bool:
+        """Is this stored message already in the live buffer (same origin, T360-N at or past
+        the first buffered one)?"""
+        if not self._buffer:
+            return False
+        first = self._buffer[0].headers or {}
+        try:
+            return (headers.get(H_ORIGIN) == first.get(H_ORIGIN)
+                    and int(headers.get(H_N, "0")) >= int(first.get(H_N, "0")))
+        except ValueError:
+            return False
 
     def _apply(self, subj: str, data: bytes, headers: dict) -> None:
         origin = headers.get(H_ORIGIN)
@@ -356,6 +370,7 @@ class EdgeCluster:
                     if d.fanout.viewers:
                         await self.ask_decode(sid)
                 self.edges_seen = await self.link.entries(self.link.kv_edges)
+                self._allow_sibling_origins()
             except Exception as e:  # noqa: BLE001 - NATS reconnecting: next round
                 log.debug("edge refresh failed: %s", e)
 
@@ -364,6 +379,14 @@ class EdgeCluster:
         decoded = {sid: len(d.fanout.viewers) for sid, d in self.decoders.decoders.items() if d.fanout.viewers}
         return {"id": self.edge_id, "url": self.public_url(), "viewers": viewers, "decoded_viewers": decoded,
                 "total_viewers": sum(viewers.values()) + sum(decoded.values()), "updated": time.time()}
+
+    def _allow_sibling_origins(self) -> None:
+        """A page served by another edge fails over to this one: its origin may open our WebSockets."""
+        allowed = self.app.state.config.allowed_origins
+        for e in self.edges_seen.values():
+            url = (e.get("url") or "").rstrip("/")
+            if url.startswith(("http://", "https://")) and url not in allowed:
+                allowed.append(url)
 
     def public_url(self) -> str:
         cfg = self.app.state.config
