@@ -38,9 +38,12 @@ def procs():
 
     def start(*argsets) -> list[ServerProcess]:
         with ThreadPoolExecutor(len(argsets)) as ex:  # Python start-up dominates: in parallel
-            out = list(ex.map(lambda a: ServerProcess(*a), argsets))
-        started.extend(out)
-        return out
+            futures = [ex.submit(ServerProcess, *a) for a in argsets]
+        errors = [f.exception() for f in futures if f.exception() is not None]
+        started.extend(f.result() for f in futures if f.exception() is None)
+        if errors:
+            raise errors[0]  # (the others are killed at teardown)
+        return [f.result() for f in futures]
 
     yield start
     for p in started:
