@@ -352,6 +352,11 @@ class EdgeCluster:
                 s = self.hub.add(EdgeStream(self, sid, header, e.get("source", "ingest"), cfg.queue_frames))
                 log.info("edge: stream listed", extra={"kv": {"stream": sid, "source": s.source}})
             if isinstance(s, EdgeStream):
+                if s.feed is None and fresh and e.get("header") != s.header.to_json():
+                    try:  # the producer changed its header: pages and new viewers get the new one
+                        s.set_header(StreamHeader.from_json(e["header"]))
+                    except Exception:  # noqa: BLE001 - keep the old one
+                        pass
                 s.origin_alive = fresh
                 s.producer_connected = fresh and bool(e.get("producer_connected"))
         for sid, s in list(self.hub.streams.items()):

@@ -110,7 +110,11 @@ class _DecodedRelay:
     async def run(self) -> None:
         from .. import server_decode
 
-        self.viewer = await server_decode.subscribe_decoded(self.owner.app.state, self.stream, transport="nats")
+        try:
+            self.viewer = await server_decode.subscribe_decoded(self.owner.app.state, self.stream, transport="nats")
+        except Exception as e:  # noqa: BLE001 - e.g. no decoder for this codec: edges get no decoded records
+            log.warning("cannot decode for the cluster", extra={"kv": {"stream": self.stream.id, "error": str(e)}})
+            return
         log.info("decoding for the cluster", extra={"kv": {"stream": self.stream.id}})
         try:
             while True:
@@ -198,7 +202,7 @@ class OriginPublisher:
             r.stop()
         for t in self._tasks:
             t.cancel()
-        for sid in list(self.taps):
+        for sid in {sid for sid, kind in self.channels if kind == "s"}:  # (the hub is emptied first)
             try:
                 await asyncio.wait_for(self.link.kv_streams.delete(sid), 1.0)
             except Exception:  # noqa: BLE001 - best effort: the entry expires anyway
