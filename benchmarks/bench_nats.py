@@ -16,6 +16,8 @@ delivered fps, drops, and latencies:
   so it is "ingest at the origin -> send at the edge": the NATS hop plus the edge's fan-out.
 - ``nats_hop``: origin ingest -> the edge's hub publish (the hop alone).
 - ``client_latency``: viewer receive time - capture timestamp (the demo stamps its send time).
+- ``raw_nats_hop``: the floor, two bare nats-py clients on two nodes passing messages of the
+  demo's sizes at 30/s (no tele360 code, no JetStream), after the servers stopped.
 
     python benchmarks/bench_nats.py                        # default profile, 32 viewers per edge
     python benchmarks/bench_nats.py --viewers 8 --seconds 5 --json benchmarks/results/nats.json
@@ -117,6 +119,40 @@ def measure(servers: dict[str, tuple[int, str | None]], extra_pids: dict[str, li
     return out
 
 
+def raw_hop(url: str, seconds: float, sizes: list[int]) -> dict:
+    """The floor: two bare nats-py clients on two different nodes, one publishing messages of
+    the demo's record sizes at 30/s on a plain subject, the other receiving: what NATS and this
+    machine's scheduling cost without any of our code (and no JetStream capture)."""
+    import asyncio
+
+    import nats
+    import numpy as np
+
+    async def run() -> dict:
+        urls = url.split(",")
+        pub, sub = await nats.connect(urls[0]), await nats.connect(urls[1])
+        lat: list[float] = []
+
+        async def cb(m):
+            lat.append((time.time_ns() - int(m.headers["t"])) / 1e6)
+
+        await sub.subscribe("bench.rawhop", cb=cb)
+        await sub.flush()
+        payloads = [os.urandom(n) for n in sizes]
+        t0 = time.monotonic()
+        for i in range(int(30 * seconds)):
+            await pub.publish("bench.rawhop", payloads[i % len(payloads)], headers={"t": str(time.time_ns())})
+            await asyncio.sleep(max(0.0, t0 + (i + 1) / 30 - time.monotonic()))
+        await asyncio.sleep(0.5)
+        await pub.close()
+        await sub.close()
+        a = np.array(lat[5:])
+        return {"messages": int(a.size), "p50_ms": round(float(np.percentile(a, 50)), 3),
+                "p99_ms": round(float(np.percentile(a, 99)), 3), "sizes": sorted(set(sizes))}
+
+    return asyncio.run(run())
+
+
 def stop(procs) -> None:
     for p in procs:
         p.terminate()
@@ -178,6 +214,14 @@ def main() -> int:
                        "edge2": (edges[1][0].pid, edges[1][1])}
             result["cluster"] = measure(servers, {"nats_nodes": nats_pids}, args.viewers, args.warmup, args.seconds)
             print(json.dumps(result["cluster"]), file=sys.stderr)
+        stop(procs)
+        procs.clear()
+        from viewer_py.format.recording import RecordingReader
+
+        with RecordingReader(path) as r:  # the demo's own record sizes, in order
+            sizes = [len(r.raw_at(i)) for i in range(min(len(r), 30))]
+        result["raw_nats_hop"] = raw_hop(url, args.seconds, sizes)
+        print(json.dumps(result["raw_nats_hop"]), file=sys.stderr)
     finally:
         stop(procs)
         cluster.stop()
@@ -193,6 +237,8 @@ def main() -> int:
     c = result["cluster"]["cpu_pct"]
     print(f"cluster CPU: origin {c['origin']}%, NATS nodes together {c['nats_nodes']}%; "
           f"load average {result['cluster']['loadavg_1m']}")
+    raw = result["raw_nats_hop"]
+    print(f"bare nats-py pub -> sub across two nodes, same sizes at 30/s: p50 {raw['p50_ms']} ms, p99 {raw['p99_ms']} ms")
     if args.json:
         args.json.write_text(json.dumps(result, indent=2))
     return 0
