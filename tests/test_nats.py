@@ -142,17 +142,19 @@ def test_server_decoding_runs_once_at_the_origin(nats_cluster, procs, tmp_path, 
 
 # ---- faults ---------------------------------------------------------------------------------
 def test_sigkill_one_nats_node_stream_continues_at_both_edges(nats_cluster, procs, tmp_path, tiny_rec):
-    origin, e1, e2 = procs(origin_args(nats_cluster, tmp_path, "--recording", str(tiny_rec)),
-                           edge_args(nats_cluster, tmp_path, "e1"), edge_args(nats_cluster, tmp_path, "e2"))
+    # The origin and edge 1 are given node 1 only (they learn the others from the cluster, as
+    # NATS clients do); edge 2 all three. Node 1 dies: the origin and edge 1 must reconnect.
+    node = 0
+    only = nats_cluster.url(nodes=[node])
+    origin, e1, e2 = procs(("--nats", only, "--no-demo", "--data-dir", str(tmp_path / "origin"), "--recording", str(tiny_rec)),
+                           ("--nats", only, "--edge", "--edge-name", "e1", "--data-dir", str(tmp_path / "e1")),
+                           edge_args(nats_cluster, tmp_path, "e2"))
     for srv in (e1, e2):
         wait_for(lambda: stream_listed(srv, "tiny"), what="stream listed")
     viewers = [FailoverViewer([f"{srv.ws}/ws/tiny"]) for srv in (e1, e2)]
     for v in viewers:
         v.start()
     wait_for(lambda: all(len(v.frames()) > 20 for v in viewers), what="frames at both edges")
-    # kill the node the origin publishes through: every record after it must find another way
-    server = http_json(f"{origin.http}/api/cluster")[1]["self"]["nats"]["server"]
-    node = next(i for i, p in enumerate(nats_cluster.client_ports) if server.endswith(f":{p}"))
     t_kill = time.monotonic()
     nats_cluster.kill(node)
     try:
@@ -165,8 +167,9 @@ def test_sigkill_one_nats_node_stream_continues_at_both_edges(nats_cluster, proc
             assert not v.disconnects, "viewers must keep their connection through a NATS node failure"
         print(f"\nNATS node n{node + 1} SIGKILLed: frames lost per edge viewer {lost} (GOP {GOP})")
         assert max(lost) <= 2 * GOP, f"lost {lost} frames (target: at most one GOP of {GOP})"
-        st, o = http_json(f"{origin.http}/api/cluster")
-        assert o["self"]["nats"]["reconnects"] >= 1
+        for srv in (origin, e1):
+            st, o = http_json(f"{srv.http}/api/cluster")
+            assert o["self"]["nats"]["reconnects"] >= 1 and o["self"]["nats"]["connected"]
     finally:
         for v in viewers:
             v.stop()
@@ -263,3 +266,19 @@ def test_bad_nats_credentials_or_unreachable_nats_fail_fast(nats_cluster, tmp_pa
     assert secs < 15
     code, err, _ = serve("--edge")
     assert code == 1 and "--edge needs --nats" in err, err
+
+
+def test_cluster_settings_are_checked(tmp_path):
+    from server.cluster.link import parse_servers, redact
+    from server.config import ConfigError, ServerConfig
+
+    assert parse_servers("nats://a:1, 127.0.0.1:2") == ["nats://a:1", "nats://127.0.0.1:2"]
+    assert redact("nats://u:secret@h:1") == "nats://u:***@h:1"
+    with pytest.raises(ValueError, match="expected nats://"):
+        parse_servers("http://h:1")
+    with pytest.raises(ConfigError, match="no port|expected nats://"):
+        ServerConfig(data_dir=tmp_path, nats=["nats://h"]).validate()
+    with pytest.raises(ConfigError, match="no sources of its own"):
+        ServerConfig(data_dir=tmp_path, nats=["nats://h:1"], edge=True, recordings=[tmp_path / "a.t360"]).validate()
+    edge = ServerConfig(data_dir=tmp_path, nats=["nats://h:1"], edge=True, ingest_token="t").validate()
+    assert not edge.demo and not edge.ingest_enabled  # edges relay; producers push to the origin
