@@ -167,7 +167,7 @@ class NatsLink:
         deadline = asyncio.get_running_loop().time() + JS_READY_S
         while True:
             try:
-                await self._ensure_once(float(cfg.nats_replay_s), replicas)
+                await self._ensure_once(float(cfg.nats_replay_s), replicas, update=not cfg.edge)
                 self.replicas = replicas
                 return
             except NoRespondersError:
@@ -186,14 +186,14 @@ class NatsLink:
                     continue
                 raise ClusterError(f"NATS JetStream refused the {JS_STREAM} stream or buckets: {e}") from None
 
-    async def _ensure_once(self, age: float, replicas: int) -> None:
+    async def _ensure_once(self, age: float, replicas: int, update: bool) -> None:
         from nats.js.api import KeyValueConfig, StorageType, StreamConfig
         from nats.js.errors import APIError
 
         sc = StreamConfig(name=JS_STREAM, subjects=["t360.s.>", "t360.d.>"], storage=StorageType.MEMORY,
                           max_age=age, num_replicas=replicas, allow_direct=True,
                           max_msg_size=self.max_payload, duplicate_window=min(age, 120.0))
-        await self._add_or_update(sc)
+        await self._add_or_update(sc, update)
         for bucket in (KV_STREAMS, KV_EDGES):
             try:
                 await self.js.create_key_value(KeyValueConfig(
@@ -204,7 +204,7 @@ class NatsLink:
         self.kv_streams = await self.js.key_value(KV_STREAMS)
         self.kv_edges = await self.js.key_value(KV_EDGES)
 
-    async def _add_or_update(self, sc) -> None:
+    async def _add_or_update(self, sc, update: bool) -> None:
         from nats.js.errors import APIError
 
         try:
@@ -212,7 +212,8 @@ class NatsLink:
         except APIError as e:
             if "already in use" not in str(e):
                 raise
-            await self.js.update_stream(sc)  # another version's settings: take ours
+            if update:  # the origin's settings (replay window, replicas) win; edges take what is there
+                await self.js.update_stream(sc)
 
     async def put_json(self, kv, key: str, value: dict) -> None:
         await kv.put(key, json.dumps(value, separators=(",", ":")).encode())
