@@ -138,6 +138,19 @@ def test_server_decoding_runs_once_at_the_origin(nats_cluster, procs, tmp_path, 
         assert es["server_decoder"]["feed"]["applied"] > 0
     d1.close()
     d2.close()
+    # WebRTC at an edge: the same hub, the same records (data channel, aiortc on loopback)
+    from viewer_py.transport.webrtc_client import iter_webrtc_records
+
+    ws = open_viewer(f"{e1.ws}/ws/tiny")
+    it = iter_webrtc_records(e1.http, "tiny", max_records=15, timeout=30)
+    try:
+        rtc = list(it)
+    finally:
+        it.close()
+    got_ws = recv_n(ws, 60)
+    ws.close()
+    assert rtc[0] == got_ws[0]  # the same header
+    assert is_key(rtc[1]) and set(frames_of(rtc)) & set(frames_of(got_ws)), "WebRTC records differ from the WebSocket's"
 
 
 # ---- faults ---------------------------------------------------------------------------------
