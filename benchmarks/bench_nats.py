@@ -3,7 +3,8 @@
 In one run, on the same demo (synthetic performer, default profile 4 x 512x512, 30 fps,
 HEVC QP 28, ~45 Mbit/s):
 
-1. **single**: ``tele360 serve`` (no NATS) with N viewers (one viewer process);
+1. **single**: ``tele360 serve`` (no NATS) with N viewers (one viewer process), then with
+   2 x N (two viewer processes: the cluster's whole audience);
 2. **cluster**: a 3-node NATS cluster (nats-server processes from deploy/nats/), an origin
    (``--nats``, the demo) and two edges (``--nats --edge``), N viewers on each edge (one
    viewer process per edge), at the same time.
@@ -85,22 +86,28 @@ def viewers(base: str, n: int, warmup: float, seconds: float) -> subprocess.Pope
 
 
 def measure(servers: dict[str, tuple[int, str | None]], extra_pids: dict[str, list[int]], n: int, warmup: float,
-            seconds: float) -> dict:
-    """``servers``: name -> (pid, base URL with viewers or None). Viewers on every server with a URL."""
-    kids = {name: viewers(base, n, warmup, seconds) for name, (pid, base) in servers.items() if base}
+            seconds: float, procs: int = 1) -> dict:
+    """``servers``: name -> (pid, base URL with viewers or None). ``n`` viewers on every server
+    with a URL, in ``procs`` viewer processes."""
+    kids = {name: [viewers(base, n // procs, warmup, seconds) for _ in range(procs)]
+            for name, (pid, base) in servers.items() if base}
     time.sleep(warmup)
     pids = {name: [pid] for name, (pid, _) in servers.items()} | extra_pids
     cpu0 = {k: sum(cpu_seconds(p) for p in v) for k, v in pids.items()}
-    kid0 = {k: cpu_seconds(c.pid) for k, c in kids.items()}
+    kid0 = {k: sum(cpu_seconds(c.pid) for c in cs) for k, cs in kids.items()}
     t0 = time.monotonic()
     time.sleep(seconds)
     dt = time.monotonic() - t0
     cpu = {k: round(100 * (sum(cpu_seconds(p) for p in v) - cpu0[k]) / dt, 1) for k, v in pids.items()}
-    kid_cpu = {k: round(100 * (cpu_seconds(c.pid) - kid0[k]) / dt, 1) for k, c in kids.items()}
+    kid_cpu = {k: round(100 * (sum(cpu_seconds(c.pid) for c in cs) - kid0[k]) / dt, 1) for k, cs in kids.items()}
     out = {"cpu_pct": cpu, "viewer_proc_cpu_pct": kid_cpu, "servers": {}}
     stats = {name: http_json(f"{base}/api/streams/demo/stats") for name, (pid, base) in servers.items() if base}
     for name, st in stats.items():
-        res = json.loads(kids[name].communicate(timeout=seconds + TAIL_S + 60)[0].strip().splitlines()[-1])
+        res = {"viewers": [], "lat_all": []}
+        for c in kids[name]:
+            part = json.loads(c.communicate(timeout=seconds + TAIL_S + 60)[0].strip().splitlines()[-1])
+            res["viewers"] += part["viewers"]
+            res["lat_all"] += part["lat_all"]
         fps = [v["fps"] for v in res["viewers"]]
         mbps = sum(v["mbps"] for v in res["viewers"])
         lat = st.get("server_latency_ms") or {}
@@ -191,6 +198,9 @@ def main() -> int:
         wait_stream(base)
         result["single"] = measure({"single": (proc.pid, base)}, {}, args.viewers, args.warmup, args.seconds)
         print(json.dumps(result["single"]), file=sys.stderr)
+        # the cluster's total audience (2 x N) on the one server, in 2 viewer processes as there
+        result["single_2n"] = measure({"single": (proc.pid, base)}, {}, 2 * args.viewers, args.warmup, args.seconds, 2)
+        print(json.dumps(result["single_2n"]), file=sys.stderr)
     finally:
         stop([proc])
 
@@ -231,7 +241,7 @@ def main() -> int:
             "client_latency_p50_ms", "client_latency_p99_ms"]
     print("| server | " + " | ".join(cols) + " |")
     print("|---|" + "---|" * len(cols))
-    for part in ("single", "cluster"):
+    for part in ("single", "single_2n", "cluster"):
         for name, r in result[part]["servers"].items():
             print(f"| {name} | " + " | ".join(str(r[c]) for c in cols) + " |")
     c = result["cluster"]["cpu_pct"]
