@@ -196,7 +196,7 @@ def test_sigkill_an_edge_viewers_fail_over_to_the_other(nats_cluster, procs, tmp
     for srv in (e1, e2):
         wait_for(lambda: stream_listed(srv, "tiny"), what="stream listed")
     # the page gets the edge list (its own first): what the failover viewers are given here
-    wait_for(lambda: f'"edges": ["{e1.http}", "{e2.http}"]' in http_json(f"{e1.http}/view/tiny")[1], timeout=5,
+    wait_for(lambda: f'"edges": ["{e1.http}", "{e2.http}"]' in http_json(f"{e1.http}/view/tiny")[1], timeout=10,
              what="the edge list in the page's config")
     viewers = [FailoverViewer([f"{e1.ws}/ws/tiny", f"{e2.ws}/ws/tiny"]) for _ in range(2)]
     for v in viewers:

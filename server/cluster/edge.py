@@ -40,6 +40,7 @@ from .link import (
 log = logging.getLogger("tele360.cluster")
 
 LINGER_S = 1.0  # keep a feed this long after its last viewer left
+LIST_KEYS_EVERY = 3  # refreshes: list the buckets' keys every 3 s, read the known ones every second
 
 
 class Feed:
@@ -332,9 +333,10 @@ class EdgeCluster:
             log.debug("decode demand failed: %s", e)
 
     # ---- stream list and viewer counts ----------------------------------------------------
-    async def sync_streams(self) -> None:
+    async def sync_streams(self, list_keys: bool = True) -> None:
         """The hub's streams = the bucket's streams (kept while they have viewers)."""
-        entries = await self.link.entries(self.link.kv_streams)
+        known = None if list_keys else list(self.streams_seen)
+        entries = await self.link.entries(self.link.kv_streams, known)
         self.streams_seen = entries
         now = time.time()
         cfg = self.app.state.config
@@ -366,15 +368,18 @@ class EdgeCluster:
                     self.hub.remove(sid)
 
     async def _refresher(self) -> None:
+        rounds = 0
         while True:
             await asyncio.sleep(REFRESH_S)
+            rounds += 1
+            list_keys = rounds % LIST_KEYS_EVERY == 0  # new streams and edges show up within that
             try:
-                await self.sync_streams()
+                await self.sync_streams(list_keys)
                 await self.link.put_json(self.link.kv_edges, self.edge_id, self.describe())
                 for sid, d in list(self.decoders.decoders.items()):
                     if d.fanout.viewers:
                         await self.ask_decode(sid)
-                self.edges_seen = await self.link.entries(self.link.kv_edges)
+                self.edges_seen = await self.link.entries(self.link.kv_edges, None if list_keys else list(self.edges_seen))
                 self._allow_sibling_origins()
             except Exception as e:  # noqa: BLE001 - NATS reconnecting: next round
                 log.debug("edge refresh failed: %s", e)

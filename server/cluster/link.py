@@ -218,14 +218,17 @@ class NatsLink:
     async def put_json(self, kv, key: str, value: dict) -> None:
         await kv.put(key, json.dumps(value, separators=(",", ":")).encode())
 
-    async def entries(self, kv) -> dict[str, dict]:
-        """Every live entry of a bucket ({key: value}); empty when the bucket is empty."""
+    async def entries(self, kv, keys: list[str] | None = None) -> dict[str, dict]:
+        """Live entries of a bucket ({key: value}). Listing the keys creates a consumer on the
+        servers; a caller polling every second passes the keys it knows and lists them only
+        now and then (``keys``)."""
         from nats.js.errors import KeyNotFoundError, NoKeysError
 
-        try:
-            keys = await kv.keys()
-        except NoKeysError:
-            return {}
+        if keys is None:
+            try:
+                keys = await kv.keys()
+            except NoKeysError:
+                return {}
         out = {}
         for k in keys:
             try:
