@@ -179,6 +179,8 @@ def test_sigkill_one_nats_node_stream_continues_at_both_edges(nats_cluster, proc
             lost.append(lost_frames(fr, 40))
             assert not v.disconnects, "viewers must keep their connection through a NATS node failure"
         print(f"\nNATS node n{node + 1} SIGKILLed: frames lost per edge viewer {lost} (GOP {GOP})")
+        # Target: one GOP. The bound is the gap (the reconnect: ~0.3 s, itself a GOP of this
+        # tiny 10-frame GOP at 30 fps) plus the rest of its GOP, so allow two here.
         assert max(lost) <= 2 * GOP, f"lost {lost} frames (target: at most one GOP of {GOP})"
         for srv in (origin, e1):
             st, o = http_json(f"{srv.http}/api/cluster")
