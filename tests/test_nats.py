@@ -12,7 +12,7 @@ import pytest
 
 from .nats_fixtures import FailoverViewer, NatsCluster
 from .server_fixtures import (
-    ROOT, ServerProcess, frame_index, http_json, is_key, kind, open_producer, open_viewer, recv_n,
+    ROOT, ServerProcess, close_of, fake_frame, fake_header, frame_index, http_json, is_key, kind, open_producer, open_viewer, recv_n,
     tiny_sequence, wait_for, write_tiny_recording,
 )
 
@@ -114,6 +114,34 @@ def test_edges_relay_byte_identical_records_and_late_join_starts_at_keyframe(nat
     wait_for(lambda: http_json(f"{e1.http}/api/cluster")[1]["self"]["feeds"] == {}, timeout=5,
              what="edge unsubscribed after its last viewer left")
     for ws in (prod, at_origin, v2):
+        ws.close()
+
+
+def test_records_over_a_megabyte_cross_and_over_the_nats_limit_are_refused(nats_cluster, procs, tmp_path):
+    """One record = one NATS message: the shipped config's 8 MB max_payload carries a record
+    over NATS's 1 MB default; the origin refuses at ingest what NATS could not carry."""
+    origin, edge = procs(origin_args(nats_cluster, tmp_path, "--insecure-local-ingest"),
+                         edge_args(nats_cluster, tmp_path, "e1"))
+    header = fake_header()
+    prod = open_producer(f"{origin.ws}/ingest/big", token=None)
+    prod.send(header.to_bytes())
+    wait_for(lambda: stream_listed(edge, "big"), what="stream listed")
+    v = open_viewer(f"{edge.ws}/ws/big")
+    time.sleep(0.3)
+    big = [fake_frame(0, au_bytes=900_000), fake_frame(1, au_bytes=700_000)]  # 1.8 and 1.4 MB
+    for r in big:
+        prod.send(r)
+    got = recv_n(v, 3, timeout=15)
+    assert got[0] == header.to_bytes() and got[1:] == big
+    prod.send(fake_frame(2, au_bytes=4_500_000))  # 9 MB: over the 8 MB NATS payload
+    code, reason = close_of(prod)  # as any record over a server's limit: 1009 and why
+    assert code == 1009 and "exceeds" in reason, (code, reason)
+    p2 = open_producer(f"{origin.ws}/ingest/big", token=None)  # the stream and its viewer stay
+    p2.send(header.to_bytes())
+    key = fake_frame(10)  # (after a reconnect viewers resume at a keyframe)
+    p2.send(key)
+    assert recv_n(v, 1, timeout=15)[0] == key
+    for ws in (p2, v):
         ws.close()
 
 

@@ -155,7 +155,7 @@ class OriginPublisher:
         cfg = self.app.state.config
         limit = self.link.max_payload - ENVELOPE_SIZE - HEADER_ROOM
         if cfg.max_record_bytes > limit:
-            # Producers are refused larger records at ingest (RecordTooLarge), with a reason.
+            # Larger records are refused at ingest (close 1009 with the sizes), never half-published.
             log.info("ingest record limit lowered to the NATS payload limit",
                      extra={"kv": {"max_record_bytes": limit, "nats_max_payload": self.link.max_payload}})
             cfg.max_record_bytes = limit
