@@ -32,6 +32,30 @@ def tiny_rec(tmp_path_factory):
     return write_tiny_recording(tmp_path_factory.mktemp("rec") / "tiny.t360", frames=40, gop=GOP)
 
 
+@pytest.fixture(scope="module")
+def looping(nats_cluster, tiny_rec, tmp_path_factory):
+    """Origin (a looping tiny recording) and two edges, shared by the tests below in file
+    order (the last one kills edge 1). The origin and edge 1 are given node 1 only (they
+    learn the other nodes from the cluster, as NATS clients do); edge 2 all three."""
+    d = tmp_path_factory.mktemp("looping")
+    only = nats_cluster.url(nodes=[0])
+    args = [("--nats", only, "--no-demo", "--data-dir", str(d / "origin"), "--recording", str(tiny_rec)),
+            ("--nats", only, "--edge", "--edge-name", "e1", "--data-dir", str(d / "e1")),
+            ("--nats", nats_cluster.url(), "--edge", "--edge-name", "e2", "--data-dir", str(d / "e2"))]
+    with ThreadPoolExecutor(3) as ex:
+        futures = [ex.submit(ServerProcess, *a) for a in args]
+    started = [f.result() for f in futures if f.exception() is None]
+    try:
+        if len(started) < 3:
+            raise next(f.exception() for f in futures if f.exception() is not None)
+        for srv in started[1:]:
+            wait_for(lambda: stream_listed(srv, "tiny"), what="stream listed")
+        yield started
+    finally:
+        for p in started:
+            p.kill()
+
+
 @pytest.fixture
 def procs():
     started: list[ServerProcess] = []
@@ -115,13 +139,12 @@ def test_edges_relay_byte_identical_records_and_late_join_starts_at_keyframe(nat
              what="edge unsubscribed after its last viewer left")
     for ws in (prod, at_origin, v2):
         ws.close()
+    records_over_a_megabyte(origin, e2)
 
 
-def test_records_over_a_megabyte_cross_and_over_the_nats_limit_are_refused(nats_cluster, procs, tmp_path):
-    """One record = one NATS message: the shipped config's 8 MB max_payload carries a record
+def records_over_a_megabyte(origin, edge):
+    """One record = one NATS message: the shipped config's 8 MB max_payload carries records
     over NATS's 1 MB default; the origin refuses at ingest what NATS could not carry."""
-    origin, edge = procs(origin_args(nats_cluster, tmp_path, "--insecure-local-ingest"),
-                         edge_args(nats_cluster, tmp_path, "e1"))
     header = fake_header()
     prod = open_producer(f"{origin.ws}/ingest/big", token=None)
     prod.send(header.to_bytes())
@@ -145,11 +168,8 @@ def test_records_over_a_megabyte_cross_and_over_the_nats_limit_are_refused(nats_
         ws.close()
 
 
-def test_server_decoding_runs_once_at_the_origin(nats_cluster, procs, tmp_path, tiny_rec):
-    origin, e1, e2 = procs(origin_args(nats_cluster, tmp_path, "--recording", str(tiny_rec)),
-                           edge_args(nats_cluster, tmp_path, "e1"), edge_args(nats_cluster, tmp_path, "e2"))
-    for srv in (e1, e2):
-        wait_for(lambda: stream_listed(srv, "tiny"), what="stream listed")
+def test_server_decoding_runs_once_at_the_origin(looping):
+    origin, e1, e2 = looping
     d1, d2 = open_viewer(f"{e1.ws}/ws/tiny?decoded=1"), open_viewer(f"{e2.ws}/ws/tiny?decoded=1")
     m1, m2 = recv_n(d1, 25, timeout=30), recv_n(d2, 25, timeout=30)
     for m in (m1, m2):
@@ -182,16 +202,9 @@ def test_server_decoding_runs_once_at_the_origin(nats_cluster, procs, tmp_path, 
 
 
 # ---- faults ---------------------------------------------------------------------------------
-def test_sigkill_one_nats_node_stream_continues_at_both_edges(nats_cluster, procs, tmp_path, tiny_rec):
-    # The origin and edge 1 are given node 1 only (they learn the others from the cluster, as
-    # NATS clients do); edge 2 all three. Node 1 dies: the origin and edge 1 must reconnect.
-    node = 0
-    only = nats_cluster.url(nodes=[node])
-    origin, e1, e2 = procs(("--nats", only, "--no-demo", "--data-dir", str(tmp_path / "origin"), "--recording", str(tiny_rec)),
-                           ("--nats", only, "--edge", "--edge-name", "e1", "--data-dir", str(tmp_path / "e1")),
-                           edge_args(nats_cluster, tmp_path, "e2"))
-    for srv in (e1, e2):
-        wait_for(lambda: stream_listed(srv, "tiny"), what="stream listed")
+def test_sigkill_one_nats_node_stream_continues_at_both_edges(nats_cluster, looping):
+    origin, e1, e2 = looping
+    node = 0  # the one the origin and edge 1 were given: both must reconnect elsewhere
     viewers = [FailoverViewer([f"{srv.ws}/ws/tiny"]) for srv in (e1, e2)]
     for v in viewers:
         v.start()
@@ -220,11 +233,8 @@ def test_sigkill_one_nats_node_stream_continues_at_both_edges(nats_cluster, proc
         nats_cluster.wait_ready()
 
 
-def test_sigkill_an_edge_viewers_fail_over_to_the_other(nats_cluster, procs, tmp_path, tiny_rec):
-    origin, e1, e2 = procs(origin_args(nats_cluster, tmp_path, "--recording", str(tiny_rec)),
-                           edge_args(nats_cluster, tmp_path, "e1"), edge_args(nats_cluster, tmp_path, "e2"))
-    for srv in (e1, e2):
-        wait_for(lambda: stream_listed(srv, "tiny"), what="stream listed")
+def test_sigkill_an_edge_viewers_fail_over_to_the_other(looping):
+    origin, e1, e2 = looping  # (the last test of the shared servers: edge 1 dies here)
     # the page gets the edge list (its own first): what the failover viewers are given here
     wait_for(lambda: f'"edges": ["{e1.http}", "{e2.http}"]' in http_json(f"{e1.http}/view/tiny")[1], timeout=10,
              what="the edge list in the page's config")
