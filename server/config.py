@@ -154,6 +154,8 @@ class ServerConfig:
         if self.edge:
             if self.recordings:
                 raise ConfigError("an edge has no sources of its own: serve --recording on the origin")
+            if self.ingest is True:
+                raise ConfigError("an edge takes no producers (--ingest): producers push to the origin")
             self.demo = False  # the origin serves the demo; edges relay it
             self.ingest = False  # producers push to the origin
         if self.nats:

@@ -333,5 +333,7 @@ def test_cluster_settings_are_checked(tmp_path):
         ServerConfig(data_dir=tmp_path, nats=["nats://h"]).validate()
     with pytest.raises(ConfigError, match="no sources of its own"):
         ServerConfig(data_dir=tmp_path, nats=["nats://h:1"], edge=True, recordings=[tmp_path / "a.t360"]).validate()
+    with pytest.raises(ConfigError, match="no producers"):
+        ServerConfig(data_dir=tmp_path, nats=["nats://h:1"], edge=True, ingest=True, ingest_token="t").validate()
     edge = ServerConfig(data_dir=tmp_path, nats=["nats://h:1"], edge=True, ingest_token="t").validate()
     assert not edge.demo and not edge.ingest_enabled  # edges relay; producers push to the origin
