@@ -17,6 +17,8 @@ if [ "$WITH_TESTS" = "--tests" ]; then
   command -v chromium >/dev/null || need_apt+=(chromium)
   command -v ip >/dev/null || need_apt+=(iproute2)
   command -v npm >/dev/null || need_apt+=(nodejs npm)
+  # the NATS cluster tests (tests/test_nats.py) start nats-server processes (Debian 2.9, JetStream)
+  command -v nats-server >/dev/null || need_apt+=(nats-server)
 fi
 if [ ${#need_apt[@]} -gt 0 ]; then
   SUDO=""; [ "$(id -u)" = 0 ] || SUDO="sudo"

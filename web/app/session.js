@@ -56,7 +56,8 @@ export class StreamSession {
     if (cfg.transport === "webrtc") {
       return new WebRTCTransport({ offerUrl: cfg.webrtc_offer, stream: cfg.stream, decoded, onRecord, onState });
     }
-    return new WsTransport({ url: wsUrl(decoded ? cfg.ws_decoded : cfg.ws), onRecord, onState });
+    // on an edge server the page lists the other edges: the transport fails over along them
+    return new WsTransport({ url: wsUrl(decoded ? cfg.ws_decoded : cfg.ws), onRecord, onState, alternates: cfg.edges || [] });
   }
 
   onTransportState(s, info) {
