@@ -160,6 +160,12 @@ def record_cases() -> list[tuple[str, bytes]]:
         ("header-fps", _reenvelope(KIND_HEADER, json.dumps({**bad_json, "fps": 0}).encode())),
         ("header-range-mode", _reenvelope(KIND_HEADER, json.dumps({**bad_json, "range_mode": "x"}).encode())),
         ("header-unknown-key", _reenvelope(KIND_HEADER, json.dumps({**bad_json, "future": [1, 2]}).encode())),
+        *[(f"header-field-{k}", _reenvelope(KIND_HEADER, json.dumps({**bad_json, k: v}).encode())) for k, v in (
+            ("gop", 2 ** 64), ("fps", 1e-300), ("profile", "x" * 100), ("extra", [1]), ("extra", "x"),
+            ("codec_strings", {"msb": 5}), ("fold", 1), ("lsb_qp", 99), ("format_version", "1"),
+            ("extra", {"deep": [[[[[[[[[[[[[[[[[[0]]]]]]]]]]]]]]]]]]}))],
+        ("header-huge-number", _reenvelope(KIND_HEADER, json.dumps(bad_json).encode()[:-1] + b', "extra": {"n": 1' + b"0" * 400 + b"}}")),
+        ("frame-reserved", _reenvelope(KIND_FRAME, _patch(fp, 18, "<H", 3))),
         ("frame-short", _reenvelope(KIND_FRAME, fp[:40])),
         ("frame-views-0", _reenvelope(KIND_FRAME, _patch(fp, 16, "<H", 0))),
         ("frame-views-65", _reenvelope(KIND_FRAME, _patch(fp, 16, "<H", 65))),

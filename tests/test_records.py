@@ -1,4 +1,5 @@
 """Records: round trip, and every kind of damage gives a clear typed error."""
+import json
 import struct
 import zlib
 
@@ -90,7 +91,7 @@ def test_malformed_frame_payloads(payload, match):
 @pytest.mark.parametrize("d, err, match", [
     (b"not json", MalformedRecord, "JSON"),
     (b'{"codec": "hevc"}', MalformedRecord, "not a tele360 header"),
-    (b'{"format": "tele360", "codec": "mpeg2", "views": 1, "tile_width": 8, "tile_height": 8, "fps": 30}', MalformedRecord, "unknown codec"),
+    (b'{"format": "tele360", "codec": "mpeg2", "views": 1, "tile_width": 8, "tile_height": 8, "fps": 30}', MalformedRecord, "codec must be one of"),
     (b'{"format": "tele360", "codec": "vp9", "views": -1, "tile_width": 8, "tile_height": 8, "fps": 30}', MalformedRecord, "views"),
     (b'{"format": "tele360", "codec": "vp9", "views": 1, "tile_width": 8, "tile_height": 8, "fps": true}', MalformedRecord, "fps"),
     (b'{"format": "tele360", "codec": "vp9", "views": 1.5, "tile_width": 8, "tile_height": 8, "fps": 30}', MalformedRecord, "views"),
@@ -99,6 +100,61 @@ def test_malformed_frame_payloads(payload, match):
 def test_malformed_headers(d, err, match):
     with pytest.raises(err, match=match):
         parse_record(envelope(0x48, d))
+
+
+BASE_HEADER = {"format": "tele360", "codec": "vp9", "views": 1, "tile_width": 8, "tile_height": 8, "fps": 30}
+
+
+@pytest.mark.parametrize("patch, match", [
+    ({"gop": 2 ** 64}, "gop must be an integer in 1..1000"),
+    ({"fps": 1e-300}, "fps must be a number in"),
+    ({"profile": "x" * 100}, "profile must be a string of at most 64"),
+    ({"extra": [1, 2]}, "extra must be a JSON object"),
+    ({"extra": "text"}, "extra must be a JSON object"),
+    ({"codec_strings": {"msb": 5}}, "codec_strings must be an object"),
+    ({"fold": 1}, "fold must be true or false"),
+    ({"lsb_qp": 99}, "lsb_qp must be an integer in 0..63"),
+    ({"encoder": ["x"]}, "encoder must be a string"),
+    ({"format_version": "1"}, "format_version must be an integer"),
+    ({"tile_width": 4097}, "tile_width must be an integer in 1..4096"),
+])
+def test_every_header_field_is_type_and_range_checked(patch, match):
+    with pytest.raises(MalformedRecord, match=match):
+        parse_record(envelope(0x48, json.dumps({**BASE_HEADER, **patch}).encode()))
+
+
+def test_pathological_header_json_is_a_typed_error():
+    deep = b'{"format": "tele360", "codec": "vp9", "views": 1, "tile_width": 8, "tile_height": 8, "fps": 30, "extra": {"a": ' + b"[" * 5000 + b"]" * 5000 + b"}}"
+    with pytest.raises(MalformedRecord, match="nested deeper"):
+        parse_record(envelope(0x48, deep))
+    shallow_but_deep = json.dumps({**BASE_HEADER, "extra": {"a": [[[[[[[[[[[[[[[[[[1]]]]]]]]]]]]]]]]]]}}).encode()
+    with pytest.raises(MalformedRecord, match="nested deeper"):
+        parse_record(envelope(0x48, shallow_but_deep))
+    huge_int = json.dumps(BASE_HEADER).encode()[:-1] + b', "extra": {"n": ' + b"9" * 5000 + b"}}"
+    with pytest.raises(MalformedRecord, match="finite double"):
+        parse_record(envelope(0x48, huge_int))
+    with pytest.raises(MalformedRecord, match="exceeds 65536"):
+        parse_record(envelope(0x48, json.dumps({**BASE_HEADER, "extra": {"p": "x" * 70000}}).encode()))
+
+
+def test_frame_reserved_field_must_be_zero():
+    payload = struct.pack("<IIdHH8f", 1, 0, 0.0, 1, 3, *RANGES.as_array()) + b"\x00" * 36 + struct.pack("<II", 0, 0)
+    with pytest.raises(MalformedRecord, match="reserved field is 3"):
+        parse_record(envelope(KIND_FRAME, payload))
+
+
+def test_decoded_mask_must_fit_the_stream_exactly():
+    from viewer_py.format.records import DecodedRecord
+
+    cams = np.zeros((1, 9), np.float32)
+    ok = DecodedRecord(1, 0.0, True, RANGES, cams, 2, bytes([0b11]), b"\x00" * 34)
+    assert ok.mask(1, 1, 8).sum() == 2
+    long_mask = DecodedRecord(1, 0.0, True, RANGES, cams, 2, bytes([0b11, 0]), b"\x00" * 34)
+    with pytest.raises(MalformedRecord, match="mask of 2 bytes, the stream needs 1"):
+        long_mask.mask(1, 1, 8)
+    padding = DecodedRecord(1, 0.0, True, RANGES, cams, 2, bytes([0b1000_0001]), b"\x00" * 34)
+    with pytest.raises(MalformedRecord, match="beyond"):
+        padding.mask(1, 1, 7)  # 7 pixels: bit 7 is padding
 
 
 @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])

@@ -29,6 +29,7 @@ Header payload: UTF-8 JSON (see StreamHeader). Frame payload::
 from __future__ import annotations
 
 import json
+import math
 import struct
 import zlib
 from dataclasses import asdict, dataclass, field
@@ -77,6 +78,107 @@ class MalformedRecord(RecordError):
     """The envelope is sound but the payload does not parse (bad JSON, wrong lengths...)."""
 
 
+MAX_GOP = 1000  # frames between keyframes (33 s at 30 fps)
+MAX_HEADER_PAYLOAD = 64 * 1024  # a header is a few hundred bytes of JSON
+MAX_JSON_DEPTH = 16  # nesting of objects/arrays in a header (inside "extra", say)
+
+# One row per header field: (kind, *limits). web/transport/records.js holds the same table
+# (HEADER_FIELDS); a new field is one line in each. Kinds: "int" lo hi, "num" lo hi,
+# "enum" choices, "str" max length, "bool", "strmap" max entries max value length, "object".
+HEADER_REQUIRED = ("codec", "views", "tile_width", "tile_height", "fps")
+HEADER_FIELDS: dict[str, tuple] = {
+    "codec": ("enum", ("hevc", "vp9", "av1")),
+    "views": ("int", 1, MAX_VIEWS),
+    "tile_width": ("int", 1, 4096),
+    "tile_height": ("int", 1, 4096),
+    "fps": ("num", 0.1, 240),
+    "gop": ("int", 1, MAX_GOP),
+    "fold": ("bool",),
+    "range_mode": ("enum", ("keyframe", "frame")),
+    "lsb_qp": ("int", 0, 63),
+    "encoder": ("str", 64),
+    "msb_pix_fmt": ("str", 32),
+    "lsb_pix_fmt": ("str", 32),
+    "codec_strings": ("strmap", 16, 128),
+    "profile": ("str", 64),
+    "extra": ("object",),
+}
+
+
+def check_field(name: str, v, spec: tuple):
+    """``v`` checked against one HEADER_FIELDS row; returns it (JSON 4.0 becomes 4, as in
+    the browser, where they are the same number). Raises MalformedRecord."""
+    kind = spec[0]
+
+    def bad(what: str):
+        shown = repr(v)
+        raise MalformedRecord(f"stream header: {name} must be {what}, got {shown[:60] + '...' if len(shown) > 60 else shown}")
+
+    is_num = isinstance(v, (int, float)) and not isinstance(v, bool)
+    if kind == "int":
+        if is_num and isinstance(v, float) and v.is_integer():
+            v = int(v)
+        if not is_num or not isinstance(v, int) or not spec[1] <= v <= spec[2]:
+            bad(f"an integer in {spec[1]}..{spec[2]}")
+    elif kind == "num":
+        if not is_num or not spec[1] <= v <= spec[2]:
+            bad(f"a number in [{spec[1]}, {spec[2]}]")
+    elif kind == "enum":
+        if v not in spec[1] or not isinstance(v, str):
+            bad("one of " + ", ".join(spec[1]))
+    elif kind == "str":
+        if not isinstance(v, str) or len(v) > spec[1]:
+            bad(f"a string of at most {spec[1]} characters")
+    elif kind == "bool":
+        if not isinstance(v, bool):
+            bad("true or false")
+    elif kind == "strmap":
+        if (not isinstance(v, dict) or len(v) > spec[1]
+                or not all(isinstance(k, str) and isinstance(x, str) and len(k) <= spec[2] and len(x) <= spec[2]
+                           for k, x in v.items())):
+            bad(f"an object of at most {spec[1]} string values of at most {spec[2]} characters")
+    elif kind == "object":
+        if not isinstance(v, dict):
+            bad("a JSON object")
+    return v
+
+
+def _check_json_shape(v, depth: int = 0) -> None:
+    """Nesting and numbers the browser reads alike: depth <= MAX_JSON_DEPTH, and every number
+    a finite double (JSON.parse turns 1e999 into Infinity; Python would make a huge int)."""
+    if depth > MAX_JSON_DEPTH:
+        raise MalformedRecord(f"stream header: JSON nested deeper than {MAX_JSON_DEPTH} levels")
+    if isinstance(v, dict):
+        for x in v.values():
+            _check_json_shape(x, depth + 1)
+    elif isinstance(v, list):
+        for x in v:
+            _check_json_shape(x, depth + 1)
+    elif isinstance(v, (int, float)) and not isinstance(v, bool):
+        try:
+            ok = math.isfinite(float(v))
+        except OverflowError:
+            ok = False
+        if not ok:
+            raise MalformedRecord("stream header: a number is not a finite double")
+
+
+def parse_header_json(payload: bytes) -> "StreamHeader":
+    """A header record's payload (UTF-8 JSON) -> StreamHeader. Raises RecordError only."""
+    if len(payload) > MAX_HEADER_PAYLOAD:
+        raise MalformedRecord(f"stream header of {len(payload)} bytes exceeds {MAX_HEADER_PAYLOAD} bytes")
+    try:
+        d = json.loads(payload.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise MalformedRecord(f"stream header is not valid UTF-8 JSON: {e}") from e
+    except RecursionError as e:
+        raise MalformedRecord(f"stream header: JSON nested deeper than {MAX_JSON_DEPTH} levels") from e
+    except ValueError as e:  # an integer of thousands of digits (Python's int limit)
+        raise MalformedRecord("stream header: a number is not a finite double") from e
+    _check_json_shape(d)
+    return StreamHeader.from_json(d)
+
+
 @dataclass
 class StreamHeader:
     """Everything a viewer needs before the first frame. Repeated where viewers may join."""
@@ -107,37 +209,25 @@ class StreamHeader:
     def from_json(cls, d: dict) -> "StreamHeader":
         if not isinstance(d, dict) or d.get("format") != "tele360":
             raise MalformedRecord("stream header: not a tele360 header (missing 'format': 'tele360')")
-        known = {k: d[k] for k in cls.__dataclass_fields__ if k in d}
-        try:
-            h = cls(**known)
-        except TypeError as e:
-            raise MalformedRecord(f"stream header: {e}") from e
+        missing = [k for k in HEADER_REQUIRED if k not in d]
+        if missing:
+            raise MalformedRecord(f"stream header: missing required key {missing[0]!r}")
+        h = cls(**{k: d[k] for k in cls.__dataclass_fields__ if k in d})
         h.check()
         return h
 
     def check(self) -> None:
-        def bad(msg):
-            raise MalformedRecord(f"stream header: {msg}")
-
-        if self.format_version != FORMAT_VERSION:
-            raise UnsupportedVersion(f"stream header: format version {self.format_version}, this reader knows {FORMAT_VERSION}")
-        if self.codec not in ("hevc", "vp9", "av1"):
-            bad(f"unknown codec {self.codec!r} (expected hevc, vp9 or av1)")
-        for name in ("views", "tile_width", "tile_height", "gop"):
-            v = getattr(self, name)
-            if isinstance(v, float) and v.is_integer():  # JSON 4.0 == 4, as in web/transport/records.js
-                v = int(v)
-                setattr(self, name, v)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                bad(f"{name} must be a positive integer, got {v!r}")
-        if self.views > MAX_VIEWS:
-            bad(f"views {self.views} exceeds {MAX_VIEWS}")
-        if self.tile_width > 4096 or self.tile_height > 4096:
-            bad(f"tile size {self.tile_width}x{self.tile_height} exceeds 4096")
-        if isinstance(self.fps, bool) or not isinstance(self.fps, (int, float)) or not (0 < self.fps <= 240):
-            bad(f"fps must be in (0, 240], got {self.fps!r}")
-        if self.range_mode not in ("keyframe", "frame"):
-            bad(f"range_mode must be 'keyframe' or 'frame', got {self.range_mode!r}")
+        """Every field against HEADER_FIELDS (type and range); the same table as
+        web/transport/records.js. Raises MalformedRecord / UnsupportedVersion."""
+        v = self.format_version
+        if isinstance(v, float) and v.is_integer():
+            v = self.format_version = int(v)
+        if not isinstance(v, int) or isinstance(v, bool):
+            raise MalformedRecord(f"stream header: format_version must be an integer, got {v!r}")
+        if v != FORMAT_VERSION:
+            raise UnsupportedVersion(f"stream header: format version {v}, this reader knows {FORMAT_VERSION}")
+        for name, spec in HEADER_FIELDS.items():
+            setattr(self, name, check_field(name, getattr(self, name), spec))
 
     def to_bytes(self) -> bytes:
         return envelope(KIND_HEADER, json.dumps(self.to_json(), separators=(",", ":")).encode())
@@ -213,7 +303,18 @@ class DecodedRecord:
         return np.frombuffer(self.planes, np.uint8).reshape(DECODED_PLANES, self.count)
 
     def mask(self, views: int, height: int, width: int) -> np.ndarray:
-        bits = np.unpackbits(np.frombuffer(self.mask_bits, np.uint8), bitorder="little")[: views * height * width]
+        """The (views, height, width) mask. Raises MalformedRecord unless the bitset is
+        exactly ceil(views*height*width / 8) bytes with ``count`` bits set, none of them in
+        the padding (as web/decode/core.js and web/gpu/reassemble.js check): a longer mask
+        or a set padding bit would shift every later view and code."""
+        pixels = views * height * width
+        need = (pixels + 7) // 8
+        if len(self.mask_bits) != need:
+            raise MalformedRecord(f"decoded frame {self.frame_index}: mask of {len(self.mask_bits)} bytes, "
+                                  f"the stream needs {need}")
+        bits = np.unpackbits(np.frombuffer(self.mask_bits, np.uint8), bitorder="little")[:pixels]
+        if int(bits.sum()) != self.count:
+            raise MalformedRecord(f"decoded frame {self.frame_index}: mask bits beyond {views}x{height}x{width} are set")
         return bits.astype(bool).reshape(views, height, width)
 
 
@@ -278,11 +379,7 @@ def parse_record(buf: bytes | memoryview, max_payload: int = DEFAULT_MAX_PAYLOAD
     if zlib.crc32(payload) != crc:
         raise CorruptRecord("record checksum mismatch: the payload was damaged")
     if kind == KIND_HEADER:
-        try:
-            d = json.loads(payload.decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise MalformedRecord(f"stream header is not valid UTF-8 JSON: {e}") from e
-        return StreamHeader.from_json(d), end
+        return parse_header_json(payload), end
     if kind == KIND_DECODED:
         return parse_decoded_payload(payload), end
     return parse_frame_payload(payload), end
@@ -298,6 +395,8 @@ def _parse_frame_prefix(payload: bytes):
         raise MalformedRecord(f"frame {index}: view count {n} outside 1..{MAX_VIEWS}")
     if flags & ~FLAG_KEYFRAME:
         raise MalformedRecord(f"frame {index}: unknown flags 0x{flags:x}")
+    if reserved != 0:
+        raise MalformedRecord(f"frame {index}: reserved field is {reserved}, expected 0")
     off = FRAME_FIXED_SIZE
     cam_bytes = 36 * n
     if len(payload) < off + cam_bytes + 8:

@@ -149,35 +149,85 @@ const HEADER_DEFAULTS = {
   extra: {},
 };
 const HEADER_REQUIRED = ["codec", "views", "tile_width", "tile_height", "fps"];
+export const MAX_GOP = 1000;
+export const MAX_HEADER_PAYLOAD = 64 * 1024;
+export const MAX_JSON_DEPTH = 16;
+// One row per header field: [kind, ...limits], the same table as HEADER_FIELDS in
+// viewer_py/format/records.py (a new field is one line in each).
+export const HEADER_FIELDS = {
+  codec: ["enum", ["hevc", "vp9", "av1"]],
+  views: ["int", 1, MAX_VIEWS],
+  tile_width: ["int", 1, 4096],
+  tile_height: ["int", 1, 4096],
+  fps: ["num", 0.1, 240],
+  gop: ["int", 1, MAX_GOP],
+  fold: ["bool"],
+  range_mode: ["enum", ["keyframe", "frame"]],
+  lsb_qp: ["int", 0, 63],
+  encoder: ["str", 64],
+  msb_pix_fmt: ["str", 32],
+  lsb_pix_fmt: ["str", 32],
+  codec_strings: ["strmap", 16, 128],
+  profile: ["str", 64],
+  extra: ["object"],
+};
+
+const isObject = (v) => v !== null && typeof v === "object" && !Array.isArray(v);
+
+/** One HEADER_FIELDS row; throws MalformedRecord naming the field. */
+export function checkField(name, v, spec) {
+  const bad = (what) => {
+    let shown = JSON.stringify(v);
+    if (shown !== undefined && shown.length > 60) shown = shown.slice(0, 60) + "...";
+    throw new MalformedRecord(`stream header: ${name} must be ${what}, got ${shown}`);
+  };
+  const [kind, a, b] = spec;
+  if (kind === "int") {
+    if (typeof v !== "number" || !Number.isInteger(v) || v < a || v > b) bad(`an integer in ${a}..${b}`);
+  } else if (kind === "num") {
+    if (typeof v !== "number" || !(v >= a && v <= b)) bad(`a number in [${a}, ${b}]`);
+  } else if (kind === "enum") {
+    if (typeof v !== "string" || !a.includes(v)) bad(`one of ${a.join(", ")}`);
+  } else if (kind === "str") {
+    if (typeof v !== "string" || v.length > a) bad(`a string of at most ${a} characters`);
+  } else if (kind === "bool") {
+    if (typeof v !== "boolean") bad("true or false");
+  } else if (kind === "strmap") {
+    const ok = isObject(v) && Object.keys(v).length <= a &&
+      Object.entries(v).every(([k, x]) => typeof x === "string" && k.length <= b && x.length <= b);
+    if (!ok) bad(`an object of at most ${a} string values of at most ${b} characters`);
+  } else if (kind === "object") {
+    if (!isObject(v)) bad("a JSON object");
+  }
+  return v;
+}
+
+/** Nesting <= MAX_JSON_DEPTH and every number finite (as records.py's _check_json_shape). */
+function checkJsonShape(v, depth = 0) {
+  if (depth > MAX_JSON_DEPTH) throw new MalformedRecord(`stream header: JSON nested deeper than ${MAX_JSON_DEPTH} levels`);
+  if (v !== null && typeof v === "object") {
+    for (const x of Object.values(v)) checkJsonShape(x, depth + 1);
+  } else if (typeof v === "number" && !Number.isFinite(v)) {
+    throw new MalformedRecord("stream header: a number is not a finite double");
+  }
+}
 
 /** Validate a parsed header JSON object like StreamHeader.from_json + check(); returns a
  * new object with defaults filled in (unknown keys are kept but ignored). */
 export function checkHeader(d) {
-  const bad = (msg) => {
-    throw new MalformedRecord(`stream header: ${msg}`);
-  };
-  if (d === null || typeof d !== "object" || Array.isArray(d) || d.format !== "tele360") {
-    bad("not a tele360 header (missing 'format': 'tele360')");
+  if (!isObject(d) || d.format !== "tele360") {
+    throw new MalformedRecord("stream header: not a tele360 header (missing 'format': 'tele360')");
   }
-  for (const k of HEADER_REQUIRED) if (!(k in d)) bad(`missing required key '${k}'`);
+  for (const k of HEADER_REQUIRED) if (!(k in d)) throw new MalformedRecord(`stream header: missing required key '${k}'`);
+  checkJsonShape(d);
   const h = { ...HEADER_DEFAULTS, ...d };
+  if (typeof h.format_version !== "number" || !Number.isInteger(h.format_version)) {
+    throw new MalformedRecord(`stream header: format_version must be an integer, got ${JSON.stringify(h.format_version)}`);
+  }
   if (h.format_version !== FORMAT_VERSION) {
     throw new UnsupportedVersion(`stream header: format version ${h.format_version}, this reader knows ${FORMAT_VERSION}`);
   }
-  if (!["hevc", "vp9", "av1"].includes(h.codec)) bad(`unknown codec ${JSON.stringify(h.codec)} (expected hevc, vp9 or av1)`);
-  for (const name of ["views", "tile_width", "tile_height", "gop"]) {
-    const v = h[name];
-    if (typeof v !== "number" || !Number.isInteger(v) || v < 1) bad(`${name} must be a positive integer, got ${JSON.stringify(v)}`);
-  }
-  if (h.views > MAX_VIEWS) bad(`views ${h.views} exceeds ${MAX_VIEWS}`);
-  if (h.tile_width > 4096 || h.tile_height > 4096) bad(`tile size ${h.tile_width}x${h.tile_height} exceeds 4096`);
-  if (typeof h.fps !== "number" || !(h.fps > 0 && h.fps <= 240)) bad(`fps must be in (0, 240], got ${JSON.stringify(h.fps)}`);
-  if (h.range_mode !== "keyframe" && h.range_mode !== "frame") {
-    bad(`range_mode must be 'keyframe' or 'frame', got ${JSON.stringify(h.range_mode)}`);
-  }
-  if (typeof h.fold !== "boolean") h.fold = Boolean(h.fold);
-  if (h.codec_strings === null || typeof h.codec_strings !== "object") h.codec_strings = {};
-  if (h.extra === null || typeof h.extra !== "object") h.extra = {};
+  for (const [name, spec] of Object.entries(HEADER_FIELDS)) checkField(name, h[name], spec);
   return h;
 }
 
@@ -193,6 +243,8 @@ function parseFramePrefix(p) {
   const n = dv.getUint16(16, true);
   if (n < 1 || n > MAX_VIEWS) throw new MalformedRecord(`frame ${frameIndex}: view count ${n} outside 1..${MAX_VIEWS}`);
   if (flags & ~FLAG_KEYFRAME) throw new MalformedRecord(`frame ${frameIndex}: unknown flags 0x${(flags >>> 0).toString(16)}`);
+  const reserved = dv.getUint16(18, true);
+  if (reserved !== 0) throw new MalformedRecord(`frame ${frameIndex}: reserved field is ${reserved}, expected 0`);
   let off = FRAME_FIXED_SIZE;
   const camBytes = 36 * n;
   if (p.length < off + camBytes + 8) throw new MalformedRecord(`frame ${frameIndex}: payload too short for ${n} cameras`);
@@ -362,6 +414,9 @@ export function parseRecord(buf, { maxPayload = DEFAULT_MAX_PAYLOAD } = {}) {
   if (crc32(payload) !== crc) throw new CorruptRecord("record checksum mismatch: the payload was damaged");
   let record;
   if (kind === KIND_HEADER) {
+    if (payload.length > MAX_HEADER_PAYLOAD) {
+      throw new MalformedRecord(`stream header of ${payload.length} bytes exceeds ${MAX_HEADER_PAYLOAD} bytes`);
+    }
     let d;
     try {
       d = JSON.parse(new TextDecoder("utf-8", { fatal: true }).decode(payload));
