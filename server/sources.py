@@ -40,13 +40,13 @@ import numpy as np
 
 from viewer_py.format.recording import RecordingError, RecordingReader, RecordingWriter, index_path
 from viewer_py.format.records import (
-    ENVELOPE_SIZE, FLAG_KEYFRAME, FORMAT_VERSION, StreamHeader,
+    ENVELOPE_SIZE, FLAG_KEYFRAME, FORMAT_VERSION, RecordError, StreamHeader, retimestamp, verify_frame,
 )
 
-from viewer_py.transport.producer import retimestamp
-
+from .background import spawn
 from .config import ServerConfig, valid_name
 from .hub import Hub, Item, OutOfOrderRecord, Stream
+from .limits import LogLimiter
 
 log = logging.getLogger("tele360.server")
 
@@ -73,16 +73,29 @@ def frame_meta(data: bytes) -> FrameMeta:
 
 
 # ---- playback --------------------------------------------------------------------------
+MAX_DAMAGED_LISTED = 20  # damaged records listed in the API (all are counted)
+MAX_TASK_RESTARTS = 10  # a player task that fails this often stays failed
+
+
 class RecordingPlayer:
-    """Plays a recording file into a hub Stream at the header's frame rate."""
+    """Plays a recording file into a hub Stream at the header's frame rate.
+
+    File reads and record checks run in worker threads (``asyncio.to_thread``), never on the
+    event loop. Every stored record is verified (envelope, CRC, payload) before it is
+    re-stamped: a damaged record is skipped (viewers resume at the next keyframe), counted
+    and listed in :meth:`state`, and logged (rate-limited). ``reader`` may be shared with
+    other players of the same file (per-viewer cursors, server/playback.py): reads are
+    positional, and only the player that opened it closes it."""
 
     def __init__(self, stream_id: str, path: str | os.PathLike, *, source: str = "recording",
                  loop: bool = True, queue_frames: int = 90, start_paused: bool = False,
-                 max_payload: int | None = None):
+                 max_payload: int | None = None, reader: RecordingReader | None = None):
         kw = {"max_payload": max_payload} if max_payload else {}
-        self.reader = RecordingReader(path, **kw)
+        self.owns_reader = reader is None
+        self.reader = reader if reader is not None else RecordingReader(path, **kw)
         if len(self.reader) == 0:
-            self.reader.close()
+            if self.owns_reader:
+                self.reader.close()
             raise RecordingError(f"{path}: the recording holds no frame records")
         self.path = Path(path)
         self.header = self.reader.header
@@ -96,71 +109,126 @@ class RecordingPlayer:
         self.loops = 0
         self.published = 0
         self.first_publish_at: float | None = None  # time.monotonic()
+        self.damaged_count = 0
+        self.damaged: list[dict] = []  # the last MAX_DAMAGED_LISTED: {position, offset, error}
+        self.error: str | None = None  # the last failure of the playing task
+        self.restarts = 0
+        self.sessions = None  # per-viewer cursors (server/playback.py SessionRegistry), on shared players
         self._wake = asyncio.Event()
+        self._lock = asyncio.Lock()  # one read-and-publish at a time (the task, control actions)
         self._task: asyncio.Task | None = None
+        self._stopped = False
+        self._log = LogLimiter(log)
         self._indices = self.reader.frame_indices.astype(np.int64)
 
     # ---- control API ------------------------------------------------------------------
-    def control(self, action: str, frame: int | None = None) -> dict:
-        if action == "play":
-            if self.ended or self.pos >= len(self.reader):
-                self.pos, self.ended = 0, False
-                self.stream.restart_sequence()
-            self.playing = True
-        elif action == "pause":
-            self.playing = False
-        elif action == "step":
-            self.playing = False
-            self._advance()
-        elif action == "seek":
-            if frame is None:
-                raise ValueError("seek needs a frame index ('frame')")
-            self.seek(int(frame))
-        else:
-            raise ValueError(f"unknown action {action!r}: use play, pause, step or seek")
+    async def control(self, action: str, frame: int | None = None) -> dict:
+        async with self._lock:
+            if action == "play":
+                if self.ended or self.pos >= len(self.reader):
+                    self.pos, self.ended = 0, False
+                    self.stream.restart_sequence()
+                self.playing = True
+            elif action == "pause":
+                self.playing = False
+            elif action == "step":
+                self.playing = False
+                await self._advance()
+            elif action == "seek":
+                if frame is None:
+                    raise ValueError("seek needs a frame index ('frame')")
+                await self.seek(int(frame))
+            else:
+                raise ValueError(f"unknown action {action!r}: use play, pause, step or seek")
         self._wake.set()
         return self.state()
 
-    def seek(self, frame: int) -> None:
+    async def seek(self, frame: int) -> None:
         """Show ``frame`` (the last frame with index <= ``frame``): publish from the keyframe
-        at or before it up to it, then continue from there."""
+        at or before it up to it, then continue from there. (Caller holds the lock.) A GOP
+        longer than the stream's queue would overflow every viewer: the keyframe is shown."""
         at_or_before = np.nonzero(self._indices <= frame)[0]
         target = int(at_or_before[-1]) if len(at_or_before) else 0
         key = self.reader.keyframe_at_or_before(target)
+        if target - key + 1 > self.stream.queue_frames:
+            target = key
         self.stream.restart_sequence()
-        for p in range(key, target + 1):
-            self._publish(p)
+        for entry in await asyncio.to_thread(self._load, range(key, target + 1)):
+            self._publish(entry)
         self.pos = target + 1
         self.ended = False
 
     def state(self) -> dict:
         n = len(self.reader)
-        return {
-            "state": "ended" if self.ended else ("playing" if self.playing else "paused"),
+        if self.error is not None and self.restarts > MAX_TASK_RESTARTS:
+            state = "failed"
+        else:
+            state = "ended" if self.ended else ("playing" if self.playing else "paused")
+        d = {
+            "state": state,
             "position": self.shown, "frame_index": None if self.shown is None else int(self._indices[self.shown]),
             "frame_count": n, "first_frame": int(self._indices[0]), "last_frame": int(self._indices[-1]),
             "keyframes": int(len(self.reader.keyframe_positions)), "loop": self.loop, "loops": self.loops,
-            "fps": self.header.fps,
+            "fps": self.header.fps, "damaged_records": self.damaged_count,
         }
+        if self.damaged:
+            d["damaged"] = list(self.damaged)
+        if self.error is not None:
+            d["error"] = self.error
+            d["restarts"] = self.restarts
+        return d
 
     # ---- playing ----------------------------------------------------------------------
-    def _publish(self, position: int) -> Item:
-        data = retimestamp(self.reader.raw_at(position), time.time())
-        meta = frame_meta(data)
-        try:
-            item = self.stream.publish(data, meta)
-        except OutOfOrderRecord:
-            # A recording whose frame numbers start over (e.g. joined files): resync viewers.
-            self.stream.restart_sequence()
-            item = self.stream.publish(data, meta)
-        self.shown = position
-        self.published += 1
-        if self.first_publish_at is None:
-            self.first_publish_at = time.monotonic()
-        return item
+    def _load(self, positions) -> list[tuple[int, bytes | None, FrameMeta | Exception]]:
+        """Worker thread: read, verify and re-stamp the records at ``positions``."""
+        out = []
+        now = time.time()
+        for p in positions:
+            try:
+                raw = self.reader.raw_at(p)
+                rec = verify_frame(raw, self.reader.max_payload)
+                data = retimestamp(raw, now, verify=False)  # (verify_frame checked the CRC)
+                out.append((p, data, FrameMeta(rec.frame_index, rec.keyframe, now, rec.n_views)))
+            except (RecordError, OSError) as e:
+                out.append((p, None, e))
+        return out
 
-    def _advance(self) -> bool:
-        """Publish the next record (wrapping at the end when looping). False at the end."""
+    def _publish(self, entry) -> Item | None:
+        position, data, meta = entry
+        if data is not None:
+            try:
+                try:
+                    item = self.stream.publish(data, meta)
+                except OutOfOrderRecord:
+                    # A recording whose frame numbers start over (e.g. joined files): resync viewers.
+                    self.stream.restart_sequence()
+                    item = self.stream.publish(data, meta)
+            except ValueError as e:  # a view count other than the header's
+                meta = e
+            else:
+                self.shown = position
+                self.published += 1
+                if self.first_publish_at is None:
+                    self.first_publish_at = time.monotonic()
+                return item
+        self._damaged(position, meta)
+        return None
+
+    def _damaged(self, position: int, err: Exception) -> None:
+        """Skip a damaged record: count and list it, log it, and resume viewers at the next
+        keyframe (a P-frame after a missing one would decode to garbage)."""
+        self.damaged_count += 1
+        offset = int(self.reader.index[position]["offset"])
+        self.damaged.append({"position": position, "offset": offset, "error": f"{type(err).__name__}: {err}"})
+        del self.damaged[:-MAX_DAMAGED_LISTED]
+        self.stream.restart_sequence()
+        self._log(logging.WARNING, f"damaged:{self.path}", "recording: damaged record skipped", {
+            "stream": self.stream.id, "file": self.path.name, "position": position, "offset": offset,
+            "kind": type(err).__name__, "error": str(err), "damaged_records": self.damaged_count})
+
+    async def _advance(self) -> bool:
+        """Publish the next record (wrapping at the end when looping). False at the end.
+        (Caller holds the lock.)"""
         if self.pos >= len(self.reader):
             if not self.loop:
                 self.ended, self.playing = True, False
@@ -168,8 +236,10 @@ class RecordingPlayer:
             self.pos = 0
             self.loops += 1
             self.stream.restart_sequence()
-        self._publish(self.pos)
-        self.pos += 1
+        position = self.pos
+        self.pos += 1  # past it even if it turns out damaged
+        (entry,) = await asyncio.to_thread(self._load, (position,))
+        self._publish(entry)
         return True
 
     async def run(self) -> None:
@@ -189,24 +259,37 @@ class RecordingPlayer:
                     continue  # a control action came in: re-evaluate
                 except asyncio.TimeoutError:
                     pass
-            if not self._advance():
+            async with self._lock:
+                advanced = await self._advance()
+            if not advanced:
                 continue
             next_t += period
             if time.monotonic() - next_t > CATCH_UP_S:
                 next_t = time.monotonic()  # a long stall: start the schedule over instead of bursting
 
+    def _failed(self, exc: BaseException) -> None:
+        """The playing task died (spawn logged it): report it in the API and play on."""
+        self.error = f"{type(exc).__name__}: {exc}"
+        self.restarts += 1
+        if not self._stopped and self.restarts <= MAX_TASK_RESTARTS:
+            self.start()
+
     def start(self) -> asyncio.Task:
-        self._task = asyncio.get_running_loop().create_task(self.run(), name=f"player:{self.stream.id}")
+        self._task = spawn(self.run(), name=f"player:{self.stream.id}", on_error=self._failed)
         return self._task
 
     async def stop(self) -> None:
+        self._stopped = True
+        if self.sessions is not None:
+            await self.sessions.close_all()
         if self._task:
             self._task.cancel()
             try:
                 await self._task
             except (asyncio.CancelledError, Exception):  # noqa: BLE001
                 pass
-        self.reader.close()
+        if self.owns_reader:
+            self.reader.close()
 
 
 class Source:
@@ -245,6 +328,8 @@ class Source:
             d["error"] = self.error
         if self.player and self.player.first_publish_at is not None:
             d["first_frame_published_s"] = round(self.player.first_publish_at - self.t0, 3)
+        if self.player and self.player.error is not None:
+            d["playback_error"] = self.player.error
         return d
 
 
@@ -260,9 +345,11 @@ class RecordingSource(Source):
 
     async def start(self, hub: Hub) -> None:
         try:
-            player = RecordingPlayer(self.id, self.path, source="recording", loop=self.config.loop_recordings,
-                                     queue_frames=self.config.queue_frames, start_paused=self.start_paused,
-                                     max_payload=self.config.max_record_bytes)
+            # Opening may rebuild the index (a scan of the whole file): a worker thread.
+            player = await asyncio.to_thread(
+                RecordingPlayer, self.id, self.path, source="recording", loop=self.config.loop_recordings,
+                queue_frames=self.config.queue_frames, start_paused=self.start_paused,
+                max_payload=self.config.max_record_bytes)
         except Exception as e:
             self.state, self.error = "failed", str(e)
             log.error("recording source failed", extra={"kv": {"stream": self.id, "error": str(e)}})
@@ -399,7 +486,8 @@ class DemoSource(Source):
             path, info = await asyncio.to_thread(ensure_demo_recording, self.config, self._progress, self._cancel)
             self.progress = 1.0
             self.info.update(info)
-            player = RecordingPlayer(self.id, path, source="demo", loop=True, queue_frames=self.config.queue_frames)
+            player = await asyncio.to_thread(RecordingPlayer, self.id, path, source="demo", loop=True,
+                                             queue_frames=self.config.queue_frames)
         except EncodeCancelled as e:
             self.state, self.error = "failed", str(e)
             log.info("demo encode cancelled", extra={"kv": {"stream": self.id}})

@@ -126,18 +126,19 @@ class ServerThread:
         self.server.should_exit = True
         self.thread.join(10)
 
-    def get(self, path: str):
-        return http_json(self.http + path)
+    def get(self, path: str, headers: dict | None = None):
+        return http_json(self.http + path, headers=headers)
 
-    def post(self, path: str, body: dict):
-        return http_json(self.http + path, body)
+    def post(self, path: str, body: dict, headers: dict | None = None):
+        return http_json(self.http + path, body, headers=headers)
 
 
-def http_json(url: str, body: dict | None = None):
+def http_json(url: str, body: dict | None = None, headers: dict | None = None):
     """(status, parsed JSON or text)."""
     data = None if body is None else json.dumps(body).encode()
-    req = urllib.request.Request(url, data=data, headers={"Content-Type": "application/json"} if data else {},
-                                 method="POST" if data is not None else "GET")
+    h = {"Content-Type": "application/json"} if data else {}
+    h.update(headers or {})
+    req = urllib.request.Request(url, data=data, headers=h, method="POST" if data is not None else "GET")
     opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))
     try:
         with opener.open(req, timeout=10) as r:

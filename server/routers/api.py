@@ -122,7 +122,7 @@ async def control(request: Request, stream_id: str, body: Control):
     if s.controls is None:
         raise HTTPException(409, f"stream {stream_id} is live ({s.source}): it has no playback controls")
     try:
-        state = s.controls.control(body.action, body.frame)
+        state = await s.controls.control(body.action, body.frame)
     except ValueError as e:
         raise HTTPException(400, str(e)) from e
     log.info("playback control", extra={"kv": {"stream": stream_id, "action": body.action, "frame": body.frame,

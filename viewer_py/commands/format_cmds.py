@@ -133,11 +133,28 @@ def cmd_decode(args) -> int:
 def recording_summary(path) -> dict:
     from ..format.recording import RecordingReader
 
+    from ..format.records import RecordError
+
     with RecordingReader(path) as r:
         h = r.header
-        lens = np.array([[len(rec.msb), len(rec.lsb)] for rec in r], dtype=np.int64).reshape(-1, 2)
-        frames = [{"frame_index": int(row["frame_index"]), "keyframe": bool(row["flags"] & 1),
-                   "offset": int(row["offset"]), "bytes": int(row["length"])} for row in r.index]
+        sizes, frames = [], []
+        # The scan (no index, or a stale one) reports damage it skipped; with a sound index
+        # every record is read here, and one that does not verify is listed, not fatal.
+        damaged = [{"offset": off, "error": err} for off, err in r.report.damaged]
+        for i, row in enumerate(r.index):
+            f = {"frame_index": int(row["frame_index"]), "keyframe": bool(row["flags"] & 1),
+                 "offset": int(row["offset"]), "bytes": int(row["length"])}
+            try:
+                rec = r[i]
+            except RecordError as e:
+                damaged.append({"offset": f["offset"], "position": i, "frame_index": f["frame_index"],
+                                "error": f"{type(e).__name__}: {e}"})
+                f["damaged"] = True
+                frames.append(f)
+                continue
+            sizes.append((len(rec.msb), len(rec.lsb)))
+            frames.append(f)
+        lens = np.array(sizes, dtype=np.int64).reshape(-1, 2)
         report = r.report
     n = len(frames)
     dur = n / h.fps if n else 0.0
@@ -145,9 +162,10 @@ def recording_summary(path) -> dict:
         "file": str(path), "header": h.to_json(), "frames": n, "duration_s": round(dur, 3),
         "keyframes": [f["frame_index"] for f in frames if f["keyframe"]],
         "bytes": {"msb": int(lens[:, 0].sum()), "lsb": int(lens[:, 1].sum())},
-        "bits_per_frame": {"msb": float(8 * lens[:, 0].mean()) if n else 0, "lsb": float(8 * lens[:, 1].mean()) if n else 0},
+        "bits_per_frame": {"msb": float(8 * lens[:, 0].mean()) if len(lens) else 0,
+                           "lsb": float(8 * lens[:, 1].mean()) if len(lens) else 0},
         "mbit_per_s": {"msb": 8 * lens[:, 0].sum() / dur / 1e6 if dur else 0, "lsb": 8 * lens[:, 1].sum() / dur / 1e6 if dur else 0},
-        "damaged_records": report.damaged, "torn_tail_bytes": report.torn_tail_bytes, "frame_list": frames,
+        "damaged_records": damaged, "torn_tail_bytes": report.torn_tail_bytes, "frame_list": frames,
     }
 
 
@@ -171,8 +189,12 @@ def cmd_inspect(args) -> int:
     print(f"  total {mbps['msb'] + mbps['lsb']:.3f} Mbit/s")
     if s["damaged_records"] or s["torn_tail_bytes"]:
         print(f"  damage: {len(s['damaged_records'])} damaged records, torn tail of {s['torn_tail_bytes']} bytes")
+        for d in s["damaged_records"]:
+            where = f"frame {d['frame_index']} (position {d['position']}) " if "frame_index" in d else ""
+            print(f"    damaged record {where}at offset {d['offset']}: {d['error']}")
     for f in s.get("frame_list", []):
-        print(f"  frame {f['frame_index']:6d} {'K' if f['keyframe'] else ' '} {f['bytes']:9d} bytes at {f['offset']}")
+        print(f"  frame {f['frame_index']:6d} {'K' if f['keyframe'] else ' '} {f['bytes']:9d} bytes at {f['offset']}"
+              + ("  DAMAGED" if f.get("damaged") else ""))
     return 0
 
 

@@ -20,7 +20,7 @@ from typing import Iterator
 import numpy as np
 
 from .records import (
-    DEFAULT_MAX_PAYLOAD, ENVELOPE_SIZE, KIND_HEADER, MAGIC, FrameRecord, RecordError, StreamHeader,
+    DEFAULT_MAX_PAYLOAD, ENVELOPE_SIZE, FRAME_FIXED_SIZE, KIND_HEADER, MAGIC, FrameRecord, RecordError, StreamHeader,
     TruncatedRecord, parse_envelope_header, parse_record,
 )
 
@@ -132,7 +132,7 @@ class RecordingReader:
         return rec
 
     def _load_or_build_index(self):
-        header = self._read_header()
+        header = self.header = self._read_header()
         size = os.path.getsize(self.path)
         idx = self._try_load_index(size)
         if idx is None:
@@ -156,7 +156,12 @@ class RecordingReader:
         if version != INDEX_VERSION or file_size != size or len(data) != 20 + count * INDEX_DTYPE.itemsize:
             log.info("recording index %s is stale or of another version: rebuilding", p)
             return None
-        return np.frombuffer(data, INDEX_DTYPE, count=count, offset=20).copy()
+        idx = np.frombuffer(data, INDEX_DTYPE, count=count, offset=20).copy()
+        problem = index_problem(idx, len(self.header.to_bytes()), size)
+        if problem:
+            log.warning("recording index %s does not describe its file (%s): rebuilding", p, problem)
+            return None
+        return idx
 
     def rebuild_index(self, write: bool = True) -> np.ndarray:
         size = os.path.getsize(self.path)
@@ -185,10 +190,11 @@ class RecordingReader:
         return rec
 
     def raw_at(self, position: int) -> bytes:
-        """The exact bytes of the i-th frame record (what a server sends)."""
+        """The exact bytes of the i-th frame record (what a server sends), unverified: see
+        :func:`~viewer_py.format.records.verify_frame`. A positional read, so threads
+        sharing this reader (per-viewer playback cursors) do not race on the file position."""
         row = self.index[position]
-        self._f.seek(int(row["offset"]))
-        return self._f.read(int(row["length"]))
+        return os.pread(self._f.fileno(), int(row["length"]), int(row["offset"]))
 
     def header_bytes(self) -> bytes:
         return self.header.to_bytes()
@@ -234,6 +240,27 @@ class RecordingReader:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def index_problem(idx: np.ndarray, first_offset: int, file_size: int) -> str | None:
+    """Why ``idx`` cannot be the index of a file of ``file_size`` bytes whose frame records
+    start at ``first_offset`` (None when it can): rows must be in file order, inside the
+    file, not overlapping, at least a frame record long, with known flags."""
+    if len(idx) == 0:
+        return None
+    off = idx["offset"].astype(np.int64)
+    ln = idx["length"].astype(np.int64)
+    if int(off[0]) < first_offset:
+        return f"row 0 points at offset {int(off[0])}, inside the stream header"
+    if (ln < ENVELOPE_SIZE + FRAME_FIXED_SIZE).any():
+        return "a row is shorter than a frame record"
+    if (off + ln > file_size).any():
+        return "a row points past the end of the file"
+    if (off[1:] < off[:-1] + ln[:-1]).any():
+        return "rows overlap or are out of order"
+    if (idx["flags"] & ~np.uint32(1)).any():
+        return "a row has unknown flags"
+    return None
 
 
 def write_index(path: str | os.PathLike, idx: np.ndarray, file_size: int) -> None:

@@ -426,6 +426,38 @@ def parse_frame_payload(payload: bytes) -> FrameRecord:
     return FrameRecord(index, ts, bool(flags & FLAG_KEYFRAME), ranges, cams, msb, lsb)
 
 
+def verify_frame(data: bytes, max_payload: int = DEFAULT_MAX_PAYLOAD) -> FrameRecord:
+    """``data`` must be exactly one sound frame record (envelope, CRC, payload): the parsed
+    record, or the RecordError saying what is wrong. What a server checks before it
+    re-stamps a stored record (re-stamping recomputes the CRC: damage would pass as valid)."""
+    rec, used = parse_record(data, max_payload)
+    if used != len(data):
+        raise MalformedRecord(f"{len(data) - used} bytes after the record")
+    if not isinstance(rec, FrameRecord):
+        raise MalformedRecord("expected a frame record")
+    return rec
+
+
+_TIMESTAMP = struct.Struct("<d")
+
+
+def retimestamp(data: bytes, ts: float, verify: bool = True) -> bytes:
+    """The frame record ``data`` with its capture timestamp set to ``ts`` (CRC redone);
+    everything else byte for byte the same. Replaying a recording "live" uses the send time.
+    ``verify`` (default): the record's own CRC is checked first (CorruptRecord), so damaged
+    bytes never leave with a fresh, valid checksum."""
+    if len(data) < ENVELOPE_SIZE:
+        raise TruncatedRecord("retimestamp: not a complete frame record")
+    magic, kind, version, reserved, length, crc = ENVELOPE.unpack_from(data, 0)
+    if magic != MAGIC or kind != KIND_FRAME or len(data) != ENVELOPE_SIZE + length or length < FRAME_FIXED_SIZE:
+        raise MalformedRecord("retimestamp: not a complete frame record")
+    payload = bytearray(memoryview(data)[ENVELOPE_SIZE:])
+    if verify and zlib.crc32(payload) != crc:
+        raise CorruptRecord("record checksum mismatch: the payload was damaged")
+    _TIMESTAMP.pack_into(payload, 8, ts)
+    return ENVELOPE.pack(magic, kind, version, reserved, length, zlib.crc32(payload)) + payload
+
+
 def iter_records(buf: bytes, max_payload: int = DEFAULT_MAX_PAYLOAD):
     """Parse a concatenation of records; stops with the error of the first bad one."""
     off = 0

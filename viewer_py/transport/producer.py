@@ -19,30 +19,16 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
-import struct
-import zlib
 from typing import Callable
 
 import websockets
 from websockets.asyncio.client import ClientConnection, connect
 
-from ..format.records import (
-    DEFAULT_MAX_PAYLOAD, ENVELOPE, ENVELOPE_SIZE, KIND_FRAME, FrameRecord, MalformedRecord, StreamHeader,
+from ..format.records import (  # noqa: F401  (retimestamp: re-exported for older callers)
+    DEFAULT_MAX_PAYLOAD, ENVELOPE_SIZE, FrameRecord, StreamHeader, retimestamp,
 )
 
 log = logging.getLogger(__name__)
-_TS = struct.Struct("<d")
-
-
-def retimestamp(data: bytes, ts: float) -> bytes:
-    """The frame record ``data`` with its capture timestamp set to ``ts`` (CRC redone);
-    everything else byte for byte the same. Replaying a recording "live" uses the send time."""
-    magic, kind, version, reserved, length, _crc = ENVELOPE.unpack_from(data, 0)
-    if kind != KIND_FRAME or len(data) != ENVELOPE_SIZE + length:
-        raise MalformedRecord("retimestamp: not a complete frame record")
-    payload = bytearray(memoryview(data)[ENVELOPE_SIZE:])
-    _TS.pack_into(payload, 8, ts)
-    return ENVELOPE.pack(magic, kind, version, reserved, length, zlib.crc32(payload)) + payload
 
 
 class ProducerError(ConnectionError):
