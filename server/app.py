@@ -30,7 +30,10 @@ from fastapi.staticfiles import StaticFiles
 from viewer_py.assets import shaders_dir, web_dir
 
 from .config import ConfigError, ServerConfig
+from .background import spawn
 from .hub import Hub
+from .limits import KeyedBuckets
+from .serving import HostCheck
 from .sources import DemoSource, RecordingSource
 
 log = logging.getLogger("tele360.server")
@@ -113,6 +116,7 @@ async def lifespan(app: FastAPI):
         src = DemoSource(cfg)
         app.state.sources[src.id] = src
         tasks.append(asyncio.get_running_loop().create_task(src.start(hub), name="demo-prepare"))
+    tasks.append(spawn(_expire_streams(app), name="expire-streams"))
     app.state.background = tasks
     try:
         yield
@@ -142,6 +146,18 @@ async def lifespan(app: FastAPI):
         log.info("server stopped")
 
 
+async def _expire_streams(app: FastAPI) -> None:
+    """Remove ingest streams whose producer left ``stream_expire_s`` ago (their memory and
+    their name go with them)."""
+    cfg: ServerConfig = app.state.config
+    period = min(5.0, max(0.1, cfg.stream_expire_s / 4))
+    while True:
+        await asyncio.sleep(period)
+        for sid in app.state.hub.expire(cfg.stream_expire_s):
+            if sid not in app.state.producers:
+                log.info("stream expired", extra={"kv": {"stream": sid, "idle_s": cfg.stream_expire_s}})
+
+
 def create_app(config: ServerConfig | None = None) -> FastAPI:
     config = (config or ServerConfig.from_env()).validate()
     ids = [Path(p).stem for p in config.recordings] + (["demo"] if config.demo else [])
@@ -158,6 +174,7 @@ def create_app(config: ServerConfig | None = None) -> FastAPI:
     app.state.shutdown_hooks = []  # plug-ins may append callables (sync or async)
     app.state.started_at = time.monotonic()
     app.state.first_served = {}  # stream id -> seconds from startup to its first frame sent
+    app.state.control_limits = KeyedBuckets(config.control_rate, 2 * config.control_rate)  # shared control, per stream
 
     from .routers import api, ingest, pages, ws
 
@@ -182,6 +199,7 @@ def create_app(config: ServerConfig | None = None) -> FastAPI:
         app.state.plugins[name] = True
         log.debug("optional router included", extra={"kv": {"router": name}})
 
+    app.add_middleware(HostCheck, config=config)  # DNS rebinding: Host must name this server
     app.mount("/static/web", StaticFiles(directory=WEB_DIR, check_dir=False), name="web")
     app.mount("/static/shaders", StaticFiles(directory=SHADERS_DIR, check_dir=False), name="shaders")
     return app

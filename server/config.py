@@ -7,6 +7,11 @@ Environment variables (a CLI flag wins over its variable):
     TELE360_HOST, TELE360_PORT
     TELE360_ALLOWED_ORIGINS  comma-separated extra origins allowed to open WebSockets
                              ("*" allows every origin)
+    TELE360_PUBLIC_NAMES   comma-separated host names clients may use besides loopback and
+                           IP addresses (the Host header check; "*" allows every name)
+    TELE360_CONTROL_TOKEN  bearer token for shared playback control (default: the ingest token)
+
+Every limit and its default is listed in docs/SECURITY.md.
 
 Security rules enforced by :meth:`ServerConfig.validate` (the server refuses to start):
 - ingest needs a token, unless ``insecure_local_ingest`` is set, which only binds loopback;
@@ -22,10 +27,13 @@ from pathlib import Path
 
 from viewer_py.format.records import DEFAULT_MAX_PAYLOAD, ENVELOPE_SIZE
 
+from .hub import DEFAULT_GOP_CACHE_BYTES, DEFAULT_QUEUE_FRAMES  # noqa: F401  (DEFAULT_QUEUE_FRAMES re-exported)
+
 DEFAULT_PORT = 8360
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_MAX_VIEWERS = 64
-DEFAULT_QUEUE_FRAMES = 90  # 3 s at 30 fps: longer than a GOP, so a joiner's replay fits
+DEFAULT_VIEWER_MESSAGE_BYTES = 4096  # viewers only send small control messages
+DEFAULT_MAX_CONNECTIONS = 512  # HTTP + WebSocket connections at once (uvicorn limit_concurrency)
 
 # Stream ids and recording names everywhere (URLs, file names): no dots, no slashes,
 # so no name can reach outside the recordings folder.
@@ -62,6 +70,20 @@ class ServerConfig:
     allowed_origins: list[str] = field(default_factory=list)  # besides same host and localhost
     queue_frames: int = DEFAULT_QUEUE_FRAMES
     local_only: bool = False  # refuse to bind anything but loopback
+    # ---- limits (docs/SECURITY.md) ----
+    public_names: list[str] = field(default_factory=list)  # Host names served besides loopback / IPs
+    viewer_max_message_bytes: int = DEFAULT_VIEWER_MESSAGE_BYTES  # any WebSocket but authenticated ingest
+    max_connections: int = DEFAULT_MAX_CONNECTIONS
+    gop_cache_frames: int | None = None  # None: queue_frames (a longer GOP could not be replayed)
+    gop_cache_bytes: int = DEFAULT_GOP_CACHE_BYTES
+    ingest_idle_timeout_s: float = 10.0  # a producer silent this long is disconnected (4408)
+    stream_expire_s: float = 300.0  # an ingest stream without producer this long is removed
+    max_pending_offers: int = 32  # WebRTC offers answered but not yet connected, in total
+    max_pending_offers_per_client: int = 4  # ... per client address
+    offer_timeout_s: float = 30.0  # an answered offer whose data channel has not opened is closed
+    control_token: str | None = None  # shared playback control; None: the ingest token
+    control_rate: float = 5.0  # shared control requests per second per stream (burst 2x)
+    session_control_rate: float = 10.0  # per-viewer playback requests per second per session (burst 2x)
     # WebRTC ICE host addresses (server/routers/webrtc.py): None = TELE360_WEBRTC_HOSTS or
     # 127.0.0.1; ["*"] = every interface; inside a network namespace, its veth address.
     webrtc_hosts: list[str] | None = None
@@ -89,6 +111,15 @@ class ServerConfig:
     def ws_max_message_bytes(self) -> int:
         """WebSocket message limit: one record (payload + envelope) per message."""
         return self.max_record_bytes + ENVELOPE_SIZE
+
+    @property
+    def gop_frames_limit(self) -> int:
+        return self.gop_cache_frames or self.queue_frames
+
+    @property
+    def playback_token(self) -> str | None:
+        """The bearer token of shared playback control (None: nobody may control it)."""
+        return self.control_token or self.ingest_token
 
     @property
     def recordings_dir(self) -> Path:
@@ -120,6 +151,13 @@ class ServerConfig:
             raise ConfigError("max viewers per stream must be >= 1")
         if self.queue_frames < 1:
             raise ConfigError("queue frames must be >= 1")
+        for name in ("viewer_max_message_bytes", "max_connections", "gop_cache_bytes", "max_pending_offers",
+                     "max_pending_offers_per_client"):
+            if int(getattr(self, name)) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("ingest_idle_timeout_s", "stream_expire_s", "offer_timeout_s", "control_rate", "session_control_rate"):
+            if not float(getattr(self, name)) > 0:
+                raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
         if self.demo_frames < 1:
             raise ConfigError("demo frames must be >= 1")
         if self.demo_codec not in ("hevc", "vp9"):
@@ -151,6 +189,10 @@ class ServerConfig:
             kw["port"] = int(env["TELE360_PORT"])
         if env.get("TELE360_ALLOWED_ORIGINS"):
             kw["allowed_origins"] = [o.strip() for o in env["TELE360_ALLOWED_ORIGINS"].split(",") if o.strip()]
+        if env.get("TELE360_PUBLIC_NAMES"):
+            kw["public_names"] = [h.strip() for h in env["TELE360_PUBLIC_NAMES"].split(",") if h.strip()]
+        if env.get("TELE360_CONTROL_TOKEN"):
+            kw["control_token"] = env["TELE360_CONTROL_TOKEN"]
         if env.get("TELE360_WEBRTC_HOSTS"):
             kw["webrtc_hosts"] = [h.strip() for h in env["TELE360_WEBRTC_HOSTS"].split(",") if h.strip()]
         kw.update({k: v for k, v in overrides.items() if v is not None})
@@ -183,3 +225,29 @@ def origin_allowed(origin: str | None, host_header: str | None, config: ServerCo
     if host_header and netloc == host_header.strip().lower():
         return True
     return hostname in ("localhost", "127.0.0.1", "::1")
+
+
+def host_allowed(host_header: str | None, config: ServerConfig) -> bool:
+    """Does the request's ``Host`` name this server? (DNS rebinding: a page on an attacker's
+    name that resolves to this server sends ``Host: attacker.example``, and its ``Origin``
+    then matches that Host, so the origin check alone lets it in.)
+
+    Allowed: IP literals (rebinding needs a name), loopback names, the bind address, and
+    ``config.public_names`` ("*" allows every name). No Host header (HTTP/1.0): allowed."""
+    if not host_header:
+        return True
+    host = host_header.strip().lower()
+    if host.startswith("["):  # [v6]:port
+        name = host[1:host.find("]")] if "]" in host else host
+    else:
+        name = host.rsplit(":", 1)[0] if host.count(":") == 1 else host
+    if not name:
+        return False
+    try:
+        ipaddress.ip_address(name)
+        return True
+    except ValueError:
+        pass
+    names = {n.lower() for n in config.public_names}
+    return ("*" in names or name in names or name == str(config.host).lower()
+            or name in ("localhost", "localhost.localdomain") or name.endswith(".localhost"))

@@ -30,6 +30,7 @@ import numpy as np
 from viewer_py.format.records import FrameRecord, StreamHeader
 
 DEFAULT_QUEUE_FRAMES = 90  # 3 s at 30 fps: longer than a GOP, so a joiner's replay fits
+DEFAULT_GOP_CACHE_BYTES = 64 * 1024 * 1024
 LATENCY_WINDOW = 2000
 
 
@@ -131,12 +132,24 @@ class OutOfOrderRecord(ValueError):
 class Stream:
     """One live stream: its header, its current GOP, its viewers and its statistics."""
 
-    def __init__(self, stream_id: str, header: StreamHeader, source: str, queue_frames: int = DEFAULT_QUEUE_FRAMES):
+    def __init__(self, stream_id: str, header: StreamHeader, source: str, queue_frames: int = DEFAULT_QUEUE_FRAMES,
+                 gop_max_frames: int | None = None, gop_max_bytes: int = DEFAULT_GOP_CACHE_BYTES):
         self.id = stream_id
         self.source = source  # "demo" | "recording" | "ingest"
         self.queue_frames = queue_frames
         self.viewers: set[Viewer] = set()
         self.gop: list[Item] = []
+        # The GOP cache is bounded: a GOP longer than a viewer's queue could not be replayed
+        # anyway. Past either limit the cache is dropped and late joiners wait for the next
+        # keyframe (docs/SECURITY.md).
+        self.gop_max_frames = gop_max_frames or queue_frames
+        self.gop_max_bytes = gop_max_bytes
+        self.gop_bytes = 0
+        self.gop_overflows = 0
+        self.producer_left_at: float | None = None  # time.monotonic() when an ingest producer left
+        self.private = False  # a per-viewer playback cursor's stream, not in the hub (server/playback.py)
+        self.decoder_key = stream_id  # its server decoder's key in the DecoderRegistry
+        self.closed = False
         self.latencies_ms: collections.deque[float] = collections.deque(maxlen=LATENCY_WINDOW)
         self.frames_in = 0
         self.bytes_in = 0
@@ -153,6 +166,7 @@ class Stream:
         self.header = header
         self.header_item = Item("header", header.to_bytes())
         self.gop = []
+        self.gop_bytes = 0
         self.last_frame_index = None
         for v in list(self.viewers):
             v.offer(self.header_item)
@@ -164,8 +178,21 @@ class Stream:
         viewers resume at the next keyframe."""
         self.last_frame_index = None
         self.gop = []
+        self.gop_bytes = 0
         for v in self.viewers:
             v.waiting_for_keyframe = True
+
+    def producer_gone(self) -> None:
+        """The ingest producer left: free the GOP cache (a returning producer restarts at a
+        keyframe anyway) and start the expiry clock (``Hub.expire``)."""
+        self.producer_connected = False
+        self.producer_left_at = time.monotonic()
+        self.gop = []
+        self.gop_bytes = 0
+
+    def producer_back(self) -> None:
+        self.producer_connected = True
+        self.producer_left_at = None
 
     def publish(self, data: bytes, record: FrameRecord) -> Item:
         """Fan one frame record out to every viewer. Never blocks."""
@@ -179,8 +206,15 @@ class Stream:
         self.last_frame_index = record.frame_index
         if record.keyframe:
             self.gop = [item]
+            self.gop_bytes = len(data)
         elif self.gop:
-            self.gop.append(item)
+            if len(self.gop) >= self.gop_max_frames or self.gop_bytes + len(data) > self.gop_max_bytes:
+                self.gop = []  # too long to replay: joiners wait for the next keyframe
+                self.gop_bytes = 0
+                self.gop_overflows += 1
+            else:
+                self.gop.append(item)
+                self.gop_bytes += len(data)
         self.frames_in += 1
         self.bytes_in += len(data)
         self._recent.append((time.monotonic(), len(data)))
@@ -224,13 +258,15 @@ class Stream:
             "tile": [self.header.tile_width, self.header.tile_height], "fps": self.header.fps,
             "profile": self.header.profile, "ingest_fps": round(fps, 2), "bitrate_bps": round(bps),
             "frames_in": self.frames_in, "bytes_in": self.bytes_in, "last_frame_index": self.last_frame_index,
-            "gop_cached": len(self.gop), "viewers": [v.stats() for v in self.viewers],
+            "gop_cached": len(self.gop), "gop_bytes": self.gop_bytes, "gop_overflows": self.gop_overflows,
+            "viewers": [v.stats() for v in self.viewers],
             "server_latency_ms": None if lat is None else {
                 "p50": round(float(np.percentile(lat, 50)), 3), "p99": round(float(np.percentile(lat, 99)), 3),
                 "samples": int(lat.size)},
         }
 
     def close(self) -> None:
+        self.closed = True
         for v in list(self.viewers):
             v.close()
         self.viewers.clear()
@@ -253,3 +289,13 @@ class Hub:
         s = self.streams.pop(stream_id, None)
         if s:
             s.close()
+
+    def expire(self, idle_s: float) -> list[str]:
+        """Remove ingest streams whose producer left more than ``idle_s`` ago (their viewers
+        are closed with 1001); returns their ids."""
+        now = time.monotonic()
+        gone = [sid for sid, s in self.streams.items()
+                if s.source == "ingest" and s.producer_left_at is not None and now - s.producer_left_at >= idle_s]
+        for sid in gone:
+            self.remove(sid)
+        return gone

@@ -132,7 +132,9 @@ class ServerDecoder:
         try:
             while not self._stopped:
                 await asyncio.sleep(0.5)
-                if self.registry.hub.get(self.source.id) is not self.source:
+                src = self.source
+                gone = src.closed if src.private else self.registry.hub.get(src.id) is not src
+                if gone:
                     self.registry.stop(self)
         except asyncio.CancelledError:
             pass
@@ -328,20 +330,21 @@ class DecoderRegistry:
         self.started = 0  # how many decoders were ever started (tests count them)
 
     def get_or_start(self, source: Stream) -> ServerDecoder:
-        d = self.decoders.get(source.id)
+        # Keyed by decoder_key: the stream id, or a per-viewer playback cursor's own key.
+        d = self.decoders.get(source.decoder_key)
         if d is not None and d.running and d.source is source:
             return d
         if d is not None:  # the stream was replaced (or its decoder stopped): start over
             self.stop(d)
         d = ServerDecoder(self, source, asyncio.get_running_loop())
-        self.decoders[source.id] = d
+        self.decoders[source.decoder_key] = d
         self.started += 1
         return d
 
     def stop(self, decoder: ServerDecoder) -> None:
         decoder.stop()
-        if self.decoders.get(decoder.source.id) is decoder:
-            del self.decoders[decoder.source.id]
+        if self.decoders.get(decoder.source.decoder_key) is decoder:
+            del self.decoders[decoder.source.decoder_key]
 
     def close_all(self) -> None:
         for d in list(self.decoders.values()):

@@ -311,6 +311,11 @@ class Source:
         raise NotImplementedError
 
     def _go_live(self, hub: Hub, player: RecordingPlayer) -> None:
+        from .playback import SessionRegistry
+
+        cfg = getattr(self, "config", None)
+        player.sessions = SessionRegistry(player, getattr(cfg, "max_viewers_per_stream", 64),
+                                          getattr(cfg, "session_control_rate", 10.0))
         self.player = player
         hub.add(player.stream)
         player.start()
@@ -590,7 +595,7 @@ def list_recordings(folder: Path) -> list[dict]:
     if not folder.is_dir():
         return out
     for p in sorted(folder.glob("*.t360")):
-        if not valid_name(p.stem):
+        if not valid_name(p.stem) or p.is_symlink():
             continue
         st = p.stat()
         out.append({"name": p.stem, "bytes": st.st_size, "modified": st.st_mtime})
@@ -601,7 +606,10 @@ def recording_path(folder: Path, name: str) -> Path:
     """The file of recording ``name`` inside ``folder``; refuses names that could escape it."""
     if not valid_name(name):
         raise ValueError(f"invalid recording name {name!r}: use 1-64 characters of A-Z a-z 0-9 _ -")
-    p = (Path(folder) / f"{name}.t360").resolve()
+    link = Path(folder) / f"{name}.t360"
+    if link.is_symlink():  # could point anywhere: never served
+        raise ValueError(f"recording {name} is a symbolic link: only regular files in the recordings folder are served")
+    p = link.resolve()
     if p.parent != Path(folder).resolve():
         raise ValueError(f"invalid recording name {name!r}")
     return p

@@ -99,8 +99,9 @@ class ServerThread:
         self.app = create_app(config)
         self.port = free_port()
         config.port = self.port
-        ucfg = uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning", lifespan="on",
-                              ws_max_size=config.ws_max_message_bytes, ws_per_message_deflate=False,
+        from server.serving import uvicorn_config
+
+        ucfg = uvicorn_config(self.app, config, host="127.0.0.1", port=self.port, log_level="warning",
                               timeout_graceful_shutdown=2)
         self.server = uvicorn.Server(ucfg)
         self.thread = threading.Thread(target=self.server.run, daemon=True)

@@ -21,6 +21,7 @@ from .server_fixtures import (
 )
 
 pytestmark = pytest.mark.timeout(60)
+AUTH = {"Authorization": f"Bearer {TOKEN}"}  # shared playback control: the ingest token doubles as control token
 
 
 def make_config(tmp_path, **kw) -> ServerConfig:
@@ -493,7 +494,7 @@ def test_recording_playback_with_controls(server, tmp_path):
     assert kind(v.recv(timeout=5)) == "H"
     recv_n(v, 3)
     assert srv.get("/api/streams")[1][0]["frame_count"] == 40
-    st = srv.post("/api/streams/clip/control", {"action": "pause"})[1]
+    st = srv.post("/api/streams/clip/control", {"action": "pause"}, headers=AUTH)[1]
     assert st["state"] == "paused"
     recv_until_quiet(v, 0.3)
     shown = srv.get("/api/streams/clip/control")[1]["frame_index"]
@@ -501,12 +502,12 @@ def test_recording_playback_with_controls(server, tmp_path):
     assert srv.get("/api/streams/clip/control")[1]["frame_index"] == shown  # paused: nothing moves
     assert recv_until_quiet(v, 0.2) == []
     # seek 25: from the keyframe at or before it (20) up to it, then stay paused there
-    st = srv.post("/api/streams/clip/control", {"action": "seek", "frame": 25})[1]
+    st = srv.post("/api/streams/clip/control", {"action": "seek", "frame": 25}, headers=AUTH)[1]
     assert st["frame_index"] == 25 and st["state"] == "paused"
     got = recv_until_quiet(v, 0.4)
     assert [frame_index(m) for m in got] == [20, 21, 22, 23, 24, 25] and is_key(got[0])
     # step: one frame
-    st = srv.post("/api/streams/clip/control", {"action": "step"})[1]
+    st = srv.post("/api/streams/clip/control", {"action": "step"}, headers=AUTH)[1]
     assert st["frame_index"] == 26
     assert [frame_index(m) for m in recv_until_quiet(v, 0.3)] == [26]
     # a late joiner while paused sees the shown frame (its GOP)
@@ -514,11 +515,11 @@ def test_recording_playback_with_controls(server, tmp_path):
     assert [frame_index(m) for m in recv_until_quiet(late, 0.3)[1:]] == [20, 21, 22, 23, 24, 25, 26]
     late.close()
     # play: frames flow again at the stream rate
-    srv.post("/api/streams/clip/control", {"action": "play"})
+    srv.post("/api/streams/clip/control", {"action": "play"}, headers=AUTH)
     got = recv_n(v, 5)
     assert [frame_index(m) for m in got] == [27, 28, 29, 30, 31]
-    assert srv.post("/api/streams/clip/control", {"action": "seek"})[0] == 400
-    assert srv.post("/api/streams/clip/control", {"action": "rewind"})[0] == 422
+    assert srv.post("/api/streams/clip/control", {"action": "seek"}, headers=AUTH)[0] == 400
+    assert srv.post("/api/streams/clip/control", {"action": "rewind"}, headers=AUTH)[0] == 422
     v.close()
 
 

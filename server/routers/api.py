@@ -10,11 +10,32 @@ from fastapi import APIRouter, HTTPException, Request
 from pydantic import BaseModel, Field
 
 from ..config import NAME_RE, valid_name
+from ..playback import sessions_of
+from ..serving import bearer, token_matches
 from ..sources import RecordingSource, list_recordings, recording_path
 from .ws import viewer_count
 
 log = logging.getLogger("tele360.server")
 router = APIRouter()
+
+
+class PlaybackState(BaseModel):
+    """A player's state (RecordingPlayer.state())."""
+
+    model_config = {"extra": "allow"}
+    state: Literal["playing", "paused", "ended", "failed"]
+    position: int | None = Field(None, description="file position of the frame last sent")
+    frame_index: int | None = Field(None, description="frame index of the frame last sent")
+    frame_count: int
+    first_frame: int
+    last_frame: int
+    keyframes: int
+    loop: bool
+    loops: int
+    fps: float
+    damaged_records: int = Field(0, description="stored records that failed verification and were skipped")
+    damaged: list[dict] | None = Field(None, description="the last damaged records: position, offset, error")
+    error: str | None = Field(None, description="the last failure of the playing task (it restarts)")
 
 
 class Control(BaseModel):
@@ -41,6 +62,8 @@ def describe_stream(app, stream) -> dict:
         st = stream.controls.state()
         d["frame_count"] = st["frame_count"]
         d["playback"] = st
+        reg = sessions_of(stream)
+        d["playback_sessions"] = len(reg.sessions) if reg is not None else 0
     src = app.state.sources.get(stream.id)
     if src is not None:
         d["startup"] = src.describe()
@@ -105,29 +128,100 @@ async def stream_stats(request: Request, stream_id: str):
     return st
 
 
-@router.get("/api/streams/{stream_id}/control", tags=["playback"])
-async def get_control(request: Request, stream_id: str):
+def _controls_or_409(request: Request, stream_id: str):
     s = _stream_or_404(request, stream_id)
     if s.controls is None:
         raise HTTPException(409, f"stream {stream_id} is live ({s.source}): it has no playback controls")
-    return s.controls.state()
+    return s
 
 
-@router.post("/api/streams/{stream_id}/control", tags=["playback"])
-async def control(request: Request, stream_id: str, body: Control):
-    """Playback of a recording-backed stream (also the demo): play, pause, step one frame
-    (pauses), seek to a frame index. Returns the playback state, including ``frame_index``
-    (the frame last sent)."""
-    s = _stream_or_404(request, stream_id)
-    if s.controls is None:
-        raise HTTPException(409, f"stream {stream_id} is live ({s.source}): it has no playback controls")
+def _require_control_token(request: Request) -> None:
+    """Shared playback changes what every viewer sees: it needs the control token."""
+    expected = request.app.state.config.playback_token
+    if not expected:
+        raise HTTPException(403, "shared playback control is disabled on this server (no control token: set "
+                                 "TELE360_CONTROL_TOKEN or --control-token); viewers control their own playback "
+                                 "session (/api/streams/{id}/sessions/{session}/control)")
+    presented = bearer(request.headers.get("authorization"))
+    if presented is None:
+        raise HTTPException(401, "shared playback control needs 'Authorization: Bearer CONTROL_TOKEN'",
+                            headers={"WWW-Authenticate": "Bearer"})
+    if not token_matches(expected, presented):
+        raise HTTPException(403, "wrong control token")
+
+
+def _rate_limited(bucket, what: str) -> None:
+    if not bucket.allow():
+        wait = bucket.retry_after()
+        raise HTTPException(429, f"too many {what} requests: at most {bucket.rate:g} per second",
+                            headers={"Retry-After": str(max(1, round(wait + 0.5)))})
+
+
+async def _apply(player, stream_id: str, body: Control, scope: str) -> dict:
     try:
-        state = await s.controls.control(body.action, body.frame)
+        state = await player.control(body.action, body.frame)
     except ValueError as e:
         raise HTTPException(400, str(e)) from e
-    log.info("playback control", extra={"kv": {"stream": stream_id, "action": body.action, "frame": body.frame,
-                                               "state": state["state"], "frame_index": state["frame_index"]}})
+    log.info("playback control", extra={"kv": {"stream": stream_id, "scope": scope, "action": body.action,
+                                               "frame": body.frame, "state": state["state"],
+                                               "frame_index": state["frame_index"]}})
     return state
+
+
+PLAYBACK_ERRORS = {400: {"description": "seek without a frame"}, 404: {"description": "no such stream or session"},
+                   409: {"description": "a live stream: no playback controls"},
+                   429: {"description": "rate limit (Retry-After says when to try again)"},
+                   503: {"description": "the stream is still being prepared"}}
+
+
+@router.get("/api/streams/{stream_id}/control", tags=["playback"], response_model=PlaybackState,
+            responses=PLAYBACK_ERRORS)
+async def get_control(request: Request, stream_id: str):
+    """The shared playback state (what viewers without a session see)."""
+    return _controls_or_409(request, stream_id).controls.state()
+
+
+@router.post("/api/streams/{stream_id}/control", tags=["playback"], response_model=PlaybackState, responses={
+    **PLAYBACK_ERRORS, 401: {"description": "no control token presented"},
+    403: {"description": "wrong control token, or shared control disabled (no token configured)"}})
+async def control(request: Request, stream_id: str, body: Control):
+    """**Shared** playback of a recording-backed stream (also the demo), seen by every viewer
+    without a session: play, pause, step one frame (pauses), seek to a frame index. Needs
+    ``Authorization: Bearer CONTROL_TOKEN``; rate-limited per stream. Returns the playback
+    state, including ``frame_index`` (the frame last sent)."""
+    s = _controls_or_409(request, stream_id)
+    _require_control_token(request)
+    _rate_limited(request.app.state.control_limits.get(stream_id), "shared playback control")
+    return await _apply(s.controls, stream_id, body, "shared")
+
+
+def _session_or_404(request: Request, stream_id: str, session: str):
+    s = _controls_or_409(request, stream_id)
+    reg = sessions_of(s)
+    ps = reg.get(session) if reg is not None else None
+    if ps is None:
+        raise HTTPException(404, f"no viewer of {stream_id} holds this playback session (it starts when the "
+                                 "viewer connects with ?session=ID; server-decoded viewers beyond the server's "
+                                 "decoder limit watch the shared playback)")
+    return ps
+
+
+@router.get("/api/streams/{stream_id}/sessions/{session}/control", tags=["playback"], response_model=PlaybackState,
+            responses=PLAYBACK_ERRORS)
+async def get_session_control(request: Request, stream_id: str, session: str):
+    """The playback state of one viewer's own cursor."""
+    return _session_or_404(request, stream_id, session).player.state()
+
+
+@router.post("/api/streams/{stream_id}/sessions/{session}/control", tags=["playback"], response_model=PlaybackState,
+             responses=PLAYBACK_ERRORS)
+async def session_control(request: Request, stream_id: str, session: str, body: Control):
+    """**Per-viewer** playback: the same actions on the cursor of the viewer that connected
+    with ``?session=SESSION`` (the viewer page's own); nobody else sees them. The session id
+    is the credential. Rate-limited per session."""
+    ps = _session_or_404(request, stream_id, session)
+    _rate_limited(ps.bucket, "playback")
+    return await _apply(ps.player, stream_id, body, "session")
 
 
 @router.get("/api/recordings", tags=["recordings"])
@@ -141,7 +235,10 @@ async def open_recording(request: Request, name: str, paused: bool = False):
     """Serve DATA/recordings/NAME.t360 as the stream NAME (looping like --recording)."""
     _check_name(name, "recording")
     app = request.app
-    path = recording_path(app.state.config.recordings_dir, name)
+    try:
+        path = recording_path(app.state.config.recordings_dir, name)
+    except ValueError as e:
+        raise HTTPException(400, str(e)) from e
     if not path.is_file():
         raise HTTPException(404, f"no recording named {name}")
     if app.state.hub.get(name) is not None or name in app.state.sources:

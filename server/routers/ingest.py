@@ -22,12 +22,12 @@ new header. ``?record=1`` (or the server's ``--record``) records the session int
 ``DATA/recordings/``.
 
 Close codes: 1008 bad/missing token or origin, or ingest disabled; 1009 message too big;
-4400 invalid stream name; 4409 the stream is served by the server itself (demo/recording)
-or another producer is connected.
+4400 invalid stream name; 4408 nothing received for ``ingest_idle_timeout_s`` (default 10 s);
+4409 the stream is served by the server itself (demo/recording) or another producer is connected.
 """
 from __future__ import annotations
 
-import hmac
+import asyncio
 import json
 import logging
 
@@ -36,6 +36,7 @@ from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from viewer_py.format.records import FrameRecord, RecordError, StreamHeader, parse_record
 
 from ..config import origin_allowed, valid_name
+from ..serving import bearer, ingest_authorized
 from ..hub import OutOfOrderRecord, Stream
 from ..sources import StreamRecorder
 from .ws import CLOSE_BAD_NAME, CLOSE_POLICY, refuse
@@ -45,21 +46,7 @@ router = APIRouter()
 
 CLOSE_TOO_BIG = 1009
 CLOSE_CONFLICT = 4409
-
-
-def _bearer(header: str | None) -> str | None:
-    if not header:
-        return None
-    scheme, _, value = header.partition(" ")
-    if scheme.lower() != "bearer" or not value.strip():
-        return None
-    return value.strip()
-
-
-def token_ok(cfg, presented: str | None) -> bool:
-    if cfg.ingest_token:
-        return presented is not None and hmac.compare_digest(presented.encode(), cfg.ingest_token.encode())
-    return cfg.insecure_local_ingest  # no token configured: only the explicit loopback mode
+CLOSE_IDLE = 4408
 
 
 @router.websocket("/ingest/{stream_id}")
@@ -73,8 +60,8 @@ async def ingest(ws: WebSocket, stream_id: str):
         return await refuse(ws, CLOSE_POLICY, "ingest is disabled on this server (start it with --ingest-token or TELE360_INGEST_TOKEN)")
     if not origin_allowed(ws.headers.get("origin"), ws.headers.get("host"), cfg):
         return await refuse(ws, CLOSE_POLICY, f"origin {ws.headers.get('origin')} is not allowed")
-    presented = _bearer(ws.headers.get("authorization"))
-    if not token_ok(cfg, presented):
+    presented = bearer(ws.headers.get("authorization"))
+    if not ingest_authorized(cfg, presented):
         why = "missing ingest token (send 'Authorization: Bearer TOKEN')" if presented is None else "wrong ingest token"
         log.warning("producer refused", extra={"kv": {"stream": stream_id, "reason": why,
                                                       "client": ws.client.host if ws.client else "?"}})
@@ -86,11 +73,17 @@ async def ingest(ws: WebSocket, stream_id: str):
         return await refuse(ws, CLOSE_CONFLICT, f"stream {stream_id} is reserved for a server source; choose another name")
     if stream_id in app.state.producers:
         return await refuse(ws, CLOSE_CONFLICT, f"another producer is connected to stream {stream_id}")
-    await ws.accept()
+    # Claim the name before the first await: two producers racing through accept() would
+    # otherwise both pass the check above.
     record = cfg.record or ws.query_params.get("record", "").lower() in ("1", "true", "yes", "on")
     client = f"{ws.client.host}:{ws.client.port}" if ws.client else "?"
     session = {"client": client, "records": 0, "refused": 0, "record": record}
     app.state.producers[stream_id] = session
+    try:
+        await ws.accept()
+    except BaseException:
+        app.state.producers.pop(stream_id, None)
+        raise
     log.info("producer connected", extra={"kv": {"stream": stream_id, "client": client, "record": record}})
     stream: Stream | None = None
     recorder: StreamRecorder | None = None
@@ -103,7 +96,13 @@ async def ingest(ws: WebSocket, stream_id: str):
 
     try:
         while True:
-            msg = await ws.receive()
+            try:
+                msg = await asyncio.wait_for(ws.receive(), cfg.ingest_idle_timeout_s)
+            except asyncio.TimeoutError:
+                # A frozen producer (stopped, socket open) must not hold the stream name.
+                log.warning("producer idle: disconnecting", extra={"kv": {"stream": stream_id, "idle_s": cfg.ingest_idle_timeout_s}})
+                await ws.close(code=CLOSE_IDLE, reason=f"no record for {cfg.ingest_idle_timeout_s:g} s: disconnected")
+                break
             if msg["type"] == "websocket.disconnect":
                 break
             data = msg.get("bytes")
@@ -142,9 +141,10 @@ async def ingest(ws: WebSocket, stream_id: str):
     except (RuntimeError, OSError) as e:  # send on a closing connection
         log.info("producer connection error", extra={"kv": {"stream": stream_id, "error": str(e)}})
     finally:
-        app.state.producers.pop(stream_id, None)
+        if app.state.producers.get(stream_id) is session:
+            del app.state.producers[stream_id]
         if stream is not None:
-            stream.producer_connected = False
+            stream.producer_gone()  # frees the GOP cache; the stream expires if nobody resumes it
         if recorder is not None:
             recorder.close()
             app.state.recorders.discard(recorder)
@@ -157,7 +157,8 @@ def _on_header(app, stream_id: str, header: StreamHeader, current: Stream | None
     cfg = app.state.config
     stream = hub.get(stream_id)
     if stream is None:
-        stream = hub.add(Stream(stream_id, header, "ingest", cfg.queue_frames))
+        stream = hub.add(Stream(stream_id, header, "ingest", cfg.queue_frames, gop_max_frames=cfg.gop_frames_limit,
+                                gop_max_bytes=cfg.gop_cache_bytes))
         log.info("stream created", extra={"kv": {"stream": stream_id, "codec": header.codec, "views": header.views,
                                                  "tile": f"{header.tile_width}x{header.tile_height}", "fps": header.fps}})
     elif header.to_json() == stream.header.to_json():
@@ -168,5 +169,5 @@ def _on_header(app, stream_id: str, header: StreamHeader, current: Stream | None
         stream.set_header(header)  # viewers get the new header and resync at a keyframe
         log.info("stream header changed", extra={"kv": {"stream": stream_id, "codec": header.codec, "views": header.views,
                                                         "tile": f"{header.tile_width}x{header.tile_height}"}})
-    stream.producer_connected = True
+    stream.producer_back()
     return stream

@@ -14,6 +14,7 @@ from fastapi.responses import HTMLResponse
 from fastapi.templating import Jinja2Templates
 
 from ..config import valid_name
+from ..playback import new_session_id
 from .api import describe_stream
 
 TEMPLATES = Jinja2Templates(directory=str(Path(__file__).resolve().parent.parent / "templates"))
@@ -52,6 +53,17 @@ def viewer_config(app, stream_id: str) -> dict:
         "source": s.source if s is not None else (src.kind if src is not None else None),
         "controls": bool(s is not None and s.controls is not None) or (src is not None),
     }
+    if cfg["controls"]:
+        # Recording-backed: this page gets its own playback cursor (server/playback.py), so
+        # its controls move only what this viewer sees. Server-decoded and WebRTC viewers use
+        # the same session; the shared playback stays at shared_control (token needed).
+        sid = new_session_id()
+        cfg.update(playback_session=sid, ws=f"/ws/{stream_id}?session={sid}",
+                   ws_decoded=f"/ws/{stream_id}?decoded=1&session={sid}",
+                   control=f"/api/streams/{stream_id}/sessions/{sid}/control",
+                   shared_control=f"/api/streams/{stream_id}/control")
+        if cfg["webrtc_offer"]:
+            cfg["webrtc_offer"] = f"/offer?session={sid}"
     if s is not None:
         cfg["header"] = s.header.to_json()
         if s.controls is not None:

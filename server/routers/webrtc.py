@@ -37,12 +37,15 @@ from typing import Any
 from aiortc import RTCPeerConnection, RTCSessionDescription
 from aiortc.exceptions import InvalidStateError
 from fastapi import APIRouter, HTTPException, Request
-from pydantic import BaseModel
+from pydantic import BaseModel, Field
 
 from viewer_py.transport.webrtc_client import (  # noqa: F401  (re-exported)
     CHUNK_HEADER, CHUNK_HEADER_SIZE, DEFAULT_CHUNK_BYTES, ENV_HOSTS, ChunkAssembler, ChunkError, chunk_record,
     ice_hosts, parse_hosts, rtc_configuration, set_ice_hosts,
 )
+
+from ..background import spawn
+from ..limits import LogLimiter
 
 log = logging.getLogger("tele360.webrtc")
 
@@ -105,13 +108,17 @@ class ChannelSender:
 class Session:
     _ids = 0
 
-    def __init__(self, manager: "WebRTCManager", pc: RTCPeerConnection, stream_id: str, decoded: bool):
+    def __init__(self, manager: "WebRTCManager", pc: RTCPeerConnection, stream_id: str, decoded: bool,
+                 client: str = "?", playback: str | None = None):
         Session._ids += 1
         self.id = Session._ids
         self.manager = manager
         self.pc = pc
         self.stream_id = stream_id
         self.decoded = decoded
+        self.client = client  # the offer's client address (pending offers are capped per address)
+        self.playback = playback  # a per-viewer playback session id (server/playback.py), if any
+        self.psession = None
         self.viewer = None
         self.sender: ChannelSender | None = None
         self.task: asyncio.Task | None = None
@@ -125,12 +132,32 @@ class Session:
         if stream is None:
             await self.close()
             return
+        limit = getattr(self.manager.config, "max_viewers_per_stream", None)
+        if limit is not None and self.manager.count_viewers(stream, exclude=self) >= limit:
+            # Checked again when the channel opens (the offer only reserved a place).
+            log.warning("webrtc session %s: stream %s is full (%d viewers): closing", self.id, self.stream_id, limit)
+            await self.close()
+            return
+        from ..playback import MAX_DECODED_SESSIONS, SessionError, decoded_sessions, open_session
+
+        wanted = self.playback
+        if self.decoded and decoded_sessions(hub) >= MAX_DECODED_SESSIONS:
+            wanted = None  # decoding is costly: beyond the limit, watch the shared playback
+        try:
+            self.psession = open_session(stream, wanted)
+        except SessionError as e:
+            log.warning("webrtc session %s: %s", self.id, e)
+            await self.close()
+            return
+        source = stream if self.psession is None else self.psession.stream
         if self.decoded:
             from ..server_decode import subscribe_decoded
 
-            self.viewer = await subscribe_decoded(hub, stream, transport="webrtc")
+            self.viewer = await subscribe_decoded(hub, source, transport="webrtc")
+            if self.psession is not None:
+                self.psession.decoded_viewers += 1
         else:
-            self.viewer = stream.subscribe(transport="webrtc", decoded=False)
+            self.viewer = source.subscribe(transport="webrtc", decoded=False)
         self.sender = ChannelSender(channel, self.manager.chunk_bytes)
         try:
             while True:
@@ -146,12 +173,27 @@ class Session:
         finally:
             self._unsubscribe()
             if not self.closed:
-                asyncio.ensure_future(self.close())
+                spawn(self.close(), name=f"webrtc-close:{self.id}")
 
     def _unsubscribe(self) -> None:
         v, self.viewer = self.viewer, None
         if v is not None:
             v.stream.unsubscribe(v)
+        ps, self.psession = self.psession, None
+        if ps is not None:
+            if self.decoded:
+                ps.decoded_viewers -= 1
+            from ..playback import sessions_of
+
+            stream = self.manager.hub.get(self.stream_id)
+            reg = sessions_of(stream) if stream is not None else None
+            if reg is not None:
+                reg.release(ps)
+
+    @property
+    def pending(self) -> bool:
+        """Answered, data channel not open yet."""
+        return self.task is None and not self.closed
 
     async def close(self) -> None:
         if self.closed:
@@ -182,10 +224,47 @@ class WebRTCManager:
         self.chunk_bytes = int(getattr(config, "webrtc_chunk_bytes", None) or DEFAULT_CHUNK_BYTES)
         self.sessions: dict[int, Session] = {}
         self.hosts = parse_hosts(ice_hosts_from(config))
+        self.refused = 0
+        self.log_limited = LogLimiter(log)
 
-    async def answer(self, sdp: str, type_: str, stream_id: str, decoded: bool) -> RTCSessionDescription:
+    # ---- admission ------------------------------------------------------------------------
+    def pending(self, stream_id: str | None = None, client: str | None = None) -> int:
+        return sum(1 for s in self.sessions.values() if s.pending
+                   and (stream_id is None or s.stream_id == stream_id) and (client is None or s.client == client))
+
+    def count_viewers(self, stream, exclude: "Session | None" = None) -> int:
+        """Viewers of ``stream`` on every transport plus the offers reserved for it."""
+        from .ws import connected_viewers
+
+        return connected_viewers(self.hub, stream) + sum(
+            1 for s in self.sessions.values() if s.pending and s.stream_id == stream.id and s is not exclude)
+
+    def admit(self, stream, client: str) -> None:
+        """Raise HTTPException unless a new offer for ``stream`` from ``client`` fits: pending
+        offers in total and per client address, and the stream's viewer limit (counting
+        pending offers). Synchronous with the reservation that follows (no await between)."""
+        cfg = self.config
+        total = int(getattr(cfg, "max_pending_offers", 32))
+        per_client = int(getattr(cfg, "max_pending_offers_per_client", 4))
+        limit = getattr(cfg, "max_viewers_per_stream", None)
+        if self.pending() >= total:
+            self._refuse(503, f"the server has {total} WebRTC offers waiting to connect: try again later", client)
+        if self.pending(client=client) >= per_client:
+            self._refuse(429, f"{per_client} WebRTC offers from {client} are still waiting to connect: "
+                              "connect them (or wait for them to time out) first", client)
+        if limit is not None and self.count_viewers(stream) >= limit:
+            self._refuse(503, f"stream {stream.id!r} already has {limit} viewers (connected or connecting)", client)
+
+    def _refuse(self, status: int, msg: str, client: str) -> None:
+        self.refused += 1
+        self.log_limited(logging.WARNING, f"offer-refused:{client}", "webrtc offer refused",
+                         {"client": client, "status": status, "reason": msg})
+        raise HTTPException(status, msg)
+
+    async def answer(self, sdp: str, type_: str, stream_id: str, decoded: bool, client: str = "?",
+                     playback: str | None = None) -> RTCSessionDescription:
         pc = RTCPeerConnection(rtc_configuration())
-        session = Session(self, pc, stream_id, decoded)
+        session = Session(self, pc, stream_id, decoded, client, playback)
         self.sessions[session.id] = session
 
         @pc.on("datachannel")
@@ -195,7 +274,7 @@ class WebRTCManager:
 
             def start():
                 if session.task is None and not session.closed:
-                    session.task = asyncio.ensure_future(session.pump(channel))
+                    session.task = spawn(session.pump(channel), name=f"webrtc-pump:{session.id}")
 
             if channel.readyState == "open":
                 start()
@@ -214,14 +293,16 @@ class WebRTCManager:
         except Exception:
             await session.close()
             raise
-        # No data channel in the offer would leave a useless connection behind.
-        asyncio.get_running_loop().call_later(30.0, self._reap, session)
+        # An offer whose channel never opens would hold its sockets (and its place) forever.
+        timeout = float(getattr(self.config, "offer_timeout_s", 30.0))
+        asyncio.get_running_loop().call_later(timeout, self._reap, session, timeout)
         return pc.localDescription
 
-    def _reap(self, session: Session) -> None:
-        if session.task is None and not session.closed:
-            log.info("webrtc session %s: no data channel opened within 30 s, closing", session.id)
-            asyncio.ensure_future(session.close())
+    def _reap(self, session: Session, timeout: float) -> None:
+        if session.pending:
+            self.log_limited(logging.INFO, "offer-reaped", "webrtc session: no data channel opened in time, closing",
+                             {"session": session.id, "client": session.client, "timeout_s": timeout})
+            spawn(session.close(), name=f"webrtc-reap:{session.id}")
 
     async def close_all(self) -> None:
         await asyncio.gather(*(s.close() for s in list(self.sessions.values())), return_exceptions=True)
@@ -259,14 +340,25 @@ router = APIRouter(lifespan=lifespan)
 
 
 class Offer(BaseModel):
-    sdp: str
+    sdp: str = Field(max_length=64 * 1024)
     type: str = "offer"
     stream: str
     decoded: bool = False
 
 
-@router.post("/offer")
-async def offer(body: Offer, request: Request) -> dict:
+class Answer(BaseModel):
+    sdp: str
+    type: str
+
+
+@router.post("/offer", response_model=Answer, responses={
+    400: {"description": "not an offer, no data channel, invalid stream name or unparsable SDP"},
+    404: {"description": "no such stream"},
+    429: {"description": "this client address has too many offers waiting to connect"},
+    503: {"description": "the stream is full (viewers + offers) or the server has too many offers waiting"}})
+async def offer(body: Offer, request: Request, session: str | None = None) -> dict:
+    """WebRTC signaling: an SDP offer with a data channel in, the answer out. ``?session=ID``
+    (the viewer page's own playback session) plays a recording with this viewer's cursor."""
     if body.type != "offer":
         raise HTTPException(400, f"expected an SDP offer, got type {body.type!r}")
     if "m=application" not in body.sdp:
@@ -286,15 +378,23 @@ async def offer(body: Offer, request: Request) -> dict:
         stream = hub.get(body.stream)
     if stream is None:
         raise HTTPException(404, f"no stream {body.stream!r}")
-    limit = getattr(getattr(request.app.state, "config", None), "max_viewers_per_stream", None)
-    if limit is not None:
-        from ..server_decode import registry
+    manager = get_manager(request.app)
+    client = request.client.host if request.client else "?"
+    manager.admit(stream, client)
+    playback = None
+    if session is not None:
+        from ..playback import SessionError, check_session_id
 
-        dec = registry(hub).decoders.get(body.stream)
-        if len(stream.viewers) + (len(dec.fanout.viewers) if dec else 0) >= limit:
-            raise HTTPException(503, f"stream {body.stream!r} already has {limit} viewers")
+        try:
+            playback = check_session_id(session)
+        except SessionError as e:
+            raise HTTPException(400, str(e)) from None
     try:
-        desc = await get_manager(request.app).answer(body.sdp, body.type, body.stream, body.decoded)
-    except ValueError as e:
-        raise HTTPException(400, f"bad offer: {e}") from e
+        desc = await manager.answer(body.sdp, body.type, body.stream, body.decoded, client, playback)
+    except HTTPException:
+        raise
+    except Exception as e:  # noqa: BLE001 - aiortc raises AssertionError & co. on malformed SDP
+        manager.log_limited(logging.INFO, f"bad-offer:{client}", "webrtc offer unparsable",
+                            {"client": client, "error": f"{type(e).__name__}: {e}"})
+        raise HTTPException(400, f"bad offer: the SDP does not parse ({type(e).__name__}: {str(e)[:200]})") from None
     return {"sdp": desc.sdp, "type": desc.type}

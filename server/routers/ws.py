@@ -9,11 +9,16 @@ whenever the producer changes it. With ``?decoded=1`` the records are server-dec
 The send loop reads the viewer's own bounded hub queue: a slow viewer only fills its own
 queue, which the hub empties on overflow (skipping to the next keyframe); nothing here ever
 blocks the hub or the producer. Messages from the viewer are read and ignored (they only
-keep the connection's state current).
+keep the connection's state current); one over ``viewer_max_message_bytes`` (4 KiB) closes
+the connection with 1009 before it is buffered (server/serving.py).
+
+``?session=ID`` on a recording-backed stream: the viewer watches its own playback cursor
+(server/playback.py), controlled at ``/api/streams/{stream}/sessions/ID/control``.
 
 Close codes (always after the upgrade, with a reason a person can read):
     1001  server shutting down / stream removed
     1008  origin not allowed
+    1009  a message over the viewer limit (4 KiB)
     1013  too many viewers on this stream, try again later
     4400  invalid stream name (must match [A-Za-z0-9_-]{1,64})
     4404  no such stream
@@ -29,6 +34,7 @@ import time
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
 from ..config import origin_allowed, valid_name
+from ..playback import MAX_DECODED_SESSIONS, SessionError, decoded_sessions, open_session, sessions_of
 from ..sources import find_stream
 
 log = logging.getLogger("tele360.server")
@@ -60,13 +66,28 @@ async def refuse(ws: WebSocket, code: int, reason: str) -> None:
         pass  # the client is already gone
 
 
-def viewer_count(app, stream) -> int:
+def connected_viewers(hub, stream) -> int:
+    """Viewers of ``stream`` on every transport: its hub viewers, its server-decoded viewers
+    and the viewers of its per-viewer playback cursors (server/playback.py)."""
     n = len(stream.viewers)
-    reg = getattr(app.state.hub, "server_decoders", None)
+    reg = getattr(hub, "server_decoders", None)
     if reg is not None:
         d = reg.decoders.get(stream.id)
         if d is not None and d.source is stream:
             n += len(d.fanout.viewers)
+    sessions = getattr(stream.controls, "sessions", None)
+    if sessions is not None:
+        n += sessions.viewer_count()
+    return n
+
+
+def viewer_count(app, stream) -> int:
+    """What ``--max-viewers`` limits: connected viewers plus WebRTC offers waiting for their
+    data channel (each holds sockets and a reserved place)."""
+    n = connected_viewers(app.state.hub, stream)
+    m = getattr(app.state, "webrtc", None)
+    if m is not None:
+        n += m.pending(stream.id)
     return n
 
 
@@ -111,15 +132,29 @@ async def view_stream(ws: WebSocket, stream_id: str):
         log.warning("viewer refused: full", extra={"kv": {"stream": stream_id, "max": cfg.max_viewers_per_stream}})
         return await refuse(ws, CLOSE_TRY_AGAIN,
                             f"stream {stream_id} has its maximum of {cfg.max_viewers_per_stream} viewers: try again later")
+    # ?session=ID on a recording-backed stream: this viewer's own playback cursor.
+    psession = None
+    session_id = ws.query_params.get("session")
+    if session_id is not None and stream.controls is not None:
+        if decoded and decoded_sessions(app.state.hub) >= MAX_DECODED_SESSIONS:
+            log.info("decoded viewer watches the shared playback (decoded sessions full)", extra={"kv": {"stream": stream_id}})
+        else:
+            try:
+                psession = open_session(stream, session_id)
+            except SessionError as e:
+                return await refuse(ws, CLOSE_BAD_NAME if "invalid" in str(e) else CLOSE_TRY_AGAIN, str(e))
+    source = psession.stream if psession is not None else stream
     if decoded:
         try:
-            viewer = await sd.subscribe_decoded(app.state, stream, maxsize=cfg.queue_frames, transport="ws")
+            viewer = await sd.subscribe_decoded(app.state, source, maxsize=cfg.queue_frames, transport="ws")
         except KeyError:
             return await ws.close(code=CLOSE_NO_STREAM, reason=f"no stream named {stream_id}")
         unsubscribe = getattr(sd, "unsubscribe_decoded", None) or (lambda v: v.stream.unsubscribe(v))
+        if psession is not None:
+            psession.decoded_viewers += 1
     else:
-        viewer = stream.subscribe(transport="ws", maxsize=cfg.queue_frames)
-        unsubscribe = stream.unsubscribe
+        viewer = source.subscribe(transport="ws", maxsize=cfg.queue_frames)
+        unsubscribe = source.unsubscribe
     client = f"{ws.client.host}:{ws.client.port}" if ws.client else "?"
     log.info("viewer connected", extra={"kv": {"stream": stream_id, "viewer": viewer.id, "client": client,
                                                "decoded": decoded, "viewers": viewer_count(app, stream)}})
@@ -162,5 +197,9 @@ async def view_stream(ws: WebSocket, stream_id: str):
     finally:
         reader.cancel()
         unsubscribe(viewer)
+        if psession is not None:
+            if decoded:
+                psession.decoded_viewers -= 1
+            sessions_of(stream).release(psession)
         log.info("viewer left", extra={"kv": {"stream": stream_id, "viewer": viewer.id, "reason": reason,
                                               "sent": viewer.sent, "dropped": viewer.dropped}})

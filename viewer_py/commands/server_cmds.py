@@ -51,6 +51,18 @@ def register(sub) -> None:
     p.add_argument("--webrtc-host", action="append", default=None, metavar="ADDR", dest="webrtc_hosts",
                    help="address WebRTC ICE may use (repeatable; default 127.0.0.1, or TELE360_WEBRTC_HOSTS; "
                         "'*' = every interface)")
+    p.add_argument("--public-name", action="append", default=None, metavar="NAME", dest="public_names",
+                   help="host name clients use to reach this server (repeatable; or TELE360_PUBLIC_NAMES): "
+                        "requests naming another host are refused (DNS rebinding); loopback names and IP "
+                        "addresses always pass")
+    p.add_argument("--control-token", default=None,
+                   help="bearer token for shared playback control (default $TELE360_CONTROL_TOKEN, else the ingest token)")
+    p.add_argument("--ingest-idle-timeout", type=float, default=None, metavar="S",
+                   help="disconnect a producer that sends nothing for S seconds (default 10)")
+    p.add_argument("--stream-expire", type=float, default=None, metavar="S",
+                   help="remove an ingest stream S seconds after its producer left (default 300)")
+    p.add_argument("--max-connections", type=int, default=None,
+                   help="HTTP + WebSocket connections at once; more get 503 (default 512)")
     p.add_argument("--log-format", choices=("kv", "json"), default="kv", help="log lines as key=value or JSON (default: %(default)s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar while the demo encodes (log lines only)")
     p.set_defaults(handler=cmd_serve)
@@ -82,7 +94,9 @@ def build_config(args):
         insecure_local_ingest=args.insecure_local_ingest or None, record=args.record or None,
         max_record_bytes=int(args.max_record_mb * 1024 * 1024), max_viewers_per_stream=args.max_viewers,
         queue_frames=args.queue_frames, allowed_origins=args.allowed_origin, local_only=args.local_only or None,
-        webrtc_hosts=args.webrtc_hosts,
+        webrtc_hosts=args.webrtc_hosts, public_names=args.public_names, control_token=args.control_token,
+        ingest_idle_timeout_s=args.ingest_idle_timeout, stream_expire_s=args.stream_expire,
+        max_connections=args.max_connections,
         demo=not args.no_demo, demo_profile=args.demo_profile, demo_frames=args.demo_frames,
         demo_codec=args.demo_codec, demo_qp=args.demo_qp, recordings=list(args.recording),
         loop_recordings=not args.once, log_format=args.log_format, progress=not args.no_progress,
@@ -97,6 +111,7 @@ def cmd_serve(args) -> int:
     import uvicorn
 
     from server.app import create_app, setup_logging
+    from server.serving import uvicorn_config
 
     cfg = build_config(args)
     for p in cfg.recordings:
@@ -104,12 +119,7 @@ def cmd_serve(args) -> int:
             raise FileNotFoundError(f"--recording {p}: no such file")
     setup_logging(cfg.log_format, logging.DEBUG if getattr(args, "verbose", False) else logging.INFO)
     app = create_app(cfg)
-    ucfg = uvicorn.Config(
-        app, host=cfg.host, port=cfg.port, log_config=None, lifespan="on",
-        ws_max_size=cfg.ws_max_message_bytes,  # one record per message; bigger closes with 1009
-        ws_per_message_deflate=False,  # video records do not compress: deflate would only burn CPU
-        ws_ping_interval=20.0, ws_ping_timeout=20.0, timeout_graceful_shutdown=5,
-    )
+    ucfg = uvicorn_config(app, cfg)  # message limits per connection, connection cap (docs/SECURITY.md)
     server = uvicorn.Server(ucfg)
 
     async def announce():
