@@ -394,3 +394,237 @@ def test_symlinked_recording_is_a_4xx(server, tmp_path):
     status, body = srv.post("/api/recordings/linked/open", {})
     assert status == 400 and "symbolic link" in body["detail"]
     assert srv.get("/api/recordings")[1] == []
+
+
+# ---- 4, 5, 12: WebRTC offers ---------------------------------------------------------------------
+def run_async(coro, timeout=60):
+    import asyncio
+
+    return asyncio.run(asyncio.wait_for(coro, timeout))
+
+
+async def make_offer():
+    """A real aiortc offer with a data channel (never completed): (pc, sdp)."""
+    from aiortc import RTCPeerConnection
+
+    from viewer_py.transport.webrtc_client import ice_hosts, rtc_configuration
+
+    pc = RTCPeerConnection(rtc_configuration())
+    pc.createDataChannel("tele360")
+    with ice_hosts(["127.0.0.1"]):
+        await pc.setLocalDescription(await pc.createOffer())
+    return pc, pc.localDescription.sdp
+
+
+def post_offer(srv, sdp, stream="clip"):
+    return srv.post("/offer", {"sdp": sdp, "type": "offer", "stream": stream})
+
+
+def test_pending_offers_are_capped_and_count_as_viewers(server, tmp_path, caplog):
+    rec = write_tiny_recording(tmp_path / "clip.t360", frames=20, gop=10)
+    caplog.set_level(logging.INFO, logger="tele360.webrtc")
+
+    async def go():
+        pcs = []
+        try:
+            # per client address
+            srv = server(recordings=[rec], max_pending_offers=10, max_pending_offers_per_client=2, offer_timeout_s=1.5)
+            for _ in range(3):
+                pc, sdp = await make_offer()
+                pcs.append(pc)
+            assert [post_offer(srv, pc.localDescription.sdp)[0] for pc in pcs] == [200, 200, 429]
+            assert srv.get("/healthz")[0] == 200
+            for _ in range(20):  # a flood: refused, and logged a few times only
+                assert post_offer(srv, pcs[0].localDescription.sdp)[0] == 429
+            refusals = [r for r in caplog.records if r.getMessage() == "webrtc offer refused"]
+            assert 1 <= len(refusals) <= 6
+            # unanswered offers time out and free their places
+            wait_for(lambda: srv.app.state.webrtc.pending() == 0, timeout=5, what="offers reaped")
+            assert post_offer(srv, pcs[0].localDescription.sdp)[0] == 200
+            # in total
+            srv2 = server(recordings=[rec], max_pending_offers=2, max_pending_offers_per_client=10)
+            codes = [post_offer(srv2, pc.localDescription.sdp)[0] for pc in pcs]
+            assert codes == [200, 200, 503]
+            # against --max-viewers: a pending offer holds a place, a WebSocket viewer is refused
+            srv3 = server(recordings=[rec], max_viewers_per_stream=1)
+            assert [post_offer(srv3, pc.localDescription.sdp)[0] for pc in pcs[:2]] == [200, 503]
+            v = open_viewer(f"{srv3.ws}/ws/clip")
+            assert close_of(v)[0] == 1013
+        finally:
+            for pc in pcs:
+                await pc.close()
+
+    run_async(go())
+
+
+def test_webrtc_viewers_respect_max_viewers(server, tmp_path):
+    import asyncio
+
+    from viewer_py.transport.webrtc_client import SignalingError, connect
+
+    rec = write_tiny_recording(tmp_path / "clip.t360", frames=40, gop=10)
+    srv = server(recordings=[rec], max_viewers_per_stream=2)
+
+    async def go():
+        results = await asyncio.gather(*(connect(srv.http, "clip", timeout=20) for _ in range(4)),
+                                       return_exceptions=True)
+        ok = [r for r in results if not isinstance(r, BaseException)]
+        refused = [r for r in results if isinstance(r, SignalingError)]
+        try:
+            assert len(ok) == 2 and len(refused) == 2, results
+            assert all(e.status == 503 for e in refused)
+            await asyncio.sleep(0.5)
+            stream = srv.app.state.hub.get("clip")
+            assert len(stream.viewers) == 2
+            v = open_viewer(f"{srv.ws}/ws/clip")  # a WebSocket viewer is refused too
+            assert close_of(v)[0] == 1013
+        finally:
+            for pc, _ in ok:
+                await pc.close()
+
+    run_async(go())
+
+
+def test_malformed_sdp_gets_400_not_500(server, tmp_path):
+    rec = write_tiny_recording(tmp_path / "clip.t360", frames=20, gop=10)
+    srv = server(recordings=[rec], max_pending_offers_per_client=100)
+
+    async def go():
+        pc, sdp = await make_offer()
+        await pc.close()
+        return sdp
+
+    sdp = run_async(go())
+    lines = sdp.split("\r\n")
+    variants = [
+        "v=0\r\nm=application\r\n",
+        "m=application 9 UDP/DTLS/SCTP webrtc-datachannel\r\n",
+        sdp.replace("a=fingerprint", "a=fingerprint-x"),
+        sdp.replace("a=ice-ufrag", "a=ice-ufrog"),
+        sdp.replace("a=setup:actpass", "a=setup:bogus"),
+        sdp.replace("UDP/DTLS/SCTP", "RTP/AVP"),
+        sdp.replace("webrtc-datachannel", "x" * 10),
+        sdp[: len(sdp) // 2],
+        "\r\n".join(ln for ln in lines if not ln.startswith("a=ice-pwd")),
+        "\r\n".join(ln for ln in lines if not ln.startswith("a=sctp-port")) + "\r\nm=application 0 x\r\n",
+        sdp.replace("c=IN IP4", "c=IN IP9"),
+        "m=application\x00\xff garbage",
+    ]
+    answers = [post_offer(srv, v) for v in variants]
+    codes = [a[0] for a in answers]
+    assert 500 not in codes and all(400 <= c < 500 for c in codes), [(i, a) for i, a in enumerate(answers) if not 400 <= a[0] < 500]
+    assert srv.get("/healthz")[0] == 200
+
+
+# ---- 6: per-viewer playback, token-protected and rate-limited shared playback -------------------
+def recv_for(ws, seconds: float) -> list:
+    out, end = [], time.monotonic() + seconds
+    while (left := end - time.monotonic()) > 0:
+        try:
+            out.append(ws.recv(timeout=left))
+        except TimeoutError:
+            break
+    return out
+
+
+SESSION_A = "a" * 22
+SESSION_B = "b" * 22
+
+
+def test_per_viewer_playback_and_authenticated_shared_control(server, tmp_path):
+    rec = write_tiny_recording(tmp_path / "clip.t360", frames=40, gop=10)
+    srv = server(recordings=[rec], control_rate=2.0, session_control_rate=5.0)
+    a = open_viewer(f"{srv.ws}/ws/clip?session={SESSION_A}")
+    b = open_viewer(f"{srv.ws}/ws/clip?session={SESSION_B}")
+    shared = open_viewer(f"{srv.ws}/ws/clip")
+    for v in (a, b, shared):
+        assert kind(v.recv(timeout=5)) == "H"
+        recv_n(v, 2)
+    ctl_a = f"/api/streams/clip/sessions/{SESSION_A}/control"
+    # A pauses its own cursor: only A stops
+    st = srv.post(ctl_a, {"action": "pause"})
+    assert st[0] == 200 and st[1]["state"] == "paused"
+    recv_until_quiet(a, 0.3)
+    assert recv_until_quiet(a, 0.5) == []
+    assert len(recv_for(b, 0.5)) >= 5 and len(recv_for(shared, 0.5)) >= 5
+    assert srv.get(f"/api/streams/clip/sessions/{SESSION_B}/control")[1]["state"] == "playing"
+    assert srv.get("/api/streams/clip/control")[1]["state"] == "playing"
+    # A seeks: only A gets the GOP
+    st = srv.post(ctl_a, {"action": "seek", "frame": 25})[1]
+    assert st["frame_index"] == 25
+    assert [frame_index(m) for m in recv_until_quiet(a, 0.4)] == [20, 21, 22, 23, 24, 25]
+    # sessions count as viewers; an unknown session is a 404
+    assert srv.get("/api/streams/clip")[1]["viewers"] == 3
+    assert srv.post("/api/streams/clip/sessions/" + "c" * 22 + "/control", {"action": "pause"})[0] == 404
+    # shared playback: no token 401, wrong token 403, the control token works
+    assert srv.post("/api/streams/clip/control", {"action": "pause"})[0] == 401
+    assert srv.post("/api/streams/clip/control", {"action": "pause"}, headers={"Authorization": "Bearer nope"})[0] == 403
+    assert srv.post("/api/streams/clip/control", {"action": "pause"}, headers=AUTH)[0] == 200
+    recv_until_quiet(shared, 0.3)
+    assert recv_until_quiet(shared, 0.4) == []
+    assert len(recv_for(b, 0.4)) >= 3  # B's own cursor plays on
+    # rate limits: a seek loop gets 429s (shared: 2/s, burst 4; session: 5/s, burst 10)
+    codes = [srv.post("/api/streams/clip/control", {"action": "seek", "frame": 5}, headers=AUTH)[0] for _ in range(12)]
+    assert codes.count(429) >= 6 and codes.count(200) >= 1
+    codes = [srv.post(ctl_a, {"action": "seek", "frame": 5})[0] for _ in range(30)]
+    assert codes.count(429) >= 10
+    for v in (a, b, shared):
+        v.close()
+
+
+def test_viewer_page_gets_its_own_playback_session(server, tmp_path):
+    import re
+    import urllib.request
+
+    rec = write_tiny_recording(tmp_path / "clip.t360", frames=20, gop=10)
+    srv = server(recordings=[rec])
+    opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))
+    pages = [opener.open(srv.http + "/view/clip", timeout=5).read().decode() for _ in range(2)]
+    cfgs = [json.loads(re.search(r'id="tele360-config">(.*?)</script>', p, re.S).group(1)) for p in pages]
+    s0, s1 = cfgs[0]["playback_session"], cfgs[1]["playback_session"]
+    assert s0 != s1 and len(s0) >= 16
+    assert cfgs[0]["ws"] == f"/ws/clip?session={s0}"
+    assert cfgs[0]["control"] == f"/api/streams/clip/sessions/{s0}/control"
+    assert cfgs[0]["shared_control"] == "/api/streams/clip/control"
+    v = open_viewer(srv.ws + cfgs[0]["ws"])
+    recv_n(v, 3)
+    assert srv.post(cfgs[0]["control"], {"action": "pause"})[1]["state"] == "paused"
+    v.close()
+
+
+# ---- 11: server-decoded records with a mask longer than the stream's are refused -------------
+def test_decoded_record_with_bad_mask_is_refused_by_the_python_client(server):
+    import struct
+    import zlib
+
+    from viewer_py.format.records import (
+        DECODED_SUB, FRAME_FIXED_SIZE, KIND_DECODED, MalformedRecord, envelope, parse_record as pr,
+    )
+    from viewer_py.transport.live import FrameDecoder
+
+    srv = server()
+    header, recs = tiny_sequence()
+    p = open_producer(f"{srv.ws}/ingest/live")
+    p.send(header.to_bytes())
+    wait_for(lambda: srv.app.state.hub.get("live") is not None, what="stream")
+    v = open_viewer(f"{srv.ws}/ws/live?decoded=1")
+    for r in recs[:3]:
+        p.send(r)
+    got = recv_n(v, 4, timeout=30)
+    dec = FrameDecoder()
+    dec.push(got[0])
+    assert len(dec.push(got[1])) == 1  # the real record decodes
+    rec = pr(got[1])[0]
+    views = rec.n_views
+    off = FRAME_FIXED_SIZE + 36 * views
+
+    def with_body(mask: bytes) -> bytes:
+        body = zlib.compress(mask + rec.planes)
+        payload = bytearray(got[1][16:16 + off]) + DECODED_SUB.pack(rec.count, 1, len(body)) + body
+        return envelope(KIND_DECODED, bytes(payload))
+
+    longer = with_body(rec.mask_bits + b"\x00")  # one byte too many: views would shift
+    with pytest.raises(MalformedRecord, match="mask of"):
+        dec.push(longer)
+    p.close()
+    v.close()
