@@ -128,6 +128,7 @@ async def lifespan(app: FastAPI):
             t.cancel()
         for rec in list(app.state.recorders):
             rec.close()
+            rec.join()  # the last fsync (in its thread)
         app.state.recorders.clear()
         for sid in list(hub.streams):
             hub.remove(sid)  # closes every viewer queue: their send loops end

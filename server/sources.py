@@ -30,6 +30,7 @@ import hashlib
 import json
 import logging
 import os
+import queue
 import struct
 import threading
 import time
@@ -514,12 +515,64 @@ def recording_name(stream_id: str) -> str:
     return f"{stream_id[:40]}-{stamp}"
 
 
+class Syncer:
+    """fsync off the event loop: one thread per recorder, syncing a dup of the file's
+    descriptor (so closing the file on the loop never races the sync). Requests coalesce:
+    at most one sync waits at a time."""
+
+    def __init__(self, name: str):
+        self._q: queue.Queue = queue.Queue()
+        self._pending: set[int] = set()
+        self._lock = threading.Lock()
+        self.syncs = 0
+        self.errors = 0
+        self._thread = threading.Thread(target=self._run, name=f"fsync-{name}", daemon=True)
+        self._thread.start()
+
+    def sync(self, fd: int) -> None:
+        with self._lock:
+            if fd in self._pending:
+                return
+            self._pending.add(fd)
+        self._q.put(("sync", fd))
+
+    def release(self, fd: int) -> None:
+        """A last sync, then close ``fd`` (the dup)."""
+        self._q.put(("close", fd))
+
+    def stop(self, wait: float = 0.0) -> None:
+        self._q.put(("stop", -1))
+        if wait:
+            self._thread.join(wait)
+
+    def _run(self) -> None:
+        while True:
+            op, fd = self._q.get()
+            if op == "stop":
+                return
+            with self._lock:
+                self._pending.discard(fd)
+            try:
+                os.fsync(fd)
+                self.syncs += 1
+            except OSError as e:
+                self.errors += 1
+                log.error("recording fsync failed", extra={"kv": {"error": str(e)}})
+            if op == "close":
+                os.close(fd)
+
+
 class StreamRecorder:
     """A hub listener appending a live stream to ``DATA/recordings/NAME.t360``.
 
     A new file is started when the header changes or frame numbers start over (a
     producer reconnect), so every file is one self-consistent sequence. The file starts
-    at a keyframe (frames before the first keyframe would not decode)."""
+    at a keyframe (frames before the first keyframe would not decode).
+
+    Each record is written and flushed before the hub sends it on (a write into the page
+    cache: a process killed right after loses nothing a viewer got). The slow part, the
+    fsync at keyframes and at the end of a file, runs in a :class:`Syncer` thread, never on
+    the event loop (durability against a power cut lags by at most one GOP)."""
 
     def __init__(self, stream: Stream, folder: Path, max_payload: int):
         self.stream = stream
@@ -531,6 +584,8 @@ class StreamRecorder:
         self.frames = 0
         self.errors = 0
         self.closed = False
+        self._sync = Syncer(stream.id)
+        self._fd: int | None = None  # dup of the open file's descriptor, for the Syncer
         stream.listeners.append(self)
 
     def _open(self) -> None:
@@ -541,7 +596,8 @@ class StreamRecorder:
         while path.exists():
             k += 1
             path = self.folder / f"{base}-{k}.t360"
-        self.writer = RecordingWriter(path, self.stream.header, fsync_keyframes=True, max_payload=self.max_payload)
+        self.writer = RecordingWriter(path, self.stream.header, fsync_keyframes=False, max_payload=self.max_payload)
+        self._fd = os.dup(self.writer.fileno())
         self.files.append(path)
         log.info("recording started", extra={"kv": {"stream": self.stream.id, "file": str(path)}})
 
@@ -549,8 +605,13 @@ class StreamRecorder:
         if self.writer is not None:
             path = self.writer.path
             n = len(self.writer)
-            self.writer.close()
-            self.writer = None
+            try:
+                self.writer.close(sync=False)  # flush + index; the Syncer does the fsync
+            finally:
+                self.writer = None
+                if self._fd is not None:
+                    self._sync.release(self._fd)
+                    self._fd = None
             log.info("recording closed", extra={"kv": {"stream": self.stream.id, "file": str(path), "frames": n}})
 
     def __call__(self, item: Item) -> None:
@@ -568,6 +629,8 @@ class StreamRecorder:
                     return
                 self._open()
             self.writer.append(item.data)
+            if item.keyframe:
+                self._sync.sync(self._fd)
             self.last_index = item.frame_index
             self.frames += 1
         except Exception as e:  # noqa: BLE001 - a full disk must not take the stream down
@@ -580,10 +643,15 @@ class StreamRecorder:
             return
         self.closed = True
         self._close_writer()
+        self._sync.stop()
         try:
             self.stream.listeners.remove(self)
         except ValueError:
             pass
+
+    def join(self, timeout: float = 5.0) -> None:
+        """Wait for the last fsync (server shutdown)."""
+        self._sync._thread.join(timeout)
 
     def describe(self) -> dict:
         return {"files": [p.name for p in self.files], "frames": self.frames, "errors": self.errors,

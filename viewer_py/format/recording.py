@@ -326,11 +326,17 @@ class RecordingWriter:
     def __len__(self) -> int:
         return len(self._rows)
 
-    def close(self) -> None:
+    def fileno(self) -> int:
+        return self._f.fileno()
+
+    def close(self, sync: bool = True) -> None:
+        """Flush, fsync (unless ``sync`` is False: the caller syncs, e.g. from another
+        thread on a dup of :meth:`fileno`), and write the index."""
         if self._f.closed:
             return
         self._f.flush()
-        os.fsync(self._f.fileno())
+        if sync:
+            os.fsync(self._f.fileno())
         size = self._f.tell()
         self._f.close()
         write_index(self.path, np.array(self._rows, dtype=INDEX_DTYPE), size)
