@@ -2,6 +2,7 @@
 
     python benchmarks/fuzz.py                       # full run: 100,000 ingest records, 20,000 files
     python benchmarks/fuzz.py --records 2000 --files 200 --seed 7 --json out.json
+    python benchmarks/fuzz.py --records 0 --files 0 --memory 40 59   # the memory probe only
 
 **Ingest.** A real server (``create_app`` under uvicorn on 127.0.0.1, in this process) with an
 ingest token. One producer sends mutated records to ``/ingest/fuzz``; meanwhile a second
@@ -329,11 +330,49 @@ def fuzz_recordings(n_files: int, seed: int, work: Path) -> dict:
     return out
 
 
+# ---- memory: unauthenticated viewers offering huge messages ------------------------------------
+def memory_probe(sockets: int, mib: int, work: Path) -> dict:
+    """``tele360 serve`` in a subprocess; ``sockets`` viewer WebSockets each offer one message
+    of ``mib`` MiB at once (the issue's probe: 40 x 59 MB). Server RSS before, peak, after."""
+    from tests.server_fixtures import (
+        ServerProcess, close_code_of, http_json, proc_mem_kib, raw_handshake, send_message_of, wait_for,
+        write_tiny_recording,
+    )
+
+    rec = write_tiny_recording(work / "clip.t360", frames=20, gop=10)
+    srv = ServerProcess("--no-demo", "--recording", str(rec), "--data-dir", str(work / "mem"))
+    try:
+        wait_for(lambda: "recording source ready" in "".join(srv.lines), what="recording ready")
+        before = proc_mem_kib(srv.proc.pid)
+        socks = [raw_handshake(srv.port, "/ws/clip")[0] for _ in range(sockets)]
+        threads = [threading.Thread(target=send_message_of, args=(s, mib << 20)) for s in socks]
+        t0 = time.monotonic()
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(120)
+        codes = [close_code_of(s) for s in socks]
+        peak = proc_mem_kib(srv.proc.pid)["VmHWM"]
+        for s in socks:
+            s.close()
+        time.sleep(1.0)
+        after = proc_mem_kib(srv.proc.pid)["VmRSS"]
+        healthz = http_json(srv.http + "/healthz")[0]
+    finally:
+        srv.kill()
+    return {"sockets": sockets, "offered_mib_each": mib, "seconds": round(time.monotonic() - t0, 1),
+            "server_rss_before_mib": round(before["VmRSS"] / 1024, 1), "server_peak_rss_mib": round(peak / 1024, 1),
+            "server_rss_after_close_mib": round(after / 1024, 1), "closed_1009": codes.count(1009),
+            "healthz_after": healthz}
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--records", type=int, default=100_000, help="mutated ingest records (default: %(default)s)")
     ap.add_argument("--files", type=int, default=20_000, help="mutated recording files (default: %(default)s)")
     ap.add_argument("--seed", type=int, default=1360)
+    ap.add_argument("--memory", type=int, nargs=2, default=None, metavar=("SOCKETS", "MIB"),
+                    help="also the memory probe: SOCKETS viewers each offering a MIB MiB message (the issue: 40 59)")
     ap.add_argument("--json", type=Path, default=None, help="write the results here")
     args = ap.parse_args(argv)
     work = Path(tempfile.mkdtemp(prefix="tele360-fuzz-"))
@@ -343,6 +382,8 @@ def main(argv=None) -> dict:
             res["ingest"] = fuzz_ingest(args.records, args.seed, work / "data")
         if args.files:
             res["recordings"] = fuzz_recordings(args.files, args.seed, work)
+        if args.memory:
+            res["memory"] = memory_probe(args.memory[0], args.memory[1], work)
         res["peak_rss_mib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     finally:
         shutil.rmtree(work, ignore_errors=True)

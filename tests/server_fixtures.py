@@ -285,5 +285,89 @@ class Collector(threading.Thread):
         self.ws.close()
 
 
+# ---- raw WebSocket sockets: a Host header of our choosing, a frame header without its body ----
+def raw_handshake(port: int, path: str, host: str | None = None, origin: str | None = None,
+                  headers: dict | None = None) -> tuple[object, bytes]:
+    """(socket, status line) of a WebSocket upgrade sent by hand."""
+    import base64
+    import socket
+
+    s = socket.create_connection(("127.0.0.1", port), timeout=10)
+    lines = [f"GET {path} HTTP/1.1", f"Host: {host or f'127.0.0.1:{port}'}", "Upgrade: websocket",
+             "Connection: Upgrade", f"Sec-WebSocket-Key: {base64.b64encode(os.urandom(16)).decode()}",
+             "Sec-WebSocket-Version: 13"]
+    if origin:
+        lines.append(f"Origin: {origin}")
+    lines += [f"{k}: {v}" for k, v in (headers or {}).items()]
+    s.sendall(("\r\n".join(lines) + "\r\n\r\n").encode())
+    resp = b""
+    while b"\r\n\r\n" not in resp:
+        chunk = s.recv(4096)
+        if not chunk:
+            break
+        resp += chunk
+    return s, resp.split(b"\r\n", 1)[0]
+
+
+def send_message_of(s, n: int) -> int:
+    """Send one binary WebSocket message declaring ``n`` payload bytes, streaming zeros
+    until done or the server closes; returns the bytes sent."""
+    import struct
+
+    s.sendall(bytes([0x82, 0x80 | 127]) + struct.pack(">Q", n) + b"\0\0\0\0")  # masked with a zero key
+    chunk = b"\0" * (1 << 20)
+    sent = 0
+    try:
+        while sent < n:
+            k = min(len(chunk), n - sent)
+            s.sendall(chunk[:k])
+            sent += k
+    except OSError:
+        pass
+    return sent
+
+
+def close_code_of(s) -> int | None:
+    """Read server frames until the close frame; its code (None if the socket just ended)."""
+    import struct
+
+    buf = b""
+    s.settimeout(5)
+    while True:
+        try:
+            data = s.recv(1 << 16)
+        except OSError:
+            data = b""
+        buf += data
+        off = 0
+        while len(buf) - off >= 2:  # walk the frames received so far
+            op, n = buf[off] & 0x0F, buf[off + 1] & 0x7F
+            head = 2
+            if n == 126:
+                if len(buf) - off < 4:
+                    break
+                n, head = struct.unpack(">H", buf[off + 2:off + 4])[0], 4
+            elif n == 127:
+                if len(buf) - off < 10:
+                    break
+                n, head = struct.unpack(">Q", buf[off + 2:off + 10])[0], 10
+            if len(buf) - off < head + n:
+                break
+            if op == 8:
+                return struct.unpack(">H", buf[off + head:off + head + 2])[0] if n >= 2 else None
+            off += head + n
+        if not data:
+            return None
+
+
+def proc_mem_kib(pid: int) -> dict:
+    out = {}
+    for line in open(f"/proc/{pid}/status"):
+        k, _, v = line.partition(":")
+        if k in ("VmRSS", "VmHWM"):
+            out[k] = int(v.split()[0])
+    return out
+
+
 def parse(data: bytes):
     return parse_record(data)[0]
