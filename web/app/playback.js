@@ -1,6 +1,7 @@
-// Playback of recording-backed streams (docs/SERVER.md: POST /api/streams/{id}/control with
-// {action: play | pause | step | seek, frame}). The state is the server's, shared by every
-// viewer of the stream: a pause here pauses the stream for everyone watching it.
+// Playback of recording-backed streams (docs/SERVER.md "Playback": POST to the page config's
+// `control` URL with {action: play | pause | step | seek, frame}). The viewer page's `control`
+// is its own session's (/api/streams/{id}/sessions/{session}/control): a pause here pauses
+// only this viewer. The shared playback (every viewer without a session) needs a token.
 
 export const POLL_MS = 1000;
 
