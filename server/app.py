@@ -8,10 +8,10 @@ State shared with the routers (and the plug-ins written beside them):
 - ``app.state.recorders`` -- live StreamRecorders (closed on shutdown)
 - ``app.state.started_at`` -- time.monotonic() at startup
 
-Routers: pages (``/``, ``/view/{stream}``, static ``/static/web`` and ``/static/shaders``),
-api (``/api/...``, ``/healthz``), ws (``/ws/{stream}``), ingest (``/ingest/{stream}``), and,
-when present, the WebRTC signaling router (``server/routers/webrtc.py``). The OpenAPI docs
-stay on at ``/docs``.
+Routers, included explicitly: pages (``/``, ``/view/{stream}``, static ``/static/web`` and
+``/static/shaders``), api (``/api/...``, ``/healthz``), ws (``/ws/{stream}``), ingest
+(``/ingest/{stream}``), webrtc (``POST /offer``). Routes take what they need through the
+typed dependencies of ``server/deps.py``. The OpenAPI docs stay on at ``/docs``.
 """
 from __future__ import annotations
 
@@ -177,28 +177,11 @@ def create_app(config: ServerConfig | None = None) -> FastAPI:
     app.state.first_served = {}  # stream id -> seconds from startup to its first frame sent
     app.state.control_limits = KeyedBuckets(config.control_rate, 2 * config.control_rate)  # shared control, per stream
 
-    from .routers import api, ingest, pages, ws
+    from .routers import api, ingest, pages, webrtc, ws
 
-    app.state.plugins = {"webrtc": False, "server_decode": ws.load_server_decode() is not None}
-
-    app.include_router(api.router)
-    app.include_router(ws.router)
-    app.include_router(ingest.router)
-    app.include_router(pages.router)
-    # Plug-ins written beside this file: included when present.
-    for name in ("webrtc",):
-        try:
-            mod = __import__(f"server.routers.{name}", fromlist=["router"])
-        except ModuleNotFoundError as e:
-            if e.name != f"server.routers.{name}":
-                log.warning("optional router failed to import", extra={"kv": {"router": name, "error": str(e)}})
-            continue
-        except ImportError as e:
-            log.warning("optional router failed to import", extra={"kv": {"router": name, "error": str(e)}})
-            continue
-        app.include_router(mod.router)
-        app.state.plugins[name] = True
-        log.debug("optional router included", extra={"kv": {"router": name}})
+    app.state.plugins = {"webrtc": True, "server_decode": ws.load_server_decode() is not None}
+    for r in (api.router, ws.router, ingest.router, pages.router, webrtc.router):
+        app.include_router(r)
 
     app.add_middleware(HostCheck, config=config)  # DNS rebinding: Host must name this server
     app.mount("/static/web", StaticFiles(directory=WEB_DIR, check_dir=False), name="web")

@@ -10,6 +10,7 @@ from fastapi import APIRouter, HTTPException, Request
 from pydantic import BaseModel, Field
 
 from ..config import NAME_RE, valid_name
+from ..deps import ConfigDep, HubDep, SourcesDep
 from ..playback import sessions_of
 from ..serving import bearer, token_matches
 from ..sources import RecordingSource, list_recordings, recording_path
@@ -70,12 +71,17 @@ def describe_stream(app, stream) -> dict:
     return d
 
 
-@router.get("/healthz", tags=["server"])
-async def healthz(request: Request):
-    app = request.app
-    return {"ok": True, "uptime_s": round(time.monotonic() - app.state.started_at, 3),
-            "streams": len(app.state.hub.streams),
-            "sources": {sid: s.state for sid, s in app.state.sources.items()}}
+class Health(BaseModel):
+    ok: bool
+    uptime_s: float
+    streams: int
+    sources: dict[str, str] = Field(description="server source id -> starting | preparing | ready | failed")
+
+
+@router.get("/healthz", tags=["server"], response_model=Health)
+async def healthz(request: Request, hub: HubDep, sources: SourcesDep):
+    return {"ok": True, "uptime_s": round(time.monotonic() - request.app.state.started_at, 3),
+            "streams": len(hub.streams), "sources": {sid: s.state for sid, s in sources.items()}}
 
 
 @router.get("/api/streams", tags=["streams"])
@@ -224,13 +230,21 @@ async def session_control(request: Request, stream_id: str, session: str, body: 
     return await _apply(ps.player, stream_id, body, "session")
 
 
-@router.get("/api/recordings", tags=["recordings"])
-async def recordings(request: Request):
+class RecordingInfo(BaseModel):
+    name: str
+    bytes: int
+    modified: float
+
+
+@router.get("/api/recordings", tags=["recordings"], response_model=list[RecordingInfo])
+async def recordings(cfg: ConfigDep):
     """Recording files in DATA/recordings (live streams recorded with ?record=1 / --record)."""
-    return list_recordings(request.app.state.config.recordings_dir)
+    return list_recordings(cfg.recordings_dir)
 
 
-@router.post("/api/recordings/{name}/open", tags=["recordings"])
+@router.post("/api/recordings/{name}/open", tags=["recordings"], responses={
+    400: {"description": "invalid name, or a symbolic link"}, 404: {"description": "no such recording"},
+    409: {"description": "a stream of that name exists"}, 422: {"description": "the file cannot be played"}})
 async def open_recording(request: Request, name: str, paused: bool = False):
     """Serve DATA/recordings/NAME.t360 as the stream NAME (looping like --recording)."""
     _check_name(name, "recording")
@@ -252,10 +266,22 @@ async def open_recording(request: Request, name: str, paused: bool = False):
     return describe_stream(app, src.player.stream)
 
 
-@router.get("/api/server", tags=["server"])
-async def server_info(request: Request):
-    """Public settings a client may need (limits), never the token."""
-    cfg = request.app.state.config
+class ServerInfo(BaseModel):
+    max_record_bytes: int
+    ws_max_message_bytes: int
+    viewer_max_message_bytes: int
+    max_viewers_per_stream: int
+    queue_frames: int
+    ingest_enabled: bool
+    ingest_idle_timeout_s: float
+    stream_name_pattern: str
+
+
+@router.get("/api/server", tags=["server"], response_model=ServerInfo)
+async def server_info(cfg: ConfigDep):
+    """Public settings a client may need (limits, docs/SECURITY.md), never a token."""
     return {"max_record_bytes": cfg.max_record_bytes, "ws_max_message_bytes": cfg.ws_max_message_bytes,
+            "viewer_max_message_bytes": cfg.viewer_max_message_bytes,
             "max_viewers_per_stream": cfg.max_viewers_per_stream, "queue_frames": cfg.queue_frames,
-            "ingest_enabled": cfg.ingest_enabled, "stream_name_pattern": NAME_RE.pattern}
+            "ingest_enabled": cfg.ingest_enabled, "ingest_idle_timeout_s": cfg.ingest_idle_timeout_s,
+            "stream_name_pattern": NAME_RE.pattern}
