@@ -39,9 +39,11 @@ from aiortc.exceptions import InvalidStateError
 from fastapi import APIRouter, HTTPException, Request
 from pydantic import BaseModel, Field
 
+from viewer_py.format.chunks import (  # noqa: F401  (re-exported)
+    CHUNK_HEADER, CHUNK_HEADER_SIZE, DEFAULT_CHUNK_BYTES, ChunkAssembler, ChunkError, chunk_record,
+)
 from viewer_py.transport.webrtc_client import (  # noqa: F401  (re-exported)
-    CHUNK_HEADER, CHUNK_HEADER_SIZE, DEFAULT_CHUNK_BYTES, ENV_HOSTS, ChunkAssembler, ChunkError, chunk_record,
-    ice_hosts, parse_hosts, rtc_configuration, set_ice_hosts,
+    ENV_HOSTS, ice_hosts, parse_hosts, rtc_configuration, set_ice_hosts,
 )
 
 from ..background import spawn

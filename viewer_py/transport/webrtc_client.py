@@ -7,8 +7,8 @@ records (docs/FORMAT.md section 5.2), reassembled into whole records.
     for data in iter_webrtc_records("http://127.0.0.1:8360", "demo", max_records=100):
         ...
 
-The chunk format and the ICE host restriction live here and the server imports them, so both
-ends agree. ICE: only the addresses given to :func:`ice_hosts` (per peer connection being
+The chunk format is viewer_py/format/chunks.py (shared with the server); the ICE host
+restriction lives here and the server imports it, so both ends agree. ICE: only the addresses given to :func:`ice_hosts` (per peer connection being
 set up) or :func:`set_ice_hosts` (the process default: 127.0.0.1) are gathered (aioice itself
 would gather on every interface except loopback) and no STUN/TURN server is contacted.
 """
@@ -21,7 +21,6 @@ import ipaddress
 import json
 import logging
 import os
-import struct
 import urllib.error
 import urllib.request
 from urllib.parse import urlsplit
@@ -30,14 +29,10 @@ from typing import AsyncIterator, Iterable, Iterator
 import aioice.ice
 from aiortc import RTCConfiguration, RTCPeerConnection, RTCSessionDescription
 
-from ..format.records import DEFAULT_MAX_PAYLOAD, ENVELOPE_SIZE
+from ..format.chunks import (  # noqa: F401  (the chunk format lives in viewer_py/format; re-exported)
+    CHUNK_HEADER, CHUNK_HEADER_SIZE, DEFAULT_CHUNK_BYTES, MAX_CHUNK_COUNT, ChunkAssembler, ChunkError, chunk_record,
+)
 from .ws_client import DEFAULT_MAX_QUEUE, ClientStats, RecordQueue, _ThreadedIterator
-
-# ---- chunking (docs/FORMAT.md section 5.2) --------------------------------------------
-CHUNK_HEADER = struct.Struct("<IHHII")  # record id, chunk index, chunk count, total length, reserved
-CHUNK_HEADER_SIZE = CHUNK_HEADER.size  # 16
-DEFAULT_CHUNK_BYTES = 16384  # whole chunk message (header + payload); the safe interop size
-MAX_CHUNK_COUNT = 0xFFFF
 
 # aioice logs every ICE check at INFO; keep that out of our logs unless someone asked for it.
 if logging.getLogger("aioice").level == logging.NOTSET:
@@ -45,70 +40,6 @@ if logging.getLogger("aioice").level == logging.NOTSET:
 
 DEFAULT_HOSTS = ("127.0.0.1",)
 ENV_HOSTS = "TELE360_WEBRTC_HOSTS"
-
-
-def chunk_record(data: bytes, record_id: int, chunk_bytes: int = DEFAULT_CHUNK_BYTES) -> list[bytes]:
-    """Split one record into data-channel messages of at most ``chunk_bytes`` bytes."""
-    payload = chunk_bytes - CHUNK_HEADER_SIZE
-    if payload < 1:
-        raise ValueError(f"chunk size {chunk_bytes} leaves no room for payload")
-    n = max(1, -(-len(data) // payload))
-    if n > MAX_CHUNK_COUNT:
-        raise ValueError(f"record of {len(data)} bytes needs {n} chunks of {chunk_bytes} bytes (max {MAX_CHUNK_COUNT})")
-    rid = record_id & 0xFFFFFFFF
-    mv = memoryview(data)
-    return [CHUNK_HEADER.pack(rid, i, n, len(data), 0) + mv[i * payload:(i + 1) * payload] for i in range(n)]
-
-
-class ChunkError(ValueError):
-    """A data-channel message is not a valid chunk."""
-
-
-class ChunkAssembler:
-    """Chunks in (in order, as an ordered reliable channel delivers them), records out.
-
-    A chunk of a different record id before the current record is complete discards the
-    partial record (counted in ``discarded``) and starts the new one at its chunk 0."""
-
-    def __init__(self, max_record_bytes: int = DEFAULT_MAX_PAYLOAD + ENVELOPE_SIZE):
-        self.max_record_bytes = max_record_bytes
-        self._id: int | None = None
-        self._parts: list[bytes] = []
-        self._count = 0
-        self._total = 0
-        self._have = 0
-        self.discarded = 0
-        self.records = 0
-
-    def push(self, msg: bytes) -> bytes | None:
-        if isinstance(msg, str) or len(msg) < CHUNK_HEADER_SIZE:
-            raise ChunkError(f"data-channel message of {len(msg)} {'chars' if isinstance(msg, str) else 'bytes'} is not a chunk")
-        rid, idx, count, total, reserved = CHUNK_HEADER.unpack_from(msg, 0)
-        if reserved != 0 or count == 0 or idx >= count or total > self.max_record_bytes:
-            raise ChunkError(f"bad chunk header (record {rid}, chunk {idx}/{count}, total {total}, reserved {reserved})")
-        body = msg[CHUNK_HEADER_SIZE:]
-        if self._id is not None and (rid != self._id or idx != len(self._parts)):
-            self.discarded += 1
-            self._id = None
-        if self._id is None:
-            if idx != 0:
-                return None  # the middle of a record whose start we missed
-            self._id, self._parts, self._count, self._total, self._have = rid, [], count, total, 0
-        if count != self._count or total != self._total:
-            self.discarded += 1
-            self._id = None
-            return None
-        self._parts.append(body)
-        self._have += len(body)
-        if len(self._parts) < self._count:
-            if self._have >= self._total:
-                raise ChunkError(f"record {rid}: chunks exceed the declared length {total}")
-            return None
-        self._id = None
-        if self._have != self._total:
-            raise ChunkError(f"record {rid}: chunks hold {self._have} bytes, the header says {total}")
-        self.records += 1
-        return b"".join(self._parts)
 
 
 # ---- ICE host restriction ----------------------------------------------------------------
