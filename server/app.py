@@ -16,6 +16,7 @@ typed dependencies of ``server/deps.py``. The OpenAPI docs stay on at ``/docs``.
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 import logging
 import mimetypes
@@ -118,6 +119,9 @@ async def lifespan(app: FastAPI):
         tasks.append(asyncio.get_running_loop().create_task(src.start(hub), name="demo-prepare"))
     tasks.append(spawn(_expire_streams(app), name="expire-streams"))
     app.state.background = tasks
+    # The imports' objects (FastAPI, numpy, av...) never die: out of the collector's sight,
+    # a full collection walks only what the fan-out allocates (a p99 stall candidate).
+    gc.freeze()
     try:
         yield
     finally:
