@@ -544,3 +544,44 @@ def test_decoded_record_with_bad_mask_is_refused_by_the_python_client(server):
         dec.push(longer)
     p.close()
     v.close()
+
+
+# ---- ingest race: two producers racing through accept() ----------------------------------------
+def test_two_racing_producers_never_both_get_a_stream(server):
+    """(A regression guard: the old window, one await of accept(), is too narrow to hit from
+    here, so this passed before the fix too; the fix claims the name before any await.)"""
+    import threading
+
+    from websockets.exceptions import ConnectionClosed
+
+    srv = server()
+    header, _ = tiny_sequence()
+    for round_ in range(10):
+        name = f"race{round_}"
+        go = threading.Barrier(2)
+        results = []
+
+        def producer():
+            go.wait()
+            p = open_producer(f"{srv.ws}/ingest/{name}")
+            results.append(p)
+            try:
+                p.send(header.to_bytes())
+                p.recv(timeout=0.5)
+                results.append("message")
+            except TimeoutError:
+                results.append("kept")
+            except ConnectionClosed as e:
+                results.append(e.rcvd.code if e.rcvd else None)
+
+        ts = [threading.Thread(target=producer) for _ in range(2)]
+        for t in ts:
+            t.start()
+        for t in ts:
+            t.join(10)
+        outcomes = [r for r in results if not hasattr(r, "close")]
+        assert sorted(outcomes, key=str) == sorted(["kept", 4409], key=str), outcomes
+        for r in results:
+            if hasattr(r, "close"):
+                r.close()
+        wait_for(lambda: name not in srv.app.state.producers, what="producer gone")
