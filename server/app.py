@@ -116,7 +116,7 @@ async def lifespan(app: FastAPI):
     if cfg.demo:
         src = DemoSource(cfg)
         app.state.sources[src.id] = src
-        tasks.append(asyncio.get_running_loop().create_task(src.start(hub), name="demo-prepare"))
+        tasks.append(spawn(src.start(hub), name="demo-prepare"))
     tasks.append(spawn(_expire_streams(app), name="expire-streams"))
     app.state.background = tasks
     # The imports' objects (FastAPI, numpy, av...) never die: out of the collector's sight,
