@@ -585,3 +585,29 @@ def test_two_racing_producers_never_both_get_a_stream(server):
             if hasattr(r, "close"):
                 r.close()
         wait_for(lambda: name not in srv.app.state.producers, what="producer gone")
+
+
+def test_a_failing_player_task_is_logged_reported_and_restarted(server, tmp_path, caplog):
+    """Fault injection below the player (its reader raises something no record check
+    expects): the task's death is logged, the API reports it, and playback goes on."""
+    path = write_tiny_recording(tmp_path / "clip.t360", frames=40, gop=10)
+    caplog.set_level(logging.ERROR, logger="tele360.server")
+    srv = server(recordings=[path])
+    player = srv.app.state.sources["clip"].player
+    real = player.reader.raw_at
+    calls = {"n": 0}
+
+    def flaky(position):
+        calls["n"] += 1
+        if calls["n"] == 5:
+            raise RuntimeError("injected fault")
+        return real(position)
+
+    player.reader.raw_at = flaky
+    v = open_viewer(f"{srv.ws}/ws/clip")
+    got = [m for m in recv_n(v, 30, timeout=20) if kind(m) == "F"]
+    assert len(got) >= 25  # still playing after the fault
+    st = srv.get("/api/streams/clip/control")[1]
+    assert st["state"] == "playing" and st["restarts"] == 1 and "injected fault" in st["error"]
+    assert any(r.getMessage() == "background task failed" for r in caplog.records)
+    v.close()
