@@ -31,7 +31,7 @@ from fastapi.staticfiles import StaticFiles
 from viewer_py.assets import shaders_dir, web_dir
 
 from .config import ConfigError, ServerConfig
-from .background import spawn
+from .background import limit_loop_errors, spawn
 from .hub import Hub
 from .limits import KeyedBuckets
 from .serving import HostCheck
@@ -100,6 +100,7 @@ async def lifespan(app: FastAPI):
     cfg: ServerConfig = app.state.config
     hub: Hub = app.state.hub
     app.state.started_at = time.monotonic()
+    app.state.loop_errors = limit_loop_errors(asyncio.get_running_loop())
     log.info("server starting", extra={"kv": {
         "host": cfg.host, "port": cfg.port, "data_dir": str(cfg.data_dir), "ingest": cfg.ingest_enabled,
         "token": bool(cfg.ingest_token), "insecure_local_ingest": cfg.insecure_local_ingest,

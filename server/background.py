@@ -4,12 +4,18 @@
 task until it ends (the event loop only holds weak ones: an unreferenced task can be
 garbage-collected mid-flight) and logs any exception it ends with, then calls
 ``on_error(exc)`` so the owner can mark itself failed (e.g. a stream's API state).
+
+``limit_loop_errors(loop)``: the event loop's own reports (a library's task that failed and
+was never awaited, say aiortc's per-connection tasks) go through a LogLimiter: a flood of
+the same error logs a few tracebacks and a count, not tens of thousands.
 """
 from __future__ import annotations
 
 import asyncio
 import logging
 from typing import Callable, Coroutine
+
+from .limits import LogLimiter
 
 log = logging.getLogger("tele360.server")
 
@@ -41,3 +47,17 @@ def spawn(coro: Coroutine, *, name: str, on_error: Callable[[BaseException], Non
 def running() -> int:
     """Tasks started through spawn() that have not ended (tests and /api/server report it)."""
     return len(_running)
+
+
+def limit_loop_errors(loop: asyncio.AbstractEventLoop, burst: int = 5, interval: float = 10.0) -> LogLimiter:
+    limiter = LogLimiter(log, burst, interval)
+
+    def handler(loop, context: dict) -> None:
+        exc = context.get("exception")
+        msg = context.get("message") or "unhandled exception in the event loop"
+        key = f"loop:{msg}:{type(exc).__name__ if exc else ''}"
+        limiter(logging.ERROR, key, f"event loop: {msg}",
+                {"error": f"{type(exc).__name__}: {exc}" if exc else None}, exc_info=exc)
+
+    loop.set_exception_handler(handler)
+    return limiter

@@ -611,3 +611,29 @@ def test_a_failing_player_task_is_logged_reported_and_restarted(server, tmp_path
     assert st["state"] == "playing" and st["restarts"] == 1 and "injected fault" in st["error"]
     assert any(r.getMessage() == "background task failed" for r in caplog.records)
     v.close()
+
+
+def test_a_flood_of_unretrieved_task_errors_is_rate_limited_in_the_log(server, caplog):
+    """Issue 10 item 4: 1,200 offers filled the log with 53K tracebacks of library tasks
+    nobody awaited. The loop's own error reports now go through a LogLimiter."""
+    import asyncio
+    import gc
+
+    srv = server()
+    loop = srv.server.servers[0].get_loop()
+    caplog.set_level(logging.ERROR, logger="tele360.server")
+
+    async def boom():
+        raise OSError("injected: too many open files")
+
+    async def flood():
+        for _ in range(500):
+            asyncio.get_running_loop().create_task(boom())  # never awaited, like aiortc's
+        await asyncio.sleep(0.2)
+        gc.collect()  # "Task exception was never retrieved" is reported when a task is collected
+        await asyncio.sleep(0.1)
+
+    asyncio.run_coroutine_threadsafe(flood(), loop).result(10)
+    lines = [r for r in caplog.records if r.getMessage().startswith("event loop:")]
+    assert 1 <= len(lines) <= 6, len(lines)
+    assert srv.get("/healthz")[0] == 200
