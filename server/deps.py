@@ -8,23 +8,24 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import Depends, Request
+from fastapi import Depends
+from starlette.requests import HTTPConnection  # a Request or a WebSocket
 
 from .config import ServerConfig
 from .hub import Hub
 
 
-def get_config(request: Request) -> ServerConfig:
-    return request.app.state.config
+def get_config(conn: HTTPConnection) -> ServerConfig:
+    return conn.app.state.config
 
 
-def get_hub(request: Request) -> Hub:
-    return request.app.state.hub
+def get_hub(conn: HTTPConnection) -> Hub:
+    return conn.app.state.hub
 
 
-def get_sources(request: Request) -> dict:
+def get_sources(conn: HTTPConnection) -> dict:
     """{stream id: Source} of the server-produced streams (demo, recordings)."""
-    return request.app.state.sources
+    return conn.app.state.sources
 
 
 ConfigDep = Annotated[ServerConfig, Depends(get_config)]
