@@ -18,6 +18,7 @@ docs/SERVER.md "Playback" says which is which.
 """
 from __future__ import annotations
 
+import asyncio
 import logging
 import re
 import secrets
@@ -108,6 +109,8 @@ class SessionRegistry:
         """A viewer of ``session`` left; the session lingers SESSION_LINGER_S once it has none."""
         if session.viewers() == 0:
             session.idle_since = time.monotonic()
+            # An idle cursor still reads its file at the frame rate: stop it once it lingered.
+            asyncio.get_running_loop().call_later(SESSION_LINGER_S + 0.5, self.reap)
 
     def reap(self) -> None:
         now = time.monotonic()

@@ -637,3 +637,17 @@ def test_a_flood_of_unretrieved_task_errors_is_rate_limited_in_the_log(server, c
     lines = [r for r in caplog.records if r.getMessage().startswith("event loop:")]
     assert 1 <= len(lines) <= 6, len(lines)
     assert srv.get("/healthz")[0] == 200
+
+
+def test_idle_playback_sessions_are_stopped_after_lingering(server, tmp_path, monkeypatch):
+    import server.playback as playback
+
+    monkeypatch.setattr(playback, "SESSION_LINGER_S", 0.5)
+    rec = write_tiny_recording(tmp_path / "clip.t360", frames=20, gop=10)
+    srv = server(recordings=[rec])
+    v = open_viewer(f"{srv.ws}/ws/clip?session={SESSION_A}")
+    recv_n(v, 3)
+    reg = srv.app.state.sources["clip"].player.sessions
+    assert list(reg.sessions) == [SESSION_A]
+    v.close()
+    wait_for(lambda: not reg.sessions, timeout=5, what="the idle session stopped")
