@@ -8,14 +8,15 @@ State shared with the routers (and the plug-ins written beside them):
 - ``app.state.recorders`` -- live StreamRecorders (closed on shutdown)
 - ``app.state.started_at`` -- time.monotonic() at startup
 
-Routers: pages (``/``, ``/view/{stream}``, static ``/static/web`` and ``/static/shaders``),
-api (``/api/...``, ``/healthz``), ws (``/ws/{stream}``), ingest (``/ingest/{stream}``), and,
-when present, the WebRTC signaling router (``server/routers/webrtc.py``). The OpenAPI docs
-stay on at ``/docs``.
+Routers, included explicitly: pages (``/``, ``/view/{stream}``, static ``/static/web`` and
+``/static/shaders``), api (``/api/...``, ``/healthz``), ws (``/ws/{stream}``), ingest
+(``/ingest/{stream}``), webrtc (``POST /offer``). Routes take what they need through the
+typed dependencies of ``server/deps.py``. The OpenAPI docs stay on at ``/docs``.
 """
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 import logging
 import mimetypes
@@ -30,7 +31,10 @@ from fastapi.staticfiles import StaticFiles
 from viewer_py.assets import shaders_dir, web_dir
 
 from .config import ConfigError, ServerConfig
+from .background import limit_loop_errors, spawn
 from .hub import Hub
+from .limits import KeyedBuckets
+from .serving import HostCheck
 from .sources import DemoSource, RecordingSource
 
 log = logging.getLogger("tele360.server")
@@ -96,6 +100,7 @@ async def lifespan(app: FastAPI):
     cfg: ServerConfig = app.state.config
     hub: Hub = app.state.hub
     app.state.started_at = time.monotonic()
+    app.state.loop_errors = limit_loop_errors(asyncio.get_running_loop())
     log.info("server starting", extra={"kv": {
         "host": cfg.host, "port": cfg.port, "data_dir": str(cfg.data_dir), "ingest": cfg.ingest_enabled,
         "token": bool(cfg.ingest_token), "insecure_local_ingest": cfg.insecure_local_ingest,
@@ -116,8 +121,12 @@ async def lifespan(app: FastAPI):
     if cfg.demo:
         src = DemoSource(cfg)
         app.state.sources[src.id] = src
-        tasks.append(asyncio.get_running_loop().create_task(src.start(hub), name="demo-prepare"))
+        tasks.append(spawn(src.start(hub), name="demo-prepare"))
+    tasks.append(spawn(_expire_streams(app), name="expire-streams"))
     app.state.background = tasks
+    # The imports' objects (FastAPI, numpy, av...) never die: out of the collector's sight,
+    # a full collection walks only what the fan-out allocates (a p99 stall candidate).
+    gc.freeze()
     try:
         yield
     finally:
@@ -128,6 +137,7 @@ async def lifespan(app: FastAPI):
             t.cancel()
         for rec in list(app.state.recorders):
             rec.close()
+            rec.join()  # the last fsync (in its thread)
         app.state.recorders.clear()
         for sid in list(hub.streams):
             hub.remove(sid)  # closes every viewer queue: their send loops end
@@ -146,6 +156,18 @@ async def lifespan(app: FastAPI):
         log.info("server stopped")
 
 
+async def _expire_streams(app: FastAPI) -> None:
+    """Remove ingest streams whose producer left ``stream_expire_s`` ago (their memory and
+    their name go with them)."""
+    cfg: ServerConfig = app.state.config
+    period = min(5.0, max(0.1, cfg.stream_expire_s / 4))
+    while True:
+        await asyncio.sleep(period)
+        for sid in app.state.hub.expire(cfg.stream_expire_s):
+            if sid not in app.state.producers:
+                log.info("stream expired", extra={"kv": {"stream": sid, "idle_s": cfg.stream_expire_s}})
+
+
 def create_app(config: ServerConfig | None = None) -> FastAPI:
     config = (config or ServerConfig.from_env()).validate()
     ids = [Path(p).stem for p in config.recordings] + (["demo"] if config.demo else [])
@@ -162,34 +184,19 @@ def create_app(config: ServerConfig | None = None) -> FastAPI:
     app.state.shutdown_hooks = []  # plug-ins may append callables (sync or async)
     app.state.started_at = time.monotonic()
     app.state.first_served = {}  # stream id -> seconds from startup to its first frame sent
+    app.state.control_limits = KeyedBuckets(config.control_rate, 2 * config.control_rate)  # shared control, per stream
 
-    from .routers import api, ingest, pages, ws
+    from .routers import api, ingest, pages, webrtc, ws
 
-    app.state.plugins = {"webrtc": False, "server_decode": ws.load_server_decode() is not None}
-
-    app.include_router(api.router)
-    app.include_router(ws.router)
-    app.include_router(ingest.router)
-    app.include_router(pages.router)
-    if config.nats:
+    app.state.plugins = {"webrtc": True, "server_decode": ws.load_server_decode() is not None}
+    for r in (api.router, ws.router, ingest.router, pages.router, webrtc.router):
+        app.include_router(r)
+    if config.nats:  # origin/edge over a NATS cluster (server/cluster, docs/SCALING.md)
         from .cluster.router import router as cluster_router
 
         app.include_router(cluster_router)
-    # Plug-ins written beside this file: included when present.
-    for name in ("webrtc",):
-        try:
-            mod = __import__(f"server.routers.{name}", fromlist=["router"])
-        except ModuleNotFoundError as e:
-            if e.name != f"server.routers.{name}":
-                log.warning("optional router failed to import", extra={"kv": {"router": name, "error": str(e)}})
-            continue
-        except ImportError as e:
-            log.warning("optional router failed to import", extra={"kv": {"router": name, "error": str(e)}})
-            continue
-        app.include_router(mod.router)
-        app.state.plugins[name] = True
-        log.debug("optional router included", extra={"kv": {"router": name}})
 
+    app.add_middleware(HostCheck, config=config)  # DNS rebinding: Host must name this server
     app.mount("/static/web", StaticFiles(directory=WEB_DIR, check_dir=False), name="web")
     app.mount("/static/shaders", StaticFiles(directory=SHADERS_DIR, check_dir=False), name="shaders")
     return app

@@ -30,6 +30,7 @@ import hashlib
 import json
 import logging
 import os
+import queue
 import struct
 import threading
 import time
@@ -40,13 +41,13 @@ import numpy as np
 
 from viewer_py.format.recording import RecordingError, RecordingReader, RecordingWriter, index_path
 from viewer_py.format.records import (
-    ENVELOPE_SIZE, FLAG_KEYFRAME, FORMAT_VERSION, StreamHeader,
+    ENVELOPE_SIZE, FLAG_KEYFRAME, FORMAT_VERSION, RecordError, StreamHeader, retimestamp, verify_frame,
 )
 
-from viewer_py.transport.producer import retimestamp
-
+from .background import spawn
 from .config import ServerConfig, valid_name
 from .hub import Hub, Item, OutOfOrderRecord, Stream
+from .limits import LogLimiter
 
 log = logging.getLogger("tele360.server")
 
@@ -73,16 +74,29 @@ def frame_meta(data: bytes) -> FrameMeta:
 
 
 # ---- playback --------------------------------------------------------------------------
+MAX_DAMAGED_LISTED = 20  # damaged records listed in the API (all are counted)
+MAX_TASK_RESTARTS = 10  # a player task that fails this often stays failed
+
+
 class RecordingPlayer:
-    """Plays a recording file into a hub Stream at the header's frame rate."""
+    """Plays a recording file into a hub Stream at the header's frame rate.
+
+    File reads and record checks run in worker threads (``asyncio.to_thread``), never on the
+    event loop. Every stored record is verified (envelope, CRC, payload) before it is
+    re-stamped: a damaged record is skipped (viewers resume at the next keyframe), counted
+    and listed in :meth:`state`, and logged (rate-limited). ``reader`` may be shared with
+    other players of the same file (per-viewer cursors, server/playback.py): reads are
+    positional, and only the player that opened it closes it."""
 
     def __init__(self, stream_id: str, path: str | os.PathLike, *, source: str = "recording",
                  loop: bool = True, queue_frames: int = 90, start_paused: bool = False,
-                 max_payload: int | None = None):
+                 max_payload: int | None = None, reader: RecordingReader | None = None):
         kw = {"max_payload": max_payload} if max_payload else {}
-        self.reader = RecordingReader(path, **kw)
+        self.owns_reader = reader is None
+        self.reader = reader if reader is not None else RecordingReader(path, **kw)
         if len(self.reader) == 0:
-            self.reader.close()
+            if self.owns_reader:
+                self.reader.close()
             raise RecordingError(f"{path}: the recording holds no frame records")
         self.path = Path(path)
         self.header = self.reader.header
@@ -96,71 +110,126 @@ class RecordingPlayer:
         self.loops = 0
         self.published = 0
         self.first_publish_at: float | None = None  # time.monotonic()
+        self.damaged_count = 0
+        self.damaged: list[dict] = []  # the last MAX_DAMAGED_LISTED: {position, offset, error}
+        self.error: str | None = None  # the last failure of the playing task
+        self.restarts = 0
+        self.sessions = None  # per-viewer cursors (server/playback.py SessionRegistry), on shared players
         self._wake = asyncio.Event()
+        self._lock = asyncio.Lock()  # one read-and-publish at a time (the task, control actions)
         self._task: asyncio.Task | None = None
+        self._stopped = False
+        self._log = LogLimiter(log)
         self._indices = self.reader.frame_indices.astype(np.int64)
 
     # ---- control API ------------------------------------------------------------------
-    def control(self, action: str, frame: int | None = None) -> dict:
-        if action == "play":
-            if self.ended or self.pos >= len(self.reader):
-                self.pos, self.ended = 0, False
-                self.stream.restart_sequence()
-            self.playing = True
-        elif action == "pause":
-            self.playing = False
-        elif action == "step":
-            self.playing = False
-            self._advance()
-        elif action == "seek":
-            if frame is None:
-                raise ValueError("seek needs a frame index ('frame')")
-            self.seek(int(frame))
-        else:
-            raise ValueError(f"unknown action {action!r}: use play, pause, step or seek")
+    async def control(self, action: str, frame: int | None = None) -> dict:
+        async with self._lock:
+            if action == "play":
+                if self.ended or self.pos >= len(self.reader):
+                    self.pos, self.ended = 0, False
+                    self.stream.restart_sequence()
+                self.playing = True
+            elif action == "pause":
+                self.playing = False
+            elif action == "step":
+                self.playing = False
+                await self._advance()
+            elif action == "seek":
+                if frame is None:
+                    raise ValueError("seek needs a frame index ('frame')")
+                await self.seek(int(frame))
+            else:
+                raise ValueError(f"unknown action {action!r}: use play, pause, step or seek")
         self._wake.set()
         return self.state()
 
-    def seek(self, frame: int) -> None:
+    async def seek(self, frame: int) -> None:
         """Show ``frame`` (the last frame with index <= ``frame``): publish from the keyframe
-        at or before it up to it, then continue from there."""
+        at or before it up to it, then continue from there. (Caller holds the lock.) A GOP
+        longer than the stream's queue would overflow every viewer: the keyframe is shown."""
         at_or_before = np.nonzero(self._indices <= frame)[0]
         target = int(at_or_before[-1]) if len(at_or_before) else 0
         key = self.reader.keyframe_at_or_before(target)
+        if target - key + 1 > self.stream.queue_frames:
+            target = key
         self.stream.restart_sequence()
-        for p in range(key, target + 1):
-            self._publish(p)
+        for entry in await asyncio.to_thread(self._load, range(key, target + 1)):
+            self._publish(entry)
         self.pos = target + 1
         self.ended = False
 
     def state(self) -> dict:
         n = len(self.reader)
-        return {
-            "state": "ended" if self.ended else ("playing" if self.playing else "paused"),
+        if self.error is not None and self.restarts > MAX_TASK_RESTARTS:
+            state = "failed"
+        else:
+            state = "ended" if self.ended else ("playing" if self.playing else "paused")
+        d = {
+            "state": state,
             "position": self.shown, "frame_index": None if self.shown is None else int(self._indices[self.shown]),
             "frame_count": n, "first_frame": int(self._indices[0]), "last_frame": int(self._indices[-1]),
             "keyframes": int(len(self.reader.keyframe_positions)), "loop": self.loop, "loops": self.loops,
-            "fps": self.header.fps,
+            "fps": self.header.fps, "damaged_records": self.damaged_count,
         }
+        if self.damaged:
+            d["damaged"] = list(self.damaged)
+        if self.error is not None:
+            d["error"] = self.error
+            d["restarts"] = self.restarts
+        return d
 
     # ---- playing ----------------------------------------------------------------------
-    def _publish(self, position: int) -> Item:
-        data = retimestamp(self.reader.raw_at(position), time.time())
-        meta = frame_meta(data)
-        try:
-            item = self.stream.publish(data, meta)
-        except OutOfOrderRecord:
-            # A recording whose frame numbers start over (e.g. joined files): resync viewers.
-            self.stream.restart_sequence()
-            item = self.stream.publish(data, meta)
-        self.shown = position
-        self.published += 1
-        if self.first_publish_at is None:
-            self.first_publish_at = time.monotonic()
-        return item
+    def _load(self, positions) -> list[tuple[int, bytes | None, FrameMeta | Exception]]:
+        """Worker thread: read, verify and re-stamp the records at ``positions``."""
+        out = []
+        now = time.time()
+        for p in positions:
+            try:
+                raw = self.reader.raw_at(p)
+                rec = verify_frame(raw, self.reader.max_payload)
+                data = retimestamp(raw, now, verify=False)  # (verify_frame checked the CRC)
+                out.append((p, data, FrameMeta(rec.frame_index, rec.keyframe, now, rec.n_views)))
+            except (RecordError, OSError) as e:
+                out.append((p, None, e))
+        return out
 
-    def _advance(self) -> bool:
-        """Publish the next record (wrapping at the end when looping). False at the end."""
+    def _publish(self, entry) -> Item | None:
+        position, data, meta = entry
+        if data is not None:
+            try:
+                try:
+                    item = self.stream.publish(data, meta)
+                except OutOfOrderRecord:
+                    # A recording whose frame numbers start over (e.g. joined files): resync viewers.
+                    self.stream.restart_sequence()
+                    item = self.stream.publish(data, meta)
+            except ValueError as e:  # a view count other than the header's
+                meta = e
+            else:
+                self.shown = position
+                self.published += 1
+                if self.first_publish_at is None:
+                    self.first_publish_at = time.monotonic()
+                return item
+        self._damaged(position, meta)
+        return None
+
+    def _damaged(self, position: int, err: Exception) -> None:
+        """Skip a damaged record: count and list it, log it, and resume viewers at the next
+        keyframe (a P-frame after a missing one would decode to garbage)."""
+        self.damaged_count += 1
+        offset = int(self.reader.index[position]["offset"])
+        self.damaged.append({"position": position, "offset": offset, "error": f"{type(err).__name__}: {err}"})
+        del self.damaged[:-MAX_DAMAGED_LISTED]
+        self.stream.restart_sequence()
+        self._log(logging.WARNING, f"damaged:{self.path}", "recording: damaged record skipped", {
+            "stream": self.stream.id, "file": self.path.name, "position": position, "offset": offset,
+            "kind": type(err).__name__, "error": str(err), "damaged_records": self.damaged_count})
+
+    async def _advance(self) -> bool:
+        """Publish the next record (wrapping at the end when looping). False at the end.
+        (Caller holds the lock.)"""
         if self.pos >= len(self.reader):
             if not self.loop:
                 self.ended, self.playing = True, False
@@ -168,8 +237,10 @@ class RecordingPlayer:
             self.pos = 0
             self.loops += 1
             self.stream.restart_sequence()
-        self._publish(self.pos)
-        self.pos += 1
+        position = self.pos
+        self.pos += 1  # past it even if it turns out damaged
+        (entry,) = await asyncio.to_thread(self._load, (position,))
+        self._publish(entry)
         return True
 
     async def run(self) -> None:
@@ -189,24 +260,37 @@ class RecordingPlayer:
                     continue  # a control action came in: re-evaluate
                 except asyncio.TimeoutError:
                     pass
-            if not self._advance():
+            async with self._lock:
+                advanced = await self._advance()
+            if not advanced:
                 continue
             next_t += period
             if time.monotonic() - next_t > CATCH_UP_S:
                 next_t = time.monotonic()  # a long stall: start the schedule over instead of bursting
 
+    def _failed(self, exc: BaseException) -> None:
+        """The playing task died (spawn logged it): report it in the API and play on."""
+        self.error = f"{type(exc).__name__}: {exc}"
+        self.restarts += 1
+        if not self._stopped and self.restarts <= MAX_TASK_RESTARTS:
+            self.start()
+
     def start(self) -> asyncio.Task:
-        self._task = asyncio.get_running_loop().create_task(self.run(), name=f"player:{self.stream.id}")
+        self._task = spawn(self.run(), name=f"player:{self.stream.id}", on_error=self._failed)
         return self._task
 
     async def stop(self) -> None:
+        self._stopped = True
+        if self.sessions is not None:
+            await self.sessions.close_all()
         if self._task:
             self._task.cancel()
             try:
                 await self._task
             except (asyncio.CancelledError, Exception):  # noqa: BLE001
                 pass
-        self.reader.close()
+        if self.owns_reader:
+            self.reader.close()
 
 
 class Source:
@@ -228,6 +312,11 @@ class Source:
         raise NotImplementedError
 
     def _go_live(self, hub: Hub, player: RecordingPlayer) -> None:
+        from .playback import SessionRegistry
+
+        cfg = getattr(self, "config", None)
+        player.sessions = SessionRegistry(player, getattr(cfg, "max_viewers_per_stream", 64),
+                                          getattr(cfg, "session_control_rate", 10.0))
         self.player = player
         hub.add(player.stream)
         player.start()
@@ -245,6 +334,8 @@ class Source:
             d["error"] = self.error
         if self.player and self.player.first_publish_at is not None:
             d["first_frame_published_s"] = round(self.player.first_publish_at - self.t0, 3)
+        if self.player and self.player.error is not None:
+            d["playback_error"] = self.player.error
         return d
 
 
@@ -260,9 +351,11 @@ class RecordingSource(Source):
 
     async def start(self, hub: Hub) -> None:
         try:
-            player = RecordingPlayer(self.id, self.path, source="recording", loop=self.config.loop_recordings,
-                                     queue_frames=self.config.queue_frames, start_paused=self.start_paused,
-                                     max_payload=self.config.max_record_bytes)
+            # Opening may rebuild the index (a scan of the whole file): a worker thread.
+            player = await asyncio.to_thread(
+                RecordingPlayer, self.id, self.path, source="recording", loop=self.config.loop_recordings,
+                queue_frames=self.config.queue_frames, start_paused=self.start_paused,
+                max_payload=self.config.max_record_bytes)
         except Exception as e:
             self.state, self.error = "failed", str(e)
             log.error("recording source failed", extra={"kv": {"stream": self.id, "error": str(e)}})
@@ -399,7 +492,8 @@ class DemoSource(Source):
             path, info = await asyncio.to_thread(ensure_demo_recording, self.config, self._progress, self._cancel)
             self.progress = 1.0
             self.info.update(info)
-            player = RecordingPlayer(self.id, path, source="demo", loop=True, queue_frames=self.config.queue_frames)
+            player = await asyncio.to_thread(RecordingPlayer, self.id, path, source="demo", loop=True,
+                                             queue_frames=self.config.queue_frames)
         except EncodeCancelled as e:
             self.state, self.error = "failed", str(e)
             log.info("demo encode cancelled", extra={"kv": {"stream": self.id}})
@@ -421,12 +515,64 @@ def recording_name(stream_id: str) -> str:
     return f"{stream_id[:40]}-{stamp}"
 
 
+class Syncer:
+    """fsync off the event loop: one thread per recorder, syncing a dup of the file's
+    descriptor (so closing the file on the loop never races the sync). Requests coalesce:
+    at most one sync waits at a time."""
+
+    def __init__(self, name: str):
+        self._q: queue.Queue = queue.Queue()
+        self._pending: set[int] = set()
+        self._lock = threading.Lock()
+        self.syncs = 0
+        self.errors = 0
+        self._thread = threading.Thread(target=self._run, name=f"fsync-{name}", daemon=True)
+        self._thread.start()
+
+    def sync(self, fd: int) -> None:
+        with self._lock:
+            if fd in self._pending:
+                return
+            self._pending.add(fd)
+        self._q.put(("sync", fd))
+
+    def release(self, fd: int) -> None:
+        """A last sync, then close ``fd`` (the dup)."""
+        self._q.put(("close", fd))
+
+    def stop(self, wait: float = 0.0) -> None:
+        self._q.put(("stop", -1))
+        if wait:
+            self._thread.join(wait)
+
+    def _run(self) -> None:
+        while True:
+            op, fd = self._q.get()
+            if op == "stop":
+                return
+            with self._lock:
+                self._pending.discard(fd)
+            try:
+                os.fsync(fd)
+                self.syncs += 1
+            except OSError as e:
+                self.errors += 1
+                log.error("recording fsync failed", extra={"kv": {"error": str(e)}})
+            if op == "close":
+                os.close(fd)
+
+
 class StreamRecorder:
     """A hub listener appending a live stream to ``DATA/recordings/NAME.t360``.
 
     A new file is started when the header changes or frame numbers start over (a
     producer reconnect), so every file is one self-consistent sequence. The file starts
-    at a keyframe (frames before the first keyframe would not decode)."""
+    at a keyframe (frames before the first keyframe would not decode).
+
+    Each record is written and flushed before the hub sends it on (a write into the page
+    cache: a process killed right after loses nothing a viewer got). The slow part, the
+    fsync at keyframes and at the end of a file, runs in a :class:`Syncer` thread, never on
+    the event loop (durability against a power cut lags by at most one GOP)."""
 
     def __init__(self, stream: Stream, folder: Path, max_payload: int):
         self.stream = stream
@@ -438,6 +584,8 @@ class StreamRecorder:
         self.frames = 0
         self.errors = 0
         self.closed = False
+        self._sync = Syncer(stream.id)
+        self._fd: int | None = None  # dup of the open file's descriptor, for the Syncer
         stream.listeners.append(self)
 
     def _open(self) -> None:
@@ -448,7 +596,8 @@ class StreamRecorder:
         while path.exists():
             k += 1
             path = self.folder / f"{base}-{k}.t360"
-        self.writer = RecordingWriter(path, self.stream.header, fsync_keyframes=True, max_payload=self.max_payload)
+        self.writer = RecordingWriter(path, self.stream.header, fsync_keyframes=False, max_payload=self.max_payload)
+        self._fd = os.dup(self.writer.fileno())
         self.files.append(path)
         log.info("recording started", extra={"kv": {"stream": self.stream.id, "file": str(path)}})
 
@@ -456,8 +605,13 @@ class StreamRecorder:
         if self.writer is not None:
             path = self.writer.path
             n = len(self.writer)
-            self.writer.close()
-            self.writer = None
+            try:
+                self.writer.close(sync=False)  # flush + index; the Syncer does the fsync
+            finally:
+                self.writer = None
+                if self._fd is not None:
+                    self._sync.release(self._fd)
+                    self._fd = None
             log.info("recording closed", extra={"kv": {"stream": self.stream.id, "file": str(path), "frames": n}})
 
     def __call__(self, item: Item) -> None:
@@ -475,6 +629,8 @@ class StreamRecorder:
                     return
                 self._open()
             self.writer.append(item.data)
+            if item.keyframe:
+                self._sync.sync(self._fd)
             self.last_index = item.frame_index
             self.frames += 1
         except Exception as e:  # noqa: BLE001 - a full disk must not take the stream down
@@ -487,10 +643,15 @@ class StreamRecorder:
             return
         self.closed = True
         self._close_writer()
+        self._sync.stop()
         try:
             self.stream.listeners.remove(self)
         except ValueError:
             pass
+
+    def join(self, timeout: float = 5.0) -> None:
+        """Wait for the last fsync (server shutdown)."""
+        self._sync._thread.join(timeout)
 
     def describe(self) -> dict:
         return {"files": [p.name for p in self.files], "frames": self.frames, "errors": self.errors,
@@ -502,7 +663,7 @@ def list_recordings(folder: Path) -> list[dict]:
     if not folder.is_dir():
         return out
     for p in sorted(folder.glob("*.t360")):
-        if not valid_name(p.stem):
+        if not valid_name(p.stem) or p.is_symlink():
             continue
         st = p.stat()
         out.append({"name": p.stem, "bytes": st.st_size, "modified": st.st_mtime})
@@ -513,7 +674,10 @@ def recording_path(folder: Path, name: str) -> Path:
     """The file of recording ``name`` inside ``folder``; refuses names that could escape it."""
     if not valid_name(name):
         raise ValueError(f"invalid recording name {name!r}: use 1-64 characters of A-Z a-z 0-9 _ -")
-    p = (Path(folder) / f"{name}.t360").resolve()
+    link = Path(folder) / f"{name}.t360"
+    if link.is_symlink():  # could point anywhere: never served
+        raise ValueError(f"recording {name} is a symbolic link: only regular files in the recordings folder are served")
+    p = link.resolve()
     if p.parent != Path(folder).resolve():
         raise ValueError(f"invalid recording name {name!r}")
     return p

@@ -16,6 +16,7 @@ from fastapi.templating import Jinja2Templates
 from viewer_py.assets import web_dir
 
 from ..config import valid_name
+from ..playback import new_session_id
 from .api import describe_stream
 
 TEMPLATES = Jinja2Templates(directory=str(Path(__file__).resolve().parent.parent / "templates"))
@@ -63,6 +64,17 @@ def viewer_config(app, stream_id: str) -> dict:
     edges = getattr(getattr(app.state, "cluster", None), "edge_urls", None)
     if edges is not None:
         cfg["edges"] = edges()  # an edge of a cluster: the viewer fails over along this list
+    if cfg["controls"]:
+        # Recording-backed: this page gets its own playback cursor (server/playback.py), so
+        # its controls move only what this viewer sees. Server-decoded and WebRTC viewers use
+        # the same session; the shared playback stays at shared_control (token needed).
+        sid = new_session_id()
+        cfg.update(playback_session=sid, ws=f"/ws/{stream_id}?session={sid}",
+                   ws_decoded=f"/ws/{stream_id}?decoded=1&session={sid}",
+                   control=f"/api/streams/{stream_id}/sessions/{sid}/control",
+                   shared_control=f"/api/streams/{stream_id}/control")
+        if cfg["webrtc_offer"]:
+            cfg["webrtc_offer"] = f"/offer?session={sid}"
     if s is not None:
         cfg["header"] = s.header.to_json()
         if s.controls is not None:
