@@ -6,9 +6,11 @@ from __future__ import annotations
 import subprocess
 import sys
 import time
+
 from concurrent.futures import ThreadPoolExecutor
 
 import pytest
+from websockets.exceptions import ConnectionClosed
 
 from .nats_fixtures import FailoverViewer, NatsCluster
 from .server_fixtures import (
@@ -156,7 +158,10 @@ def records_over_a_megabyte(origin, edge):
         prod.send(r)
     got = recv_n(v, 3, timeout=15)
     assert got[0] == header.to_bytes() and got[1:] == big
-    prod.send(fake_frame(2, au_bytes=4_500_000))  # 9 MB: over the 8 MB NATS payload
+    try:  # 9 MB: over the 8 MB NATS payload; the server closes as soon as the frame header
+        prod.send(fake_frame(2, au_bytes=4_500_000))  # arrives, so the send itself may fail
+    except (ConnectionClosed, OSError):
+        pass
     code, reason = close_of(prod)  # as any record over a server's limit: 1009 and why
     assert code == 1009 and "exceeds" in reason, (code, reason)
     p2 = open_producer(f"{origin.ws}/ingest/big", token=None)  # the stream and its viewer stay
