@@ -6,7 +6,6 @@ from tests.maps_factory import smooth_maps
 from viewer_py.codec.decoder import DecodeError, StreamDecoder
 from viewer_py.codec.encoder import StreamEncoder
 from viewer_py.decode.reassemble import reassemble
-from viewer_py.format.canvas import pack
 from viewer_py.format.quantize import position_step
 from viewer_py.format.records import FrameRecord, parse_record
 from viewer_py.synth.performer import SyntheticPerformer
@@ -22,7 +21,7 @@ def run(frames, **kw):
         recs = enc.encode(m)
         assert len(recs) == 1, "zero latency: one record per frame, at once"
         rec, _ = parse_record(recs[0])
-        msb, _ = pack(enc.last_codes, m.mask, enc.fold)
+        msb = enc.last_canvases[0]  # what the MSB encoder was given (padded by default)
         (planes,) = dec.decode(rec)
         out.append((m, enc.last_codes, msb, rec, planes, reassemble(planes, enc.header)))
     assert enc.flush() == [] and dec.flush() == []

@@ -40,19 +40,18 @@ def run(frames, **kw):
         recs = enc.encode(m)
         assert len(recs) == 1, "zero latency: one record per frame, at once"
         rec, _ = parse_record(recs[0])
-        msb, _ = pack(enc.last_codes, m.mask, enc.fold)
-        rows.append((m, enc.last_codes, msb, rec))
+        rows.append((m, enc.last_codes, enc.last_canvases[0], rec, enc.last_canvases[1]))
         planes += dec.decode(rec)
     assert enc.flush() == []
     planes += dec.flush()
     assert [p.record.frame_index for p in planes] == [m.frame_index for m in frames]
-    return enc, [(*row, p, reassemble(p, enc.header)) for row, p in zip(rows, planes)]
+    return enc, [(*row[:4], p, reassemble(p, enc.header)) for row, p in zip(rows, planes)], [row[4] for row in rows]
 
 
 @needs_libaom
 @pytest.mark.parametrize("fold", [True, False])
 def test_lossless_lsb_decodes_every_code_exactly(fold, performer_frames):
-    enc, out = run(performer_frames, qp=0, gop=3, fold=fold)
+    enc, out, _ = run(performer_frames, qp=0, gop=3, fold=fold)
     for m, codes, msb, rec, planes, fr in out:
         assert np.array_equal(planes.msb, msb)
         assert fr.codes.equals(codes)
@@ -62,12 +61,12 @@ def test_lossless_lsb_decodes_every_code_exactly(fold, performer_frames):
 
 @needs_libaom
 def test_lossy_lsb_keeps_the_set_of_gaussians_and_the_msb_exact(performer_frames):
-    enc, out = run(performer_frames, qp=28, gop=3)
+    enc, out, lsbs = run(performer_frames, qp=28, gop=3)
     check_lossy_round_trip(out)
-    for m, codes, msb, rec, planes, fr in out:
+    for (m, codes, msb, rec, planes, fr), lsb in zip(out, lsbs):
         # quantization noise, not garbage (libaom 3.6's realtime usage at speed >= 7 gave mean
         # errors twice as large and maxima near 250 on these canvases)
-        assert np.abs(planes.lsb.astype(int) - pack(codes, m.mask, enc.fold)[1].transpose(2, 0, 1)).mean() < 1.5
+        assert np.abs(planes.lsb.astype(int) - lsb.transpose(2, 0, 1)).mean() < 1.5
 
 
 @needs_libaom
@@ -103,7 +102,7 @@ def test_lossless_msb_stays_exact_on_a_canvas_of_full_hd_size():
 
 @needs_libaom
 def test_units_are_plain_temporal_units_with_the_signalled_profile_and_level(performer_frames):
-    enc, out = run(performer_frames[:4], qp=28, gop=2)
+    enc, out, _ = run(performer_frames[:4], qp=28, gop=2)
     h = enc.header
     assert (h.codec, h.encoder, h.msb_pix_fmt, h.lsb_pix_fmt) == ("av1", "libaom-av1", "yuv420p", "yuv444p")
     assert h.codec_strings == {"msb": "av01.0.00M.08", "lsb": "av01.1.00M.08"}  # 128x192 and 128x320: level 2.0
@@ -125,7 +124,7 @@ def test_units_are_plain_temporal_units_with_the_signalled_profile_and_level(per
 @needs_libaom
 def test_keyframes_at_gop_starts_each_gop_its_own_process_and_independently_decodable(performer_frames):
     frames = performer_frames + performer_frames[:3]
-    enc, out = run(frames, qp=0, gop=4, range_mode="keyframe")
+    enc, out, _ = run(frames, qp=0, gop=4, range_mode="keyframe")
     keys = [rec.keyframe for *_, rec, _, _ in out]
     assert keys == [i % 4 == 0 for i in range(len(out))]
     assert enc.msb_encoder.processes == enc.lsb_encoder.processes == 3
@@ -144,7 +143,7 @@ def test_leaving_the_ranges_forces_a_keyframe_in_both_streams():
     frames = [smooth_maps(frame=i) for i in range(5)]
     for f in frames[2:]:
         f.positions[..., 1] += 5.0  # the performer jumps far outside the keyframe's box
-    enc, out = run(frames, qp=28, gop=30)
+    enc, out, _ = run(frames, qp=28, gop=30)
     assert [rec.keyframe for *_, rec, _, _ in out] == [True, False, True, False, False]
     assert [unit_info(rec.msb).keyframe for *_, rec, _, _ in out] == [True, False, True, False, False]
     assert [unit_info(rec.lsb).keyframe for *_, rec, _, _ in out] == [True, False, True, False, False]

@@ -430,13 +430,14 @@ class AV1PlaneEncoder:
     or (H, W, 3) channels as the three planes of yuv444p."""
 
     def __init__(self, backend, pix_fmt: str, width: int, height: int, fps: float,
-                 lossless: bool, qp: int, threads: int = 0, timeout: float = RECEIVE_TIMEOUT_S):
+                 lossless: bool, qp: int, threads: int = 0, settings: dict | None = None,
+                 timeout: float = RECEIVE_TIMEOUT_S):
         ffmpeg = find_ffmpeg()
         if ffmpeg is None:
             raise RuntimeError(unavailable_reason())
         self.pix_fmt, self.width, self.height = pix_fmt, width, height
         self.timeout = timeout
-        self.cmd = ffmpeg_command(ffmpeg, pix_fmt, width, height, fps, backend.options(lossless, qp, fps), threads)
+        self.cmd = ffmpeg_command(ffmpeg, pix_fmt, width, height, fps, backend.options(lossless, qp, fps, **(settings or {})), threads)
         self._planes = {"gray": 1, "yuv420p": 3, "yuv444p": 3}[pix_fmt]
         n = width * height
         self._frame_bytes = n if pix_fmt == "gray" else (n + n // 2 if pix_fmt == "yuv420p" else 3 * n)

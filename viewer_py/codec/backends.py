@@ -20,7 +20,16 @@ log = logging.getLogger(__name__)
 # encoders' own interval is set beyond any stream so they never add one of their own.
 NO_AUTO_KEYFRAMES = 1 << 30
 
-AV1_CPU_USED = 6  # libaom's fastest speed in "good" usage; see Backend.options
+PRESETS = ("live", "offline")
+TUNINGS = ("data", "legacy")
+# Speed settings per preset (docs/RATE_DISTORTION.md has the measurements behind them).
+X265_PRESETS = {"live": "ultrafast", "offline": "medium"}
+VP9_CPU_USED = {"live": "8", "offline": "2"}
+AV1_CPU_USED = {"live": "6", "offline": "4"}  # 6: libaom's fastest speed in "good" usage
+# x265 for data, not eyes: no psycho-visual rate-distortion or adaptive quantization (they
+# spend bits where eyes look, on canvases no eye sees), and I and P frames at the same QP
+# (x265's default ipratio 1.4 gives keyframes a QP 3 lower: quality pulses once per GOP).
+X265_DATA_TUNING = ["psy-rd=0", "psy-rdoq=0", "aq-mode=0", "ipratio=1", "pbratio=1"]
 
 
 @dataclass(frozen=True)
@@ -44,46 +53,85 @@ class Backend:
         # HEVC: MSB is 4:0:0 and LSB 4:4:4, both need the Range Extensions profile (4).
         return {"msb": "hev1.4.10.L186.B0", "lsb": "hev1.4.10.L186.B0"}
 
-    def options(self, lossless: bool, qp: int, fps: float) -> dict:
+    def options(self, lossless: bool, qp: int, fps: float, preset: str = "live", tuning: str = "data",
+                overrides: dict | None = None, bitrate: int = 0) -> dict:
+        """Encoder options. ``preset``: "live" (the fastest setting) or "offline" (slower,
+        fewer bits; docs/RATE_DISTORTION.md). ``tuning``: "data" (psycho-visual tools and
+        adaptive quantization off, I and P frames at the same QP) or "legacy" (the settings
+        before docs/RATE_DISTORTION.md, kept to measure against). ``overrides``: extra
+        encoder parameters (x265-params for libx265, options otherwise), for benchmarks.
+        ``bitrate`` (bit/s, lossy only): average-bitrate mode with a one-frame VBV buffer
+        instead of constant QP."""
+        if preset not in PRESETS:
+            raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+        if tuning not in TUNINGS:
+            raise ValueError(f"unknown tuning {tuning!r}; choose one of {', '.join(TUNINGS)}")
+        overrides = dict(overrides or {})
         if self.encoder == "libx265":
             params = [
                 "bframes=0", f"keyint={NO_AUTO_KEYFRAMES}", "min-keyint=1", "scenecut=0",
                 "open-gop=0", "repeat-headers=1", "rc-lookahead=0", "frame-threads=1",
                 "info=0", "log-level=error", "annexb=1", "aud=0",
             ]
-            params.append("lossless=1" if lossless else f"qp={qp}:cbqpoffs=0:crqpoffs=0")
-            return {"preset": "ultrafast", "tune": "zerolatency", "x265-params": ":".join(params), "forced-idr": "1"}
+            if lossless:
+                params.append("lossless=1")
+            elif bitrate:
+                kbit = max(1, bitrate // 1000)
+                # VBV of one frame's share: no frame bursts past the link's rate
+                params.append(f"bitrate={kbit}:vbv-maxrate={kbit}:vbv-bufsize={max(1, int(kbit / fps))}:cbqpoffs=0:crqpoffs=0")
+            else:
+                params.append(f"qp={qp}:cbqpoffs=0:crqpoffs=0")
+            if tuning == "data":
+                params += X265_DATA_TUNING
+            params += [f"{k}={v}" for k, v in overrides.items()]
+            return {"preset": X265_PRESETS[preset], "tune": "zerolatency", "x265-params": ":".join(params),
+                    "forced-idr": "1"}
         if self.encoder == "hevc_nvenc":
-            opts = {"preset": "p1", "tune": "ull" if not lossless else "lossless", "zerolatency": "1",
-                    "bf": "0", "forced-idr": "1", "g": str(NO_AUTO_KEYFRAMES)}
+            opts = {"preset": "p1" if preset == "live" else "p5", "tune": "ull" if not lossless else "lossless",
+                    "zerolatency": "1", "bf": "0", "forced-idr": "1", "g": str(NO_AUTO_KEYFRAMES)}
             if not lossless:
-                opts.update({"rc": "constqp", "qp": str(qp)})
+                if bitrate:
+                    opts.update({"rc": "cbr", "b": str(bitrate), "maxrate": str(bitrate), "bufsize": str(int(bitrate / fps))})
+                else:
+                    opts.update({"rc": "constqp", "qp": str(qp)})
+            opts.update(overrides)
             return opts
         if self.encoder == "libvpx-vp9":
-            opts = {"deadline": "realtime", "cpu-used": "8", "lag-in-frames": "0", "auto-alt-ref": "0",
-                    "row-mt": "1", "error-resilient": "0", "g": str(NO_AUTO_KEYFRAMES)}
+            opts = {"deadline": "realtime" if preset == "live" else "good", "cpu-used": VP9_CPU_USED[preset],
+                    "lag-in-frames": "0", "auto-alt-ref": "0", "row-mt": "1", "error-resilient": "0",
+                    "g": str(NO_AUTO_KEYFRAMES)}
             if lossless:
                 opts["lossless"] = "1"
+            elif bitrate:
+                opts.update({"b": str(bitrate), "maxrate": str(bitrate), "minrate": "0", "bufsize": str(int(bitrate / fps))})
             else:
                 # VP9's quantizer scale is 0..63; the stream's "QP" is used on that scale.
                 opts.update({"qmin": str(qp), "qmax": str(qp), "crf": str(qp), "b": "0"})
+            if tuning == "data" and not lossless:
+                opts.update({"aq-mode": "0", "tune": "psnr"})
+            opts.update(overrides)
             return opts
         if self.encoder == "libaom-av1":
             # ffmpeg command-line options (viewer_py/codec/av1_ffmpeg.py runs ffmpeg). One-pass
-            # "good" usage at its fastest speed with no look-ahead: no alt-ref/hidden frames, one
-            # temporal unit per frame, out before the next frame goes in. Not "realtime" usage:
-            # libaom 3.6 (Debian 12) realtime, at every speed, skips the residual of blocks whose
-            # source changed little ("zero-mv skip on low source SAD"), which breaks lossless
-            # and leaves thousands of wrong bytes (errors up to 255) per lossy 4:4:4 frame of
-            # these canvases; tests/test_codec_av1.py would catch a return of that.
-            opts = {"usage": "good", "cpu-used": str(AV1_CPU_USED), "lag-in-frames": "0", "auto-alt-ref": "0",
+            # "good" usage without look-ahead: no alt-ref/hidden frames, one temporal unit per
+            # frame, out before the next frame goes in. Not "realtime" usage: libaom 3.6
+            # (Debian 12) realtime, at every speed, skips the residual of blocks whose source
+            # changed little ("zero-mv skip on low source SAD"), which breaks lossless and
+            # leaves thousands of wrong bytes (errors up to 255) per lossy 4:4:4 frame of these
+            # canvases; tests/test_codec_av1.py would catch a return of that.
+            opts = {"usage": "good", "cpu-used": AV1_CPU_USED[preset], "lag-in-frames": "0", "auto-alt-ref": "0",
                     "row-mt": "1", "g": str(NO_AUTO_KEYFRAMES), "aq-mode": "0"}
             if lossless:
                 opts["aom-params"] = "lossless=1"
+            elif bitrate:
+                opts.update({"b:v": str(bitrate), "maxrate": str(bitrate), "bufsize": str(int(bitrate / fps))})
             else:
                 # libaom's quantizer scale is 0..63 (like VP9's); the stream's "QP" is used on that
                 # scale, pinned (qmin = qmax) in constant-quality mode, no adaptive quantization.
                 opts.update({"qmin": str(qp), "qmax": str(qp), "crf": str(qp), "b:v": "0"})
+            if tuning == "data" and not lossless:
+                opts["tune"] = "psnr"
+            opts.update(overrides)
             return opts
         raise ValueError(f"no options for encoder {self.encoder}")
 

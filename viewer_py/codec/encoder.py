@@ -13,6 +13,7 @@ import av
 import numpy as np
 
 from ..format.canvas import canvas_shapes, pack
+from ..format.padding import pad_canvases
 from ..format.maps import GaussianMaps
 from ..format.quantize import DEFAULT_RANGE_MARGIN, Ranges, compute_ranges, quantize
 from ..format.records import FrameRecord, StreamHeader
@@ -27,7 +28,7 @@ class PlaneEncoder:
     """One video stream: a canvas of uint8 planes in, one access unit per frame out."""
 
     def __init__(self, backend: Backend, pix_fmt: str, width: int, height: int, fps: float,
-                 lossless: bool, qp: int, threads: int = 0):
+                 lossless: bool, qp: int, threads: int = 0, settings: dict | None = None):
         self.pix_fmt = pix_fmt
         self.ctx = av.CodecContext.create(backend.encoder, "w")
         self.ctx.width, self.ctx.height, self.ctx.pix_fmt = width, height, pix_fmt
@@ -35,7 +36,7 @@ class PlaneEncoder:
         self.ctx.time_base = 1 / rate
         self.ctx.framerate = rate
         self.ctx.thread_count = threads
-        self.ctx.options = backend.options(lossless, qp, fps)
+        self.ctx.options = backend.options(lossless, qp, fps, **(settings or {}))
         self.ctx.open()
 
     def encode(self, canvas: np.ndarray, pts: int, keyframe: bool) -> list[av.Packet]:
@@ -70,11 +71,19 @@ class StreamEncoder:
     Keyframes: every ``gop`` frames, and also whenever a frame leaves the keyframe's
     quantization ranges (``range_mode="keyframe"``): ranges change only at keyframes, so
     inter-frame prediction within a GOP sees stable codes. ``range_mode="frame"`` recomputes
-    tight ranges every frame (for measuring the difference)."""
+    tight ranges every frame (for measuring the difference).
+
+    Rate: constant LSB ``qp``, or ``bitrate`` (bit/s for both streams together; the
+    lossless MSB stream takes what it needs, the LSB stream gets the rest, re-budgeted at
+    every keyframe from the MSB stream's rate over the GOP before). ``preset`` "live" |
+    "offline", ``tuning`` "data" | "legacy": see Backend.options. ``padding``: fill empty
+    pixels smoothly (format/padding.py) instead of leaving them 0."""
 
     def __init__(self, views: int, width: int, height: int, fps: float = 30.0, *, codec: str = "hevc",
                  qp: int = 28, gop: int = 30, fold: bool = True, range_mode: str = "keyframe",
-                 hardware: str = "auto", profile: str = "", range_margin: float = DEFAULT_RANGE_MARGIN):
+                 hardware: str = "auto", profile: str = "", range_margin: float = DEFAULT_RANGE_MARGIN,
+                 preset: str = "live", tuning: str = "data", padding: bool = True, bitrate: int = 0,
+                 lsb_overrides: dict | None = None, msb_overrides: dict | None = None):
         if not 0 <= qp <= MAX_QP:
             raise ValueError(f"LSB QP must be in 0..{MAX_QP} (0 = lossless), got {qp}")
         if gop < 1:
@@ -83,24 +92,39 @@ class StreamEncoder:
             raise ValueError(f"range mode must be 'keyframe' or 'frame', got {range_mode!r}")
         if width % 2 or height % 2:
             raise ValueError(f"tile size must be even (4:2:0 carriers), got {width}x{height}")
+        if bitrate < 0:
+            raise ValueError(f"bitrate must be >= 0 bit/s (0 = constant QP), got {bitrate}")
+        if bitrate and codec == "av1":
+            raise ValueError("bitrate mode is available for hevc and vp9; use a constant --qp with av1")
         self.backend = select_backend(codec, hardware)
         self.views, self.width, self.height, self.fps = views, width, height, fps
         self.qp, self.gop, self.fold, self.range_mode = qp, gop, fold, range_mode
         self.range_margin = range_margin
         (mh, mw), (lh, lw, _) = canvas_shapes(views, height, width)
-        self.msb_encoder = make_plane_encoder(self.backend, self.backend.msb_pix_fmt, mw, mh, fps, True, 0)
-        self.lsb_encoder = make_plane_encoder(self.backend, self.backend.lsb_pix_fmt, lw, lh, fps, qp == 0, qp)
+        self.padding, self.bitrate = padding, bitrate
+        self._lsb_shape = (lw, lh)
+        self._settings = {"preset": preset, "tuning": tuning}
+        self._lsb_overrides = lsb_overrides
+        self.msb_encoder = make_plane_encoder(self.backend, self.backend.msb_pix_fmt, mw, mh, fps, True, 0,
+                                              settings={**self._settings, "overrides": msb_overrides})
+        self.lsb_encoder = None if bitrate else self._lsb_plane_encoder(0)
+        self._msb_gop_bits: list[int] = []  # MSB bits of the current GOP (bitrate mode)
+        self._msb_rate = 0.0  # MSB bit/s over the last GOP (bitrate mode)
+        extra = {"preset": preset, "tuning": tuning, "padding": "push-pull" if padding else "none"}
+        if bitrate:
+            extra["bitrate"] = int(bitrate)
         self.header = StreamHeader(
             codec=self.backend.codec, views=views, tile_width=width, tile_height=height, fps=float(fps),
             gop=gop, fold=fold, range_mode=range_mode, lsb_qp=qp, encoder=self.backend.encoder,
             msb_pix_fmt=self.backend.msb_pix_fmt, lsb_pix_fmt=self.backend.lsb_pix_fmt,
-            codec_strings=self.backend.codec_strings(mw, mh, fps), profile=profile,
+            codec_strings=self.backend.codec_strings(mw, mh, fps), profile=profile, extra=extra,
         )
         self._ranges: Ranges | None = None
         self._since_key = 0
         self._count = 0
         self._pending: dict[int, dict] = {}  # pts -> metadata + packets, until both streams deliver
         self.last_codes = None  # codes of the last encoded frame (tests compare decodes to them)
+        self.last_canvases = None  # (msb, lsb) canvases of the last frame, as sent to the encoders
         self.forced_keyframes = 0
 
     def _choose_ranges(self, maps: GaussianMaps) -> tuple[Ranges, bool]:
@@ -130,6 +154,9 @@ class StreamEncoder:
         codes = quantize(maps.positions[m], maps.scales[m], maps.rotations[m], maps.colors[m], maps.opacities[m], ranges)
         self.last_codes = codes
         msb, lsb = pack(codes, m, self.fold)
+        if self.padding:
+            msb, lsb = pad_canvases(msb, lsb, m)
+        self.last_canvases = (msb, lsb)
         pts = self._count
         self._count += 1
         self._since_key = 1 if key else self._since_key + 1
@@ -145,12 +172,36 @@ class StreamEncoder:
             self._collect("lsb", self.lsb_encoder.receive())
         else:
             self._collect("msb", self.msb_encoder.encode(msb, pts, key))
+            if self.bitrate:
+                self._rebudget(pts, key)
             self._collect("lsb", self.lsb_encoder.encode(lsb, pts, key))
         return self._drain()
 
+    def _lsb_plane_encoder(self, bitrate: int):
+        lw, lh = self._lsb_shape
+        return make_plane_encoder(self.backend, self.backend.lsb_pix_fmt, lw, lh, self.fps, self.qp == 0 and not bitrate,
+                                  self.qp, settings={**self._settings, "overrides": self._lsb_overrides, "bitrate": bitrate})
+
+    def _rebudget(self, pts: int, key: bool) -> None:
+        """Bitrate mode: at a keyframe, a new LSB encoder whose target is what the MSB
+        stream leaves of the link (its rate over the last GOP; for the first GOP, half its
+        keyframe's rate, since lossless P-frames cost much less than the keyframe)."""
+        msb_bits = 8 * len(self._pending[pts]["msb"])
+        if key:
+            if self._msb_gop_bits:
+                self._msb_rate = sum(self._msb_gop_bits) / len(self._msb_gop_bits) * self.fps
+            else:
+                self._msb_rate = 0.5 * msb_bits * self.fps
+            self._msb_gop_bits = []
+            if self.lsb_encoder is not None:
+                self._collect("lsb", self.lsb_encoder.flush())
+            self.lsb_encoder = self._lsb_plane_encoder(int(max(0.1 * self.bitrate, self.bitrate - self._msb_rate)))
+        self._msb_gop_bits.append(msb_bits)
+
     def flush(self) -> list[bytes]:
         self._collect("msb", self.msb_encoder.flush())
-        self._collect("lsb", self.lsb_encoder.flush())
+        if self.lsb_encoder is not None:
+            self._collect("lsb", self.lsb_encoder.flush())
         out = self._drain()
         if self._pending:
             raise RuntimeError(f"encoder lost frames {sorted(self._pending)}: a stream produced no packet")
