@@ -30,6 +30,10 @@ AV1_CPU_USED = {"live": "6", "offline": "4"}  # 6: libaom's fastest speed in "go
 # spend bits where eyes look, on canvases no eye sees), and I and P frames at the same QP
 # (x265's default ipratio 1.4 gives keyframes a QP 3 lower: quality pulses once per GOP).
 X265_DATA_TUNING = ["psy-rd=0", "psy-rdoq=0", "aq-mode=0", "ipratio=1", "pbratio=1"]
+# The lossless MSB stream: ultrafast's 16x16 smallest CU and rd level 2 cost 40% more bits
+# than 8x8 CUs with rd level 3, for 0.05 CPU-s per default-profile frame; offline adds
+# rectangular/asymmetric partitions and more references to x265's medium preset.
+X265_LOSSLESS_TUNING = {"live": ["min-cu-size=8", "rd=3"], "offline": ["rect=1", "amp=1", "ref=4", "subme=3"]}
 
 
 @dataclass(frozen=True)
@@ -82,7 +86,7 @@ class Backend:
             else:
                 params.append(f"qp={qp}:cbqpoffs=0:crqpoffs=0")
             if tuning == "data":
-                params += X265_DATA_TUNING
+                params += X265_LOSSLESS_TUNING[preset] if lossless else X265_DATA_TUNING
             params += [f"{k}={v}" for k, v in overrides.items()]
             return {"preset": X265_PRESETS[preset], "tune": "zerolatency", "x265-params": ":".join(params),
                     "forced-idr": "1"}

@@ -13,7 +13,7 @@ import av
 import numpy as np
 
 from ..format.canvas import canvas_shapes, pack
-from ..format.padding import pad_canvases
+from ..format.padding import pad_lsb
 from ..format.maps import GaussianMaps
 from ..format.quantize import DEFAULT_RANGE_MARGIN, Ranges, compute_ranges, quantize
 from ..format.records import FrameRecord, StreamHeader
@@ -155,7 +155,7 @@ class StreamEncoder:
         self.last_codes = codes
         msb, lsb = pack(codes, m, self.fold)
         if self.padding:
-            msb, lsb = pad_canvases(msb, lsb, m)
+            lsb = pad_lsb(lsb, m)
         self.last_canvases = (msb, lsb)
         pts = self._count
         self._count += 1

@@ -1,6 +1,6 @@
 """Padding of empty canvas pixels (docs/FORMAT.md section 3, "Padding").
 
-The mask is exact from the lossless MSB X row (``MSB_X == 0`` means empty), so every other
+The mask is exact from the lossless MSB X row (``MSB_X == 0`` means empty), so every LSB
 byte of an empty pixel is free: the decoder never reads it. Left at 0, the silhouettes are
 sharp edges (a white shirt next to 0 is a 255-step) that cost bits and ring into the valid
 pixels. Filled with a smooth extension of the valid neighbours (push-pull, as MPEG V-PCC
@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .canvas import LSB_ROWS, MSB_ROWS
+from .canvas import LSB_ROWS
 
 
 def _halve(a: np.ndarray) -> np.ndarray:
@@ -57,20 +57,16 @@ def push_pull(planes: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return np.where(mask, planes, _double(fill, hh, ww))
 
 
-def pad_canvases(msb: np.ndarray, lsb: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Packed canvases (canvas.pack) -> the same canvases with empty pixels filled smoothly.
+def pad_lsb(lsb: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """A packed LSB canvas (canvas.pack) -> the same canvas with empty pixels filled smoothly.
 
-    Changed: only bytes of pixels the mask marks empty, and never the MSB X row (the row
-    that carries the empty rule stays 0 there). The LSB padding channel (row 4, channel 2)
-    is 0 in every valid pixel, so its fill is 0 too. Returns new arrays; the inputs are
-    not modified."""
+    Only bytes of pixels the mask marks empty change. The padding channel (row 4, channel 2)
+    is 0 in every valid pixel, so its fill is 0 too. The MSB canvas is not padded: it is
+    coded losslessly, where a flat 0 costs least (measured: push-pull filling of its Y and
+    Z rows doubled the MSB stream; docs/RATE_DISTORTION.md), and its X row carries the
+    empty rule. Returns a new array; the input is not modified."""
     n, h, w = mask.shape
     if mask.all() or not mask.any():
-        return msb.copy(), lsb.copy()
+        return lsb.copy()
     m = np.ascontiguousarray(mask.transpose(1, 0, 2))[None, :, :, :, None]  # (1, H, N, W, 1)
-    msb_out = msb.copy()
-    rows = msb_out.reshape(MSB_ROWS, h, n, w, 1)
-    # MSB rows Y and Z only: row 0 (X) carries the empty rule and is never touched.
-    rows[1:] = push_pull(rows[1:], m)
-    lsb_out = push_pull(lsb.reshape(LSB_ROWS, h, n, w, 3), m).reshape(lsb.shape)
-    return msb_out, lsb_out
+    return push_pull(lsb.reshape(LSB_ROWS, h, n, w, 3), m).reshape(lsb.shape)

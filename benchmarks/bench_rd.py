@@ -1,0 +1,279 @@
+"""Rate-distortion benchmark: bits per map pixel against render quality, per codec, preset
+and encoder setting, before (the settings of the first release) and after (docs/RATE_DISTORTION.md).
+
+    python benchmarks/bench_rd.py [--frames 8] [--suite all|curves|levers] [--out benchmarks/results/rd.json]
+                                  [--plot docs/rd_curves.png]
+
+Per configuration and rate point, on one clip of the synthetic performer (default profile,
+4 views of 512^2, frames 0..F-1, one GOP: the keyframe and F-1 P-frames):
+- bits per map pixel: (MSB + LSB bits per frame) / (views x H x W), with the frame mix of a
+  30-frame GOP, (I + 29 x mean P) / 30, so a short clip does not overweight the keyframe;
+  Mbit/s at 30 fps from the same; the MSB (lossless) share;
+- PSNR of the headless render (viewer_py's moderngl SplatRenderer) of the decoded Gaussians
+  at a held-out camera (between input views 0 and 1, 10 degrees up) against the render of the
+  original Gaussians ("vs raw") and against the performer's ground truth ("vs GT"), every
+  frame; the keyframe's and the P-frames' means separately (pulsing);
+- specks: the distribution of |decoded - encoded| colour and opacity codes over all
+  Gaussians of the clip (counts above 8, 16, 32, 64; maximum);
+- encode fps (StreamEncoder.encode: quantization, packing, padding, both encoders) and
+  decode fps (StreamDecoder + reassembly), in this process, one configuration at a time.
+BD-rate (Bjontegaard delta rate, cubic fit of log rate against PSNR vs raw, integrated over
+the overlapping PSNR interval) of each curve against the "before" H.265 curve.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from viewer_py.codec.decoder import StreamDecoder  # noqa: E402
+from viewer_py.codec.encoder import StreamEncoder  # noqa: E402
+from viewer_py.decode.reassemble import reassemble  # noqa: E402
+from viewer_py.format.gaussians import Gaussians  # noqa: E402
+from viewer_py.format.records import parse_record  # noqa: E402
+from viewer_py.render.camera import Camera  # noqa: E402
+from viewer_py.synth.performer import SyntheticPerformer  # noqa: E402
+from viewer_py.synth.profiles import get_profile  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_codec import psnr  # noqa: E402
+from machine import describe  # noqa: E402
+
+GOP_MIX = 30  # bits per frame are reported as in a GOP of this many frames
+SPECK_THRESHOLDS = (8, 16, 32, 64)
+
+# (name, StreamEncoder keyword arguments). "before": the first release's settings.
+BEFORE = {"tuning": "legacy", "padding": False, "preset": "live"}
+AFTER = {"tuning": "data", "padding": True, "preset": "live"}
+CURVES = [
+    ("hevc before (live)", "hevc", BEFORE, [24, 28, 32, 36, 40]),
+    ("hevc after (live)", "hevc", AFTER, [20, 24, 28, 32, 36, 40, 44]),
+    ("hevc after (offline)", "hevc", {**AFTER, "preset": "offline"}, [24, 28, 32, 36, 40]),
+    ("vp9 before (live)", "vp9", BEFORE, [24, 32, 40, 48]),
+    ("vp9 after (live)", "vp9", AFTER, [24, 32, 40, 48]),
+    ("av1 before (live)", "av1", BEFORE, [20, 28, 36, 44]),
+    ("av1 after (live)", "av1", AFTER, [20, 28, 36, 44]),
+]
+# One lever at a time on top of "before" (H.265 live), at two rate points.
+LEVERS = [
+    ("before", {}),
+    ("padding", {"padding": True}),
+    ("data tuning (psy-rd, psy-rdoq, aq-mode 0, ipratio=pbratio=1)", {"tuning": "data"}),
+    ("ipratio=pbratio=1 only", {"lsb_overrides": {"ipratio": 1, "pbratio": 1}}),
+    ("psy-rd=0 psy-rdoq=0 aq-mode=0 only", {"lsb_overrides": {"psy-rd": 0, "psy-rdoq": 0, "aq-mode": 0}}),
+    ("deblocking off", {"lsb_overrides": {"no-deblock": 1}}),
+    ("SAO on", {"lsb_overrides": {"sao": 1}}),
+    ("rdoq-level 2", {"lsb_overrides": {"rdoq-level": 2}}),
+    ("early-skip off", {"lsb_overrides": {"early-skip": 0}}),
+    ("MSB: min-cu-size 8, rd 3", {"msb_overrides": {"min-cu-size": 8, "rd": 3}}),
+    ("offline preset (x265 medium)", {"preset": "offline"}),
+]
+LEVER_QPS = [28, 36]
+
+
+def bd_rate(rate_a, psnr_a, rate_b, psnr_b) -> float:
+    """Bjontegaard delta rate of curve b against curve a, in percent (negative: b needs
+    fewer bits for the same PSNR). Cubic fit of log rate as a function of PSNR, integrated
+    over the PSNR interval both curves cover (VCEG-M33)."""
+    la, lb = np.log(np.asarray(rate_a, float)), np.log(np.asarray(rate_b, float))
+    pa, pb = np.asarray(psnr_a, float), np.asarray(psnr_b, float)
+    lo, hi = max(pa.min(), pb.min()), min(pa.max(), pb.max())
+    if hi <= lo:
+        return float("nan")  # the curves do not overlap in quality
+    deg_a, deg_b = min(3, len(pa) - 1), min(3, len(pb) - 1)
+    ia, ib = np.polyint(np.polyfit(pa, la, deg_a)), np.polyint(np.polyfit(pb, lb, deg_b))
+    avg_a = (np.polyval(ia, hi) - np.polyval(ia, lo)) / (hi - lo)
+    avg_b = (np.polyval(ib, hi) - np.polyval(ib, lo)) / (hi - lo)
+    return float((math.exp(avg_b - avg_a) - 1) * 100)
+
+
+class Clip:
+    """The frames, the held-out camera, and the reference renders, computed once."""
+
+    def __init__(self, frames: int, size: int = 512, profile: str = "default"):
+        from viewer_py.render.gl_renderer import SplatRenderer
+
+        self.profile = get_profile(profile)
+        perf = SyntheticPerformer(profile)
+        self.maps = [perf.frame(i) for i in range(frames)]
+        self.cam = Camera.orbit(45, 10, 3.0, target=perf.center(), fov_y=math.radians(40), width=size, height=size)
+        self.renderer = SplatRenderer(size, size, background=(0, 0, 0))
+        self.raw = [self.renderer.render(Gaussians.from_maps(m), self.cam) for m in self.maps]
+        self.gt = [perf.ground_truth(i, self.cam) for i in range(frames)]
+        self.raw_vs_gt = float(np.mean([psnr(r, g) for r, g in zip(self.raw, self.gt)]))
+        p = self.profile
+        self.map_pixels = p.views * p.width * p.height
+
+
+def measure(clip: Clip, codec: str, qp: int, **kw) -> dict:
+    p = clip.profile
+    enc = StreamEncoder(p.views, p.width, p.height, p.fps, codec=codec, qp=qp, gop=GOP_MIX, hardware="never", **kw)
+    recs, codes, t_enc = [], [], 0.0
+    for m in clip.maps:
+        t = time.perf_counter()
+        out = enc.encode(m)
+        t_enc += time.perf_counter() - t
+        recs += [parse_record(b)[0] for b in out]
+        codes.append(enc.last_codes)
+    recs += [parse_record(b)[0] for b in enc.flush()]
+    dec = StreamDecoder(enc.header)
+    t_dec, frames = 0.0, []
+    for rec in recs:
+        t = time.perf_counter()
+        frames += [reassemble(pl, enc.header) for pl in dec.decode(rec)]
+        t_dec += time.perf_counter() - t
+    t = time.perf_counter()
+    frames += [reassemble(pl, enc.header) for pl in dec.flush()]
+    t_dec += time.perf_counter() - t
+    assert len(frames) == len(clip.maps)
+
+    keys = np.array([r.keyframe for r in recs])
+    bits = np.array([8 * (len(r.msb) + len(r.lsb)) for r in recs], float)
+    msb_bits = np.array([8 * len(r.msb) for r in recs], float)
+
+    def gop_mix(b):
+        return (b[keys].mean() + (GOP_MIX - 1) * b[~keys].mean()) / GOP_MIX if (~keys).any() else b.mean()
+
+    per_frame = gop_mix(bits)
+    p_raw, p_gt = [], []
+    col_err, op_err = [], []
+    for fr, c, raw, gt in zip(frames, codes, clip.raw, clip.gt):
+        img = clip.renderer.render(fr.gaussians(), clip.cam)
+        p_raw.append(psnr(img, raw))
+        p_gt.append(psnr(img, gt))
+        col_err.append(np.abs(fr.codes.color.astype(int) - c.color).max(axis=1))
+        op_err.append(np.abs(fr.codes.opacity.astype(int) - c.opacity))
+    col, op = np.concatenate(col_err), np.concatenate(op_err)
+    worst = np.maximum(col, op)
+    p_raw, p_gt = np.array(p_raw), np.array(p_gt)
+    return {
+        "codec": codec, "qp": qp, "settings": {k: v for k, v in kw.items()}, "encoder": enc.header.encoder,
+        "frames": len(recs), "keyframes": int(keys.sum()),
+        "bits_per_map_pixel": per_frame / clip.map_pixels, "mbit_s": per_frame * p.fps / 1e6,
+        "msb_share": gop_mix(msb_bits) / per_frame,
+        "psnr_vs_raw_db": float(p_raw.mean()), "psnr_vs_gt_db": float(p_gt.mean()),
+        "loss_vs_gt_db": clip.raw_vs_gt - float(p_gt.mean()),
+        "keyframe_psnr_vs_raw_db": float(p_raw[keys].mean()),
+        "pframe_psnr_vs_raw_db": float(p_raw[~keys].mean()) if (~keys).any() else None,
+        "psnr_vs_raw_per_frame": [round(float(v), 3) for v in p_raw],
+        "gaussians": int(len(worst)),
+        "specks": {f"over_{t}": int((worst > t).sum()) for t in SPECK_THRESHOLDS}
+        | {"max_colour": int(col.max()), "max_opacity": int(op.max()),
+           "per_100k_over_32": float((worst > 32).sum() / len(worst) * 1e5)},
+        "encode_fps": len(recs) / t_enc, "decode_fps": len(recs) / t_dec,
+    }
+
+
+def show(label: str, r: dict) -> None:
+    s = r["specks"]
+    print(f"  {label:44s} QP {r['qp']:2d}  {r['bits_per_map_pixel']:.3f} bit/px {r['mbit_s']:6.2f} Mbit/s "
+          f"(MSB {100 * r['msb_share']:.0f}%)  raw {r['psnr_vs_raw_db']:5.2f} dB (I {r['keyframe_psnr_vs_raw_db']:5.2f}"
+          f" P {r['pframe_psnr_vs_raw_db'] or 0:5.2f})  GT {r['psnr_vs_gt_db']:5.2f}  specks>32 {s['over_32']}"
+          f" max {max(s['max_colour'], s['max_opacity'])}  enc {r['encode_fps']:.2f} fps dec {r['decode_fps']:.2f} fps",
+          flush=True)
+
+
+def run_curves(clip: Clip, names: list[str] | None) -> dict:
+    out = {}
+    for name, codec, kw, qps in CURVES:
+        if names and name not in names:
+            continue
+        print(f"curve: {name}", flush=True)
+        out[name] = []
+        for qp in qps:
+            out[name].append(measure(clip, codec, qp, **kw))
+            show(name, out[name][-1])
+    return out
+
+
+def run_levers(clip: Clip) -> dict:
+    out = {}
+    for name, kw in LEVERS:
+        out[name] = []
+        for qp in LEVER_QPS:
+            out[name].append(measure(clip, "hevc", qp, **{**BEFORE, **kw}))
+            show(name, out[name][-1])
+    return out
+
+
+def bd_table(curves: dict) -> dict:
+    """BD-rate of every curve against the H.265 "before" curve (vs raw render), and of each
+    codec's "after" against its own "before"."""
+    def pts(name):
+        rows = curves[name]
+        return [r["bits_per_map_pixel"] for r in rows], [r["psnr_vs_raw_db"] for r in rows]
+
+    out = {}
+    ref = "hevc before (live)"
+    if ref in curves:
+        for name in curves:
+            if name != ref:
+                out[f"{name} vs {ref}"] = bd_rate(*pts(ref), *pts(name))
+    for codec in ("vp9", "av1"):
+        a, b = f"{codec} before (live)", f"{codec} after (live)"
+        if a in curves and b in curves:
+            out[f"{b} vs {a}"] = bd_rate(*pts(a), *pts(b))
+    return out
+
+
+def plot(curves: dict, path: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.8))
+    for name, rows in curves.items():
+        style = "--" if "before" in name else "-"
+        x = [r["bits_per_map_pixel"] for r in rows]
+        axes[0].plot(x, [r["psnr_vs_raw_db"] for r in rows], style, marker="o", label=name)
+        axes[1].plot(x, [r["psnr_vs_gt_db"] for r in rows], style, marker="o", label=name)
+    axes[0].set_ylabel("PSNR vs render of the original Gaussians (dB)")
+    axes[1].set_ylabel("PSNR vs ground truth (dB)")
+    for ax in axes:
+        ax.set_xscale("log")
+        ax.set_xlabel("bits per map pixel (MSB + LSB)")
+        ax.axvline(0.42, color="grey", lw=0.8, ls=":")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle("Tele360 rate-distortion, default profile (4 x 512^2), synthetic performer, held-out camera")
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=8, help="clip length (one GOP: 1 keyframe + frames-1 P-frames)")
+    ap.add_argument("--suite", default="all", choices=["all", "curves", "levers"])
+    ap.add_argument("--curves", default="", help="comma-separated curve names (default: all)")
+    ap.add_argument("--out", default="benchmarks/results/rd.json")
+    ap.add_argument("--plot", default="docs/rd_curves.png")
+    args = ap.parse_args()
+    clip = Clip(args.frames)
+    res = {"machine": describe(), "date": time.strftime("%Y-%m-%d"), "frames": args.frames,
+           "map_pixels": clip.map_pixels, "raw_vs_gt_db": clip.raw_vs_gt}
+    print(f"clip: {args.frames} frames, raw render vs GT {clip.raw_vs_gt:.2f} dB", flush=True)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    if args.suite in ("all", "curves"):
+        res["curves"] = run_curves(clip, [c for c in args.curves.split(",") if c] or None)
+        res["bd_rate_percent"] = bd_table(res["curves"])
+        for k, v in res["bd_rate_percent"].items():
+            print(f"  BD-rate {k}: {v:+.1f}%")
+        plot(res["curves"], args.plot)
+        Path(args.out).write_text(json.dumps(res, indent=1))
+    if args.suite in ("all", "levers"):
+        res["levers"] = run_levers(clip)
+    Path(args.out).write_text(json.dumps(res, indent=1))
+    clip.renderer.release()
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
