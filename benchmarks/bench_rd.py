@@ -54,10 +54,10 @@ BEFORE = {"tuning": "legacy", "padding": False, "preset": "live"}
 AFTER = {"tuning": "data", "padding": True, "preset": "live"}
 CURVES = [
     ("hevc before (live)", "hevc", BEFORE, [24, 28, 32, 36, 40]),
-    ("hevc after (live)", "hevc", AFTER, [20, 24, 28, 32, 36, 40, 44]),
-    ("hevc after (offline)", "hevc", {**AFTER, "preset": "offline"}, [24, 28, 32, 36, 40]),
+    ("hevc after (live)", "hevc", AFTER, [24, 28, 32, 36, 40, 44]),
     ("vp9 before (live)", "vp9", BEFORE, [24, 32, 40, 48]),
     ("vp9 after (live)", "vp9", AFTER, [24, 32, 40, 48]),
+    ("hevc after (offline)", "hevc", {**AFTER, "preset": "offline"}, [28, 32, 36, 40]),
     ("av1 before (live)", "av1", BEFORE, [20, 28, 36, 44]),
     ("av1 after (live)", "av1", AFTER, [20, 28, 36, 44]),
 ]
@@ -75,7 +75,7 @@ LEVERS = [
     ("MSB: min-cu-size 8, rd 3", {"msb_overrides": {"min-cu-size": 8, "rd": 3}}),
     ("offline preset (x265 medium)", {"preset": "offline"}),
 ]
-LEVER_QPS = [28, 36]
+LEVER_QPS = [32]
 
 
 def bd_rate(rate_a, psnr_a, rate_b, psnr_b) -> float:
@@ -180,7 +180,7 @@ def show(label: str, r: dict) -> None:
           flush=True)
 
 
-def run_curves(clip: Clip, names: list[str] | None) -> dict:
+def run_curves(clip: Clip, names: list[str] | None, save=lambda: None) -> dict:
     out = {}
     for name, codec, kw, qps in CURVES:
         if names and name not in names:
@@ -190,6 +190,7 @@ def run_curves(clip: Clip, names: list[str] | None) -> dict:
         for qp in qps:
             out[name].append(measure(clip, codec, qp, **kw))
             show(name, out[name][-1])
+        save(out)
     return out
 
 
@@ -250,7 +251,7 @@ def plot(curves: dict, path: str) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--frames", type=int, default=8, help="clip length (one GOP: 1 keyframe + frames-1 P-frames)")
+    ap.add_argument("--frames", type=int, default=6, help="clip length (one GOP: 1 keyframe + frames-1 P-frames)")
     ap.add_argument("--suite", default="all", choices=["all", "curves", "levers"])
     ap.add_argument("--curves", default="", help="comma-separated curve names (default: all)")
     ap.add_argument("--out", default="benchmarks/results/rd.json")
@@ -262,7 +263,11 @@ def main() -> None:
     print(f"clip: {args.frames} frames, raw render vs GT {clip.raw_vs_gt:.2f} dB", flush=True)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     if args.suite in ("all", "curves"):
-        res["curves"] = run_curves(clip, [c for c in args.curves.split(",") if c] or None)
+        def save(curves):
+            res["curves"] = curves
+            Path(args.out).write_text(json.dumps(res, indent=1))
+
+        res["curves"] = run_curves(clip, [c for c in args.curves.split(",") if c] or None, save)
         res["bd_rate_percent"] = bd_table(res["curves"])
         for k, v in res["bd_rate_percent"].items():
             print(f"  BD-rate {k}: {v:+.1f}%")

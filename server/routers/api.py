@@ -36,6 +36,8 @@ def describe_stream(app, stream) -> dict:
         "codec_strings": h.codec_strings, "viewers": viewer_count(app, stream),
         "producer_connected": stream.producer_connected, "last_frame_index": stream.last_frame_index,
         "view_url": f"/view/{stream.id}", "ws_url": f"/ws/{stream.id}",
+        # measured ingest rate (both video streams and metadata) and the encoder's target, if any
+        "bitrate_bps": round(stream.ingest_rates()[1]), "target_bitrate_bps": (h.extra or {}).get("bitrate"),
     }
     if stream.controls is not None:
         st = stream.controls.state()

@@ -33,6 +33,13 @@ def register(sub) -> None:
                    help="quantization ranges change only at keyframes (default) or every frame")
     p.add_argument("--hardware", default="auto", choices=["auto", "never", "require"],
                    help="use hevc_nvenc when usable (auto), never, or fail without it")
+    p.add_argument("--preset", default="live", choices=["live", "offline"],
+                   help="encoder speed: live (fastest, default) or offline (slower, fewer bits; docs/RATE_DISTORTION.md)")
+    p.add_argument("--bitrate", type=_bitrate, default=0,
+                   help="target bitrate of both streams together, e.g. 80M or 20000k (LSB rate control with a "
+                        "one-frame VBV buffer instead of the constant --qp; hevc and vp9)")
+    p.add_argument("--no-padding", dest="padding", action="store_false",
+                   help="leave empty LSB pixels 0 instead of filling them smoothly (to measure padding)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(handler=cmd_encode)
 
@@ -63,6 +70,19 @@ def register(sub) -> None:
     p.add_argument("folder")
     p.add_argument("-o", "--output", required=True, help="recording file to write (.t360); must not exist")
     p.set_defaults(handler=cmd_import_mp4)
+
+
+def _bitrate(text: str) -> int:
+    """'80M', '2500k', '1.5G' or plain bit/s -> bit/s."""
+    t = text.strip()
+    scale = {"k": 1e3, "m": 1e6, "g": 1e9}.get(t[-1:].lower(), 1)
+    try:
+        value = float(t[:-1] if scale != 1 else t) * scale
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"bitrate {text!r}: expected a number with an optional k/M/G suffix, e.g. 80M") from None
+    if not value > 0 or value != value:
+        raise argparse.ArgumentTypeError(f"bitrate {text!r} must be positive")
+    return int(value)
 
 
 def _frames_source(spec: str):
@@ -101,6 +121,7 @@ def cmd_encode(args) -> int:
     header, stats = encode_sequence(
         frames, out, progress=not args.no_progress, total=total, codec=args.codec, qp=args.qp, gop=args.gop,
         fps=args.fps or fps, fold=args.fold, range_mode=args.range_mode, hardware=args.hardware, profile=profile,
+        preset=args.preset, bitrate=args.bitrate, padding=args.padding,
     )
     size = out.stat().st_size
     secs = stats["frames"] / header.fps
