@@ -155,7 +155,7 @@ class StreamEncoder:
         self.last_codes = codes
         msb, lsb = pack(codes, m, self.fold)
         if self.padding:
-            lsb = pad_lsb(lsb, m)
+            pad_lsb(lsb, m, inplace=True)  # pack's fresh canvas
         self.last_canvases = (msb, lsb)
         pts = self._count
         self._count += 1
