@@ -26,10 +26,15 @@ TUNINGS = ("data", "legacy")
 X265_PRESETS = {"live": "ultrafast", "offline": "medium"}
 VP9_CPU_USED = {"live": "8", "offline": "2"}
 AV1_CPU_USED = {"live": "6", "offline": "4"}  # 6: libaom's fastest speed in "good" usage
-# x265 for data, not eyes: no psycho-visual rate-distortion or adaptive quantization (they
-# spend bits where eyes look, on canvases no eye sees), and I and P frames at the same QP
-# (x265's default ipratio 1.4 gives keyframes a QP 3 lower: quality pulses once per GOP).
-X265_DATA_TUNING = ["psy-rd=0", "psy-rdoq=0", "aq-mode=0", "ipratio=1", "pbratio=1"]
+# x265 for data, not eyes (docs/RATE_DISTORTION.md has the measurements): no psycho-visual
+# rate-distortion or adaptive quantization (they spend bits where eyes look, on canvases no
+# eye sees); keyframes at a QP 2 above the P-frames' (ipratio 0.8: x265's default 1.4 gives
+# them a QP 3 below, and since P-frames also inherit their reference's error, quality
+# pulsed by 4 dB once per GOP; at 0.8 the keyframe and the P-frames render within 1 dB);
+# transform trees 3 levels deep instead of ultrafast's 1 (sharp texture and silhouettes
+# code in small transforms: fewer bits, fewer specks, at no measurable speed cost).
+X265_DATA_TUNING = ["psy-rd=0", "psy-rdoq=0", "aq-mode=0", "ipratio=0.8", "pbratio=1",
+                    "tu-intra-depth=3", "tu-inter-depth=3"]
 # The lossless MSB stream: ultrafast's 16x16 smallest CU and rd level 2 cost 40% more bits
 # than 8x8 CUs with rd level 3, for 0.05 CPU-s per default-profile frame; offline adds
 # rectangular/asymmetric partitions and more references to x265's medium preset.
