@@ -1,7 +1,7 @@
 """Rate-distortion benchmark: bits per map pixel against render quality, per codec, preset
 and encoder setting, before (the settings of the first release) and after (docs/RATE_DISTORTION.md).
 
-    python benchmarks/bench_rd.py [--frames 8] [--suite all|curves|levers] [--out benchmarks/results/rd.json]
+    python benchmarks/bench_rd.py [--frames 6] [--suite all|curves|levers|speed] [--out benchmarks/results/rd.json]
                                   [--plot docs/rd_curves.png]
 
 Per configuration and rate point, on one clip of the synthetic performer (default profile,
@@ -59,7 +59,7 @@ CURVES = [
     ("vp9 after (live)", "vp9", AFTER, [24, 32, 40, 48]),
     ("hevc after (offline)", "hevc", {**AFTER, "preset": "offline"}, [28, 32, 36, 40]),
     ("av1 before (live)", "av1", BEFORE, [20, 28, 36, 44]),
-    ("av1 after (live)", "av1", AFTER, [20, 28, 36, 44]),
+    ("av1 padded (live)", "av1", AFTER, [20, 28, 36, 44]),
 ]
 # One lever at a time on top of "before" (H.265 live), at two rate points.
 LEVERS = [
@@ -204,6 +204,32 @@ def run_levers(clip: Clip) -> dict:
     return out
 
 
+def run_speed(clip: Clip, reps: int) -> dict:
+    """Encode speed of "before" and "after" (live), alternated rep by rep on the same frames
+    (a shared machine's load changes by the second): wall fps and CPU seconds per frame of
+    this process (PyAV encoders run in process, x265's threads included), medians."""
+    p = clip.profile
+    configs = [(f"{codec} {name} (live)", codec, kw) for codec in ("hevc", "vp9") for name, kw in (("before", BEFORE), ("after", AFTER))]
+    samples = {name: [] for name, _, _ in configs}
+    for _ in range(reps):
+        for name, codec, kw in configs:
+            enc = StreamEncoder(p.views, p.width, p.height, p.fps, codec=codec, qp=28, gop=GOP_MIX, hardware="never", **kw)
+            enc.encode(clip.maps[0])  # the keyframe: not what a live stream mostly encodes
+            c, t = time.process_time(), time.perf_counter()
+            for m in clip.maps[1:]:
+                enc.encode(m)
+            samples[name].append(((time.process_time() - c), time.perf_counter() - t))
+            enc.flush()
+    n = len(clip.maps) - 1
+    out = {}
+    for name, s in samples.items():
+        cpu, wall = np.median([a for a, _ in s]), np.median([b for _, b in s])
+        out[name] = {"cpu_s_per_frame": float(cpu / n), "wall_fps": float(n / wall), "reps": reps, "p_frames": n}
+        print(f"  speed {name:20s} {out[name]['cpu_s_per_frame']:.3f} CPU-s/frame, {out[name]['wall_fps']:.2f} fps (median of {reps})",
+              flush=True)
+    return out
+
+
 def bd_table(curves: dict) -> dict:
     """BD-rate of every curve against the H.265 "before" curve (vs raw render), and of each
     codec's "after" against its own "before"."""
@@ -217,8 +243,8 @@ def bd_table(curves: dict) -> dict:
         for name in curves:
             if name != ref:
                 out[f"{name} vs {ref}"] = bd_rate(*pts(ref), *pts(name))
-    for codec in ("vp9", "av1"):
-        a, b = f"{codec} before (live)", f"{codec} after (live)"
+    for a, b in (("vp9 before (live)", "vp9 after (live)"), ("av1 before (live)", "av1 padded (live)"),
+                 ("hevc after (live)", "hevc after (offline)")):
         if a in curves and b in curves:
             out[f"{b} vs {a}"] = bd_rate(*pts(a), *pts(b))
     return out
@@ -252,26 +278,33 @@ def plot(curves: dict, path: str) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=6, help="clip length (one GOP: 1 keyframe + frames-1 P-frames)")
-    ap.add_argument("--suite", default="all", choices=["all", "curves", "levers"])
+    ap.add_argument("--suite", default="all", choices=["all", "curves", "levers", "speed"])
+    ap.add_argument("--reps", type=int, default=3, help="speed suite: alternated repetitions")
     ap.add_argument("--curves", default="", help="comma-separated curve names (default: all)")
     ap.add_argument("--out", default="benchmarks/results/rd.json")
     ap.add_argument("--plot", default="docs/rd_curves.png")
     args = ap.parse_args()
     clip = Clip(args.frames)
-    res = {"machine": describe(), "date": time.strftime("%Y-%m-%d"), "frames": args.frames,
-           "map_pixels": clip.map_pixels, "raw_vs_gt_db": clip.raw_vs_gt}
+    # a run updates what it measures in --out and keeps the rest (curves are merged by name)
+    res = json.loads(Path(args.out).read_text()) if Path(args.out).exists() else {}
+    res.update({"machine": describe(), "date": time.strftime("%Y-%m-%d"), "frames": args.frames,
+                "map_pixels": clip.map_pixels, "raw_vs_gt_db": clip.raw_vs_gt})
+    earlier_curves = res.get("curves", {})
     print(f"clip: {args.frames} frames, raw render vs GT {clip.raw_vs_gt:.2f} dB", flush=True)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     if args.suite in ("all", "curves"):
         def save(curves):
-            res["curves"] = curves
+            res["curves"] = {**earlier_curves, **curves}
             Path(args.out).write_text(json.dumps(res, indent=1))
 
-        res["curves"] = run_curves(clip, [c for c in args.curves.split(",") if c] or None, save)
-        res["bd_rate_percent"] = bd_table(res["curves"])
+        save(run_curves(clip, [c for c in args.curves.split(",") if c] or None, save))
+        res["bd_rate_percent"] = bd_table({name: res["curves"][name] for name, *_ in CURVES if name in res["curves"]})
         for k, v in res["bd_rate_percent"].items():
             print(f"  BD-rate {k}: {v:+.1f}%")
-        plot(res["curves"], args.plot)
+        plot({name: res["curves"][name] for name, *_ in CURVES if name in res["curves"]}, args.plot)
+        Path(args.out).write_text(json.dumps(res, indent=1))
+    if args.suite in ("all", "speed"):
+        res["speed"] = run_speed(clip, args.reps)
         Path(args.out).write_text(json.dumps(res, indent=1))
     if args.suite in ("all", "levers"):
         res["levers"] = run_levers(clip)

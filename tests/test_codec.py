@@ -110,3 +110,35 @@ def test_encoder_refuses_bad_parameters_and_mismatched_frames():
     enc = StreamEncoder(2, 64, 64, codec="vp9")
     with pytest.raises(ValueError, match="stream is 2 x 64x64"):
         enc.encode(smooth_maps(n=3))
+
+
+@pytest.mark.parametrize("codec", ["hevc", "vp9"])
+def test_bitrate_mode_follows_the_target_and_decodes(codec, performer_frames):
+    """Rate control by target bitrate (both streams): a higher target spends more bits, the
+    LSB stream is re-budgeted at keyframes, and the stream decodes as any other."""
+    frames = performer_frames * 2
+    lsb_bits = {}
+    for target in (1_500_000, 4_000_000):  # the tiny profile's lossless MSB alone is ~0.3 Mbit/s
+        enc, out = run(frames, codec=codec, gop=4, bitrate=target)
+        assert enc.header.extra["bitrate"] == target
+        check_lossy_round_trip(out)
+        lsb_bits[target] = sum(8 * len(rec.lsb) for *_, rec, _, _ in out)
+        total = sum(8 * (len(rec.msb) + len(rec.lsb)) for *_, rec, _, _ in out) * 30 / len(out)
+        assert total < 3 * target, f"{total:.0f} bit/s for a {target} bit/s target"
+    assert lsb_bits[4_000_000] > 1.5 * lsb_bits[1_500_000]
+
+
+def test_presets_tunings_and_bitrates_are_checked():
+    with pytest.raises(ValueError, match="preset"):
+        StreamEncoder(2, 64, 64, preset="fastest")
+    with pytest.raises(ValueError, match="tuning"):
+        StreamEncoder(2, 64, 64, tuning="eyes")
+    with pytest.raises(ValueError, match="bitrate"):
+        StreamEncoder(2, 64, 64, bitrate=-1)
+
+
+@pytest.mark.parametrize("codec", ["hevc", "vp9"])
+def test_offline_preset_round_trips(codec, performer_frames):
+    enc, out = run(performer_frames[:3], codec=codec, qp=28, gop=3, preset="offline")
+    assert enc.header.extra["preset"] == "offline"
+    check_lossy_round_trip(out)

@@ -112,7 +112,8 @@ class Backend:
             if lossless:
                 opts["lossless"] = "1"
             elif bitrate:
-                opts.update({"b": str(bitrate), "maxrate": str(bitrate), "minrate": "0", "bufsize": str(int(bitrate / fps))})
+                # CBR (minrate = maxrate = target) with a one-frame buffer
+                opts.update({"b": str(bitrate), "maxrate": str(bitrate), "minrate": str(bitrate), "bufsize": str(int(bitrate / fps))})
             else:
                 # VP9's quantizer scale is 0..63; the stream's "QP" is used on that scale.
                 opts.update({"qmin": str(qp), "qmax": str(qp), "crf": str(qp), "b": "0"})

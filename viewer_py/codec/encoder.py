@@ -22,6 +22,10 @@ from .backends import Backend, select_backend
 log = logging.getLogger(__name__)
 
 MAX_QP = 51
+# Padding pays for H.265 and VP9 (fewer bits at every quality); libaom codes the zero
+# background about as well as the smooth fill (BD-rate +0.8%), so it stays off there
+# (docs/RATE_DISTORTION.md).
+DEFAULT_PADDING = {"hevc": True, "vp9": True, "av1": False}
 
 
 class PlaneEncoder:
@@ -77,12 +81,13 @@ class StreamEncoder:
     lossless MSB stream takes what it needs, the LSB stream gets the rest, re-budgeted at
     every keyframe from the MSB stream's rate over the GOP before). ``preset`` "live" |
     "offline", ``tuning`` "data" | "legacy": see Backend.options. ``padding``: fill empty
-    pixels smoothly (format/padding.py) instead of leaving them 0."""
+    LSB pixels smoothly (format/padding.py) instead of leaving them 0; default per codec
+    (DEFAULT_PADDING)."""
 
     def __init__(self, views: int, width: int, height: int, fps: float = 30.0, *, codec: str = "hevc",
                  qp: int = 28, gop: int = 30, fold: bool = True, range_mode: str = "keyframe",
                  hardware: str = "auto", profile: str = "", range_margin: float = DEFAULT_RANGE_MARGIN,
-                 preset: str = "live", tuning: str = "data", padding: bool = True, bitrate: int = 0,
+                 preset: str = "live", tuning: str = "data", padding: bool | None = None, bitrate: int = 0,
                  lsb_overrides: dict | None = None, msb_overrides: dict | None = None):
         if not 0 <= qp <= MAX_QP:
             raise ValueError(f"LSB QP must be in 0..{MAX_QP} (0 = lossless), got {qp}")
@@ -101,7 +106,8 @@ class StreamEncoder:
         self.qp, self.gop, self.fold, self.range_mode = qp, gop, fold, range_mode
         self.range_margin = range_margin
         (mh, mw), (lh, lw, _) = canvas_shapes(views, height, width)
-        self.padding, self.bitrate = padding, bitrate
+        self.padding = DEFAULT_PADDING[codec] if padding is None else padding
+        self.bitrate = bitrate
         self._lsb_shape = (lw, lh)
         self._settings = {"preset": preset, "tuning": tuning}
         self._lsb_overrides = lsb_overrides
@@ -110,7 +116,7 @@ class StreamEncoder:
         self.lsb_encoder = None if bitrate else self._lsb_plane_encoder(0)
         self._msb_gop_bits: list[int] = []  # MSB bits of the current GOP (bitrate mode)
         self._msb_rate = 0.0  # MSB bit/s over the last GOP (bitrate mode)
-        extra = {"preset": preset, "tuning": tuning, "padding": "push-pull" if padding else "none"}
+        extra = {"preset": preset, "tuning": tuning, "padding": "push-pull" if self.padding else "none"}
         if bitrate:
             extra["bitrate"] = int(bitrate)
         self.header = StreamHeader(
