@@ -275,6 +275,37 @@ def plot(curves: dict, path: str) -> None:
     fig.savefig(path, dpi=110)
 
 
+def report(res: dict) -> str:
+    """Markdown tables of a results file (docs/RATE_DISTORTION.md is made of these)."""
+    lines = ["| curve | QP | bit/map px | Mbit/s (default profile, 30 fps) | MSB share | PSNR vs raw (dB) | keyframe / P (dB) "
+             "| PSNR vs GT (dB) | colour/opacity codes off by >32 (per 100k) | max error | encode fps | decode fps |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name, rows in res.get("curves", {}).items():
+        for r in rows:
+            s = r["specks"]
+            lines.append(
+                f"| {name} | {r['qp']} | {r['bits_per_map_pixel']:.3f} | {r['mbit_s']:.1f} | {100 * r['msb_share']:.0f}% "
+                f"| {r['psnr_vs_raw_db']:.2f} | {r['keyframe_psnr_vs_raw_db']:.2f} / {r['pframe_psnr_vs_raw_db']:.2f} "
+                f"| {r['psnr_vs_gt_db']:.2f} | {s['over_32']} ({s['per_100k_over_32']:.1f}) | {max(s['max_colour'], s['max_opacity'])} "
+                f"| {r['encode_fps']:.2f} | {r['decode_fps']:.2f} |")
+    if "bd_rate_percent" in res:
+        lines += ["", "| BD-rate (bits at equal PSNR vs raw render) | % |", "|---|---|"]
+        lines += [f"| {k} | {v:+.1f} |" for k, v in res["bd_rate_percent"].items()]
+    if "levers" in res:
+        lines += ["", "| lever (alone, on top of \"before\", H.265 live) | QP | bit/map px | MSB share | PSNR vs raw (dB) "
+                  "| keyframe / P (dB) | >32 (per 100k) | max error |", "|---|---|---|---|---|---|---|---|"]
+        for name, rows in res["levers"].items():
+            for r in rows:
+                s = r["specks"]
+                lines.append(f"| {name} | {r['qp']} | {r['bits_per_map_pixel']:.3f} | {100 * r['msb_share']:.0f}% "
+                             f"| {r['psnr_vs_raw_db']:.2f} | {r['keyframe_psnr_vs_raw_db']:.2f} / {r['pframe_psnr_vs_raw_db']:.2f} "
+                             f"| {s['per_100k_over_32']:.1f} | {max(s['max_colour'], s['max_opacity'])} |")
+    if "speed" in res:
+        lines += ["", "| encoder (QP 28, P-frames) | CPU-s per frame | wall fps |", "|---|---|---|"]
+        lines += [f"| {k} | {v['cpu_s_per_frame']:.3f} | {v['wall_fps']:.2f} |" for k, v in res["speed"].items()]
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=6, help="clip length (one GOP: 1 keyframe + frames-1 P-frames)")
@@ -283,7 +314,11 @@ def main() -> None:
     ap.add_argument("--curves", default="", help="comma-separated curve names (default: all)")
     ap.add_argument("--out", default="benchmarks/results/rd.json")
     ap.add_argument("--plot", default="docs/rd_curves.png")
+    ap.add_argument("--report", action="store_true", help="print the tables of --out as markdown; measure nothing")
     args = ap.parse_args()
+    if args.report:
+        print(report(json.loads(Path(args.out).read_text())))
+        return
     clip = Clip(args.frames)
     # a run updates what it measures in --out and keeps the rest (curves are merged by name)
     res = json.loads(Path(args.out).read_text()) if Path(args.out).exists() else {}

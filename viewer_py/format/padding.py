@@ -18,21 +18,23 @@ from .canvas import LSB_ROWS
 
 
 def _halve(a: np.ndarray) -> np.ndarray:
-    """Sum of 2x2 blocks over axes 1 (rows) and 3 (columns) of (R, H, N, W, C); odd sides
-    get one more row/column of zeros (weight 0) first."""
-    hh, ww = a.shape[1], a.shape[3]
+    """Sums of 2x2 blocks over axes 1 (rows) and 3 (columns) of (R, H, N, W, C); odd sides
+    get one more row/column of zeros (weight 0) first. Rows first, then columns as the two
+    halves of (W/2, 2C): numpy's inner loops stay long (a C-long inner loop is slow)."""
+    r, hh, n, ww, c = a.shape
     if hh % 2 or ww % 2:
         a = np.pad(a, ((0, 0), (0, hh % 2), (0, 0), (0, ww % 2), (0, 0)))
-    return a[:, 0::2, :, 0::2] + a[:, 1::2, :, 0::2] + a[:, 0::2, :, 1::2] + a[:, 1::2, :, 1::2]
+        hh, ww = hh + hh % 2, ww + ww % 2
+    rows = np.add(a[:, 0::2], a[:, 1::2], dtype=np.uint16 if a.dtype == np.uint8 else a.dtype)
+    pairs = rows.reshape(r, hh // 2, n, ww // 2, 2 * c)
+    return pairs[..., :c] + pairs[..., c:]
 
 
 def _pull(dst: np.ndarray, coarse: np.ndarray, where: np.ndarray) -> None:
-    """dst[where] = coarse upsampled 2x (nearest), written phase by phase (the four pixels
-    of each 2x2 block) so that no full-size temporary is made."""
-    for dy in (0, 1):
-        for dx in (0, 1):
-            d = dst[:, dy::2, :, dx::2]
-            np.copyto(d, coarse[:, : d.shape[1], :, : d.shape[3]], where=where[:, dy::2, :, dx::2])
+    """dst[where] = coarse upsampled 2x (nearest). ``where`` broadcasts over axis 0 only."""
+    hh, ww = dst.shape[1], dst.shape[3]
+    up = coarse.repeat(2, axis=1)[:, :hh].repeat(2, axis=3)[:, :, :, :ww]
+    np.copyto(dst, up, where=where)
 
 
 def push_pull(planes: np.ndarray, mask: np.ndarray) -> None:
@@ -43,15 +45,8 @@ def push_pull(planes: np.ndarray, mask: np.ndarray) -> None:
     Level 0 -> 1 runs in integers (the empty pixels are already 0, so the premultiplied sum
     is a plain sum); the coarser levels, a quarter of the data and less, in float32, in
     place: this runs on every frame of a live encode."""
-    hh, ww = planes.shape[1], planes.shape[3]
-    big = planes
-    if hh % 2 or ww % 2:
-        big = np.zeros((planes.shape[0], hh + hh % 2, planes.shape[2], ww + ww % 2, planes.shape[4]), np.uint8)
-        big[:, :hh, :, :ww] = planes
-    acc = np.add(big[:, 0::2, :, 0::2], big[:, 1::2, :, 0::2], dtype=np.uint16)
-    acc += big[:, 0::2, :, 1::2]
-    acc += big[:, 1::2, :, 1::2]
-    acc = acc.astype(np.float32)
+    c = planes.shape[4]
+    acc = _halve(planes).astype(np.float32)
     weight = _halve(mask.astype(np.uint8)).astype(np.float32)
     levels = []  # (premultiplied sums, weights), level 1 first
     while True:
@@ -63,10 +58,10 @@ def push_pull(planes: np.ndarray, mask: np.ndarray) -> None:
     for acc, weight in reversed(levels):
         acc *= np.float32(1) / np.maximum(weight, np.float32(1e-12))  # sums -> means
         if filled is not None:
-            _pull(acc, filled, weight == 0)
+            _pull(acc, filled, np.repeat(weight == 0, c, axis=4))
         filled = acc
     fill = np.clip(np.floor(filled + np.float32(0.5)), 0, 255).astype(np.uint8)
-    _pull(planes, fill, ~mask)
+    _pull(planes, fill, np.repeat(~mask, c, axis=4))
 
 
 def pad_lsb(lsb: np.ndarray, mask: np.ndarray, inplace: bool = False) -> np.ndarray:
