@@ -54,7 +54,7 @@ BEFORE = {"tuning": "legacy", "padding": False, "preset": "live"}
 AFTER = {"tuning": "data", "padding": True, "preset": "live"}
 CURVES = [
     ("hevc before (live)", "hevc", BEFORE, [24, 28, 32, 36, 40]),
-    ("hevc after (live)", "hevc", AFTER, [24, 28, 32, 36, 40, 44]),
+    ("hevc after (live)", "hevc", AFTER, [20, 22, 24, 28, 32, 36, 40, 44]),
     ("vp9 before (live)", "vp9", BEFORE, [24, 32, 40, 48]),
     ("vp9 after (live)", "vp9", AFTER, [24, 32, 40, 48]),
     ("hevc after (offline)", "hevc", {**AFTER, "preset": "offline"}, [28, 32, 36, 40]),
