@@ -28,13 +28,20 @@ VP9_CPU_USED = {"live": "8", "offline": "2"}
 AV1_CPU_USED = {"live": "6", "offline": "4"}  # 6: libaom's fastest speed in "good" usage
 # x265 for data, not eyes (docs/RATE_DISTORTION.md has the measurements): no psycho-visual
 # rate-distortion or adaptive quantization (they spend bits where eyes look, on canvases no
-# eye sees); keyframes at a QP 2 above the P-frames' (ipratio 0.8: x265's default 1.4 gives
-# them a QP 3 below, and since P-frames also inherit their reference's error, quality
-# pulsed by 4 dB once per GOP; at 0.8 the keyframe and the P-frames render within 1 dB);
-# transform trees 3 levels deep instead of ultrafast's 1 (sharp texture and silhouettes
-# code in small transforms: fewer bits, fewer specks, at no measurable speed cost).
-X265_DATA_TUNING = ["psy-rd=0", "psy-rdoq=0", "aq-mode=0", "ipratio=0.8", "pbratio=1",
-                    "tu-intra-depth=3", "tu-inter-depth=3"]
+# eye sees); transform trees 3 levels deep instead of ultrafast's 1 (sharp texture and
+# silhouettes code in small transforms: fewer bits and fewer specks). The keyframe QP:
+# see keyframe_qp_offset.
+X265_DATA_TUNING = ["psy-rd=0", "psy-rdoq=0", "aq-mode=0", "pbratio=1", "tu-intra-depth=3", "tu-inter-depth=3"]
+
+
+def keyframe_qp_offset(qp: int) -> float:
+    """How many QP steps the keyframe is coded above the P-frames (x265 ``ipratio`` =
+    2^(-offset/6)). x265's default ipratio 1.4 puts it 3 below; P-frames also inherit their
+    reference's error, so the keyframe rendered up to 4 dB better and quality pulsed once
+    per GOP. With the keyframe 2 above, the gap measured 1.7 dB at QP 20 down to 0.1 dB at
+    QP 40 (larger at low QP, where the P-frames' inherited error weighs more); this offset
+    grows towards low QPs to keep it under 1 dB everywhere."""
+    return 2.0 + max(0, 30 - qp) / 5.0
 # The lossless MSB stream: ultrafast's 16x16 smallest CU and rd level 2 cost 40% more bits
 # than 8x8 CUs with rd level 3, for 0.05 CPU-s per default-profile frame; offline adds
 # rectangular/asymmetric partitions and more references to x265's medium preset.
@@ -92,6 +99,8 @@ class Backend:
                 params.append(f"qp={qp}:cbqpoffs=0:crqpoffs=0")
             if tuning == "data":
                 params += X265_LOSSLESS_TUNING[preset] if lossless else X265_DATA_TUNING
+                if not lossless:
+                    params.append(f"ipratio={2 ** (-keyframe_qp_offset(qp) / 6):.4f}")
             params += [f"{k}={v}" for k, v in overrides.items()]
             return {"preset": X265_PRESETS[preset], "tune": "zerolatency", "x265-params": ":".join(params),
                     "forced-idr": "1"}
