@@ -65,8 +65,10 @@ CURVES = [
 LEVERS = [
     ("before", {}),
     ("padding", {"padding": True}),
-    ("data tuning (psy-rd, psy-rdoq, aq-mode 0, ipratio=pbratio=1)", {"tuning": "data"}),
+    ("data tuning (all of it: LSB and MSB)", {"tuning": "data"}),
     ("ipratio=pbratio=1 only", {"lsb_overrides": {"ipratio": 1, "pbratio": 1}}),
+    ("keyframe QP +2 only (ipratio 0.79)", {"lsb_overrides": {"ipratio": 0.79}}),
+    ("transform depth 3 only", {"lsb_overrides": {"tu-intra-depth": 3, "tu-inter-depth": 3}}),
     ("psy-rd=0 psy-rdoq=0 aq-mode=0 only", {"lsb_overrides": {"psy-rd": 0, "psy-rdoq": 0, "aq-mode": 0}}),
     ("deblocking off", {"lsb_overrides": {"no-deblock": 1}}),
     ("SAO on", {"lsb_overrides": {"sao": 1}}),
@@ -97,17 +99,17 @@ def bd_rate(rate_a, psnr_a, rate_b, psnr_b) -> float:
 class Clip:
     """The frames, the held-out camera, and the reference renders, computed once."""
 
-    def __init__(self, frames: int, size: int = 512, profile: str = "default"):
+    def __init__(self, frames: int, size: int = 512, profile: str = "default", render: bool = True):
         from viewer_py.render.gl_renderer import SplatRenderer
 
         self.profile = get_profile(profile)
         perf = SyntheticPerformer(profile)
         self.maps = [perf.frame(i) for i in range(frames)]
         self.cam = Camera.orbit(45, 10, 3.0, target=perf.center(), fov_y=math.radians(40), width=size, height=size)
-        self.renderer = SplatRenderer(size, size, background=(0, 0, 0))
-        self.raw = [self.renderer.render(Gaussians.from_maps(m), self.cam) for m in self.maps]
-        self.gt = [perf.ground_truth(i, self.cam) for i in range(frames)]
-        self.raw_vs_gt = float(np.mean([psnr(r, g) for r, g in zip(self.raw, self.gt)]))
+        self.renderer = SplatRenderer(size, size, background=(0, 0, 0)) if render else None
+        self.raw = [self.renderer.render(Gaussians.from_maps(m), self.cam) for m in self.maps] if render else None
+        self.gt = [perf.ground_truth(i, self.cam) for i in range(frames)] if render else None
+        self.raw_vs_gt = float(np.mean([psnr(r, g) for r, g in zip(self.raw, self.gt)])) if render else float("nan")
         p = self.profile
         self.map_pixels = p.views * p.width * p.height
 
@@ -144,10 +146,14 @@ def measure(clip: Clip, codec: str, qp: int, **kw) -> dict:
     per_frame = gop_mix(bits)
     p_raw, p_gt = [], []
     col_err, op_err = [], []
-    for fr, c, raw, gt in zip(frames, codes, clip.raw, clip.gt):
-        img = clip.renderer.render(fr.gaussians(), clip.cam)
-        p_raw.append(psnr(img, raw))
-        p_gt.append(psnr(img, gt))
+    for i, (fr, c) in enumerate(zip(frames, codes)):
+        if clip.renderer is not None:
+            img = clip.renderer.render(fr.gaussians(), clip.cam)
+            p_raw.append(psnr(img, clip.raw[i]))
+            p_gt.append(psnr(img, clip.gt[i]))
+        else:  # no render (the paper-shape spot check): PSNR not measured
+            p_raw.append(float("nan"))
+            p_gt.append(float("nan"))
         col_err.append(np.abs(fr.codes.color.astype(int) - c.color).max(axis=1))
         op_err.append(np.abs(fr.codes.opacity.astype(int) - c.opacity))
     col, op = np.concatenate(col_err), np.concatenate(op_err)
@@ -194,9 +200,11 @@ def run_curves(clip: Clip, names: list[str] | None, save=lambda: None) -> dict:
     return out
 
 
-def run_levers(clip: Clip) -> dict:
+def run_levers(clip: Clip, names: list[str] | None = None) -> dict:
     out = {}
     for name, kw in LEVERS:
+        if names and name not in names:
+            continue
         out[name] = []
         for qp in LEVER_QPS:
             out[name].append(measure(clip, "hevc", qp, **{**BEFORE, **kw}))
@@ -230,6 +238,17 @@ def run_speed(clip: Clip, reps: int) -> dict:
     return out
 
 
+def run_paper_spot_check(frames: int) -> dict:
+    """The paper's shape (6 x 1024^2), bits and specks only (no renders: at this size one
+    configuration's encode alone takes minutes here), H.265 before vs after at QP 28."""
+    clip = Clip(frames, profile="paper", render=False)
+    out = {}
+    for name, kw in (("hevc before (live)", BEFORE), ("hevc after (live)", AFTER)):
+        out[name] = measure(clip, "hevc", 28, **kw)
+        show(f"paper {name}", out[name])
+    return out
+
+
 def bd_table(curves: dict) -> dict:
     """BD-rate of every curve against the H.265 "before" curve (vs raw render), and of each
     codec's "after" against its own "before"."""
@@ -250,7 +269,7 @@ def bd_table(curves: dict) -> dict:
     return out
 
 
-def plot(curves: dict, path: str) -> None:
+def plot(curves: dict, path: str, raw_vs_gt: float | None = None) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -261,6 +280,10 @@ def plot(curves: dict, path: str) -> None:
         x = [r["bits_per_map_pixel"] for r in rows]
         axes[0].plot(x, [r["psnr_vs_raw_db"] for r in rows], style, marker="o", label=name)
         axes[1].plot(x, [r["psnr_vs_gt_db"] for r in rows], style, marker="o", label=name)
+    if raw_vs_gt is not None:
+        axes[1].axhline(raw_vs_gt, color="black", lw=0.8, label="uncompressed render")
+        axes[1].axhspan(raw_vs_gt - 0.3, raw_vs_gt, color="grey", alpha=0.15, label="within 0.3 dB")
+        axes[1].legend(fontsize=8)
     axes[0].set_ylabel("PSNR vs render of the original Gaussians (dB)")
     axes[1].set_ylabel("PSNR vs ground truth (dB)")
     for ax in axes:
@@ -309,15 +332,18 @@ def report(res: dict) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=6, help="clip length (one GOP: 1 keyframe + frames-1 P-frames)")
-    ap.add_argument("--suite", default="all", choices=["all", "curves", "levers", "speed"])
+    ap.add_argument("--suite", default="all", choices=["all", "curves", "levers", "speed", "paper"])
     ap.add_argument("--reps", type=int, default=3, help="speed suite: alternated repetitions")
     ap.add_argument("--curves", default="", help="comma-separated curve names (default: all)")
+    ap.add_argument("--levers", default="", help="comma-separated lever names (default: all)")
     ap.add_argument("--out", default="benchmarks/results/rd.json")
     ap.add_argument("--plot", default="docs/rd_curves.png")
     ap.add_argument("--report", action="store_true", help="print the tables of --out as markdown; measure nothing")
     args = ap.parse_args()
-    if args.report:
-        print(report(json.loads(Path(args.out).read_text())))
+    if args.report:  # tables and plot from --out, nothing measured
+        res = json.loads(Path(args.out).read_text())
+        print(report(res))
+        plot({name: res["curves"][name] for name, *_ in CURVES if name in res["curves"]}, args.plot, res["raw_vs_gt_db"])
         return
     clip = Clip(args.frames)
     # a run updates what it measures in --out and keeps the rest (curves are merged by name)
@@ -336,13 +362,17 @@ def main() -> None:
         res["bd_rate_percent"] = bd_table({name: res["curves"][name] for name, *_ in CURVES if name in res["curves"]})
         for k, v in res["bd_rate_percent"].items():
             print(f"  BD-rate {k}: {v:+.1f}%")
-        plot({name: res["curves"][name] for name, *_ in CURVES if name in res["curves"]}, args.plot)
+        plot({name: res["curves"][name] for name, *_ in CURVES if name in res["curves"]}, args.plot, res["raw_vs_gt_db"])
         Path(args.out).write_text(json.dumps(res, indent=1))
+    if args.suite == "paper":  # not part of "all": minutes per configuration
+        res["paper_spot_check"] = run_paper_spot_check(min(args.frames, 4))
+        Path(args.out).write_text(json.dumps(res, indent=1))
+        return
     if args.suite in ("all", "speed"):
         res["speed"] = run_speed(clip, args.reps)
         Path(args.out).write_text(json.dumps(res, indent=1))
     if args.suite in ("all", "levers"):
-        res["levers"] = run_levers(clip)
+        res["levers"] = {**res.get("levers", {}), **run_levers(clip, [n for n in args.levers.split(",") if n] or None)}
     Path(args.out).write_text(json.dumps(res, indent=1))
     clip.renderer.release()
     print(f"wrote {args.out}")
