@@ -303,8 +303,9 @@ def report(res: dict) -> str:
     lines = ["| curve | QP | bit/map px | Mbit/s (default profile, 30 fps) | MSB share | PSNR vs raw (dB) | keyframe / P (dB) "
              "| PSNR vs GT (dB) | colour/opacity codes off by >32 (per 100k) | max error | encode fps | decode fps |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for name, rows in res.get("curves", {}).items():
-        for r in rows:
+    curves = res.get("curves", {})
+    for name in [n for n, *_ in CURVES if n in curves] + [n for n in curves if n not in {c[0] for c in CURVES}]:
+        for r in curves[name]:
             s = r["specks"]
             lines.append(
                 f"| {name} | {r['qp']} | {r['bits_per_map_pixel']:.3f} | {r['mbit_s']:.1f} | {100 * r['msb_share']:.0f}% "
@@ -345,9 +346,14 @@ def main() -> None:
         print(report(res))
         plot({name: res["curves"][name] for name, *_ in CURVES if name in res["curves"]}, args.plot, res["raw_vs_gt_db"])
         return
-    clip = Clip(args.frames)
     # a run updates what it measures in --out and keeps the rest (curves are merged by name)
     res = json.loads(Path(args.out).read_text()) if Path(args.out).exists() else {}
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    if args.suite == "paper":  # not part of "all": minutes per configuration
+        res["paper_spot_check"] = run_paper_spot_check(min(args.frames, 4))
+        Path(args.out).write_text(json.dumps(res, indent=1))
+        return
+    clip = Clip(args.frames)
     res.update({"machine": describe(), "date": time.strftime("%Y-%m-%d"), "frames": args.frames,
                 "map_pixels": clip.map_pixels, "raw_vs_gt_db": clip.raw_vs_gt})
     earlier_curves = res.get("curves", {})
@@ -364,10 +370,6 @@ def main() -> None:
             print(f"  BD-rate {k}: {v:+.1f}%")
         plot({name: res["curves"][name] for name, *_ in CURVES if name in res["curves"]}, args.plot, res["raw_vs_gt_db"])
         Path(args.out).write_text(json.dumps(res, indent=1))
-    if args.suite == "paper":  # not part of "all": minutes per configuration
-        res["paper_spot_check"] = run_paper_spot_check(min(args.frames, 4))
-        Path(args.out).write_text(json.dumps(res, indent=1))
-        return
     if args.suite in ("all", "speed"):
         res["speed"] = run_speed(clip, args.reps)
         Path(args.out).write_text(json.dumps(res, indent=1))
