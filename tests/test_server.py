@@ -419,6 +419,7 @@ def test_api_streams_and_stats(server):
     assert (s["source"], s["codec"], s["views"], s["tile_width"], s["tile_height"], s["fps"]) == \
         ("ingest", "hevc", 2, 64, 64, 30.0)
     assert s["viewers"] == 1 and s["producer_connected"] is True and s["profile"] == "tiny"
+    assert s["bitrate_bps"] > 0 and s["target_bitrate_bps"] is None  # measured rate; constant-QP stream
     status, st = srv.get("/api/streams/live/stats")
     assert status == 200
     assert st["frames_in"] == len(recs) and st["last_frame_index"] == len(recs) - 1
