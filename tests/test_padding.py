@@ -3,6 +3,7 @@ marks empty, leaves the MSB canvas (and so the mask) alone, and really is smooth
 import numpy as np
 import pytest
 
+from tests.browser_support import browser, page, run_js, static_server  # noqa: F401  (fixtures)
 from tests.maps_factory import smooth_maps
 from viewer_py.codec.decoder import StreamDecoder
 from viewer_py.codec.encoder import StreamEncoder
@@ -96,3 +97,28 @@ def test_decoded_mask_and_msb_are_identical_with_and_without_padding(codec):
         decoded[padding] = out
     for (msb_a, view_a, pix_a), (msb_b, view_b, pix_b) in zip(decoded[False], decoded[True]):
         assert np.array_equal(msb_a, msb_b) and np.array_equal(view_a, view_b) and np.array_equal(pix_a, pix_b)
+
+
+def test_browser_decodes_a_padded_stream_to_the_same_planes_as_pyav(page, static_server, tmp_path):
+    """A padded VP9 stream through WebCodecs (the browser viewer's decoder): the same MSB
+    plane (so the same mask) and LSB planes, byte for byte, as PyAV's."""
+    import zlib
+
+    from tests.test_browser_parity import JS_DECODE
+    from viewer_py.codec.encoder import encode_sequence
+    from viewer_py.format.recording import RecordingReader
+
+    perf = SyntheticPerformer("tiny")
+    rec = tmp_path / "padded.t360"
+    header, _ = encode_sequence((perf.frame(i) for i in range(4)), rec, codec="vp9", qp=28, gop=2, progress=False)
+    assert header.extra["padding"] == "push-pull"
+    with RecordingReader(rec) as r:
+        dec = StreamDecoder(r.header)
+        planes = [p for record in r for p in dec.decode(record)] + dec.flush()
+    path = static_server.add_blob("padded_vp9.t360", rec.read_bytes())
+    out = run_js(page, JS_DECODE, {"path": path, "worker": True, "frames": len(planes)})
+    assert "fallback" not in [o["type"] for o in out["other"]], out["other"]
+    assert len(out["planes"]) == len(planes) == 4
+    for got, want in zip(out["planes"], planes):
+        assert got["msb"] == zlib.crc32(want.msb.tobytes()), "MSB plane (the mask) differs"
+        assert got["lsb"] == [zlib.crc32(want.lsb[c].tobytes()) for c in range(3)]
