@@ -7,8 +7,9 @@ fps (PyAV planes only) versus decode + reassembly + instantiation of the Gaussia
 target: reassembly adds at most 15% to the decode time), bits per frame per stream, Mbit/s
 at 30 fps. Each measurement pair runs side by side on the same frames in one process.
 
-Part 2, a rate-distortion table in the form of the paper's (H.265, LSB QP 24..40, MSB
-lossless) on the default profile: total bitrate, and rendering PSNR of the decoded
+Part 2, a rate-distortion table in the form of the paper's (H.265 with the encoder's
+current default settings, LSB QP 24..40, MSB lossless; benchmarks/bench_rd.py compares
+settings, presets and codecs) on the default profile: total bitrate, and rendering PSNR of the decoded
 Gaussians against the raw ones and against the ground-truth images (a held-out orbit
 camera between input views), for folded versus plain low bytes and keyframe versus
 per-frame ranges. Rendering: viewer_py's moderngl SplatRenderer (the headless viewer).

@@ -12,7 +12,9 @@ LSB canvas, uint8 3-channel (the three planes of a 4:4:4 frame, no colour matrix
     row 1: scale x, y, z              row 4: q w, opacity, 0 (padding)
     row 2: q x, q y, q z
 
-Empty pixels are 0 everywhere; MSB_X == 0 identifies them (valid X codes are >= 256).
+pack() leaves empty pixels 0 everywhere; MSB_X == 0 identifies them (valid X codes are
+>= 256) and is the only byte a decoder may read about them: the encoder then fills the
+empty LSB pixels smoothly (format/padding.py), which is cheaper to code.
 Fold (optional flag): a low byte is stored inverted (255 - low) when its high byte is odd,
 which turns the saw-tooth of a smooth 16-bit ramp into a continuous triangle wave.
 """
