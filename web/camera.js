@@ -7,8 +7,10 @@
 // Convention: the world is y-up (the performer stands on y = 0); camera axes are OpenCV's
 // (x right, y down, z forward); rotation = camera-to-world quaternion (w, x, y, z); center
 // = camera centre in world coordinates; fov = (x, y) in radians; principal point at the
-// image centre. JSON:
+// image centre, unless principal_offset [dx, dy] (pixels) moves it to (W/2 + dx, H/2 + dy):
+// an off-axis camera, as the views of a light-field quilt (web/quilt_camera.js). JSON:
 //   {"rotation": [w, x, y, z], "center": [x, y, z], "fov": [fx, fy], "width": 1024, "height": 1024}
+//   (+ "principal_offset": [dx, dy] when off-axis; omitted when [0, 0])
 //
 // Matrices here are row-major arrays of 9 (3x3) or 16 (4x4) numbers: m[r * 3 + c].
 
@@ -58,12 +60,22 @@ const cross = (a, b) => [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a
 const norm = (a) => Math.hypot(a[0], a[1], a[2]);
 const normalize = (a) => scale(a, 1 / norm(a));
 
-/** A camera object: {rotation: [w,x,y,z], center: [x,y,z], fov: [fx, fy], width, height}. */
-export function makeCamera(rotation, center, fov, width, height) {
-  return {
+/** A camera object: {rotation: [w,x,y,z], center: [x,y,z], fov: [fx, fy], width, height}
+ *  (+ principal_offset [dx, dy] pixels when off-axis). */
+export function makeCamera(rotation, center, fov, width, height, principalOffset = null) {
+  const cam = {
     rotation: Array.from(rotation, Number), center: Array.from(center, Number),
     fov: [Number(fov[0]), Number(fov[1])], width: Math.trunc(width), height: Math.trunc(height),
   };
+  if (principalOffset && (principalOffset[0] || principalOffset[1])) {
+    cam.principal_offset = [Number(principalOffset[0]), Number(principalOffset[1])];
+  }
+  return cam;
+}
+
+/** [dx, dy]: the principal point's offset from the image centre, pixels ([0, 0]: on-axis). */
+export function principalOffset(cam) {
+  return cam.principal_offset ? [Number(cam.principal_offset[0]), Number(cam.principal_offset[1])] : [0, 0];
 }
 
 /** Validate and normalise camera JSON (an object or a JSON string); throws with the reason,
@@ -84,14 +96,15 @@ export function cameraFromJSON(d) {
   if (!(w >= 1 && h >= 1 && w <= 16384 && h <= 16384)) throw new Error('camera JSON: width and height must be in 1..16384');
   const n = Math.hypot(...rot);
   if (n === 0) throw new Error('zero quaternion');
-  return makeCamera(rot.map((v) => v / n), cen, fov, w, h);
+  const off = d.principal_offset === undefined ? [0, 0] : d.principal_offset;
+  if (!Array.isArray(off) || off.length !== 2 || !off.map(Number).every(Number.isFinite)) {
+    throw new Error('camera JSON: principal_offset must be 2 finite numbers [dx, dy] (pixels)');
+  }
+  return makeCamera(rot.map((v) => v / n), cen, fov, w, h, off.map(Number));
 }
 
 export function cameraToJSON(cam) {
-  return {
-    rotation: cam.rotation.map(Number), center: cam.center.map(Number),
-    fov: [Number(cam.fov[0]), Number(cam.fov[1])], width: Math.trunc(cam.width), height: Math.trunc(cam.height),
-  };
+  return makeCamera(cam.rotation, cam.center, cam.fov, cam.width, cam.height, principalOffset(cam));
 }
 
 /** One row of a stream's cameras array (9 floats: quat wxyz, centre, fov x, fov y). */
@@ -122,10 +135,12 @@ export function orbitCamera(azimuthDeg, elevationDeg, distance, target = [0, 0, 
   return lookAt(add(target, offset), target, [0, 1, 0], fovY, width, height);
 }
 
-/** Same pose; fov_y kept, fov_x follows the new aspect ratio (Camera.resized). */
+/** Same pose; fov_y kept, fov_x follows the new aspect ratio; a principal offset scales
+ *  with the focal length (Camera.resized). */
 export function resized(cam, width, height) {
   const fovX = 2 * Math.atan(Math.tan(cam.fov[1] / 2) * width / height);
-  return makeCamera(cam.rotation, cam.center, [fovX, cam.fov[1]], width, height);
+  const k = height / cam.height, [dx, dy] = principalOffset(cam);
+  return makeCamera(cam.rotation, cam.center, [fovX, cam.fov[1]], width, height, [dx * k, dy * k]);
 }
 
 /** Camera-to-world rotation, row-major 9. */
@@ -159,7 +174,7 @@ export function projectionParams(cam) {
   return {
     view: v.slice(0, 12), fx, fy,
     tanX: Math.tan(cam.fov[0] / 2), tanY: Math.tan(cam.fov[1] / 2),
-    width: cam.width, height: cam.height,
+    width: cam.width, height: cam.height, principalOffset: principalOffset(cam),
   };
 }
 
@@ -178,5 +193,6 @@ export function projectPoint(cam, p) {
   const y = v[4] * p[0] + v[5] * p[1] + v[6] * p[2] + v[7];
   const z = v[8] * p[0] + v[9] * p[1] + v[10] * p[2] + v[11];
   const [fx, fy] = focal(cam);
-  return [fx * x / z + cam.width / 2, fy * y / z + cam.height / 2, z];
+  const [dx, dy] = principalOffset(cam);
+  return [fx * x / z + cam.width / 2 + dx, fy * y / z + cam.height / 2 + dy, z];
 }

@@ -12,6 +12,9 @@
 //  * radius = ceil(3 sqrt(mid + sqrt(max(0.1, mid^2 - det)))), mid = (a + c) / 2 of cov2d;
 //  * pixel coordinates: x right, y down, pixel (i, j) centre at (i + 0.5, j + 0.5):
 //    u = fx x / z + W / 2, v = fy y / z + H / 2;
+//  * off-axis cameras (quilt views, web/quilt_camera.js): principal offset (dx, dy) pixels,
+//    u = fx x / z + W / 2 + dx, and the J clamp is centred on the window, x/z in
+//    -dx / fx +- 1.3 tan(fov_x / 2) (projection.py; dx = 0: the reference's clamp);
 //  * near plane: z <= 0.2 culled (forward.cu in_frustum); no far plane;
 //  * culled also: opacity < 1/255 (never passes the alpha test), non-finite results, and
 //    boxes [u - r, u + r] x [v - r, v + r] holding no pixel centre.
@@ -32,6 +35,7 @@ struct Params {
   size: vec2<f32>,      // W, H
   n: u32,               // Gaussians processed (slots written)
   near: f32,            // 0.2
+  offset: vec2<f32>,    // principal point offset (pixels; 0 unless off-axis)
 }
 
 struct DrawArgs {
@@ -97,10 +101,11 @@ fn preprocess(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wi
     let z = dot(P.view2.xyz, pos) + P.view2.w;
     if (z > P.near && opacity >= ALPHA_MIN) {
       let inv_z = 1.0 / z;
-      let tx = clamp(x * inv_z, -P.lim.x, P.lim.x) * z;
-      let ty = clamp(y * inv_z, -P.lim.y, P.lim.y) * z;
       let fx = P.focal.x;
       let fy = P.focal.y;
+      let mid = -P.offset / P.focal;  // the image window's centre in x/z, y/z (off-axis)
+      let tx = clamp(x * inv_z, mid.x - P.lim.x, mid.x + P.lim.x) * z;
+      let ty = clamp(y * inv_z, mid.y - P.lim.y, mid.y + P.lim.y) * z;
       // J (2x3) rows
       let j0 = vec3<f32>(fx * inv_z, 0.0, -fx * tx * inv_z * inv_z);
       let j1 = vec3<f32>(0.0, fy * inv_z, -fy * ty * inv_z * inv_z);
@@ -125,8 +130,8 @@ fn preprocess(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wi
         let mid = 0.5 * (cxx + cyy);
         let lam1 = mid + sqrt(max(EIGEN_FLOOR, mid * mid - det));
         let radius = ceil(EXTENT_SIGMA * sqrt(max(lam1, 0.0)));
-        let u = fx * x * inv_z + 0.5 * P.size.x;
-        let v = fy * y * inv_z + 0.5 * P.size.y;
+        let u = fx * x * inv_z + (0.5 * P.size.x + P.offset.x);
+        let v = fy * y * inv_z + (0.5 * P.size.y + P.offset.y);
         let finite = is_finite(u) && is_finite(v) && is_finite(radius)
           && is_finite(conic.x) && is_finite(conic.y) && is_finite(conic.z);
         let on_screen = u + radius >= 0.5 && u - radius <= P.size.x - 0.5

@@ -33,6 +33,7 @@ def register(sub) -> None:
     p.add_argument("--background", default="0,0,0", help="R,G,B in 0..1 (or 0..255), or black/white/gray (default black)")
     p.add_argument("--timeout", type=float, default=30.0, help="live streams: seconds to wait for the frame (default 30)")
     p.add_argument("-o", "--output", required=True, help="PNG file to write")
+    _quilt_args(p)
     p.set_defaults(handler=cmd_snapshot)
 
     p = sub.add_parser(
@@ -58,6 +59,7 @@ def register(sub) -> None:
     p.add_argument("--background", default="0,0,0", help="R,G,B in 0..1 (or 0..255), or black/white/gray (default black)")
     p.add_argument("--crf", type=int, default=18, help="x264 constant rate factor (default 18)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    _quilt_args(p)
     p.set_defaults(handler=cmd_render)
 
     p = sub.add_parser(
@@ -91,6 +93,26 @@ def register(sub) -> None:
     p.set_defaults(handler=cmd_export_ply)
 
 
+def _quilt_args(p) -> None:
+    """--quilt CxR / --cone DEG (viewer_py/render/quilt.py, docs/VIEWER.md "Light-field quilts")."""
+    from ..render.quilt import DEFAULT_CONE_DEG, QuiltError, check_cone, parse_quilt
+
+    def typed(parse):
+        def f(text):
+            try:
+                return parse(text)
+            except QuiltError as e:
+                raise argparse.ArgumentTypeError(str(e)) from None
+        return f
+
+    p.add_argument("--quilt", type=typed(parse_quilt), default=None, metavar="CxR",
+                   help="write a light-field quilt of C x R views instead of one view (Looking Glass order: "
+                        "view 0 = leftmost, bottom-left tile); --size is then the whole quilt's size "
+                        "(default: tiles of the camera's size)")
+    p.add_argument("--cone", type=typed(check_cone), default=DEFAULT_CONE_DEG, metavar="DEG",
+                   help=f"quilt view cone in degrees (default {DEFAULT_CONE_DEG:g})")
+
+
 def _fail(cmd: str, msg: str) -> int:
     print(f"tele360 {cmd}: error: {msg}", file=sys.stderr)
     return 1
@@ -115,8 +137,13 @@ def cmd_snapshot(args) -> int:
     with open_source(args.source) as src:
         frame = src.frame(args.frame, timeout=args.timeout)
         try:
-            img = render(frame, spec, size, bg, header=src.header)
-        except CameraSpecError as e:
+            if args.quilt:
+                from ..render.quilt import render_frame_quilt
+
+                img, _ = render_frame_quilt(frame, spec, *args.quilt, args.cone, size, bg, header=src.header)
+            else:
+                img = render(frame, spec, size, bg, header=src.header)
+        except CameraSpecError as e:  # QuiltError is a CameraSpecError
             return _fail("snapshot", str(e))
     save_png(img, args.output)
     print(f"{args.output}: frame {frame.frame_index}, {len(frame)} Gaussians, {img.shape[1]}x{img.shape[0]}, "
@@ -228,7 +255,15 @@ def cmd_render(args) -> int:
         except CameraSpecError as e:
             return _fail("render", str(e))
 
-        renderer = get_renderer(w, h, bg)
+        quilt = None
+        if args.quilt:  # w x h is the whole quilt (default: tiles of the camera's size)
+            from ..render.quilt import quilt_frame, quilt_layout
+
+            c0 = bound.first() if path is not None else start
+            q0 = quilt_layout(*args.quilt, size and (w, h), (c0.width, c0.height))
+            w, h = _even((q0.width, q0.height), size is not None, "quilt")
+            quilt = quilt_layout(*args.quilt, (w, h))
+        renderer = get_renderer(quilt.tile_width, quilt.tile_height, bg) if quilt else get_renderer(w, h, bg)
         tmp = out.with_name(out.name + ".tmp.mp4")
         container = av.open(str(tmp), mode="w", format="mp4")
         try:
@@ -249,7 +284,10 @@ def cmd_render(args) -> int:
                         break
                 cam = bound.camera_at(t, k, w, h) if path is not None else (
                     rotate_about_vertical(start, target, speed * t) if speed else start)
-                img = render_gaussians(renderer, frame_gaussians(frame), cam)
+                if quilt:
+                    img = quilt_frame(renderer, frame_gaussians(frame), cam, target, quilt, args.cone)
+                else:
+                    img = render_gaussians(renderer, frame_gaussians(frame), cam)
                 vf = av.VideoFrame.from_ndarray(img, format="rgb24")
                 for pkt in stream.encode(vf):
                     container.mux(pkt)

@@ -5,10 +5,13 @@ shareable browser link and a CI snapshot can show the same picture.
 
 Convention: the world is y-up (the performer stands on y = 0); camera axes are OpenCV's
 (x right, y down, z forward), camera-to-world rotation quaternion (w, x, y, z), camera centre in world coordinates, field of view (x, y) in radians,
-principal point at the image centre. JSON::
+principal point at the image centre unless ``principal_offset`` (dx, dy) pixels moves it to
+(W/2 + dx, H/2 + dy): an off-axis (asymmetric-frustum) camera, as the views of a light-field
+quilt (viewer_py/render/quilt.py). ``fov`` stays the field of view of the symmetric frustum
+with the same focal length (f = size / (2 tan(fov / 2))). JSON::
 
     {"rotation": [w, x, y, z], "center": [x, y, z], "fov": [fx, fy],
-     "width": 1024, "height": 1024}
+     "width": 1024, "height": 1024}            (+ "principal_offset": [dx, dy] when off-axis)
 """
 from __future__ import annotations
 
@@ -62,6 +65,7 @@ class Camera:
     fov: tuple[float, float]  # radians (x, y)
     width: int
     height: int
+    principal_offset: tuple[float, float] = (0.0, 0.0)  # pixels from the image centre (off-axis)
 
     # ---- derived ------------------------------------------------------------------
     @property
@@ -120,13 +124,16 @@ class Camera:
 
     # ---- JSON ---------------------------------------------------------------------
     def to_json(self) -> dict:
-        return {
+        d = {
             "rotation": [float(v) for v in self.rotation],
             "center": [float(v) for v in self.center],
             "fov": [float(self.fov[0]), float(self.fov[1])],
             "width": int(self.width),
             "height": int(self.height),
         }
+        if any(self.principal_offset):
+            d["principal_offset"] = [float(v) for v in self.principal_offset]
+        return d
 
     @classmethod
     def from_json(cls, d: dict) -> "Camera":
@@ -145,7 +152,14 @@ class Camera:
             raise ValueError("camera JSON: fov must be in (0, pi) radians")
         if w < 1 or h < 1 or w > 16384 or h > 16384:
             raise ValueError("camera JSON: width and height must be in 1..16384")
-        return cls(rot / np.linalg.norm(rot), cen, fov, w, h)
+        off = d.get("principal_offset", (0.0, 0.0))
+        try:
+            off = tuple(float(v) for v in off)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"camera JSON: principal_offset must be [dx, dy] pixels: {e}") from e
+        if len(off) != 2 or not all(math.isfinite(v) for v in off):
+            raise ValueError("camera JSON: principal_offset must be 2 finite numbers [dx, dy] (pixels)")
+        return cls(rot / np.linalg.norm(rot), cen, fov, w, h, off)
 
     @classmethod
     def load(cls, path: str | Path) -> "Camera":
@@ -155,6 +169,9 @@ class Camera:
         Path(path).write_text(json.dumps(self.to_json(), indent=2))
 
     def resized(self, width: int, height: int) -> "Camera":
-        """Same pose; fov_y kept, fov_x follows the new aspect ratio."""
+        """Same pose; fov_y kept, fov_x follows the new aspect ratio (an off-axis principal
+        offset scales with the focal length, height / old height: the same frustum shift)."""
         fov_x = 2 * math.atan(math.tan(self.fov[1] / 2) * width / height)
-        return Camera(self.rotation.copy(), self.center.copy(), (fov_x, self.fov[1]), width, height)
+        k = height / self.height
+        off = (self.principal_offset[0] * k, self.principal_offset[1] * k)
+        return Camera(self.rotation.copy(), self.center.copy(), (fov_x, self.fov[1]), width, height, off)

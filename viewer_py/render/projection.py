@@ -9,7 +9,11 @@ Conventions (design notes section 7):
 
 * Camera: OpenCV axes (x right, y down, z forward), principal point at the image centre,
   focal lengths ``Camera.focal`` = size / (2 tan(fov / 2)), as the reference's
-  ``focal_x = W / (2 tan_fovx)``.
+  ``focal_x = W / (2 tan_fovx)``. Off-axis cameras (light-field quilt views,
+  viewer_py/render/quilt.py) move the principal point by ``Camera.principal_offset``
+  (dx, dy) pixels: u = fx x / z + W / 2 + dx, and the Jacobian clamp below is centred on
+  the image window, x/z in -dx / fx +- 1.3 tan(fov_x / 2) (the same window as a wider
+  symmetric camera cropped; with dx = 0 exactly the reference's clamp).
 * 3D covariance: Sigma = R S S^T R^T, R the rotation matrix of the (w, x, y, z) quaternion
   (normalised here; the reference expects a normalised one from its Python side), S = diag(scale).
 * 2D covariance (EWA): cov2d = J W Sigma W^T J^T (upper-left 2x2), W the world-to-camera
@@ -140,13 +144,16 @@ def project(gaussians, camera, dtype=np.float64) -> Projected:
     tan_x = dt.type(np.tan(camera.fov[0] / 2))
     tan_y = dt.type(np.tan(camera.fov[1] / 2))
     lim_x, lim_y = dt.type(CLAMP_FOV) * tan_x, dt.type(CLAMP_FOV) * tan_y
+    # off-axis principal point (quilt views): the pixel shift, and the window centre in x/z
+    off_x, off_y = (dt.type(v) for v in getattr(camera, "principal_offset", (0.0, 0.0)))
+    mid_x, mid_y = -off_x / fx, -off_y / fy
 
     in_front = z > dt.type(NEAR_PLANE)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         zs = np.where(in_front, z, dt.type(1))  # keep invalid rows finite
         inv_z = dt.type(1) / zs
-        tx = np.clip(x * inv_z, -lim_x, lim_x) * zs
-        ty = np.clip(y * inv_z, -lim_y, lim_y) * zs
+        tx = np.clip(x * inv_z, mid_x - lim_x, mid_x + lim_x) * zs
+        ty = np.clip(y * inv_z, mid_y - lim_y, mid_y + lim_y) * zs
 
         # cov2d = B B^T with B = J W R S (2x3 per Gaussian): J the perspective Jacobian
         # (with the clamped tx, ty), W the world-to-camera rotation, R S the Gaussian's
@@ -175,8 +182,8 @@ def project(gaussians, camera, dtype=np.float64) -> Projected:
         lam1 = mid + np.sqrt(np.maximum(dt.type(EIGEN_FLOOR), mid * mid - det))
         radius = np.ceil(dt.type(EXTENT_SIGMA) * np.sqrt(np.maximum(lam1, 0)))
 
-        u = fx * x * inv_z + dt.type(width / 2)
-        v = fy * y * inv_z + dt.type(height / 2)
+        u = fx * x * inv_z + (dt.type(width / 2) + off_x)
+        v = fy * y * inv_z + (dt.type(height / 2) + off_y)
         means2d = np.stack([u, v], axis=1)
 
     finite = np.isfinite(means2d).all(axis=1) & np.isfinite(conics).all(axis=1) & np.isfinite(radius)

@@ -1,7 +1,7 @@
 // Preprocess pass (shaders/wgsl/preprocess.wgsl): float Gaussians + camera -> splats
 // (mean, radius, depth, conic, opacity, colour), sort keys/values, instance count.
 // Mirrors viewer_py/render/projection.py.
-import { focal, worldToCam } from '../camera.js';
+import { focal, principalOffset, worldToCam } from '../camera.js';
 import { bindGroup, createBuffer, createShaderModule, dispatch, layout, STORAGE, UNIFORM } from './util.js';
 
 export const NEAR_PLANE = 0.2; // projection.NEAR_PLANE
@@ -21,7 +21,7 @@ export class Preprocessor {
       layout: device.createPipelineLayout({ bindGroupLayouts: [this.layout] }),
       compute: { module, entryPoint: 'preprocess' },
     });
-    this.params = createBuffer(device, 80, UNIFORM(), 'preprocess params');
+    this.params = createBuffer(device, 96, UNIFORM(), 'preprocess params'); // + principal offset (quilt views)
     this.capacity = 0;
     this.splats = null;
     this.bg = null;
@@ -43,13 +43,14 @@ export class Preprocessor {
   writeCamera(cam, n) {
     const v = worldToCam(cam);
     const [fx, fy] = focal(cam);
-    const buf = new ArrayBuffer(80);
+    const buf = new ArrayBuffer(96);
     const f = new Float32Array(buf);
     const u = new Uint32Array(buf);
     f.set(v.slice(0, 12), 0);
     f.set([fx, fy, CLAMP_FOV * Math.tan(cam.fov[0] / 2), CLAMP_FOV * Math.tan(cam.fov[1] / 2), cam.width, cam.height], 12);
     u[18] = n;
     f[19] = NEAR_PLANE;
+    f.set(principalOffset(cam), 20); // off-axis quilt views (web/quilt_camera.js)
     this.device.queue.writeBuffer(this.params, 0, buf);
   }
 
