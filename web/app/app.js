@@ -11,6 +11,7 @@ import { FrameStats } from "./stats.js";
 import { Quality } from "./quality.js";
 import { UrlSync, cameraParam, parseCameraParam, withParam } from "./url_state.js";
 import { PlaybackClient, fetchStreams } from "./playback.js";
+import { QuiltDisplay } from "./quilt.js"; // hook i15: ?display=quilt
 
 const PIPELINE_MODULE = "../gpu/pipeline.js";
 const DEVICE_MODULE = "../gpu/device.js";
@@ -133,6 +134,7 @@ export class ViewerApp {
     this.frameStats = new FrameStats();
     this.quality = new Quality({ scale: config.scale, dprCap: config.dpr, auto: config.autoscale });
     this.stereo = { mode: config.stereo || null, baseline: config.baseline ?? DEFAULT_BASELINE };
+    this.quilt = QuiltDisplay.fromPage(this); // hook i15: null unless ?display=quilt
     this.autoOrbit = { on: false, speed: config.orbitSpeed, last: 0, raf: 0 };
     this.urlSync = new UrlSync(() => (this.cameraTouched ? cameraParam(this.cam, this.cameraJson()) : null));
     this.decoderStats = null;
@@ -342,6 +344,7 @@ export class ViewerApp {
       const canvas = this.canvas;
       const max = (this.device && this.device.limits.maxTextureDimension2D) || 4096;
       let [w, h] = this.quality.size(canvas.clientWidth || 640, canvas.clientHeight || 480, window.devicePixelRatio || 1, max);
+      if (this.quilt && this.quilt.size) [w, h] = this.quilt.size.map((v) => Math.min(max, v)); // hook i15
       w = Math.max(16, w);
       h = Math.max(16, h);
       if (canvas.width !== w || canvas.height !== h) {
@@ -929,7 +932,7 @@ export class ViewerApp {
     // needs the queue idle
     if (p.lastPresented) await p.lastPresented;
     await q.onSubmittedWorkDone();
-    const views = this.stereo.mode ? this.eyeViews(cam) : null;
+    const views = this.quilt ? this.quilt.views(cam) : this.stereo.mode ? this.eyeViews(cam) : null; // hook i15
     const budget = this.config.frameBudgetMs || 1000 / Math.max(1, (this.state.header && this.state.header.fps) || 30);
     const meta = shown;
     const onTimes = (t) => {
@@ -1040,7 +1043,7 @@ export class ViewerApp {
     let camera = null;
     let w = null;
     let h = null;
-    if (opts && typeof opts === "object" && !("rotation" in opts) && ("camera" in opts || "width" in opts || "height" in opts || "stereo" in opts)) {
+    if (opts && typeof opts === "object" && !("rotation" in opts) && ("camera" in opts || "width" in opts || "height" in opts || "stereo" in opts || "quilt" in opts)) {
       if (opts.width) w = Math.trunc(opts.width);
       if (opts.height) h = Math.trunc(opts.height);
       if (opts.camera) camera = opts.camera;
@@ -1063,6 +1066,7 @@ export class ViewerApp {
       } else {
         cam = this.cam.camera(w || this.canvas.width, h || this.canvas.height);
       }
+      if (this.quilt && !(opts && opts.quilt === false)) return this.quilt.capture(cam); // hook i15
       const stereo = opts && typeof opts === "object" && "stereo" in opts ? opts.stereo : this.stereo.mode;
       if (!stereo) return this.pipeline.capture(cam, cam.width, cam.height);
       // stereo: the two eyes side by side, as on screen

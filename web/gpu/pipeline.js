@@ -236,7 +236,8 @@ export class SplatPipeline {
   /** Draw the current frame for `camera` (camera.js JSON) into the canvas (its size wins:
    *  the camera is resized to it, fov_y kept). No canvas: does nothing, returns false.
    *  opts.views: [{camera, x, width}] draws several cameras side by side instead (each
-   *  resized to width x canvas height, at column x: the viewer's stereo mode).
+   *  resized to width x canvas height, at column x: the viewer's stereo mode; or
+   *  [{camera, x, y, width, height}]: a light-field quilt's tiles, web/app/quilt.js).
    *  opts.onTimes(t): time the GPU work of this frame: the preprocess + sort and the draw
    *  (splats + composite, + the copy in 2d mode) go in separate submissions, each followed
    *  by queue.onSubmittedWorkDone(); t = {sort, draw, present (2d: map + putImageData),
@@ -270,8 +271,9 @@ export class SplatPipeline {
     let staging = null, bytesPerRow = 0;
     views.forEach((v, i) => {
       // one submission (at least) per view: the preprocess camera is a queue.writeBuffer
-      const cam = this._camera(v.camera, v.width, h);
-      const t = this.drawer.target(v.width, h, views.length > 1 ? `screen${i}` : 'screen');
+      const vh = v.height ?? h; // quilt tiles (web/app/quilt.js): their own height and y
+      const cam = this._camera(v.camera, v.width, vh);
+      const t = this.drawer.target(v.width, vh, views.length > 1 ? `screen${i % 2}` : 'screen');
       let enc = this.device.createCommandEncoder({ label: `frame view ${i}` });
       enc.clearBuffer(this.drawArgs, 4, 4);
       this.pre.encode(enc, cam, n);
@@ -284,7 +286,7 @@ export class SplatPipeline {
       this.drawer.encodeSplats(enc, t, {
         order: this.sorter.values, splats: this.pre.splats, drawArgs: n ? this.drawArgs : null, generation: this.generation,
       }, this.background);
-      this.drawer.encodeComposite(enc, t, outView, format, this.background, { x: v.x ?? 0, load: i > 0, outWidth: w, outHeight: h });
+      this.drawer.encodeComposite(enc, t, outView, format, this.background, { x: v.x ?? 0, y: v.y ?? 0, load: i > 0, outWidth: w, outHeight: h });
       const last = i === views.length - 1;
       if (last && is2d) {
         bytesPerRow = roundUp(w * 4, 256);
