@@ -12,6 +12,7 @@ import { Quality } from "./quality.js";
 import { UrlSync, cameraParam, parseCameraParam, withParam } from "./url_state.js";
 import { PlaybackClient, fetchStreams } from "./playback.js";
 import { QuiltDisplay } from "./quilt.js"; // hook i15: ?display=quilt
+import { XRPresenter, addXRButtons } from "../xr.js"; // hook i15: WebXR
 
 const PIPELINE_MODULE = "../gpu/pipeline.js";
 const DEVICE_MODULE = "../gpu/device.js";
@@ -135,6 +136,8 @@ export class ViewerApp {
     this.quality = new Quality({ scale: config.scale, dprCap: config.dpr, auto: config.autoscale });
     this.stereo = { mode: config.stereo || null, baseline: config.baseline ?? DEFAULT_BASELINE };
     this.quilt = QuiltDisplay.fromPage(this); // hook i15: null unless ?display=quilt
+    this.xr = new XRPresenter(this); // hook i15: WebXR sessions
+    addXRButtons(this, this.xr).catch(() => {}); // hook i15
     this.autoOrbit = { on: false, speed: config.orbitSpeed, last: 0, raf: 0 };
     this.urlSync = new UrlSync(() => (this.cameraTouched ? cameraParam(this.cam, this.cameraJson()) : null));
     this.decoderStats = null;
@@ -1159,6 +1162,7 @@ export class ViewerApp {
       resetView: () => app.resetView(),
       setAutoOrbit: (on) => app.setAutoOrbit(on),
       setStereo: (mode, baseline) => app.setStereo(mode, baseline),
+      enterXR: (mode) => app.xr.enter(mode), // hook i15
       eyeViews: (camera) => app.eyeViews(camera || app.getCamera()),
       setQuality: (q) => app.setQuality(q),
       setInfo: (on) => app.setInfo(on),

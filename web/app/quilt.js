@@ -112,9 +112,9 @@ export class QuiltDisplay {
     const c = this.app.canvas;
     if (document.fullscreenElement) return document.exitFullscreen();
     if (!c.requestFullscreen) {
-      this.app.ui.notice("quilt", "This browser has no Fullscreen API: use its own full-screen mode (F11)");
+      this.app.notice("quilt", "This browser has no Fullscreen API: use its own full-screen mode (F11)");
       return null;
     }
-    return c.requestFullscreen().catch((e) => this.app.ui.notice("quilt", `Full screen refused: ${e.message}`));
+    return c.requestFullscreen().catch((e) => this.app.notice("quilt", `Full screen refused: ${e.message}`));
   }
 }
