@@ -173,6 +173,14 @@ def test_render_quilt_mp4(tiny_rec, tmp_path):  # noqa: F811
     assert len(frames) == 3 and frames[0].shape == (128, 192, 3)
     assert psnr(frames[0], load_png(snap)) >= 30  # H.264 CRF 18 of the same quilt
     # bad input: typed errors naming the problem
-    for args, msg in ((["--quilt", "0x4"], "quilt"), (["--quilt", "4x3", "--cone", "190"], "view cone")):
-        r = cli("snapshot", str(tiny_rec), *args, "-o", str(tmp_path / "x.png"), check=False)
-        assert r.returncode != 0 and msg in r.stderr and "Traceback" not in r.stderr
+    away = tmp_path / "away.json"  # at z = 3 looking along +z: the performer is behind it
+    away.write_text(json.dumps({"rotation": [1, 0, 0, 0], "center": [0, 0.9, 3], "fov": [0.7, 0.7],
+                                "width": 64, "height": 64}))
+    for cmd, args, msg in (("snapshot", ["--quilt", "0x4"], "quilt"),
+                           ("snapshot", ["--quilt", "4x3", "--cone", "190"], "view cone"),
+                           ("snapshot", ["--quilt", "4x3", "--camera", str(away)], "not in front of the camera"),
+                           ("render", ["--quilt", "4x3", "--camera", str(away)], "not in front of the camera")):
+        outp = tmp_path / ("x.png" if cmd == "snapshot" else "x.mp4")
+        r = cli(cmd, str(tiny_rec), *args, "-o", str(outp), check=False)
+        assert r.returncode != 0 and msg in r.stderr and "Traceback" not in r.stderr, r.stderr
+        assert not outp.exists()

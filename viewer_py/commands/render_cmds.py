@@ -257,9 +257,10 @@ def cmd_render(args) -> int:
 
         quilt = None
         if args.quilt:  # w x h is the whole quilt (default: tiles of the camera's size)
-            from ..render.quilt import quilt_frame, quilt_layout
+            from ..render.quilt import focal_distance, quilt_frame, quilt_layout
 
             c0 = bound.first() if path is not None else start
+            focal_distance(c0, target)  # a focus behind the camera fails here, before the video
             q0 = quilt_layout(*args.quilt, size and (w, h), (c0.width, c0.height))
             w, h = _even((q0.width, q0.height), size is not None, "quilt")
             quilt = quilt_layout(*args.quilt, (w, h))
