@@ -93,18 +93,19 @@ def browser_case(args, rec: Path, center: dict, focus) -> dict:
                 best["singleMs"] = min(best["singleMs"], r["singleMs"])
                 best["quiltMs"] = min(best["quiltMs"], r["quiltMs"])
         best["chromium"] = browser.browser.version
+        best["frame"] = run_js(page, "return window.tele360.state.frameIndex;")
         return best
     finally:
         browser.close()
         srv.stop()
 
 
-def python_case(args, rec: Path, center_cam, focus) -> dict:
+def python_case(args, rec: Path, center_cam, focus, frame=None) -> dict:
     from viewer_py.render.quilt import quilt_frame, quilt_layout
     from viewer_py.viewer import frame_gaussians, get_renderer, open_source, render_gaussians
 
     with open_source(rec) as src:
-        g = frame_gaussians(src.frame(None))
+        g = frame_gaussians(src.frame(frame))
     layout = quilt_layout(args.cols, args.rows, (args.size, args.size))
     tile_r = get_renderer(layout.tile_width, layout.tile_height)
     one_r = get_renderer(args.size, args.size)
@@ -145,7 +146,7 @@ def main(argv=None) -> int:
     if not args.skip_browser:
         out["browser"] = browser_case(args, rec, centre.to_json(), c["target"])
     if not args.skip_python:
-        out["python"] = python_case(args, rec, centre, c["target"])
+        out["python"] = python_case(args, rec, centre, c["target"], out.get("browser", {}).get("frame"))
     for k in ("browser", "python"):
         if k in out:
             out[k]["ratio"] = out[k]["quiltMs"] / out[k]["singleMs"]

@@ -103,9 +103,9 @@ fn preprocess(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wi
       let inv_z = 1.0 / z;
       let fx = P.focal.x;
       let fy = P.focal.y;
-      let mid = -P.offset / P.focal;  // the image window's centre in x/z, y/z (off-axis)
-      let tx = clamp(x * inv_z, mid.x - P.lim.x, mid.x + P.lim.x) * z;
-      let ty = clamp(y * inv_z, mid.y - P.lim.y, mid.y + P.lim.y) * z;
+      let win = -P.offset / P.focal;  // the image window's centre in x/z, y/z (off-axis)
+      let tx = clamp(x * inv_z, win.x - P.lim.x, win.x + P.lim.x) * z;
+      let ty = clamp(y * inv_z, win.y - P.lim.y, win.y + P.lim.y) * z;
       // J (2x3) rows
       let j0 = vec3<f32>(fx * inv_z, 0.0, -fx * tx * inv_z * inv_z);
       let j1 = vec3<f32>(0.0, fy * inv_z, -fy * ty * inv_z * inv_z);
