@@ -82,6 +82,7 @@ def browser_case(args, rec: Path, center: dict, focus) -> dict:
         page.goto(f"{srv.http}/view/{rec.stem}")
         page.wait_for_function("window.tele360 && window.tele360.state.framesShown >= 1", timeout=300000)
         run_js(page, "window.tele360.hold();")  # the frame on screen stays (one frame for both cases)
+        frame = run_js(page, "return window.tele360.pipeline.stats.frameIndex;")  # the frame on the GPU
         best = None
         for _ in range(args.reps):
             r = run_js(page, TIME_VIEWS_JS, {"W": args.size, "H": args.size, "cols": args.cols, "rows": args.rows,
@@ -93,7 +94,7 @@ def browser_case(args, rec: Path, center: dict, focus) -> dict:
                 best["singleMs"] = min(best["singleMs"], r["singleMs"])
                 best["quiltMs"] = min(best["quiltMs"], r["quiltMs"])
         best["chromium"] = browser.browser.version
-        best["frame"] = run_js(page, "return window.tele360.state.frameIndex;")
+        best["frame"] = frame
         return best
     finally:
         browser.close()

@@ -184,3 +184,26 @@ def test_render_quilt_mp4(tiny_rec, tmp_path):  # noqa: F811
         r = cli(cmd, str(tiny_rec), *args, "-o", str(outp), check=False)
         assert r.returncode != 0 and msg in r.stderr and "Traceback" not in r.stderr, r.stderr
         assert not outp.exists()
+
+
+def test_views_share_one_depth_order(tiny_rec):  # noqa: F811
+    """The views differ by a slide along x, perpendicular to the common forward axis z, so
+    every Gaussian has the same view depth z in all of them: the far-to-near order (sorted
+    by z) is the same in every view, restricted to what each view shows (docs: why a shared
+    sort would be exact)."""
+    from viewer_py.render.projection import project, sort_back_to_front
+    from viewer_py.viewer import frame_gaussians, open_source
+
+    with open_source(tiny_rec) as src:
+        g = frame_gaussians(src.frame(0))
+    centre = Camera.orbit(20, 10, 0.9, target=(0, 1.2, 0), width=64, height=64)  # close up: edges cut
+    cams = quilt_cameras(centre, (0, 1.2, 0), 4, 2, 40.0)
+    p0 = project(g, cams[0])
+    order0 = sort_back_to_front(p0.depths)
+    for c in cams[1:]:
+        p = project(g, c)
+        np.testing.assert_allclose(p.depths, p0.depths, rtol=0, atol=1e-12)
+        both = p.valid & p0.valid
+        assert (p.valid != p0.valid).any()  # but each view culls its own set
+        o = sort_back_to_front(p.depths)
+        np.testing.assert_array_equal(o[both[o]], order0[both[order0]])

@@ -5,9 +5,9 @@
 // Every stream frame is drawn as one quilt (web/quilt_camera.js: the Looking Glass order and
 // off-axis cameras, the same as `tele360 snapshot --quilt`): the frame is reassembled ONCE,
 // then each of the N views gets its own preprocess + depth sort + draw (pipeline.render's
-// composite viewports, one per tile). The sort is not shared: the views' cameras sit at
-// different places, so their far-to-near orders differ wherever splats overlap in depth
-// (two Gaussians at the same depth but different x swap order between the outer views).
+// composite viewports, one per tile). One shared sort would be exact (the views differ by a
+// slide perpendicular to the common forward axis: every Gaussian's view depth z, the sort
+// key, is the same in all of them) but needs per-view culling in the draw: not done yet.
 // The canvas shows the quilt image itself; "Full screen" (or the 'q' key) puts it on a whole
 // screen, e.g. a Looking Glass running as a second monitor with its quilt player.
 import { DEFAULT_CONE_DEG, checkCone, parseQuilt, quiltCameras, quiltLayout, tileOrigin } from "../quilt_camera.js";
