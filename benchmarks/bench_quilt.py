@@ -81,8 +81,8 @@ def browser_case(args, rec: Path, center: dict, focus) -> dict:
         page = browser.new_page(viewport=(640, 480))
         page.goto(f"{srv.http}/view/{rec.stem}")
         page.wait_for_function("window.tele360 && window.tele360.state.framesShown >= 1", timeout=300000)
-        run_js(page, "window.tele360.hold();")  # the frame on screen stays (one frame for both cases)
-        frame = run_js(page, "return window.tele360.pipeline.stats.frameIndex;")  # the frame on the GPU
+        frame = 1  # held on screen and on the GPU for both cases (Python draws the same frame)
+        run_js(page, "await window.tele360.waitForFrame(arg, {hold: true});", frame)
         best = None
         for _ in range(args.reps):
             r = run_js(page, TIME_VIEWS_JS, {"W": args.size, "H": args.size, "cols": args.cols, "rows": args.rows,
@@ -155,7 +155,7 @@ def main(argv=None) -> int:
                   f"{out[k]['singleMs']:.1f} ms, ratio {out[k]['ratio']:.2f} ({out[k]['gaussians']} Gaussians)")
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     prev = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
-    prev[f"{args.profile}_{args.quilt}_{args.size}"] = out
+    prev.setdefault(f"{args.profile}_{args.quilt}_{args.size}", []).append(out)  # every run kept: the load varies
     RESULTS.write_text(json.dumps(prev, indent=2) + "\n")
     return 0
 
