@@ -20,6 +20,8 @@ import { FrameStats } from "./stats.js";
 import { Quality } from "./quality.js";
 import { UrlSync, cameraParam, parseCameraParam, withParam } from "./url_state.js";
 import { PlaybackClient, fetchStreams } from "./playback.js";
+import { QuiltDisplay } from "./quilt.js"; // hook i15: ?display=quilt
+import { XRPresenter, addXRButtons } from "../xr.js"; // hook i15: WebXR
 
 const STATUS_MS = 500; // the status line and the overlay refresh
 const STREAMS_MS = 15000; // the stream picker's refresh
@@ -78,6 +80,9 @@ export class ViewerApp {
     this.frameStats = new FrameStats();
     this.quality = new Quality({ scale: config.scale, dprCap: config.dpr, auto: config.autoscale });
     this.stereo = { mode: config.stereo || null, baseline: config.baseline ?? DEFAULT_BASELINE };
+    this.quilt = QuiltDisplay.fromPage(this); // hook i15: null unless ?display=quilt
+    this.xr = new XRPresenter(this); // hook i15: WebXR sessions
+    addXRButtons(this, this.xr).catch(() => {}); // hook i15
     this.autoOrbit = new AutoOrbit({ speed: config.orbitSpeed, turn: (deg) => this.moveCamera((c) => c.orbitBy(deg, 0), false) });
     this.urlSync = new UrlSync(() => (this.cameraTouched ? cameraParam(this.cam, this.cameraJson()) : null));
     this.decoderStats = null;
@@ -142,6 +147,7 @@ export class ViewerApp {
       const canvas = this.canvas;
       const max = this.gpu.device.limits.maxTextureDimension2D;
       let [w, h] = this.quality.size(canvas.clientWidth || 640, canvas.clientHeight || 480, window.devicePixelRatio || 1, max);
+      if (this.quilt && this.quilt.size) [w, h] = this.quilt.size.map((v) => Math.min(max, v)); // hook i15: ?quilt_size
       w = Math.max(16, w);
       h = Math.max(16, h);
       if (canvas.width !== w || canvas.height !== h) {
@@ -396,12 +402,13 @@ export class ViewerApp {
 
   // ---- capture -------------------------------------------------------------------------------
   /** opts: nothing (the current view at the canvas size), a camera (JSON: at its own size;
-   * "orbit:..." / "view:I": at the canvas size) or {camera?, width?, height?, stereo?}. */
+   * "orbit:..." / "view:I": at the canvas size) or {camera?, width?, height?, stereo?, quilt?}
+   * (quilt: false, one view instead of the quilt in ?display=quilt). */
   async capture(opts) {
     let camera = null;
     let w = null;
     let h = null;
-    if (opts && typeof opts === "object" && !("rotation" in opts) && ("camera" in opts || "width" in opts || "height" in opts || "stereo" in opts)) {
+    if (opts && typeof opts === "object" && !("rotation" in opts) && ("camera" in opts || "width" in opts || "height" in opts || "stereo" in opts || "quilt" in opts)) {
       if (opts.width) w = Math.trunc(opts.width);
       if (opts.height) h = Math.trunc(opts.height);
       if (opts.camera) camera = opts.camera;
@@ -424,6 +431,7 @@ export class ViewerApp {
       } else {
         cam = this.cam.camera(w || this.canvas.width, h || this.canvas.height);
       }
+      if (this.quilt && !(opts && opts.quilt === false)) return this.quilt.capture(cam); // hook i15
       const stereo = opts && typeof opts === "object" && "stereo" in opts ? stereoMode(opts.stereo) : this.stereo.mode;
       const p = this.gpu.pipeline;
       if (!stereo) return p.capture(cam, cam.width, cam.height);
