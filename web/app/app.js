@@ -195,6 +195,9 @@ export class ViewerApp {
         if (s.connection !== "closed") s.connection = "open";
         this.messages.streamBack();
         this.gpu.ensurePipeline(m.header);
+        // the server opens this viewer's playback session before it sends the header: poll
+        // its control from now on (earlier, GET .../sessions/ID/control is a 404)
+        if (this.playback) this.playback.start();
         break;
       case "probe":
         s.probe = m;
@@ -475,7 +478,7 @@ export class ViewerApp {
       this.state.playback = c.playback;
       this.ui.setPlayback(c.playback, -1, false);
     }
-    this.playback.start();
+    // polling starts with the stream's header (onDecoderMessage)
   }
 
   /** "play" | "pause" | "toggle" | "step" | "seek" (frame): the server's playback control. */
