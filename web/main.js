@@ -27,7 +27,8 @@
 //                     connection, header, codec, message: {kind,title,text}|null, notices,
 //                     held, fps, gaps, recordErrors, reconnects, present, ...}
 //   capture(opts?)   Promise<PNG data URL>: renders offscreen (canvas size by default);
-//                    opts: a camera (JSON or "orbit:..."/"view:I") or {camera, width, height}
+//                    opts: a camera (JSON or "orbit:..."/"view:I") or {camera, width, height,
+//                    stereo, quilt} (?display=quilt: the quilt; quilt: false, one view)
 //   setCamera(spec), getCamera()     camera JSON / "orbit:AZ,EL,DIST" / "view:I" / "default"
 //   readbackCodes()  Promise: the GPU's reassembled integer codes of the frame on screen
 //   waitForFrame(index?, {timeoutMs, hold})  Promise<{frameIndex, framesShown, gaussians}>:
@@ -40,7 +41,8 @@
 //                     latencyMs, bitrateBps, transport, mode, dropped: {total, ...}, render, camera}
 //   cameraInfo(), snapView(i), resetView(), setAutoOrbit(on), setStereo(mode|null, baseline),
 //   eyeViews(camera?), setQuality({scale, dprCap, auto}), setInfo(on), link(), copyLink(),
-//   recentreAt(clientX, clientY), playback(action, frame), refreshStreams()
+//   recentreAt(clientX, clientY), playback(action, frame), refreshStreams(),
+//   enterXR('immersive-vr' | 'immersive-ar') -> {ok, message} (web/xr.js)
 //   timeStages(n), transportStats(), pipeline, app
 //   debug            {orbitChains (auto-orbit ticks pending: 0 or 1), orbitTicks (run so far)}
 

@@ -109,7 +109,7 @@ export class RenderLoop {
     this.resolveWaiters(shown);
   }
 
-  /** Draw the current frame (mono, or the two stereo eyes), timing its GPU work for the
+  /** Draw the current frame (mono, the two stereo eyes or the quilt's tiles), timing its GPU work for the
    * overlay (stats.js) and the automatic render scale (quality.js); a new frame counts for
    * fps once it is presented. */
   async draw(p, cam, shown) {
@@ -118,7 +118,7 @@ export class RenderLoop {
     // needs the queue idle
     if (p.lastPresented) await p.lastPresented;
     await app.gpu.device.queue.onSubmittedWorkDone();
-    const views = app.stereo.mode ? app.eyeViews(cam) : null;
+    const views = app.quilt ? app.quilt.views(cam) : app.stereo.mode ? app.eyeViews(cam) : null; // hook i15: quilt tiles
     const budget = app.config.frameBudgetMs || 1000 / Math.max(1, (app.state.header && app.state.header.fps) || 30);
     const onTimes = (t) => {
       app.frameStats.onDrawn(t, shown);
