@@ -3,7 +3,7 @@
 Environment variables (a CLI flag wins over its variable):
 
     TELE360_INGEST_TOKEN   bearer token producers must present on /ingest/{stream}
-    TELE360_DATA_DIR       cache + recordings folder (default ./cache)
+    TELE360_DATA_DIR       cache + recordings folder (default: see default_data_dir)
     TELE360_HOST, TELE360_PORT
     TELE360_ALLOWED_ORIGINS  comma-separated extra origins allowed to open WebSockets
                              ("*" allows every origin)
@@ -32,6 +32,15 @@ DEFAULT_QUEUE_FRAMES = 90  # 3 s at 30 fps: longer than a GOP, so a joiner's rep
 NAME_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
 
 
+def default_data_dir(env: dict | None = None) -> Path:
+    """The per-user folder for the encoded demo cache and recordings: $XDG_CACHE_HOME/tele360,
+    else ~/.cache/tele360 -- one per machine and user, whatever folder the server runs in."""
+    env = os.environ if env is None else env
+    base = env.get("XDG_CACHE_HOME") or ""
+    root = Path(base) if os.path.isabs(base) else Path.home() / ".cache"  # XDG: relative values are ignored
+    return root / "tele360"
+
+
 def valid_name(name: str) -> bool:
     return isinstance(name, str) and NAME_RE.fullmatch(name) is not None
 
@@ -53,7 +62,7 @@ def is_loopback(host: str) -> bool:
 class ServerConfig:
     host: str = DEFAULT_HOST
     port: int = DEFAULT_PORT
-    data_dir: Path = Path("./cache")
+    data_dir: Path = field(default_factory=default_data_dir)
     ingest_token: str | None = None
     insecure_local_ingest: bool = False  # ingest without a token; loopback only
     ingest: bool | None = None  # None: enabled when a token is set (or insecure_local_ingest)
@@ -143,8 +152,7 @@ class ServerConfig:
         kw: dict = {}
         if env.get("TELE360_INGEST_TOKEN"):
             kw["ingest_token"] = env["TELE360_INGEST_TOKEN"]
-        if env.get("TELE360_DATA_DIR"):
-            kw["data_dir"] = Path(env["TELE360_DATA_DIR"])
+        kw["data_dir"] = Path(env["TELE360_DATA_DIR"]) if env.get("TELE360_DATA_DIR") else default_data_dir(env)
         if env.get("TELE360_HOST"):
             kw["host"] = env["TELE360_HOST"]
         if env.get("TELE360_PORT"):

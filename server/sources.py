@@ -308,6 +308,8 @@ def ensure_demo_recording(config: ServerConfig, on_progress=None, cancel: thread
     from viewer_py.codec.encoder import StreamEncoder
     from viewer_py.synth.performer import SyntheticPerformer
 
+    if cancel is not None and cancel.is_set():  # the server stopped before the encode began
+        raise EncodeCancelled("demo encode cancelled before it started")
     name, key = demo_cache_key(config)
     cache = config.cache_dir
     final = cache / f"{name}.t360"

@@ -1,26 +1,154 @@
-"""The ``tele360`` command line: a thin dispatcher.
+"""The ``tele360`` command line: a thin dispatcher and the one place errors are reported.
 
 Each group of subcommands lives in viewer_py/commands/ and exposes
-``register(subparsers)``; every subcommand's handler returns an exit code.
+``register(subparsers)``; every subcommand's handler returns an exit code or raises.
+Whatever a handler raises is turned by :func:`explain` into ONE line on stderr
+(``tele360 CMD: error: ...``, saying what to do next) and an exit code from the table
+below (also in docs/VIEWER.md "Exit codes"); ``--debug`` shows the traceback instead.
 """
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import logging
+import os
 import sys
-
-from .format.records import RecordError
+from pathlib import Path
 
 COMMAND_MODULES = ("format_cmds", "render_cmds", "server_cmds")
 
+# Exit codes (docs/VIEWER.md "Exit codes").
+EXIT_OK = 0
+EXIT_ERROR = 1  # the input data or the work failed (bad recording, decode error, ...)
+EXIT_USAGE = 2  # bad arguments or settings (argparse's own code too)
+EXIT_FILE = 3  # a file or folder is missing, exists already, or cannot be read / written
+EXIT_NETWORK = 4  # cannot connect, timed out, refused by the server, port in use
+EXIT_INTERRUPTED = 130  # Ctrl-C
 
+
+class CLIError(Exception):
+    """An error a command reports as one line with an exit code (default EXIT_ERROR)."""
+
+    def __init__(self, message: str, code: int = EXIT_ERROR):
+        super().__init__(message)
+        self.code = code
+
+
+class UsageError(CLIError):
+    def __init__(self, message: str):
+        super().__init__(message, EXIT_USAGE)
+
+
+# ---- output paths (shared by every command that writes) ------------------------------------
+def output_path(path, *, force: bool = False, folder: bool = False, what: str = "output",
+                can_force: bool = True) -> Path:
+    """Check where a command will write before it starts working: the parent folder must
+    exist; an existing target (a non-empty folder) is refused unless ``force``; a file
+    target must not be a folder (and a folder target not a file). ``can_force``: the
+    command has a --force flag to suggest."""
+    p = Path(path)
+    hint = ", or pass --force to overwrite it" if can_force else " (recordings are never overwritten)"
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise CLIError(f"cannot write {p}: the folder {parent} does not exist (create it first)", EXIT_FILE)
+    if folder:
+        if p.exists() and not p.is_dir():
+            raise CLIError(f"{what} {p} is a file, not a folder: choose a folder name", EXIT_FILE)
+        if p.is_dir() and any(p.iterdir()) and not force:
+            raise CLIError(f"{what} folder {p} is not empty: choose a new folder{hint}", EXIT_FILE)
+        return p
+    if p.is_dir():
+        raise CLIError(f"{what} {p} is a folder: give a file name", EXIT_FILE)
+    if p.exists() and not force:
+        raise CLIError(f"{p} exists: choose a new file name{hint}", EXIT_FILE)
+    return p
+
+
+def input_file(path, what: str = "recording") -> Path:
+    """A file a command reads: it must exist and not be a folder (exit code 3 otherwise)."""
+    p = Path(path)
+    if p.is_dir():
+        raise CLIError(f"{p} is a folder, not a {what} file", EXIT_FILE)
+    if not p.is_file():
+        raise CLIError(f"{p}: no such {what} file", EXIT_FILE)
+    return p
+
+
+# ---- errors -> one line + exit code ------------------------------------------------------------
+def _network_types() -> tuple[type, ...]:
+    types: list[type] = [ConnectionError, TimeoutError]
+    try:
+        import websockets
+
+        types += [websockets.InvalidHandshake, websockets.InvalidURI, websockets.ConnectionClosed]
+    except ImportError:
+        pass
+    return tuple(types)
+
+
+def _os_message(e: OSError) -> tuple[int, str]:
+    name = e.filename
+    what = e.strerror or str(e)
+    if e.errno == errno.EADDRINUSE:
+        return EXIT_NETWORK, f"{what}: another program (maybe another tele360 serve) uses that port; " \
+                             "stop it or pass --port N (--port 0 picks a free one)"
+    if name is None:
+        return EXIT_FILE, what
+    if isinstance(e, FileExistsError):
+        return EXIT_FILE, f"{name} exists: choose another name, or pass --force"
+    if isinstance(e, FileNotFoundError):
+        parent = Path(name).parent
+        if str(parent) and not parent.exists():
+            return EXIT_FILE, f"{name}: the folder {parent} does not exist"
+        return EXIT_FILE, f"{name}: no such file or folder"
+    if isinstance(e, PermissionError):
+        return EXIT_FILE, f"{name}: permission denied (choose a folder you can write)"
+    if e.errno == errno.ENOSPC:
+        return EXIT_FILE, f"{name}: the disk is full"
+    return EXIT_FILE, f"{name}: {what}"
+
+
+def explain(e: BaseException) -> tuple[int, str]:
+    """(exit code, one-line message) for an exception a command raised."""
+    if isinstance(e, CLIError):
+        return e.code, str(e)
+    try:
+        from server.config import ConfigError
+    except ImportError:  # the server's dependencies are optional
+        ConfigError = ()  # type: ignore[assignment]
+    from .render.cameras_spec import CameraSpecError
+
+    if ConfigError and isinstance(e, ConfigError) or isinstance(e, CameraSpecError):
+        return EXIT_USAGE, str(e)
+    if isinstance(e, _network_types()):
+        msg = str(e) or type(e).__name__
+        if isinstance(e, ConnectionRefusedError) or "Connect call failed" in msg or "refused" in msg.lower():
+            msg += " (is the server running? start it with: tele360 serve)"
+        return EXIT_NETWORK, msg
+    if isinstance(e, OSError):
+        return _os_message(e)
+    if isinstance(e, (ValueError, KeyError, RuntimeError, MemoryError)):
+        text = str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e)
+        return EXIT_ERROR, text or type(e).__name__
+    return EXIT_ERROR, (f"internal error: {type(e).__name__}: {e} "
+                        "(run again with --debug for the traceback, and please report it)")
+
+
+def one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+# ---- parser and main -------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tele360",
         description="Tele360 Live: encode, stream, decode and render live Gaussian telepresence streams.",
+        epilog="Exit codes: 0 ok, 1 error in the data or the work, 2 bad arguments, 3 file problem, "
+               "4 network problem, 130 interrupted (docs/VIEWER.md).",
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an error (implies -v)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
         try:
@@ -36,22 +164,30 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+    debug = args.debug or os.environ.get("TELE360_DEBUG", "") not in ("", "0")
+    logging.basicConfig(level=logging.DEBUG if (args.verbose or debug) else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if not getattr(args, "handler", None):
         parser.print_help()
-        return 2
+        return EXIT_USAGE
     try:
         return int(args.handler(args) or 0)
-    except (RecordError, ValueError, FileNotFoundError, KeyError) as e:
-        print(f"tele360 {args.command}: error: {e}", file=sys.stderr)
-        return 1
     except BrokenPipeError:  # output piped into head & co.
-        return 0
+        return EXIT_OK
     except KeyboardInterrupt:
         print(f"tele360 {args.command}: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
+    except Exception as e:  # noqa: BLE001 - the one place errors become messages
+        if debug:
+            raise
+        code, msg = explain(e)
+        print(f"tele360 {args.command}: error: {one_line(msg)}", file=sys.stderr)
+        return code
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # ``python -m viewer_py.cli``: run the imported module's main, so that the commands'
+    # ``from ..cli import CLIError`` is the class this handler catches.
+    from viewer_py.cli import main as _main
+
+    sys.exit(_main())

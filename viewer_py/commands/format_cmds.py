@@ -3,16 +3,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
+
+from ..cli import UsageError, input_file, output_path
 
 
 def register(sub) -> None:
     p = sub.add_parser("synth", help="write Gaussian maps of the built-in synthetic performer",
                        description="Write frame_NNNNNN.npz Gaussian maps of the animated synthetic performer.")
-    p.add_argument("-o", "--output", required=True, help="output folder (created)")
+    p.add_argument("-o", "--output", required=True, help="output folder (created; must be empty unless --force)")
+    p.add_argument("--force", action="store_true", help="write into a non-empty folder, replacing its frames")
     p.add_argument("--profile", default="tiny", help="tiny (2x64^2), default (4x512^2) or paper (6x1024^2); default: tiny")
     p.add_argument("--frames", type=int, default=30, help="number of frames (default 30)")
     p.add_argument("--start", type=int, default=0, help="first frame index (default 0)")
@@ -21,7 +22,8 @@ def register(sub) -> None:
     p = sub.add_parser("encode", help="encode Gaussian maps (or the synthetic performer) into a recording",
                        description="Encode a folder of Gaussian maps into a .t360 recording (two video streams).")
     p.add_argument("maps", help="folder of frame_NNNNNN.npz files, or synth:PROFILE[:FRAMES] for the built-in performer")
-    p.add_argument("-o", "--output", required=True, help="recording file to write (.t360); must not exist")
+    p.add_argument("-o", "--output", required=True, help="recording file to write (.t360); must not exist unless --force")
+    p.add_argument("--force", action="store_true", help="overwrite an existing recording")
     p.add_argument("--codec", default="hevc", choices=["hevc", "vp9", "av1"], help="video codec (default hevc)")
     p.add_argument("--qp", type=int, default=28, help="LSB quantizer 0..51, 0 = lossless (default 28); VP9 uses its 0..63 scale")
     p.add_argument("--gop", type=int, default=30, help="frames per GOP; keyframes at the same frames in both streams (default 30)")
@@ -39,7 +41,8 @@ def register(sub) -> None:
     p = sub.add_parser("decode", help="decode a recording back into Gaussian maps",
                        description="Decode a recording into frame_NNNNNN.npz Gaussian maps (same format as the input).")
     p.add_argument("recording")
-    p.add_argument("-o", "--output", required=True, help="output folder (created)")
+    p.add_argument("-o", "--output", required=True, help="output folder (created; must be empty unless --force)")
+    p.add_argument("--force", action="store_true", help="write into a non-empty folder, replacing its frames")
     p.add_argument("--start", type=int, default=None, help="first frame index to write")
     p.add_argument("--stop", type=int, default=None, help="last frame index to write (inclusive)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -73,7 +76,10 @@ def _frames_source(spec: str):
 
         parts = spec.split(":")
         prof = get_profile(parts[1] if len(parts) > 1 and parts[1] else "tiny")
-        n = int(parts[2]) if len(parts) > 2 else 30
+        try:
+            n = int(parts[2]) if len(parts) > 2 else 30
+        except ValueError:
+            raise UsageError(f"bad maps {spec!r}: expected synth:PROFILE[:FRAMES] with FRAMES a number") from None
         perf = SyntheticPerformer(prof)
         name = parts[1] if len(parts) > 1 else "tiny"
         return (perf.frame(i) for i in range(n)), n, name, float(prof.fps)
@@ -84,7 +90,13 @@ def _frames_source(spec: str):
 
 def cmd_synth(args) -> int:
     from ..synth.performer import write_sequence
+    from ..synth.profiles import get_profile
 
+    try:
+        get_profile(args.profile)  # an unknown profile fails before the folder is created
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    output_path(args.output, folder=True, force=args.force)
     out = write_sequence(args.profile, args.frames, args.output, progress=True, start=args.start)
     print(f"wrote {args.frames} frames of the {args.profile} performer to {out}")
     return 0
@@ -93,10 +105,12 @@ def cmd_synth(args) -> int:
 def cmd_encode(args) -> int:
     from ..codec.encoder import encode_sequence
 
-    out = Path(args.output)
-    if out.exists():
-        print(f"tele360 encode: {out} exists; choose a new file name (recordings are never overwritten)", file=sys.stderr)
-        return 1
+    from ..format.recording import index_path
+
+    out = output_path(args.output, force=args.force)
+    if out.exists():  # --force: a RecordingWriter would append to it
+        out.unlink()
+        index_path(out).unlink(missing_ok=True)
     frames, total, profile, fps = _frames_source(args.maps)
     header, stats = encode_sequence(
         frames, out, progress=not args.no_progress, total=total, codec=args.codec, qp=args.qp, gop=args.gop,
@@ -117,9 +131,9 @@ def cmd_decode(args) -> int:
     from ..format.maps import frame_path
     from ..format.recording import RecordingReader
 
-    with RecordingReader(args.recording) as r:
+    with RecordingReader(input_file(args.recording)) as r:
         total = len(r)
-    out = Path(args.output)
+    out = output_path(args.output, folder=True, force=args.force)
     out.mkdir(parents=True, exist_ok=True)
     n = 0
     for fr in tqdm(iter_recording(args.recording, args.start, args.stop, threads="frame"), total=total,
@@ -152,7 +166,7 @@ def recording_summary(path) -> dict:
 
 
 def cmd_inspect(args) -> int:
-    s = recording_summary(args.recording)
+    s = recording_summary(input_file(args.recording))
     if not args.frames:
         s.pop("frame_list")
     if args.json:
@@ -179,6 +193,8 @@ def cmd_inspect(args) -> int:
 def cmd_export_mp4(args) -> int:
     from ..codec.mp4 import export_mp4
 
+    input_file(args.recording)
+    output_path(args.output, folder=True, force=True)
     res = export_mp4(args.recording, args.output)
     print(f"exported {res['frames']} frames: " + ", ".join(res["files"]))
     return 0
@@ -187,9 +203,7 @@ def cmd_export_mp4(args) -> int:
 def cmd_import_mp4(args) -> int:
     from ..codec.mp4 import import_mp4
 
-    if Path(args.output).exists():
-        print(f"tele360 import-mp4: {args.output} exists; choose a new file name", file=sys.stderr)
-        return 1
+    output_path(args.output, can_force=False)
     res = import_mp4(args.folder, args.output)
     print(f"imported {res['frames']} frames into {args.output}")
     return 0

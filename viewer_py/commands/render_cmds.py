@@ -4,13 +4,13 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import sys
 import time
 from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
 
+from ..cli import UsageError, input_file, output_path
 from ..render.cameras_spec import (
     ACCEPTED_FORMS, CameraSpecError, load_camera_path, parse_background, parse_camera_spec, parse_size,
 )
@@ -18,6 +18,11 @@ from ..render.cameras_spec import (
 log = logging.getLogger(__name__)
 
 CAMERA_HELP = f"camera: {ACCEPTED_FORMS}"
+# Default picture size for view:/orbit: cameras: the stream's tile size, scaled up (same
+# aspect) so its longer side is at least this; an imported PLY's tiles can be 108x108.
+MIN_DEFAULT_SIDE = 512
+SIZE_HELP = (f"WxH or S (default: the camera file's size, else the stream's tile size scaled up so its "
+             f"longer side is at least {MIN_DEFAULT_SIDE})")
 
 
 def register(sub) -> None:
@@ -29,7 +34,7 @@ def register(sub) -> None:
     p.add_argument("--frame", type=int, default=None,
                    help="frame index (default: the first frame; live: the first to arrive, or wait for this index)")
     p.add_argument("--camera", default="view:0", help=f"{CAMERA_HELP} (default view:0)")
-    p.add_argument("--size", default=None, help="WxH or S (default: the stream's tile size, or the camera file's size)")
+    p.add_argument("--size", default=None, help=SIZE_HELP)
     p.add_argument("--background", default="0,0,0", help="R,G,B in 0..1 (or 0..255), or black/white/gray (default black)")
     p.add_argument("--timeout", type=float, default=30.0, help="live streams: seconds to wait for the frame (default 30)")
     p.add_argument("-o", "--output", required=True, help="PNG file to write")
@@ -48,7 +53,7 @@ def register(sub) -> None:
     motion.add_argument("--camera-path", default=None, help="camera path JSON (keyframes or one camera per frame)")
     p.add_argument("--camera", default="orbit:0,10",
                    help=f"start camera for --orbit-speed: {ACCEPTED_FORMS} (default orbit:0,10)")
-    p.add_argument("--size", default=None, help="WxH or S, even (default: the stream's tile size)")
+    p.add_argument("--size", default=None, help=SIZE_HELP + "; even")
     p.add_argument("--fps", type=float, default=None, help="output frame rate (default: the path's, else the stream's)")
     p.add_argument("--frames", default=None, help="frame indices A:B to play, B excluded (default all; '10:' or ':50')")
     p.add_argument("--loop-count", type=int, default=1, help="times to play the frames (default 1)")
@@ -92,8 +97,30 @@ def register(sub) -> None:
 
 
 def _fail(cmd: str, msg: str) -> int:
-    print(f"tele360 {cmd}: error: {msg}", file=sys.stderr)
-    return 1
+    """Bad arguments: one line and exit code 2 (viewer_py/cli.py reports it)."""
+    raise UsageError(msg)
+
+
+def _size_and_background(args):
+    """--size and --background, checked (exit code 2 when bad); the source checked too."""
+    from ..viewer import is_live_url
+
+    if not is_live_url(args.source):
+        input_file(args.source)
+    try:
+        return (parse_size(args.size) if args.size else None), parse_background(args.background)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+
+
+def default_size(spec, header, size):
+    """``size`` if given; None for a camera file (its own size); else the tile size scaled
+    up to MIN_DEFAULT_SIDE on its longer side."""
+    if size is not None or spec.kind == "json" or header is None:
+        return size
+    w, h = header.tile_width, header.tile_height
+    k = max(1.0, MIN_DEFAULT_SIDE / max(w, h))
+    return round(w * k), round(h * k)
 
 
 def _camera_spec(cmd: str, text: str):
@@ -110,12 +137,12 @@ def cmd_snapshot(args) -> int:
     spec, err = _camera_spec("snapshot", args.camera)
     if err is not None:
         return err
-    size = parse_size(args.size) if args.size else None
-    bg = parse_background(args.background)
+    size, bg = _size_and_background(args)
+    output_path(args.output, force=True)
     with open_source(args.source) as src:
         frame = src.frame(args.frame, timeout=args.timeout)
         try:
-            img = render(frame, spec, size, bg, header=src.header)
+            img = render(frame, spec, default_size(spec, src.header, size), bg, header=src.header)
         except CameraSpecError as e:
             return _fail("snapshot", str(e))
     save_png(img, args.output)
@@ -176,16 +203,18 @@ def cmd_render(args) -> int:
         return _fail("render", f"--duration must be > 0, got {args.duration}")
     if not 0 <= args.crf <= 51:
         return _fail("render", f"--crf must be in 0..51, got {args.crf}")
-    size = parse_size(args.size) if args.size else None
-    if size is not None:
-        _even(size, True, "--size")
-    bg = parse_background(args.background)
-    a, b = _parse_frames(args.frames)
+    size, bg = _size_and_background(args)
+    try:
+        if size is not None:
+            _even(size, True, "--size")
+        a, b = _parse_frames(args.frames)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
     speed = 30.0 if args.orbit_speed is None else float(args.orbit_speed)
     if not math.isfinite(speed):
         return _fail("render", "--orbit-speed must be finite")
 
-    out = Path(args.output)
+    out = output_path(args.output, force=True)
     src = open_source(args.source)
     try:
         header = src.header
@@ -222,7 +251,7 @@ def cmd_render(args) -> int:
                 c0 = bound.first()
                 w, h = _even(size or (c0.width, c0.height), size is not None, "camera path")
             else:
-                start = resolve(spec)
+                start = resolve_camera(spec, first, default_size(spec, header, size), header, g0)
                 w, h = _even(size or (start.width, start.height), size is not None, "camera")
                 start = start if (start.width, start.height) == (w, h) else start.resized(w, h)
         except CameraSpecError as e:
@@ -269,11 +298,9 @@ def cmd_render(args) -> int:
 def cmd_import_ply(args) -> int:
     from ..viewer import import_ply
 
-    try:
-        s = import_ply(args.ply, args.output, views=args.views, size=args.size, frames=args.frames, fps=args.fps,
-                       up=args.up, codec=args.codec, qp=args.qp, gop=args.gop, progress=not args.no_progress)
-    except FileExistsError as e:
-        return _fail("import-ply", str(e))
+    output_path(args.output, can_force=False)
+    s = import_ply(args.ply, args.output, views=args.views, size=args.size, frames=args.frames, fps=args.fps,
+                   up=args.up, codec=args.codec, qp=args.qp, gop=args.gop, progress=not args.no_progress)
     print(f"{args.output}: {s['gaussians']} Gaussians in {s['views']} tiles of {s['tile']}x{s['tile']}, "
           f"{s['frames']} frame(s), {s['codec']} via {s['encoder']} QP {s['qp']}"
           f"{' (lossless)' if s['qp'] == 0 else ''}, {s['bytes'] / 1e6:.2f} MB, orbit target "
@@ -284,6 +311,8 @@ def cmd_import_ply(args) -> int:
 def cmd_export_ply(args) -> int:
     from ..viewer import export_ply
 
+    input_file(args.recording)
+    output_path(args.output, force=True)
     n = export_ply(args.recording, args.output, args.frame, normals=args.normals)
     print(f"{args.output}: {n} Gaussians")
     return 0

@@ -22,7 +22,8 @@ def register(sub) -> None:
                                                   "0.0.0.0 serves other machines")
     p.add_argument("--port", type=int, default=None, help=f"port (default {DEFAULT_PORT}, or $TELE360_PORT; 0 picks a free one)")
     p.add_argument("--data-dir", type=Path, default=None,
-                   help="cache (encoded demo) and recordings folder (default ./cache, or $TELE360_DATA_DIR)")
+                   help="cache (encoded demo) and recordings folder (default $TELE360_DATA_DIR, else "
+                        "$XDG_CACHE_HOME/tele360 or ~/.cache/tele360: the demo is encoded once per machine)")
     p.add_argument("--recording", type=Path, action="append", default=[], metavar="FILE",
                    help="serve a .t360 recording as the stream named after the file (repeatable)")
     p.add_argument("--once", action="store_true", help="play --recording files once instead of looping")
@@ -91,6 +92,23 @@ def build_config(args):
     return ServerConfig.from_env(**overrides).validate()
 
 
+def listen_socket(host: str, port: int):
+    """Bind the server's socket BEFORE anything starts (the demo encode runs in the app's
+    start-up): a port in use fails at once with one clear error."""
+    import socket
+
+    family = socket.AF_INET6 if ":" in host.strip("[]") else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn: restart while old ones linger
+    try:
+        sock.bind((host.strip("[]"), port))
+    except OSError as e:
+        sock.close()
+        raise OSError(e.errno, f"cannot listen on {host}:{port}: {e.strerror}") from None
+    sock.set_inheritable(True)
+    return sock
+
+
 def cmd_serve(args) -> int:
     import logging
 
@@ -102,6 +120,7 @@ def cmd_serve(args) -> int:
     for p in cfg.recordings:
         if not Path(p).is_file():
             raise FileNotFoundError(f"--recording {p}: no such file")
+    sock = listen_socket(cfg.host, cfg.port)
     setup_logging(cfg.log_format, logging.DEBUG if getattr(args, "verbose", False) else logging.INFO)
     app = create_app(cfg)
     ucfg = uvicorn.Config(
@@ -133,7 +152,7 @@ def cmd_serve(args) -> int:
     async def main():
         t = asyncio.get_running_loop().create_task(announce())
         try:
-            await server.serve()
+            await server.serve(sockets=[sock])
         finally:
             t.cancel()
 
@@ -157,7 +176,9 @@ async def push(args) -> int:
         where = f"frame {frame}" if frame is not None else "record"
         print(f"tele360 push: server refused {where}: {err.get('error')}", file=sys.stderr, flush=True)
 
-    with RecordingReader(args.recording) as reader:
+    from viewer_py.cli import input_file
+
+    with RecordingReader(input_file(args.recording)) as reader:
         if len(reader) == 0:
             raise ValueError(f"{args.recording}: no frame records to send")
         fps = args.fps or reader.header.fps

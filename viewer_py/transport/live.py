@@ -172,7 +172,8 @@ class LiveStream:
                 raise LiveError(f"{self.target.url}: gave up after {self.retries} reconnects"
                                 + (f" (last error: {err})" if err else " (the server kept closing the stream)"))
             delay = min(self.max_backoff, 0.5 * 2 ** (failures - 1)) * (0.75 + 0.5 * random.random())
-            log.info("live: connection %s; reconnecting in %.1f s", f"failed ({err})" if err else "ended", delay)
+            # DEBUG: a command line's one line is its final error, which names the last failure.
+            log.debug("live: connection %s; reconnecting in %.1f s", f"failed ({err})" if err else "ended", delay)
             await asyncio.sleep(delay)
 
     def __iter__(self) -> Iterator[DecodedFrame]:
@@ -190,8 +191,11 @@ class LiveStream:
                 raise StopIteration
             left = None if deadline is None else deadline - time.monotonic()
             if left is not None and left <= 0:
-                raise TimeoutError(f"{self.target.url}: no frame within {timeout} s")
-            data = self._it.get(left)  # StopIteration at the end, LiveError when retries ran out
+                raise self._timeout(timeout)
+            try:
+                data = self._it.get(left)  # StopIteration at the end, LiveError when retries ran out
+            except TimeoutError:
+                raise self._timeout(timeout) from None
             try:
                 frames = self.dec.push(data)
             except RecordError as e:
@@ -201,6 +205,11 @@ class LiveStream:
             self._pending.extend(frames)
         self._count += 1
         return self._pending.popleft()
+
+    def _timeout(self, timeout: float) -> TimeoutError:
+        last = self.stats.errors[-1] if self.stats.errors else None
+        return TimeoutError(f"{self.target.url}: no frame within {timeout:g} s"
+                            + (f" (last error: {last})" if last else ""))
 
     def close(self) -> None:
         self._it.close()
