@@ -37,11 +37,11 @@ def test_synth_encode_inspect_decode(tmp_path):
 def test_errors_are_clear_and_nothing_is_overwritten(tmp_path):
     (tmp_path / "a.t360").write_bytes(b"precious")
     r = tele360("encode", "synth:tiny:2", "-o", "a.t360", cwd=tmp_path, check=False)
-    assert r.returncode == 1 and "exists" in r.stderr and (tmp_path / "a.t360").read_bytes() == b"precious"
+    assert r.returncode == 3 and "exists" in r.stderr and (tmp_path / "a.t360").read_bytes() == b"precious"
     r = tele360("inspect", "a.t360", cwd=tmp_path, check=False)
     assert r.returncode == 1 and "not a tele360 recording" in r.stderr and "Traceback" not in r.stderr
     r = tele360("encode", "nofolder", "-o", "b.t360", cwd=tmp_path, check=False)
-    assert r.returncode == 1 and "not a folder" in r.stderr
+    assert r.returncode == 3 and "not a folder" in r.stderr
     r = tele360("encode", "synth:tiny:2", "-o", "c.t360", "--qp", "99", cwd=tmp_path, check=False)
     assert r.returncode == 1 and "QP" in r.stderr
     for cmd in ("synth", "encode", "decode", "inspect", "export-mp4", "import-mp4"):

@@ -577,4 +577,4 @@ def test_push_cli(server, tmp_path):
     r = subprocess.run([sys.executable, "-m", "viewer_py.cli", "push", str(rec), f"{srv.ws}/ingest/pushed",
                         "--token", "nope"], cwd=ROOT, capture_output=True, text=True, timeout=60,
                        env={"PATH": "/usr/bin:/bin", "PYTHONPATH": str(ROOT)})
-    assert r.returncode == 1 and "1008" in r.stderr and "wrong ingest token" in r.stderr
+    assert r.returncode == 4 and "1008" in r.stderr and "wrong ingest token" in r.stderr  # network error

@@ -187,14 +187,14 @@ def test_bad_camera_specs_cli(tiny_rec, tmp_path):
     out = tmp_path / "x.png"
     for spec in ("bogus", "orbit:1", "orbit:0,100,2", str(bad_json), str(not_json), str(tmp_path / "none.json")):
         r = cli("snapshot", str(tiny_rec), "--camera", spec, "-o", str(out), check=False)
-        assert r.returncode == 1, (spec, r.stdout, r.stderr)
+        assert r.returncode == 2, (spec, r.stdout, r.stderr)  # bad arguments (viewer_py/cli.py)
         assert "view:I" in r.stderr and "orbit:AZ,EL" in r.stderr and "FILE.json" in r.stderr, r.stderr
         assert "Traceback" not in r.stderr
         assert not out.exists()
     r = cli("snapshot", str(tiny_rec), "--camera", "view:5", "-o", str(out), check=False)
-    assert r.returncode == 1 and "view:0 .. view:1" in r.stderr
+    assert r.returncode == 2 and "view:0 .. view:1" in r.stderr
     r = cli("render", str(tiny_rec), "--camera", "orbit:x,y", "-o", str(tmp_path / "x.mp4"), check=False)
-    assert r.returncode == 1 and "orbit:AZ,EL" in r.stderr
+    assert r.returncode == 2 and "orbit:AZ,EL" in r.stderr
     r = cli("snapshot", str(tiny_rec), "--frame", "99", "-o", str(out), check=False)
     assert r.returncode == 1 and "no frame 99" in r.stderr
 
@@ -311,15 +311,15 @@ def test_render_camera_path_mp4(tiny_rec, tmp_path):
 def test_render_rejects_odd_size_and_bad_options(tiny_rec, tmp_path):
     out = tmp_path / "x.mp4"
     r = cli("render", str(tiny_rec), "-o", str(out), "--size", "63x48", check=False)
-    assert r.returncode == 1 and "even" in r.stderr
+    assert r.returncode == 2 and "even" in r.stderr
     r = cli("render", str(tiny_rec), "-o", str(out), "--frames", "5:2", check=False)
-    assert r.returncode == 1 and "--frames" in r.stderr
+    assert r.returncode == 2 and "--frames" in r.stderr
     r = cli("render", str(tiny_rec), "-o", str(out), "--frames", "100:200", check=False)
-    assert r.returncode == 1 and "no frames" in r.stderr
+    assert r.returncode == 2 and "no frames" in r.stderr
     bad = tmp_path / "bad_path.json"
     bad.write_text('{"keyframes": "nope"}')
     r = cli("render", str(tiny_rec), "-o", str(out), "--camera-path", str(bad), check=False)
-    assert r.returncode == 1 and "keyframes" in r.stderr
+    assert r.returncode == 2 and "keyframes" in r.stderr
     assert not out.exists()
 
 
@@ -495,7 +495,7 @@ def test_import_ply_lossy_and_options(test_assets, tmp_path, donut):
     _, _, ref = render_reference(donut, cam, background=(1, 1, 1))
     assert psnr(img, ref) >= 35
     r = cli("import-ply", str(test_assets / "donut_3dgs.ply"), "-o", str(out), check=False)
-    assert r.returncode == 1 and "exists" in r.stderr
+    assert r.returncode == 3 and "exists" in r.stderr
     r = cli("import-ply", str(test_assets / "donut_3dgs.ply"), "-o", str(tmp_path / "s.t360"), "--size", "50",
             check=False)
     assert r.returncode == 1 and "--size" in r.stderr

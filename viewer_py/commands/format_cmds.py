@@ -3,10 +3,11 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 import numpy as np
 
-from ..cli import UsageError, input_file, output_path
+from ..cli import EXIT_FILE, CLIError, UsageError, input_file, output_path
 
 
 def register(sub) -> None:
@@ -85,6 +86,8 @@ def _frames_source(spec: str):
         return (perf.frame(i) for i in range(n)), n, name, float(prof.fps)
     from ..format.maps import iter_maps_folder, list_maps_folder
 
+    if not Path(spec).is_dir():
+        raise CLIError(f"{spec}: not a folder of frame_NNNNNN.npz files (or synth:PROFILE[:FRAMES])", EXIT_FILE)
     return iter_maps_folder(spec), len(list_maps_folder(spec)), "", 30.0
 
 

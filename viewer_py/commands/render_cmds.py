@@ -103,9 +103,7 @@ def _fail(cmd: str, msg: str) -> int:
 
 def _size_and_background(args):
     """--size and --background, checked (exit code 2 when bad); the source checked too."""
-    from ..viewer import is_live_url
-
-    if not is_live_url(args.source):
+    if "://" not in str(args.source):  # URLs: open_source names a bad scheme
         input_file(args.source)
     try:
         return (parse_size(args.size) if args.size else None), parse_background(args.background)

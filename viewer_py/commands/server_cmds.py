@@ -167,7 +167,7 @@ def cmd_push(args) -> int:
 
 async def push(args) -> int:
     from viewer_py.format.recording import RecordingReader
-    from viewer_py.transport.producer import Producer, ProducerError, retimestamp
+    from viewer_py.transport.producer import Producer, retimestamp
 
     token = args.token or os.environ.get("TELE360_INGEST_TOKEN")
 
@@ -184,11 +184,7 @@ async def push(args) -> int:
         fps = args.fps or reader.header.fps
         period = 0.0 if args.fast else 1.0 / fps
         producer = Producer(args.url, token, on_error=show, record=args.record)
-        try:
-            await producer.connect()
-        except ProducerError as e:
-            print(f"tele360 push: {e}", file=sys.stderr)
-            return 1
+        await producer.connect()  # a ProducerError is reported by viewer_py/cli.py (exit code 4)
         print(f"tele360 push: sending {args.recording} ({len(reader)} frames, {reader.header.codec}, "
               f"{reader.header.views} views {reader.header.tile_width}x{reader.header.tile_height}) "
               f"to {producer.url} at {'max' if args.fast else f'{fps:g}'} fps{' looping' if args.loop else ''}",
@@ -217,9 +213,6 @@ async def push(args) -> int:
                 if not args.loop or (args.frames is not None and sent >= args.frames):
                     break
             await asyncio.sleep(0.2)  # let refusals of the last records arrive
-        except ProducerError as e:
-            print(f"tele360 push: {e}", file=sys.stderr)
-            return 1
         finally:
             await producer.close()
         secs = time.monotonic() - t0
