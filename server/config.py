@@ -78,7 +78,7 @@ class ServerConfig:
     demo: bool = True
     demo_profile: str = "default"
     demo_frames: int = 90
-    demo_codec: str = "hevc"
+    demo_codec: str = "hevc,vp9"  # renditions, primary first (docs/FORMAT.md 6.1)
     demo_qp: int = 28
     demo_gop: int = 30
     recordings: list[Path] = field(default_factory=list)  # files served as streams
@@ -98,6 +98,13 @@ class ServerConfig:
     def ws_max_message_bytes(self) -> int:
         """WebSocket message limit: one record (payload + envelope) per message."""
         return self.max_record_bytes + ENVELOPE_SIZE
+
+    @property
+    def demo_codecs(self) -> list[str]:
+        """The demo's renditions, primary first ("hevc,vp9" -> ["hevc", "vp9"])."""
+        from viewer_py.format.renditions import parse_codecs
+
+        return parse_codecs(self.demo_codec, allowed=("hevc", "vp9"))
 
     @property
     def recordings_dir(self) -> Path:
@@ -131,8 +138,10 @@ class ServerConfig:
             raise ConfigError("queue frames must be >= 1")
         if self.demo_frames < 1:
             raise ConfigError("demo frames must be >= 1")
-        if self.demo_codec not in ("hevc", "vp9"):
-            raise ConfigError(f"demo codec must be hevc or vp9, got {self.demo_codec!r}")
+        try:
+            self.demo_codecs
+        except ValueError as e:
+            raise ConfigError(f"demo codec: {e}") from None
         if not 0 <= self.demo_qp <= 51:
             raise ConfigError(f"demo QP must be in 0..51, got {self.demo_qp}")
         if self.log_format not in ("kv", "json"):

@@ -17,6 +17,10 @@ Rules (design notes section 6):
 - A slow viewer never slows the producer or the other viewers: ``publish`` only appends to
   bounded per-viewer queues. When one overflows, that viewer's queue is emptied and it
   skips to the next keyframe (a P-frame without its reference is garbage).
+- Renditions (docs/FORMAT.md 6.1): the hub holds one Stream per id, the primary; the same
+  frames in other codecs are Streams of their own in ``primary.alternates`` (codec ->
+  Stream, same id), fed by the same source. A viewer subscribes to one rendition:
+  ``primary.rendition(codec)``.
 """
 from __future__ import annotations
 
@@ -145,6 +149,7 @@ class Stream:
         self.producer_connected = source != "ingest"
         self.listeners: list = []  # callables(item) run on publish (recorders, decoders)
         self.controls = None  # a playback controller for recording-backed streams (or None)
+        self.alternates: dict[str, "Stream"] = {}  # other renditions (codec -> Stream), on the primary only
         self.set_header(header)
 
     # ---- producer side ----------------------------------------------------------------
@@ -190,6 +195,18 @@ class Stream:
             fn(item)
         return item
 
+    # ---- renditions -------------------------------------------------------------------
+    @property
+    def renditions(self) -> list["Stream"]:
+        """This stream (the primary) and its alternates, primary first."""
+        return [self, *self.alternates.values()]
+
+    def rendition(self, codec: str | None) -> "Stream | None":
+        """The rendition in ``codec`` (None: the primary); None when there is none."""
+        if codec is None or codec == self.header.codec:
+            return self
+        return self.alternates.get(codec)
+
     # ---- viewer side ------------------------------------------------------------------
     def subscribe(self, transport: str = "ws", maxsize: int | None = None, decoded: bool = False) -> Viewer:
         v = Viewer(self, maxsize or self.queue_frames, transport, decoded)
@@ -234,6 +251,8 @@ class Stream:
         for v in list(self.viewers):
             v.close()
         self.viewers.clear()
+        for alt in self.alternates.values():
+            alt.close()
 
 
 class Hub:

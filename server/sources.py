@@ -8,7 +8,9 @@ Sources publish frame records into a hub ``Stream`` at the stream's frame rate:
 - :class:`RecordingSource` -- any recording file served as a stream (looping or once),
   with playback controls (play / pause / step / seek).
 
-Both play through :class:`RecordingPlayer`. Conventions (docs/SERVER.md):
+Both play through :class:`RecordingPlayer`, which also plays a recording's renditions
+(docs/FORMAT.md 6.1: the same frames in other codecs, files beside it) into alternate
+streams, position by position with the same timestamps. Conventions (docs/SERVER.md):
 
 - **Frame indices are the recording's own.** At a loop the player calls
   ``stream.restart_sequence()`` and starts again at the first record (a keyframe), so the
@@ -42,6 +44,7 @@ from viewer_py.format.recording import RecordingError, RecordingReader, Recordin
 from viewer_py.format.records import (
     ENVELOPE_SIZE, FLAG_KEYFRAME, FORMAT_VERSION, StreamHeader,
 )
+from viewer_py.format.renditions import check_aligned, rendition_files, rendition_path
 
 from viewer_py.transport.producer import retimestamp
 
@@ -74,20 +77,36 @@ def frame_meta(data: bytes) -> FrameMeta:
 
 # ---- playback --------------------------------------------------------------------------
 class RecordingPlayer:
-    """Plays a recording file into a hub Stream at the header's frame rate."""
+    """Plays a recording file (and its renditions) into hub Streams at the header's frame rate."""
 
     def __init__(self, stream_id: str, path: str | os.PathLike, *, source: str = "recording",
                  loop: bool = True, queue_frames: int = 90, start_paused: bool = False,
                  max_payload: int | None = None):
         kw = {"max_payload": max_payload} if max_payload else {}
-        self.reader = RecordingReader(path, **kw)
+        readers = {c: RecordingReader(p, **kw) for c, p in rendition_files(path).items()}
+        try:
+            if len(readers) > 1:
+                check_aligned(readers)
+        except RecordingError:
+            for r in readers.values():
+                r.close()
+            raise
+        self.reader = next(iter(readers.values()))  # the primary: positions, keyframes, state
         if len(self.reader) == 0:
-            self.reader.close()
+            for r in readers.values():
+                r.close()
             raise RecordingError(f"{path}: the recording holds no frame records")
         self.path = Path(path)
         self.header = self.reader.header
         self.stream = Stream(stream_id, self.header, source, queue_frames)
         self.stream.controls = self
+        # (stream, reader) per rendition, primary first; alternates share the primary's controls
+        self.outputs = [(self.stream, self.reader)]
+        for c, r in list(readers.items())[1:]:
+            alt = Stream(stream_id, r.header, source, queue_frames)
+            alt.controls = self
+            self.stream.alternates[c] = alt
+            self.outputs.append((alt, r))
         self.loop = loop
         self.playing = not start_paused
         self.ended = False
@@ -105,7 +124,7 @@ class RecordingPlayer:
         if action == "play":
             if self.ended or self.pos >= len(self.reader):
                 self.pos, self.ended = 0, False
-                self.stream.restart_sequence()
+                self._restart()
             self.playing = True
         elif action == "pause":
             self.playing = False
@@ -127,7 +146,7 @@ class RecordingPlayer:
         at_or_before = np.nonzero(self._indices <= frame)[0]
         target = int(at_or_before[-1]) if len(at_or_before) else 0
         key = self.reader.keyframe_at_or_before(target)
-        self.stream.restart_sequence()
+        self._restart()
         for p in range(key, target + 1):
             self._publish(p)
         self.pos = target + 1
@@ -144,15 +163,23 @@ class RecordingPlayer:
         }
 
     # ---- playing ----------------------------------------------------------------------
+    def _restart(self) -> None:
+        for stream, _ in self.outputs:
+            stream.restart_sequence()
+
     def _publish(self, position: int) -> Item:
-        data = retimestamp(self.reader.raw_at(position), time.time())
-        meta = frame_meta(data)
-        try:
-            item = self.stream.publish(data, meta)
-        except OutOfOrderRecord:
-            # A recording whose frame numbers start over (e.g. joined files): resync viewers.
-            self.stream.restart_sequence()
-            item = self.stream.publish(data, meta)
+        now = time.time()  # one timestamp for every rendition of the frame
+        item = None
+        for stream, reader in self.outputs:
+            data = retimestamp(reader.raw_at(position), now)
+            meta = frame_meta(data)
+            try:
+                published = stream.publish(data, meta)
+            except OutOfOrderRecord:
+                # A recording whose frame numbers start over (e.g. joined files): resync viewers.
+                stream.restart_sequence()
+                published = stream.publish(data, meta)
+            item = item or published
         self.shown = position
         self.published += 1
         if self.first_publish_at is None:
@@ -167,7 +194,7 @@ class RecordingPlayer:
                 return False
             self.pos = 0
             self.loops += 1
-            self.stream.restart_sequence()
+            self._restart()
         self._publish(self.pos)
         self.pos += 1
         return True
@@ -206,7 +233,8 @@ class RecordingPlayer:
                 await self._task
             except (asyncio.CancelledError, Exception):  # noqa: BLE001
                 pass
-        self.reader.close()
+        for _, reader in self.outputs:
+            reader.close()
 
 
 class Source:
@@ -286,11 +314,11 @@ def demo_cache_key(config: ServerConfig) -> tuple[str, dict]:
     key = {
         "format_version": FORMAT_VERSION, "profile": config.demo_profile,
         "views": prof.views, "width": prof.width, "height": prof.height, "fps": prof.fps,
-        "frames": config.demo_frames, "codec": config.demo_codec, "qp": config.demo_qp, "gop": config.demo_gop,
+        "frames": config.demo_frames, "codec": "+".join(config.demo_codecs), "qp": config.demo_qp, "gop": config.demo_gop,
         "performer": perf_src,
     }
     digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:12]
-    name = f"demo-{config.demo_profile}-{config.demo_frames}f-{config.demo_codec}-qp{config.demo_qp}-v{FORMAT_VERSION}-{digest}"
+    name = f"demo-{config.demo_profile}-{config.demo_frames}f-{'+'.join(config.demo_codecs)}-qp{config.demo_qp}-v{FORMAT_VERSION}-{digest}"
     return name, key
 
 
@@ -298,14 +326,16 @@ class EncodeCancelled(Exception):
     """The server stopped while the demo was being encoded."""
 
 
-def ensure_demo_recording(config: ServerConfig, on_progress=None, cancel: threading.Event | None = None
-                          ) -> tuple[Path, dict]:
-    """The cached demo recording, encoding it first if needed. Runs in a worker thread;
-    setting ``cancel`` stops an encode between frames (raising EncodeCancelled).
+def ensure_demo_recording(config: ServerConfig, on_progress=None, cancel: threading.Event | None = None,
+                          on_headers=None) -> tuple[Path, dict]:
+    """The cached demo recording (its primary file; the other renditions lie beside it),
+    encoding it first if needed. Runs in a worker thread; setting ``cancel`` stops an
+    encode between frames (raising EncodeCancelled).
 
-    The encode goes to a temporary name and is renamed into place only when complete
-    (index first, then the file), so a killed encode never leaves a broken cache entry."""
-    from viewer_py.codec.encoder import StreamEncoder
+    The encode goes to temporary names and is renamed into place only when complete
+    (renditions and indexes first, the primary file last), so a killed encode never leaves
+    a broken cache entry."""
+    from viewer_py.codec.renditions import RenditionEncoder
     from viewer_py.synth.performer import SyntheticPerformer
 
     if cancel is not None and cancel.is_set():  # the server stopped before the encode began
@@ -313,25 +343,33 @@ def ensure_demo_recording(config: ServerConfig, on_progress=None, cancel: thread
     name, key = demo_cache_key(config)
     cache = config.cache_dir
     final = cache / f"{name}.t360"
-    if final.is_file():
+    codecs = config.demo_codecs
+    finals = [final] + [rendition_path(final, c) for c in codecs[1:]]
+    if all(f.is_file() for f in finals):
         try:
-            with RecordingReader(final) as r:
-                if len(r) == config.demo_frames and r.report.clean:
-                    log.info("demo cache hit", extra={"kv": {"file": str(final), "frames": len(r)}})
-                    return final, {"cache": "hit", "file": final.name}
+            readers = [RecordingReader(f) for f in finals]
+            try:
+                ok = all(len(r) == config.demo_frames and r.report.clean for r in readers)
+            finally:
+                for r in readers:
+                    r.close()
+            if ok:
+                log.info("demo cache hit", extra={"kv": {"file": str(final), "frames": config.demo_frames,
+                                                         "renditions": ",".join(codecs)}})
+                return final, {"cache": "hit", "file": final.name, "renditions": codecs}
             log.warning("demo cache entry incomplete: re-encoding", extra={"kv": {"file": str(final)}})
         except RecordingError as e:
             log.warning("demo cache entry unreadable: re-encoding", extra={"kv": {"file": str(final), "error": str(e)}})
     cache.mkdir(parents=True, exist_ok=True)
-    tmp = cache / f".{name}.{os.getpid()}.tmp.t360"
-    for p in (tmp, index_path(tmp)):
+    tmps = [cache / f".{f.name[:-len('.t360')]}.{os.getpid()}.tmp.t360" for f in finals]
+    for p in tmps + [index_path(t) for t in tmps]:
         p.unlink(missing_ok=True)
     performer = SyntheticPerformer(config.demo_profile)
     prof = performer.profile
     n = config.demo_frames
     log.info("demo encode start", extra={"kv": {
         "profile": config.demo_profile, "views": prof.views, "tile": f"{prof.width}x{prof.height}", "frames": n,
-        "codec": config.demo_codec, "qp": config.demo_qp, "cache": str(final)}})
+        "codec": ",".join(codecs), "qp": config.demo_qp, "cache": str(final)}})
     bar = None
     if config.progress:
         try:
@@ -340,16 +378,19 @@ def ensure_demo_recording(config: ServerConfig, on_progress=None, cancel: thread
         except ImportError:
             bar = None
     t0 = time.perf_counter()
-    enc = StreamEncoder(prof.views, prof.width, prof.height, prof.fps, codec=config.demo_codec, qp=config.demo_qp,
-                        gop=config.demo_gop, profile=config.demo_profile)
-    writer = RecordingWriter(tmp, enc.header, fsync_keyframes=False)
+    enc = RenditionEncoder(prof.views, prof.width, prof.height, prof.fps, codecs=codecs, qp=config.demo_qp,
+                           gop=config.demo_gop, profile=config.demo_profile)
+    if on_headers:
+        on_headers(list(enc.headers.values()))  # viewers can pick a rendition while this runs
+    writers = [RecordingWriter(t, enc.headers[c], fsync_keyframes=False) for t, c in zip(tmps, codecs)]
     last_logged = -1
     try:
         for i in range(n):
             if cancel is not None and cancel.is_set():
                 raise EncodeCancelled(f"demo encode cancelled after {i} of {n} frames")
-            for rec in enc.encode(performer.frame(i)):
-                writer.append(rec)
+            for w, recs in zip(writers, enc.encode(performer.frame(i)).values()):
+                for rec in recs:
+                    w.append(rec)
             if bar is not None:
                 bar.update(1)
             pct = (i + 1) * 100 // n
@@ -360,24 +401,30 @@ def ensure_demo_recording(config: ServerConfig, on_progress=None, cancel: thread
                 log.info("demo encode progress", extra={"kv": {
                     "frames_done": i + 1, "frames": n, "percent": pct,
                     "elapsed_s": round(time.perf_counter() - t0, 1)}})
-        for rec in enc.flush():
-            writer.append(rec)
-        writer.close()
+        for w, recs in zip(writers, enc.flush().values()):
+            for rec in recs:
+                w.append(rec)
+        for w in writers:
+            w.close()
     except BaseException:
-        writer.close()
-        for p in (tmp, index_path(tmp)):
+        for w in writers:
+            w.close()
+        for p in tmps + [index_path(t) for t in tmps]:
             p.unlink(missing_ok=True)
         raise
     finally:
         if bar is not None:
             bar.close()
-    # Index first, then the data: a crash between the two leaves no final .t360 (a miss).
-    os.replace(index_path(tmp), index_path(final))
-    os.replace(tmp, final)
+    # Indexes first, then the data, the primary last: a crash on the way leaves no final
+    # primary .t360, or one whose renditions are all in place.
+    for t, f in reversed(list(zip(tmps, finals))):
+        os.replace(index_path(t), index_path(f))
+        os.replace(t, f)
     secs = time.perf_counter() - t0
     log.info("demo encode done", extra={"kv": {"file": str(final), "frames": n, "seconds": round(secs, 2),
-                                               "fps": round(n / secs, 2), "bytes": final.stat().st_size}})
-    return final, {"cache": "miss", "file": final.name, "encode_s": round(secs, 2)}
+                                               "fps": round(n / secs, 2), "renditions": ",".join(codecs),
+                                               "bytes": sum(f.stat().st_size for f in finals)}})
+    return final, {"cache": "miss", "file": final.name, "encode_s": round(secs, 2), "renditions": codecs}
 
 
 class DemoSource(Source):
@@ -387,6 +434,7 @@ class DemoSource(Source):
         super().__init__(stream_id)
         self.config = config
         self._cancel = threading.Event()
+        self.planned_headers: list[StreamHeader] = []  # the renditions' headers, once the encode starts
 
     async def stop(self) -> None:
         self._cancel.set()  # an encode still running stops at the next frame
@@ -395,10 +443,14 @@ class DemoSource(Source):
     def _progress(self, frac: float) -> None:
         self.progress = frac
 
+    def _planned(self, headers: list[StreamHeader]) -> None:
+        self.planned_headers = headers
+
     async def start(self, hub: Hub) -> None:
         self.state = "preparing"
         try:
-            path, info = await asyncio.to_thread(ensure_demo_recording, self.config, self._progress, self._cancel)
+            path, info = await asyncio.to_thread(ensure_demo_recording, self.config, self._progress, self._cancel,
+                                                 self._planned)
             self.progress = 1.0
             self.info.update(info)
             player = RecordingPlayer(self.id, path, source="demo", loop=True, queue_frames=self.config.queue_frames)

@@ -28,6 +28,13 @@ def _check_name(name: str, what: str = "stream") -> None:
         raise HTTPException(400, f"invalid {what} name {name!r}: must match {NAME_RE.pattern}")
 
 
+def rendition_info(h, stream_id: str) -> dict:
+    """What a viewer needs to pick a rendition it can decode (docs/SERVER.md "Renditions")."""
+    return {"codec": h.codec, "codec_strings": h.codec_strings, "msb_pix_fmt": h.msb_pix_fmt,
+            "lsb_pix_fmt": h.lsb_pix_fmt, "views": h.views, "tile_width": h.tile_width,
+            "tile_height": h.tile_height, "ws_url": f"/ws/{stream_id}?codec={h.codec}"}
+
+
 def describe_stream(app, stream) -> dict:
     h = stream.header
     d = {
@@ -36,6 +43,7 @@ def describe_stream(app, stream) -> dict:
         "codec_strings": h.codec_strings, "viewers": viewer_count(app, stream),
         "producer_connected": stream.producer_connected, "last_frame_index": stream.last_frame_index,
         "view_url": f"/view/{stream.id}", "ws_url": f"/ws/{stream.id}",
+        "renditions": [rendition_info(r.header, stream.id) for r in stream.renditions],
     }
     if stream.controls is not None:
         st = stream.controls.state()
@@ -63,7 +71,8 @@ async def list_streams(request: Request):
     for sid, src in app.state.sources.items():
         if app.state.hub.get(sid) is None:
             out.append({"id": sid, "source": src.kind, "state": src.state, "startup": src.describe(),
-                        "view_url": f"/view/{sid}", "ws_url": f"/ws/{sid}"})
+                        "view_url": f"/view/{sid}", "ws_url": f"/ws/{sid}",
+                        "renditions": [rendition_info(h, sid) for h in getattr(src, "planned_headers", [])]})
     return out
 
 

@@ -21,9 +21,15 @@ over; viewers resume at the next keyframe); with a different header the viewers 
 new header. ``?record=1`` (or the server's ``--record``) records the session into
 ``DATA/recordings/``.
 
+Renditions (docs/FORMAT.md 6.1): ``/ingest/NAME?codec=vp9`` carries the vp9 rendition of
+stream NAME, one connection per rendition, each header in its own codec (another codec is
+refused). The first rendition to arrive creates the stream (its primary); the others
+become its alternates. Each rendition's producer comes and goes on its own. Only the
+primary is recorded.
+
 Close codes: 1008 bad/missing token or origin, or ingest disabled; 1009 message too big;
 4400 invalid stream name; 4409 the stream is served by the server itself (demo/recording)
-or another producer is connected.
+or another producer is connected (to the same rendition).
 """
 from __future__ import annotations
 
@@ -84,13 +90,16 @@ async def ingest(ws: WebSocket, stream_id: str):
         return await refuse(ws, CLOSE_CONFLICT, f"stream {stream_id} is a {existing.source} stream of this server; choose another name")
     if stream_id in app.state.sources:
         return await refuse(ws, CLOSE_CONFLICT, f"stream {stream_id} is reserved for a server source; choose another name")
-    if stream_id in app.state.producers:
-        return await refuse(ws, CLOSE_CONFLICT, f"another producer is connected to stream {stream_id}")
+    codec = ws.query_params.get("codec") or None
+    producer_key = stream_id if codec is None else f"{stream_id}?codec={codec}"
+    if producer_key in app.state.producers:
+        return await refuse(ws, CLOSE_CONFLICT, f"another producer is connected to stream {stream_id}"
+                                                + (f" (rendition {codec[:20]})" if codec else ""))
     await ws.accept()
     record = cfg.record or ws.query_params.get("record", "").lower() in ("1", "true", "yes", "on")
     client = f"{ws.client.host}:{ws.client.port}" if ws.client else "?"
     session = {"client": client, "records": 0, "refused": 0, "record": record}
-    app.state.producers[stream_id] = session
+    app.state.producers[producer_key] = session
     log.info("producer connected", extra={"kv": {"stream": stream_id, "client": client, "record": record}})
     stream: Stream | None = None
     recorder: StreamRecorder | None = None
@@ -121,8 +130,12 @@ async def ingest(ws: WebSocket, stream_id: str):
                 await refuse_record(e, None)
                 continue
             if isinstance(rec, StreamHeader):
-                stream = _on_header(app, stream_id, rec, stream)
-                if record and recorder is None:
+                if codec is not None and rec.codec != codec:
+                    await refuse_record(ValueError(f"this connection carries the {codec} rendition "
+                                                   f"(?codec={codec}) but the header is {rec.codec}"), None)
+                    continue
+                stream = _on_header(app, stream_id, rec, stream, codec)
+                if record and recorder is None and hub.get(stream_id) is stream:
                     recorder = StreamRecorder(stream, cfg.recordings_dir, limit)
                     app.state.recorders.add(recorder)
                 continue
@@ -142,7 +155,7 @@ async def ingest(ws: WebSocket, stream_id: str):
     except (RuntimeError, OSError) as e:  # send on a closing connection
         log.info("producer connection error", extra={"kv": {"stream": stream_id, "error": str(e)}})
     finally:
-        app.state.producers.pop(stream_id, None)
+        app.state.producers.pop(producer_key, None)
         if stream is not None:
             stream.producer_connected = False
         if recorder is not None:
@@ -152,10 +165,17 @@ async def ingest(ws: WebSocket, stream_id: str):
                                                         "refused": session["refused"]}})
 
 
-def _on_header(app, stream_id: str, header: StreamHeader, current: Stream | None) -> Stream:
+def _on_header(app, stream_id: str, header: StreamHeader, current: Stream | None, codec: str | None = None) -> Stream:
     hub = app.state.hub
     cfg = app.state.config
     stream = hub.get(stream_id)
+    if stream is not None and codec is not None and stream.rendition(codec) is None:
+        alt = stream.alternates[codec] = Stream(stream_id, header, "ingest", cfg.queue_frames)
+        log.info("rendition added", extra={"kv": {"stream": stream_id, "codec": codec}})
+        alt.producer_connected = True
+        return alt
+    if stream is not None and codec is not None:
+        stream = stream.rendition(codec)
     if stream is None:
         stream = hub.add(Stream(stream_id, header, "ingest", cfg.queue_frames))
         log.info("stream created", extra={"kv": {"stream": stream_id, "codec": header.codec, "views": header.views,

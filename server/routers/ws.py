@@ -4,7 +4,8 @@ The server sends binary messages, one record per message: the stream header reco
 frame records (from the latest keyframe on: a late joiner starts at once), and a new header
 whenever the producer changes it. With ``?decoded=1`` the records are server-decoded records
 (docs/FORMAT.md 5.1) from ``server/server_decode.py``, after a header with
-``extra.delivery = "decoded"``.
+``extra.delivery = "decoded"``. With ``?codec=vp9`` (any codec the stream has a rendition in,
+docs/FORMAT.md 6.1) the records are those of that rendition; without it, the primary's.
 
 The send loop reads the viewer's own bounded hub queue: a slow viewer only fills its own
 queue, which the hub empties on overflow (skipping to the next keyframe); nothing here ever
@@ -17,6 +18,7 @@ Close codes (always after the upgrade, with a reason a person can read):
     1013  too many viewers on this stream, try again later
     4400  invalid stream name (must match [A-Za-z0-9_-]{1,64})
     4404  no such stream
+    4406  the stream has no rendition in the ?codec= asked for (reason lists those it has)
     4415  server-side decoding (?decoded=1) is not available on this server
     4500  the stream's source failed (reason says why)
 """
@@ -39,6 +41,7 @@ CLOSE_POLICY = 1008
 CLOSE_TRY_AGAIN = 1013
 CLOSE_BAD_NAME = 4400
 CLOSE_NO_STREAM = 4404
+CLOSE_NO_RENDITION = 4406
 CLOSE_NO_DECODER = 4415
 CLOSE_SOURCE_FAILED = 4500
 
@@ -61,7 +64,7 @@ async def refuse(ws: WebSocket, code: int, reason: str) -> None:
 
 
 def viewer_count(app, stream) -> int:
-    n = len(stream.viewers)
+    n = sum(len(r.viewers) for r in stream.renditions)
     reg = getattr(app.state.hub, "server_decoders", None)
     if reg is not None:
         d = reg.decoders.get(stream.id)
@@ -107,6 +110,14 @@ async def view_stream(ws: WebSocket, stream_id: str):
         if src is not None and src.state == "failed":
             return await refuse(ws, CLOSE_SOURCE_FAILED, f"stream {stream_id} failed to start: {src.error}")
         return await refuse(ws, CLOSE_NO_STREAM, f"no stream named {stream_id}")
+    codec = ws.query_params.get("codec") or None
+    if codec is not None and not decoded:  # server decoding reads the primary, whatever was asked
+        rendition = stream.rendition(codec)
+        if rendition is None:
+            have = ", ".join(r.header.codec for r in stream.renditions)
+            return await refuse(ws, CLOSE_NO_RENDITION, f"stream {stream_id} has no {codec[:20]} rendition (it has {have})")
+    else:
+        rendition = stream
     if viewer_count(app, stream) >= cfg.max_viewers_per_stream:
         log.warning("viewer refused: full", extra={"kv": {"stream": stream_id, "max": cfg.max_viewers_per_stream}})
         return await refuse(ws, CLOSE_TRY_AGAIN,
@@ -118,11 +129,11 @@ async def view_stream(ws: WebSocket, stream_id: str):
             return await ws.close(code=CLOSE_NO_STREAM, reason=f"no stream named {stream_id}")
         unsubscribe = getattr(sd, "unsubscribe_decoded", None) or (lambda v: v.stream.unsubscribe(v))
     else:
-        viewer = stream.subscribe(transport="ws", maxsize=cfg.queue_frames)
-        unsubscribe = stream.unsubscribe
+        viewer = rendition.subscribe(transport="ws", maxsize=cfg.queue_frames)
+        unsubscribe = rendition.unsubscribe
     client = f"{ws.client.host}:{ws.client.port}" if ws.client else "?"
     log.info("viewer connected", extra={"kv": {"stream": stream_id, "viewer": viewer.id, "client": client,
-                                               "decoded": decoded, "viewers": viewer_count(app, stream)}})
+                                               "decoded": decoded, "codec": rendition.header.codec, "viewers": viewer_count(app, stream)}})
 
     async def drain_incoming():
         try:

@@ -25,7 +25,10 @@ def register(sub) -> None:
     p.add_argument("maps", help="folder of frame_NNNNNN.npz files, or synth:PROFILE[:FRAMES] for the built-in performer")
     p.add_argument("-o", "--output", required=True, help="recording file to write (.t360); must not exist unless --force")
     p.add_argument("--force", action="store_true", help="overwrite an existing recording")
-    p.add_argument("--codec", default="hevc", choices=["hevc", "vp9", "av1"], help="video codec (default hevc)")
+    p.add_argument("--codec", default="hevc", type=_codecs, metavar="CODEC[,CODEC...]",
+                   help="video codec: hevc, vp9 or av1 (default hevc); several, comma-separated, write renditions "
+                        "(the same frames in each codec: OUTPUT for the first, OUTPUT-stem.CODEC.t360 beside it "
+                        "for the others, docs/FORMAT.md 6.1)")
     p.add_argument("--qp", type=int, default=28, help="LSB quantizer 0..51, 0 = lossless (default 28); VP9 uses its 0..63 scale")
     p.add_argument("--gop", type=int, default=30, help="frames per GOP; keyframes at the same frames in both streams (default 30)")
     p.add_argument("--fps", type=float, default=None, help="frame rate (default: the profile's, or 30)")
@@ -69,6 +72,15 @@ def register(sub) -> None:
     p.set_defaults(handler=cmd_import_mp4)
 
 
+def _codecs(text: str) -> list[str]:
+    from ..format.renditions import parse_codecs
+
+    try:
+        return parse_codecs(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
 def _frames_source(spec: str):
     """(iterator of GaussianMaps, count or None, profile name, fps)."""
     if spec.startswith("synth:"):
@@ -107,23 +119,34 @@ def cmd_synth(args) -> int:
 
 def cmd_encode(args) -> int:
     from ..codec.encoder import encode_sequence
+    from ..codec.renditions import encode_renditions
+    from ..format.renditions import rendition_path
 
     from ..format.recording import index_path
 
+    codecs = args.codec if isinstance(args.codec, list) else [args.codec]
     out = output_path(args.output, force=args.force)
-    if out.exists():  # --force: a RecordingWriter would append to it
-        out.unlink()
-        index_path(out).unlink(missing_ok=True)
+    files = [out] + [rendition_path(out, c) for c in codecs[1:]]
+    for f in files[1:]:
+        output_path(f, force=args.force, what="rendition")
+    if args.force:  # a RecordingWriter would append to an existing file
+        for f in files:
+            f.unlink(missing_ok=True)
+            index_path(f).unlink(missing_ok=True)
     frames, total, profile, fps = _frames_source(args.maps)
-    header, stats = encode_sequence(
-        frames, out, progress=not args.no_progress, total=total, codec=args.codec, qp=args.qp, gop=args.gop,
-        fps=args.fps or fps, fold=args.fold, range_mode=args.range_mode, hardware=args.hardware, profile=profile,
-    )
-    size = out.stat().st_size
-    secs = stats["frames"] / header.fps
-    print(f"{out}: {stats['frames']} frames, {header.codec} via {header.encoder}, {size / 1e6:.2f} MB, "
-          f"{8 * size / secs / 1e6:.2f} Mbit/s at {header.fps:g} fps, encoded at {stats['fps']:.1f} fps"
-          + (f", {stats['forced_keyframes']} extra keyframes for range changes" if stats["forced_keyframes"] else ""))
+    kw = dict(progress=not args.no_progress, total=total, qp=args.qp, gop=args.gop, fps=args.fps or fps,
+              fold=args.fold, range_mode=args.range_mode, hardware=args.hardware, profile=profile)
+    if len(codecs) == 1:
+        header, stats = encode_sequence(frames, out, codec=codecs[0], **kw)
+        headers = {header.codec: header}
+    else:
+        headers, stats = encode_renditions(frames, out, codecs=codecs, **kw)
+    for f, header in zip(files, headers.values()):
+        size = f.stat().st_size
+        secs = stats["frames"] / header.fps
+        print(f"{f}: {stats['frames']} frames, {header.codec} via {header.encoder}, {size / 1e6:.2f} MB, "
+              f"{8 * size / secs / 1e6:.2f} Mbit/s at {header.fps:g} fps, encoded at {stats['fps']:.1f} fps"
+              + (f", {stats['forced_keyframes']} extra keyframes for range changes" if stats["forced_keyframes"] else ""))
     return 0
 
 

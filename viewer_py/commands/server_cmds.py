@@ -30,8 +30,9 @@ def register(sub) -> None:
     p.add_argument("--no-demo", action="store_true", help="do not serve the built-in synthetic demo stream")
     p.add_argument("--demo-profile", default="default", help="synthetic performer profile of the demo: tiny, default, paper (default: %(default)s)")
     p.add_argument("--demo-frames", type=int, default=90, help="frames in the demo loop (default: %(default)s = 3 s at 30 fps)")
-    p.add_argument("--demo-codec", choices=("hevc", "vp9"), default="hevc",
-                   help="demo codec (default: %(default)s); vp9 decodes in browsers without HEVC (WebCodecs)")
+    p.add_argument("--demo-codec", default="hevc,vp9", metavar="CODEC[,CODEC]",
+                   help="demo codec(s): hevc, vp9, or both as renditions, primary first (default: %(default)s; "
+                        "browsers without HEVC decode the VP9 rendition, docs/FORMAT.md 6.1)")
     p.add_argument("--demo-qp", type=int, default=28, help="demo LSB QP, 0 = lossless (default: %(default)s)")
     p.add_argument("--ingest-token", default=None,
                    help="bearer token producers must send (default $TELE360_INGEST_TOKEN); enables ingest")

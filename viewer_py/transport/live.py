@@ -38,7 +38,7 @@ from .ws_client import ClientStats, _ThreadedIterator, ws_records
 log = logging.getLogger(__name__)
 
 # WebSocket close codes from the server that retrying cannot fix (server/routers/ws.py).
-PERMANENT_WS_CODES = {1008, 4400, 4404, 4415}
+PERMANENT_WS_CODES = {1008, 4400, 4404, 4406, 4415}
 
 
 class LiveError(ConnectionError):

@@ -1,0 +1,184 @@
+"""Renditions (docs/FORMAT.md 6.1, docs/SERVER.md "Renditions"): the same frames in HEVC and
+VP9 -- encoded together, stored side by side, served, pushed by producers, viewed from Python."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from server.config import ServerConfig
+from server.sources import demo_cache_key
+from viewer_py.decode.frames import iter_recording
+from viewer_py.format.recording import RecordingReader
+from viewer_py.format.records import FrameRecord, StreamHeader
+from viewer_py.format.renditions import check_aligned, header_renditions, rendition_files, rendition_path
+
+from .server_fixtures import ROOT, TOKEN, ServerThread, close_of, open_producer, open_viewer, parse, recv_n, wait_for
+
+pytestmark = pytest.mark.timeout(180)
+FRAMES = 12
+
+
+def tele360(*args, cwd):
+    r = subprocess.run([sys.executable, "-m", "viewer_py.cli", *args], cwd=cwd, capture_output=True, text=True,
+                       timeout=170, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert r.returncode == 0, r.stdout + r.stderr
+    return r
+
+
+@pytest.fixture(scope="module")
+def recs(tmp_path_factory):
+    """hevc+vp9 renditions of the tiny performer, lossless (qp 0) and lossy (qp 28)."""
+    d = tmp_path_factory.mktemp("renditions")
+    for qp in (0, 28):
+        tele360("encode", f"synth:tiny:{FRAMES}", "-o", f"q{qp}.t360", "--codec", "hevc,vp9", "--qp", str(qp),
+                "--gop", "5", "--no-progress", cwd=d)
+    return d
+
+
+def test_encode_writes_aligned_renditions(recs):
+    files = rendition_files(recs / "q28.t360")
+    assert list(files) == ["hevc", "vp9"] and files["vp9"] == rendition_path(recs / "q28.t360", "vp9")
+    readers = {c: RecordingReader(p) for c, p in files.items()}
+    try:
+        check_aligned(readers)
+        for c, r in readers.items():
+            assert r.header.codec == c and header_renditions(r.header) == ["hevc", "vp9"] and len(r) == FRAMES
+        for i in range(FRAMES):  # same frames, keyframes, ranges, cameras, timestamps; other access units
+            a, b = (parse(readers[c].raw_at(i)) for c in ("hevc", "vp9"))
+            assert (a.frame_index, a.keyframe, a.timestamp) == (b.frame_index, b.keyframe, b.timestamp)
+            assert a.ranges == b.ranges and np.array_equal(a.cameras, b.cameras) and a.msb != b.msb
+        # a reader unaware of renditions sees two plain recordings
+        info = json.loads(tele360("inspect", "q28.vp9.t360", "--json", cwd=recs).stdout)
+        assert info["header"]["codec"] == "vp9" and info["frames"] == FRAMES
+    finally:
+        for r in readers.values():
+            r.close()
+
+
+def test_renditions_decode_identically(recs):
+    for qp in (0, 28):
+        hevc = list(iter_recording(recs / f"q{qp}.t360"))
+        vp9 = list(iter_recording(recs / f"q{qp}.vp9.t360"))
+        assert len(hevc) == len(vp9) == FRAMES
+        for a, b in zip(hevc, vp9):
+            # the MSB stream is lossless in every codec: the same Gaussians in the same order
+            assert np.array_equal(a.view, b.view) and np.array_equal(a.pixel, b.pixel)
+            assert np.array_equal(a.codes.position >> 8, b.codes.position >> 8)
+            if qp == 0:  # lossless LSB too: every code identical
+                assert a.codes.equals(b.codes)
+
+
+def test_missing_or_misaligned_rendition_is_refused(recs, tmp_path):
+    import shutil
+
+    from viewer_py.format.recording import RecordingError
+
+    shutil.copy(recs / "q28.t360", tmp_path / "a.t360")
+    with pytest.raises(RecordingError, match="rendition vp9 is missing"):
+        rendition_files(tmp_path / "a.t360")
+    shutil.copy(recs / "q0.vp9.t360", tmp_path / "a.vp9.t360")  # same frames, another QP: still aligned
+    shutil.copy(recs / "q0.t360", tmp_path / "b.t360")
+    with RecordingReader(tmp_path / "a.t360") as a, RecordingReader(tmp_path / "b.t360") as b:
+        check_aligned({"hevc": a, "vp9": b})
+    with pytest.raises(RecordingError, match="primary"):
+        rendition_files(recs / "q28.vp9.t360")
+
+
+def _viewer_records(srv, path: str, n: int):
+    v = open_viewer(f"{srv.ws}{path}")
+    try:
+        return [parse(m) for m in recv_n(v, n, timeout=60)]
+    finally:
+        v.close()
+
+
+def test_server_serves_every_rendition(recs, tmp_path):
+    import shutil
+
+    for f in ("q28.t360", "q28.vp9.t360"):
+        shutil.copy(recs / f, tmp_path / f.replace("q28", "clip"))
+    srv = ServerThread(ServerConfig(demo=False, progress=False, data_dir=tmp_path / "data",
+                                    recordings=[tmp_path / "clip.t360"])).start()
+    try:
+        wait_for(lambda: srv.app.state.hub.get("clip") is not None, timeout=20)
+        desc = srv.get("/api/streams/clip")[1]
+        assert [r["codec"] for r in desc["renditions"]] == ["hevc", "vp9"]
+        assert desc["renditions"][1]["ws_url"] == "/ws/clip?codec=vp9"
+        assert desc["renditions"][1]["codec_strings"]["lsb"].startswith("vp09.01")
+        for codec in ("hevc", "vp9"):
+            got = _viewer_records(srv, f"/ws/clip?codec={codec}", 4)
+            assert isinstance(got[0], StreamHeader) and got[0].codec == codec
+            assert all(isinstance(r, FrameRecord) for r in got[1:]) and got[1].keyframe
+        assert _viewer_records(srv, "/ws/clip", 1)[0].codec == "hevc"  # no ?codec=: the primary
+        v = open_viewer(f"{srv.ws}/ws/clip?codec=av1")
+        code, reason = close_of(v)
+        assert code == 4406 and "hevc, vp9" in reason
+        # Python viewer and snapshot: any rendition; at qp 28 the pictures differ only by LSB coding
+        from viewer_py.transport.live import snapshot_frame
+
+        a = snapshot_frame(f"{srv.ws}/ws/clip?codec=hevc")
+        b = snapshot_frame(f"{srv.ws}/ws/clip?codec=vp9")
+        assert a.header.codec == "hevc" and b.header.codec == "vp9" and len(a) == len(b) > 0
+        # playback controls act on every rendition together
+        st = srv.post("/api/streams/clip/control", {"action": "seek", "frame": 7})[1]
+        assert st["frame_index"] == 7
+        alt = srv.app.state.hub.get("clip").alternates["vp9"]
+        assert alt.last_frame_index == 7
+    finally:
+        srv.stop()
+
+
+def test_producer_pushes_two_renditions(recs, tmp_path):
+    srv = ServerThread(ServerConfig(demo=False, progress=False, data_dir=tmp_path, ingest_token=TOKEN)).start()
+    producers = {}
+    try:
+        readers = {c: RecordingReader(p) for c, p in rendition_files(recs / "q28.t360").items()}
+        for c in ("vp9", "hevc"):  # either may come first: the first creates the stream
+            producers[c] = open_producer(f"{srv.ws}/ingest/live?codec={c}")
+            producers[c].send(readers[c].header_bytes())
+        wait_for(lambda: srv.app.state.hub.get("live") is not None
+                 and len(srv.app.state.hub.get("live").renditions) == 2, timeout=10)
+        desc = srv.get("/api/streams/live")[1]
+        assert sorted(r["codec"] for r in desc["renditions"]) == ["hevc", "vp9"]
+        viewers = {c: open_viewer(f"{srv.ws}/ws/live?codec={c}") for c in ("hevc", "vp9")}
+        for i in range(6):
+            for c in ("hevc", "vp9"):
+                producers[c].send(readers[c].raw_at(i))
+        for c, v in viewers.items():
+            got = [parse(m) for m in recv_n(v, 7, timeout=20)]
+            assert got[0].codec == c and [r.frame_index for r in got[1:]] == list(range(6))
+            v.close()
+        # a header in another codec than the connection's ?codec= is refused
+        p = open_producer(f"{srv.ws}/ingest/other?codec=vp9")
+        p.send(readers["hevc"].header_bytes())
+        assert "rendition" in json.loads(p.recv(timeout=5))["error"]
+        p.close()
+        for r in readers.values():
+            r.close()
+    finally:
+        for p in producers.values():
+            p.close()
+        srv.stop()
+
+
+def test_demo_has_hevc_and_vp9_renditions(tmp_path):
+    cfg = ServerConfig(demo=True, demo_profile="tiny", demo_frames=6, demo_gop=3, progress=False, data_dir=tmp_path)
+    assert cfg.demo_codecs == ["hevc", "vp9"]
+    srv = ServerThread(cfg).start()
+    try:
+        got = _viewer_records(srv, "/ws/demo?codec=vp9", 3)  # waits while the demo encodes
+        assert got[0].codec == "vp9" and got[1].keyframe
+        desc = srv.get("/api/streams/demo")[1]
+        assert [r["codec"] for r in desc["renditions"]] == ["hevc", "vp9"]
+        assert desc["startup"]["renditions"] == ["hevc", "vp9"]
+    finally:
+        srv.stop()
+    name, _ = demo_cache_key(cfg)
+    assert "hevc+vp9" in name
+    assert (tmp_path / "demo" / f"{name}.t360").is_file() and (tmp_path / "demo" / f"{name}.vp9.t360").is_file()
+    assert not list((tmp_path / "demo").glob(".*tmp*"))
