@@ -4,6 +4,7 @@
 import { WsTransport, wsUrl } from "../transport/ws.js";
 import { WebRTCTransport } from "../transport/webrtc.js";
 import { createDecoder } from "../decode/decoder.js";
+import { chooseRendition } from "../decode/renditions.js";
 import { ViewerUI, downloadDataUrl } from "./ui.js";
 import { CameraControl, unproject } from "./camera_control.js";
 import { cameraFromJSON, cameraToJSON, makeCamera, quatToMatrix, resized } from "../camera.js";
@@ -196,6 +197,7 @@ export class ViewerApp {
 
   // ---- start-up ------------------------------------------------------------------------
   async start() {
+    await chooseRendition(this.config, this.state); // sets config.ws (or server-decoded mode)
     this.ui.setMode(this.state.mode, this.state.modeReason);
     this.ui.setStatus("checking WebGPU…");
     const gpu = await this.initGpu();

@@ -84,6 +84,43 @@ function errText(e) {
   return e.name && e.message ? `${e.name}: ${e.message}` : String(e.message || e);
 }
 
+/** WebCodecs VideoDecoder configs {msb, lsb} for a stream header (or a rendition
+ * descriptor of /api/streams: codec, codec_strings, views, tile_width, tile_height). */
+export function decoderConfigsFor(h) {
+  const cs = h.codec_strings || {};
+  const sizes = canvasSizes(h);
+  const base = { optimizeForLatency: true, hardwareAcceleration: "no-preference" };
+  return {
+    msb: { ...base, codec: cs.msb || "", codedWidth: sizes.msb.width, codedHeight: sizes.msb.height },
+    lsb: { ...base, codec: cs.lsb || "", codedWidth: sizes.lsb.width, codedHeight: sizes.lsb.height },
+  };
+}
+
+/** Can this browser's WebCodecs decode both streams of ``h``? -> {ok: true, cfg} or
+ * {ok: false, reason: "codec-missing", detail}. (isConfigSupported only: the core also
+ * trial-decodes the first keyframe, since a browser can claim support and still fail.) */
+export async function configSupported(h) {
+  if (typeof VideoDecoder === "undefined") {
+    return { ok: false, reason: "codec-missing", detail: "this browser has no WebCodecs VideoDecoder" };
+  }
+  const cfg = decoderConfigsFor(h);
+  if (!cfg.msb.codec || !cfg.lsb.codec) {
+    return { ok: false, reason: "codec-missing", detail: "the stream header carries no WebCodecs codec strings" };
+  }
+  for (const which of ["msb", "lsb"]) {
+    let sup;
+    try {
+      sup = await VideoDecoder.isConfigSupported(cfg[which]);
+    } catch (e) {
+      return { ok: false, reason: "codec-missing", detail: `${which.toUpperCase()} codec ${cfg[which].codec}: ${errText(e)}` };
+    }
+    if (!sup || !sup.supported) {
+      return { ok: false, reason: "codec-missing", detail: `WebCodecs cannot decode ${h.codec.toUpperCase()} (${cfg[which].codec}) in this browser` };
+    }
+  }
+  return { ok: true, cfg };
+}
+
 export class StreamDecoderCore {
   /** emit(message, transfer) receives everything this core produces. */
   constructor(emit, { maxBehind = MAX_BEHIND, maxLagMs = MAX_LAG_MS, maxInFlight = MAX_IN_FLIGHT } = {}) {
@@ -189,40 +226,13 @@ export class StreamDecoderCore {
   }
 
   decoderConfigs() {
-    const h = this.header;
-    const cs = h.codec_strings || {};
-    const base = { optimizeForLatency: true, hardwareAcceleration: "no-preference" };
-    return {
-      msb: { ...base, codec: cs.msb || "", codedWidth: this.sizes.msb.width, codedHeight: this.sizes.msb.height },
-      lsb: { ...base, codec: cs.lsb || "", codedWidth: this.sizes.lsb.width, codedHeight: this.sizes.lsb.height },
-    };
+    return decoderConfigsFor(this.header);
   }
 
   startProbe() {
     this.probe = "pending";
     const h = this.header;
-    const run = async () => {
-      if (typeof VideoDecoder === "undefined") {
-        return { ok: false, reason: "codec-missing", detail: "this browser has no WebCodecs VideoDecoder" };
-      }
-      const cfg = this.decoderConfigs();
-      if (!cfg.msb.codec || !cfg.lsb.codec) {
-        return { ok: false, reason: "codec-missing", detail: "the stream header carries no WebCodecs codec strings" };
-      }
-      for (const which of ["msb", "lsb"]) {
-        let sup;
-        try {
-          sup = await VideoDecoder.isConfigSupported(cfg[which]);
-        } catch (e) {
-          return { ok: false, reason: "codec-missing", detail: `${which.toUpperCase()} codec ${cfg[which].codec}: ${errText(e)}` };
-        }
-        if (!sup || !sup.supported) {
-          return { ok: false, reason: "codec-missing", detail: `WebCodecs cannot decode ${h.codec.toUpperCase()} (${cfg[which].codec}) in this browser` };
-        }
-      }
-      return { ok: true, cfg };
-    };
-    const p = run().then((r) => {
+    const p = configSupported(h).then((r) => {
       if (this.closed || p !== this.probePromise) return;
       if (!r.ok) return this.fail(r.reason, r.detail);
       try {

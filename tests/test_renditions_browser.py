@@ -1,0 +1,41 @@
+"""Renditions in the browser: headless Chromium without HEVC plays the default demo (HEVC +
+VP9 renditions; tiny profile) through VP9 WebCodecs, with no server-side decoding."""
+from __future__ import annotations
+
+import pytest
+
+from tests.browser_support import browser  # noqa: F401  (fixture)
+
+pytestmark = [pytest.mark.browser, pytest.mark.timeout(300)]
+
+
+def test_browser_without_hevc_plays_the_demo_through_vp9(browser, tmp_path):  # noqa: F811
+    from server.config import ServerConfig
+    from tests.server_fixtures import ServerThread
+
+    cfg = ServerConfig(demo=True, demo_profile="tiny", demo_frames=30, demo_gop=10, progress=False, data_dir=tmp_path)
+    assert cfg.demo_codecs == ["hevc", "vp9"]  # the default demo
+    srv = ServerThread(cfg).start()
+    page = browser.new_page(viewport=(240, 180))
+    try:
+        page.goto(f"{srv.http}/view/demo")
+        hevc = page.evaluate("""async () => (await VideoDecoder.isConfigSupported(
+            {codec: 'hev1.4.10.L186.B0', codedWidth: 128, codedHeight: 192})).supported""")
+        if hevc:
+            pytest.skip("this Chromium decodes HEVC: the VP9 rendition would not be needed")
+        page.wait_for_function("window.tele360 && window.tele360.state.framesShown >= 5", timeout=90000)
+        s = page.evaluate("""() => { const s = window.tele360.state;
+            return {mode: s.mode, codec: s.codec, rendition: s.rendition, gaussians: s.gaussians}; }""")
+        assert s["mode"] == "webcodecs" and s["codec"] == "vp9" and s["rendition"] == "vp9", s
+        assert s["gaussians"] > 100
+        st = srv.get("/api/streams/demo/stats")[1]
+        assert "server_decoder" not in st, st  # nothing decoded on the server
+        assert st["viewers"] == [] and not any(v["decoded"] for v in st["viewers"])  # nobody on HEVC
+        stream = srv.app.state.hub.get("demo")
+        assert [v.transport for v in stream.alternates["vp9"].viewers] == ["ws"]
+        assert srv.get("/api/streams/demo")[1]["viewers"] == 1
+        notices = page.evaluate("() => window.tele360.state.notices.map((n) => n.kind)")
+        assert "codec-missing" not in notices
+    finally:
+        page.context.close()
+        srv.stop()
