@@ -37,7 +37,10 @@ def first_encode(profile: str, frames: int, codecs: str, data_dir: Path) -> dict
     secs = time.perf_counter() - t0
     sizes = {c: (path if i == 0 else path.with_name(path.name[:-5] + f".{c}.t360")).stat().st_size
              for i, c in enumerate(cfg.demo_codecs)}
-    return {"codecs": codecs, "seconds": round(secs, 1), "file_mbit_s": {
+    import os
+
+    return {"codecs": codecs, "seconds": round(secs, 1), "load_avg_1min_after": round(os.getloadavg()[0], 1),
+            "file_mbit_s": {
         c: round(8 * b / (frames / 30.0) / 1e6, 2) for c, b in sizes.items()}, "cache": info["cache"]}
 
 

@@ -142,6 +142,13 @@ class ServerConfig:
             self.demo_codecs
         except ValueError as e:
             raise ConfigError(f"demo codec: {e}") from None
+        if self.demo:
+            from viewer_py.synth.profiles import get_profile
+
+            try:
+                get_profile(self.demo_profile)
+            except ValueError as e:  # fail at start, not later in the demo's encode thread
+                raise ConfigError(f"demo profile: {e}") from None
         if not 0 <= self.demo_qp <= 51:
             raise ConfigError(f"demo QP must be in 0..51, got {self.demo_qp}")
         if self.log_format not in ("kv", "json"):

@@ -139,6 +139,13 @@ def test_serve_keeps_its_cache_in_the_user_cache_dir(tmp_path):
     (("push", "none.t360", "ws://127.0.0.1:1/ingest/x"), EXIT_FILE, ("no such recording file",)),
     (("push", "rec.t360", "ws://127.0.0.1:1/ingest/x"), EXIT_NETWORK, ("tele360 serve",)),
     (("serve", "--host", "0.0.0.0", "--insecure-local-ingest"), EXIT_USAGE, ("loopback",)),
+    (("serve", "--demo-profile", "huge"), EXIT_USAGE, ("huge", "tiny")),
+    (("serve", "--demo-codec", "av1"), EXIT_USAGE, ("demo codec",)),
+    (("serve", "--recording", "none.t360"), EXIT_FILE, ("none.t360",)),
+    (("encode", "maps", "-o", "/nonexistent/a.t360"), EXIT_FILE, ("/nonexistent", "does not exist")),
+    (("encode", "maps", "-o", "b.t360", "--codec", "hevc,xx"), EXIT_USAGE, ("xx", "--help")),
+    (("snapshot",), EXIT_USAGE, ("required", "--help")),
+    (("nosuchcommand",), EXIT_USAGE, ("invalid choice",)),
 ])
 def test_bad_input_one_line(work, args, code, words):
     fails(tele360(*args, cwd=work, timeout=60), code, *words)

@@ -140,8 +140,15 @@ def one_line(text: str) -> str:
 
 
 # ---- parser and main -------------------------------------------------------------------------
+class Parser(argparse.ArgumentParser):
+    """argparse, but a bad argument is one line too (not the usage block), exit code 2."""
+
+    def error(self, message: str):
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="tele360",
         description="Tele360 Live: encode, stream, decode and render live Gaussian telepresence streams.",
         epilog="Exit codes: 0 ok, 1 error in the data or the work, 2 bad arguments, 3 file problem, "
