@@ -145,6 +145,7 @@ def cmd_serve(args) -> int:
         app.state.base_url = base
         streams = ([] if not cfg.demo else ["demo"]) + [Path(p).stem for p in cfg.recordings]
         print(f"tele360 serve: listening on {base}", flush=True)
+        print(f"tele360 serve: data folder (demo cache, recordings): {cfg.data_dir}", flush=True)
         for sid in streams:
             print(f"tele360 serve: viewer: {base}/view/{sid}", flush=True)
         if cfg.ingest_enabled:
