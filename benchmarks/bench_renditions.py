@@ -7,17 +7,19 @@ renditions.
 2. A real server with the HEVC + VP9 demo; headless Chromium (no HEVC in WebCodecs) opens
    ``/view/demo`` twice: with ``?decoded=1`` (what it got before renditions: the server
    decodes HEVC and sends decoded records) and plainly (it picks the VP9 rendition). Each
-   for --seconds: Mbit/s received by the page (``window.tele360.stats().bytesReceived``) and
+   for --seconds: Mbit/s received by the page (``window.tele360.stats.bytesReceived``) and
    sent by the server to that viewer (hub statistics), frames dropped on the server.
 
     python benchmarks/bench_renditions.py                      # default profile, 90 frames
     python benchmarks/bench_renditions.py --frames 30 --seconds 10
+    python benchmarks/bench_renditions.py --parts browser --frames 30   # browser part only
 Writes benchmarks/results/renditions.json.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 import time
@@ -37,8 +39,6 @@ def first_encode(profile: str, frames: int, codecs: str, data_dir: Path) -> dict
     secs = time.perf_counter() - t0
     sizes = {c: (path if i == 0 else path.with_name(path.name[:-5] + f".{c}.t360")).stat().st_size
              for i, c in enumerate(cfg.demo_codecs)}
-    import os
-
     return {"codecs": codecs, "seconds": round(secs, 1), "load_avg_1min_after": round(os.getloadavg()[0], 1),
             "file_mbit_s": {
         c: round(8 * b / (frames / 30.0) / 1e6, 2) for c, b in sizes.items()}, "cache": info["cache"]}
@@ -58,11 +58,11 @@ def measure_page(browser, srv, query: str, seconds: float) -> dict:
                 vs += list(reg.decoders["demo"].fanout.viewers)
             return sum(v.bytes_sent for v in vs), sum(v.dropped for v in vs)
 
-        b0 = page.evaluate("() => window.tele360.stats().bytesReceived")
+        b0 = page.evaluate("() => window.tele360.stats.bytesReceived")
         s0, d0 = server_side()
         t0 = time.monotonic()
         time.sleep(seconds)
-        b1 = page.evaluate("() => window.tele360.stats().bytesReceived")
+        b1 = page.evaluate("() => window.tele360.stats.bytesReceived")
         s1, d1 = server_side()
         dt = time.monotonic() - t0
         st = page.evaluate("() => { const s = window.tele360.state; return {mode: s.mode, codec: s.codec, "
@@ -78,6 +78,7 @@ def main() -> int:
     ap.add_argument("--profile", default="default")
     ap.add_argument("--frames", type=int, default=90)
     ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--parts", default="encode,browser", help="encode, browser or both (default)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "renditions.json")
     args = ap.parse_args()
 
@@ -86,21 +87,29 @@ def main() -> int:
     from tests.browser_support import launch_browser
     from tests.server_fixtures import ServerThread
 
-    res = {"machine": describe(), "profile": args.profile, "frames": args.frames}
+    res = json.loads(args.out.read_text()) if args.out.is_file() else {}  # keep the other part's results
+    res.update({"machine": describe()})
+    parts = args.parts.split(",")
     with tempfile.TemporaryDirectory() as d:
-        res["first_encode"] = [first_encode(args.profile, args.frames, c, Path(d) / c.replace(",", "+"))
-                               for c in ("hevc", "hevc,vp9")]
-        print(json.dumps(res["first_encode"]), flush=True)
+        if "encode" in parts:
+            res["first_encode"] = {"profile": args.profile, "frames": args.frames, "runs": [
+                first_encode(args.profile, args.frames, c, Path(d) / c.replace(",", "+")) for c in ("hevc", "hevc,vp9")]}
+            print(json.dumps(res["first_encode"]), flush=True)
+        if "browser" not in parts:
+            args.out.write_text(json.dumps(res, indent=1) + "\n")
+            return 0
         cfg = ServerConfig(demo_profile=args.profile, demo_frames=args.frames, progress=False,
                            data_dir=Path(d) / "hevc+vp9")
         srv = ServerThread(cfg).start()
         browser = launch_browser()
         try:
-            res["browser"] = [measure_page(browser, srv, q, args.seconds) for q in ("?decoded=1", "")]
+            res["browser"] = {"profile": args.profile, "frames": args.frames, "runs": [
+                measure_page(browser, srv, q, args.seconds) for q in ("?decoded=1", "")]}
         finally:
             browser.close()
             srv.stop()
     print(json.dumps(res["browser"], indent=1))
+    res["load_avg_1min_after"] = round(os.getloadavg()[0], 1)
     args.out.write_text(json.dumps(res, indent=1) + "\n")
     print(f"wrote {args.out}")
     return 0

@@ -39,3 +39,42 @@ def test_browser_without_hevc_plays_the_demo_through_vp9(browser, tmp_path):  # 
     finally:
         page.context.close()
         srv.stop()
+
+
+def test_choice_falls_back_to_server_decoding_only_when_nothing_decodes(browser, tmp_path):  # noqa: F811
+    """chooseRendition with this Chromium's real WebCodecs, on rendition lists given to it."""
+    from server.config import ServerConfig
+    from tests.server_fixtures import ServerThread
+
+    srv = ServerThread(ServerConfig(demo=False, progress=False, data_dir=tmp_path)).start()
+    page = browser.new_page(viewport=(64, 64))
+    try:
+        page.goto(f"{srv.http}/api/server")  # any page of the server: same origin for the module import
+        out = page.evaluate("""async () => {
+            const { chooseRendition } = await import('/static/web/decode/renditions.js');
+            const geo = { views: 2, tile_width: 64, tile_height: 64 };
+            const hevc = { ...geo, codec: 'hevc', codec_strings: { msb: 'hev1.4.10.L186.B0', lsb: 'hev1.4.10.L186.B0' } };
+            const vp9 = { ...geo, codec: 'vp9', codec_strings: { msb: 'vp09.00.41.08', lsb: 'vp09.01.41.08.03' } };
+            const bogus = { ...geo, codec: 'nope', codec_strings: { msb: 'nope.1', lsb: 'nope.2' } };
+            const run = async (renditions, search = '') => {
+                const config = { stream: 'x', ws: '/ws/x', decoded: false };
+                const state = { mode: 'webcodecs', modeReason: '' };
+                const fetchFn = async () => ({ ok: true, json: async () => [{ id: 'x', renditions }] });
+                const pick = await chooseRendition(config, state, { fetchFn, search });
+                return { ws: config.ws, mode: state.mode, reason: state.modeReason, codec: pick && pick.codec };
+            };
+            const hevcOk = (await VideoDecoder.isConfigSupported({ codec: hevc.codec_strings.lsb, codedWidth: 128, codedHeight: 320 })).supported;
+            return { hevcOk, both: await run([hevc, vp9]), none: await run([hevc, bogus]),
+                     single: await run([hevc]), forced: await run([hevc, vp9], '?codec=hevc') };
+        }""")
+        if not out["hevcOk"]:
+            assert out["both"] == {"ws": "/ws/x?codec=vp9", "mode": "webcodecs", "reason": "", "codec": "vp9"}, out
+            none = out["none"]
+            assert none["mode"] == "server-decoded" and none["ws"] == "/ws/x" and none["codec"] is None
+            assert "HEVC" in none["reason"] and "NOPE" in none["reason"], none
+        # one rendition: left to the decoder's own probe and fallback
+        assert out["single"] == {"ws": "/ws/x", "mode": "webcodecs", "reason": "", "codec": None}, out
+        assert out["forced"]["ws"] == "/ws/x?codec=hevc" and out["forced"]["mode"] == "webcodecs"
+    finally:
+        page.context.close()
+        srv.stop()
