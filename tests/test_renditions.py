@@ -153,6 +153,9 @@ def test_producer_pushes_two_renditions(recs, tmp_path):
             got = [parse(m) for m in recv_n(v, 7, timeout=20)]
             assert got[0].codec == c and [r.frame_index for r in got[1:]] == list(range(6))
             v.close()
+        # the primary (vp9: it came first) already has its producer, with or without ?codec=
+        for url in ("/ingest/live", "/ingest/live?codec=vp9"):
+            assert close_of(open_producer(f"{srv.ws}{url}"))[0] == 4409
         # a header in another codec than the connection's ?codec= is refused
         p = open_producer(f"{srv.ws}/ingest/other?codec=vp9")
         p.send(readers["hevc"].header_bytes())

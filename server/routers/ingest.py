@@ -92,7 +92,11 @@ async def ingest(ws: WebSocket, stream_id: str):
         return await refuse(ws, CLOSE_CONFLICT, f"stream {stream_id} is reserved for a server source; choose another name")
     codec = ws.query_params.get("codec") or None
     producer_key = stream_id if codec is None else f"{stream_id}?codec={codec}"
-    if producer_key in app.state.producers:
+    # a producer without ?codec= feeds the primary, so it conflicts with ?codec=PRIMARY's
+    primary = existing.header.codec if existing is not None else None
+    same = {producer_key, stream_id if codec == primary else producer_key,
+            f"{stream_id}?codec={primary}" if codec is None and primary else producer_key}
+    if any(k in app.state.producers for k in same):
         return await refuse(ws, CLOSE_CONFLICT, f"another producer is connected to stream {stream_id}"
                                                 + (f" (rendition {codec[:20]})" if codec else ""))
     await ws.accept()
