@@ -123,7 +123,7 @@ def explain(e: BaseException) -> tuple[int, str]:
         return EXIT_USAGE, str(e)
     if isinstance(e, _network_types()):
         msg = str(e) or type(e).__name__
-        if isinstance(e, ConnectionRefusedError) or "Connect call failed" in msg or "refused" in msg.lower():
+        if isinstance(e, ConnectionRefusedError) or "Connect call failed" in msg or "[Errno 111]" in msg:
             msg += " (is the server running? start it with: tele360 serve)"
         return EXIT_NETWORK, msg
     if isinstance(e, OSError):
