@@ -85,6 +85,15 @@ def _permanent(e: BaseException) -> bool:
     return isinstance(code, int) and 400 <= code < 500 and code != 429
 
 
+def _refusal(e: BaseException) -> str:
+    """The server's reason for a refusal, as a person reads it."""
+    rcvd = getattr(e, "rcvd", None)
+    if rcvd is not None and getattr(rcvd, "code", None) is not None:
+        return f"the server refused: {rcvd.reason or 'connection closed'} (close code {rcvd.code})"
+    code = getattr(getattr(e, "response", None), "status_code", None)  # a refused WebSocket handshake
+    return f"the server refused the connection: HTTP {code}" if code else str(e)
+
+
 class FrameDecoder:
     """Records (any mix of header, frame and decoded records) -> DecodedFrames."""
 
@@ -164,7 +173,7 @@ class LiveStream:
                 err = e
                 self.stats.errors.append(f"{type(e).__name__}: {e}")
                 if _permanent(e):
-                    raise LiveError(f"{self.target.url}: {e}") from e
+                    raise LiveError(f"{self.target.url}: {_refusal(e)}") from e
             if delivered > 1:
                 failures = 0  # it worked for a while: start the backoff over
             failures += 1
