@@ -59,15 +59,18 @@ def measure_page(browser, srv, query: str, seconds: float) -> dict:
             return sum(v.bytes_sent for v in vs), sum(v.dropped for v in vs)
 
         b0 = page.evaluate("() => window.tele360.stats.bytesReceived")
+        f0 = page.evaluate("() => window.tele360.state.framesReceived")
         s0, d0 = server_side()
         t0 = time.monotonic()
         time.sleep(seconds)
         b1 = page.evaluate("() => window.tele360.stats.bytesReceived")
+        f1 = page.evaluate("() => window.tele360.state.framesReceived")
         s1, d1 = server_side()
         dt = time.monotonic() - t0
         st = page.evaluate("() => { const s = window.tele360.state; return {mode: s.mode, codec: s.codec, "
                            "rendition: s.rendition || null, framesShown: s.framesShown}; }")
         return {**st, "query": query, "seconds": round(dt, 1), "page_mbit_s": round(8 * (b1 - b0) / dt / 1e6, 2),
+                "page_frames_decoded_per_s": round((f1 - f0) / dt, 2),
                 "server_sent_mbit_s": round(8 * (s1 - s0) / dt / 1e6, 2), "server_dropped": d1 - d0}
     finally:
         page.context.close()
