@@ -95,9 +95,9 @@ def test_view_snapshot_resembles_ground_truth(tiny_rec, tmp_path, artifacts_dir)
     perf = SyntheticPerformer("tiny")
     for view in (0, 1):
         out = tmp_path / f"view{view}.png"
-        cli("snapshot", str(tiny_rec), "--frame", "1", "--camera", f"view:{view}", "-o", str(out))
+        cli("snapshot", str(tiny_rec), "--frame", "1", "--camera", f"view:{view}", "--size", "64", "-o", str(out))
         img = load_png(out)
-        assert img.shape == (64, 64, 3)  # default size: the stream's tile size
+        assert img.shape == (64, 64, 3)  # the stream's tile size (the CLI default scales it up to 512)
         gt = perf.ground_truth(1, perf.camera(view))
         good, flipped = psnr(img, gt), psnr(img[::-1], gt)
         fg, fg_gt = img.max(axis=2) > 10, gt.max(axis=2) > 10
@@ -546,7 +546,7 @@ def test_python_api(tiny_rec, tmp_path):
     # snapshot helper = CLI bytes
     snap = snapshot(tiny_rec, frame=2, camera="view:1", path=tmp_path / "api.png")
     assert np.array_equal(snap, img)
-    cli("snapshot", str(tiny_rec), "--frame", "2", "--camera", "view:1", "-o", str(tmp_path / "cli.png"))
+    cli("snapshot", str(tiny_rec), "--frame", "2", "--camera", "view:1", "--size", "64", "-o", str(tmp_path / "cli.png"))
     assert (tmp_path / "api.png").read_bytes() == (tmp_path / "cli.png").read_bytes()
     save_png(img, tmp_path / "again.png")
     assert (tmp_path / "again.png").read_bytes() == (tmp_path / "cli.png").read_bytes()
