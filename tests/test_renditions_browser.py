@@ -31,8 +31,7 @@ def test_browser_without_hevc_plays_the_demo_through_vp9(browser, tmp_path):  # 
         st = srv.get("/api/streams/demo/stats")[1]
         assert "server_decoder" not in st, st  # nothing decoded on the server
         assert st["viewers"] == [] and not any(v["decoded"] for v in st["viewers"])  # nobody on HEVC
-        stream = srv.app.state.hub.get("demo")
-        assert [v.transport for v in stream.alternates["vp9"].viewers] == ["ws"]
+        assert [v["transport"] for v in st["renditions"]["vp9"]["viewers"]] == ["ws"]  # the VP9 one
         assert srv.get("/api/streams/demo")[1]["viewers"] == 1
         notices = page.evaluate("() => window.tele360.state.notices.map((n) => n.kind)")
         assert "codec-missing" not in notices

@@ -98,6 +98,8 @@ async def stream_stats(request: Request, stream_id: str):
     server-added latency (ingest to WebSocket send returned) p50/p99 in ms."""
     s = _stream_or_404(request, stream_id)
     st = s.stats()
+    if s.alternates:  # the other renditions' own figures (their viewers, bitrate)
+        st["renditions"] = {c: alt.stats() for c, alt in s.alternates.items()}
     reg = getattr(request.app.state.hub, "server_decoders", None)
     if reg is not None and stream_id in reg.decoders:
         st["server_decoder"] = reg.decoders[stream_id].stats()
