@@ -185,3 +185,18 @@ def test_demo_has_hevc_and_vp9_renditions(tmp_path):
     assert "hevc+vp9" in name
     assert (tmp_path / "demo" / f"{name}.t360").is_file() and (tmp_path / "demo" / f"{name}.vp9.t360").is_file()
     assert not list((tmp_path / "demo").glob(".*tmp*"))
+
+
+def test_push_sends_every_rendition(recs, tmp_path):
+    srv = ServerThread(ServerConfig(demo=False, progress=False, data_dir=tmp_path, ingest_token=TOKEN)).start()
+    try:
+        r = subprocess.run([sys.executable, "-m", "viewer_py.cli", "push", str(recs / "q28.t360"),
+                            f"{srv.ws}/ingest/pushed", "--token", TOKEN, "--fast"], capture_output=True, text=True,
+                           timeout=120, env={**os.environ, "PYTHONPATH": str(ROOT)})
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert r.stdout.count(f"sent {FRAMES} frames") == 2 and "codec=vp9" in r.stdout
+        stream = srv.app.state.hub.get("pushed")
+        assert sorted(x.header.codec for x in stream.renditions) == ["hevc", "vp9"]
+        assert all(x.frames_in == FRAMES for x in stream.renditions)
+    finally:
+        srv.stop()

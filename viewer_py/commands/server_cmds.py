@@ -60,7 +60,9 @@ def register(sub) -> None:
     q = sub.add_parser(
         "push", help="replay a recording to a server as a live producer",
         description="Send a .t360 recording to a server's ingest endpoint at the recording's frame rate, as a "
-                    "live producer would. The server's refusals (bad records) are printed; the push goes on.")
+                    "live producer would. The server's refusals (bad records) are printed; the push goes on. "
+                    "A recording with renditions (encode --codec hevc,vp9) is sent whole: every rendition over "
+                    "its own connection (URL?codec=CODEC); a URL that names ?codec= sends only that file.")
     q.add_argument("recording", type=Path, help=".t360 recording to send")
     q.add_argument("url", help="ingest URL, e.g. ws://127.0.0.1:8360/ingest/alice")
     q.add_argument("--token", default=None, help="ingest token (default $TELE360_INGEST_TOKEN)")
@@ -164,7 +166,29 @@ def cmd_serve(args) -> int:
 
 # ---- push -------------------------------------------------------------------------------
 def cmd_push(args) -> int:
-    return asyncio.run(push(args))
+    return asyncio.run(push_renditions(args))
+
+
+async def push_renditions(args) -> int:
+    """Every rendition of the recording at once, one producer connection each (docs/SERVER.md
+    "Renditions"); a plain recording, or a URL naming ?codec=, is one push."""
+    from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
+
+    from viewer_py.cli import input_file
+    from viewer_py.format.renditions import rendition_files
+
+    u = urlsplit(args.url)
+    query = parse_qsl(u.query)
+    if any(k == "codec" for k, _ in query):
+        return await push(args)
+    files = rendition_files(input_file(args.recording))
+    if len(files) == 1:
+        return await push(args)
+    runs = []
+    for codec, path in files.items():
+        url = urlunsplit((u.scheme, u.netloc, u.path, urlencode(query + [("codec", codec)]), ""))
+        runs.append(push(argparse.Namespace(**{**vars(args), "recording": path, "url": url})))
+    return max(await asyncio.gather(*runs))
 
 
 async def push(args) -> int:
