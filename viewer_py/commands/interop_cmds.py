@@ -2,7 +2,7 @@
 scenes and 4D sequences in, recording frames out (viewer_py/interop.py, docs/VIEWER.md)."""
 from __future__ import annotations
 
-import sys
+from ..cli import input_file, output_path
 
 UP_CHOICES = ["x", "y", "z", "-x", "-y", "-z"]
 
@@ -78,14 +78,11 @@ def register(sub) -> None:
 def cmd_import(args) -> int:
     from ..interop import ALL_FORMATS, import_scenes
 
-    try:
-        s = import_scenes(args.inputs, args.output, formats=args.formats or ALL_FORMATS, views=args.views,
-                          size=args.size, frames=args.frames, fps=args.fps, up=args.up, codec=args.codec,
-                          qp=args.qp, gop=args.gop, layout=args.layout, progress=not args.no_progress,
-                          source=args.source)
-    except FileExistsError as e:
-        print(f"tele360 {args.command}: error: {e}", file=sys.stderr)
-        return 1
+    output_path(args.output, can_force=False)
+    s = import_scenes(args.inputs, args.output, formats=args.formats or ALL_FORMATS, views=args.views,
+                      size=args.size, frames=args.frames, fps=args.fps, up=args.up, codec=args.codec,
+                      qp=args.qp, gop=args.gop, layout=args.layout, progress=not args.no_progress,
+                      source=args.source)
     what = f"{s['files']} files as {s['frames']} frames" if s["files"] > 1 else f"{s['frames']} frame(s)"
     print(f"{args.output}: {s['gaussians']} Gaussians{' (largest frame)' if s['files'] > 1 else ''} in "
           f"{s['views']} tiles of {s['tile']}x{s['tile']}, {what}, {s['layout']} layout, "
@@ -98,6 +95,8 @@ def cmd_import(args) -> int:
 def cmd_export_ply(args) -> int:
     from ..interop import export_ply
 
+    input_file(args.recording)
+    output_path(args.output, force=True)
     n = export_ply(args.recording, args.output, args.frame, normals=args.normals)
     print(f"{args.output}: {n} Gaussians")
     return 0
@@ -106,6 +105,8 @@ def cmd_export_ply(args) -> int:
 def cmd_export_glb(args) -> int:
     from ..interop import export_glb
 
+    input_file(args.recording)
+    output_path(args.output, force=True)
     r = export_glb(args.recording, args.output, args.frame, up=args.up)
     print(f"{args.output}: {r['gaussians']} Gaussians of frame {r['frame']}, up {r['up']} -> glTF +y")
     return 0

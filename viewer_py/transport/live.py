@@ -38,7 +38,7 @@ from .ws_client import ClientStats, _ThreadedIterator, ws_records
 log = logging.getLogger(__name__)
 
 # WebSocket close codes from the server that retrying cannot fix (server/routers/ws.py).
-PERMANENT_WS_CODES = {1008, 4400, 4404, 4415}
+PERMANENT_WS_CODES = {1008, 4400, 4404, 4406, 4415}
 
 
 class LiveError(ConnectionError):
@@ -83,6 +83,15 @@ def _permanent(e: BaseException) -> bool:
     resp = getattr(e, "response", None)  # websockets.InvalidStatus (handshake refused)
     code = getattr(resp, "status_code", None)
     return isinstance(code, int) and 400 <= code < 500 and code != 429
+
+
+def _refusal(e: BaseException) -> str:
+    """The server's reason for a refusal, as a person reads it."""
+    rcvd = getattr(e, "rcvd", None)
+    if rcvd is not None and getattr(rcvd, "code", None) is not None:
+        return f"the server refused: {rcvd.reason or 'connection closed'} (close code {rcvd.code})"
+    code = getattr(getattr(e, "response", None), "status_code", None)  # a refused WebSocket handshake
+    return f"the server refused the connection: HTTP {code}" if code else str(e)
 
 
 class FrameDecoder:
@@ -164,7 +173,7 @@ class LiveStream:
                 err = e
                 self.stats.errors.append(f"{type(e).__name__}: {e}")
                 if _permanent(e):
-                    raise LiveError(f"{self.target.url}: {e}") from e
+                    raise LiveError(f"{self.target.url}: {_refusal(e)}") from e
             if delivered > 1:
                 failures = 0  # it worked for a while: start the backoff over
             failures += 1
@@ -172,7 +181,8 @@ class LiveStream:
                 raise LiveError(f"{self.target.url}: gave up after {self.retries} reconnects"
                                 + (f" (last error: {err})" if err else " (the server kept closing the stream)"))
             delay = min(self.max_backoff, 0.5 * 2 ** (failures - 1)) * (0.75 + 0.5 * random.random())
-            log.info("live: connection %s; reconnecting in %.1f s", f"failed ({err})" if err else "ended", delay)
+            # DEBUG: a command line's one line is its final error, which names the last failure.
+            log.debug("live: connection %s; reconnecting in %.1f s", f"failed ({err})" if err else "ended", delay)
             await asyncio.sleep(delay)
 
     def __iter__(self) -> Iterator[DecodedFrame]:
@@ -190,8 +200,11 @@ class LiveStream:
                 raise StopIteration
             left = None if deadline is None else deadline - time.monotonic()
             if left is not None and left <= 0:
-                raise TimeoutError(f"{self.target.url}: no frame within {timeout} s")
-            data = self._it.get(left)  # StopIteration at the end, LiveError when retries ran out
+                raise self._timeout(timeout)
+            try:
+                data = self._it.get(left)  # StopIteration at the end, LiveError when retries ran out
+            except TimeoutError:
+                raise self._timeout(timeout) from None
             try:
                 frames = self.dec.push(data)
             except RecordError as e:
@@ -201,6 +214,11 @@ class LiveStream:
             self._pending.extend(frames)
         self._count += 1
         return self._pending.popleft()
+
+    def _timeout(self, timeout: float) -> TimeoutError:
+        last = self.stats.errors[-1] if self.stats.errors else None
+        return TimeoutError(f"{self.target.url}: no frame within {timeout:g} s"
+                            + (f" (last error: {last})" if last else ""))
 
     def close(self) -> None:
         self._it.close()

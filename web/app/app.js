@@ -3,6 +3,7 @@
 // the controls (controls.js) together, and holds the actions behind window.tele360 (api.js).
 // Code map: docs/BROWSER.md.
 
+import { chooseRendition } from "../decode/renditions.js";
 import { downloadDataUrl } from "./ui.js";
 import { CameraControl, unproject } from "./camera_control.js";
 import { cameraFromJSON } from "../camera.js";
@@ -106,6 +107,7 @@ export class ViewerApp {
 
   // ---- start-up ------------------------------------------------------------------------
   async start() {
+    await chooseRendition(this.config, this.state); // sets config.ws (or server-decoded mode)
     this.ui.setMode(this.state.mode, this.state.modeReason);
     this.ui.setStatus("checking WebGPU…");
     if (!(await this.gpu.open())) return false;
