@@ -323,7 +323,7 @@ def test_bad_nats_credentials_or_unreachable_nats_fail_fast(nats_cluster, tmp_pa
     assert code == 2 and "cannot reach NATS" in err, err
     assert secs < 15
     code, err, _ = serve("--edge")
-    assert code == 1 and "--edge needs --nats" in err, err
+    assert code == 2 and "--edge needs --nats" in err, err  # a bad setting: EXIT_USAGE (viewer_py/cli.py)
 
 
 def test_cluster_settings_are_checked(tmp_path):
