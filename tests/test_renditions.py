@@ -218,3 +218,34 @@ def test_push_sends_every_rendition(recs, tmp_path):
         assert all(x.frames_in == FRAMES for x in stream.renditions)
     finally:
         srv.stop()
+
+
+def test_damaged_record_in_one_rendition_is_skipped_there_only(recs, tmp_path):
+    """Every rendition's records are verified before re-stamping: a damaged VP9 record is
+    skipped (and listed, with its codec) in the VP9 rendition; the HEVC primary plays on."""
+    import shutil
+
+    from server.sources import RecordingPlayer
+    from tests.test_security import damage
+
+    for f in ("q28.t360", "q28.vp9.t360"):
+        shutil.copy(recs / f, tmp_path / f)
+    path = tmp_path / "q28.t360"
+    bad = damage(rendition_path(path, "vp9"), 2, "payload")
+    player = RecordingPlayer("clip", path, loop=False)
+    try:
+        hevc, vp9 = player.stream, player.stream.alternates["vp9"]
+        got = {"hevc": [], "vp9": []}
+        hevc.listeners.append(lambda item: item.kind == "frame" and got["hevc"].append(item.frame_index))
+        vp9.listeners.append(lambda item: item.kind == "frame" and got["vp9"].append(item.frame_index))
+        for entry in player._load(range(len(player.reader))):
+            player._publish(entry)
+        n = len(player.reader)
+        assert got["hevc"] == list(range(n))  # the primary is untouched
+        assert bad not in got["vp9"] and len(got["vp9"]) == n - 1
+        st = player.state()
+        assert st["damaged_records"] == 1 and st["damaged"][0]["codec"] == "vp9"
+        assert st["damaged"][0]["position"] == 2 and "Record" in st["damaged"][0]["error"]
+        assert st["frame_index"] == got["hevc"][-1]
+    finally:
+        player._close(player.readers)
