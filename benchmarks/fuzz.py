@@ -278,9 +278,9 @@ def play_file(path: Path) -> tuple[str, int]:
         return "refused", 0
     try:
         entries = player._load(range(len(player.reader)))
-        return "played", sum(1 for _, data, _ in entries if data is None)
+        return "played", sum(1 for _, recs in entries for data, _ in recs if data is None)
     finally:
-        player.reader.close()
+        player._close(player.readers)
 
 
 def fuzz_recordings(n_files: int, seed: int, work: Path) -> dict:

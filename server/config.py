@@ -3,7 +3,7 @@
 Environment variables (a CLI flag wins over its variable):
 
     TELE360_INGEST_TOKEN   bearer token producers must present on /ingest/{stream}
-    TELE360_DATA_DIR       cache + recordings folder (default ./cache)
+    TELE360_DATA_DIR       cache + recordings folder (default: see default_data_dir)
     TELE360_HOST, TELE360_PORT
     TELE360_ALLOWED_ORIGINS  comma-separated extra origins allowed to open WebSockets
                              ("*" allows every origin)
@@ -41,6 +41,15 @@ DEFAULT_MAX_CONNECTIONS = 512  # HTTP + WebSocket connections at once (uvicorn l
 NAME_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
 
 
+def default_data_dir(env: dict | None = None) -> Path:
+    """The per-user folder for the encoded demo cache and recordings: $XDG_CACHE_HOME/tele360,
+    else ~/.cache/tele360 -- one per machine and user, whatever folder the server runs in."""
+    env = os.environ if env is None else env
+    base = env.get("XDG_CACHE_HOME") or ""
+    root = Path(base) if os.path.isabs(base) else Path.home() / ".cache"  # XDG: relative values are ignored
+    return root / "tele360"
+
+
 def valid_name(name: str) -> bool:
     return isinstance(name, str) and NAME_RE.fullmatch(name) is not None
 
@@ -62,7 +71,7 @@ def is_loopback(host: str) -> bool:
 class ServerConfig:
     host: str = DEFAULT_HOST
     port: int = DEFAULT_PORT
-    data_dir: Path = Path("./cache")
+    data_dir: Path = field(default_factory=default_data_dir)
     ingest_token: str | None = None
     insecure_local_ingest: bool = False  # ingest without a token; loopback only
     ingest: bool | None = None  # None: enabled when a token is set (or insecure_local_ingest)
@@ -92,7 +101,7 @@ class ServerConfig:
     demo: bool = True
     demo_profile: str = "default"
     demo_frames: int = 90
-    demo_codec: str = "hevc"
+    demo_codec: str = "hevc,vp9"  # renditions, primary first (docs/FORMAT.md 6.1)
     demo_qp: int = 28
     demo_gop: int = 30
     recordings: list[Path] = field(default_factory=list)  # files served as streams
@@ -129,6 +138,13 @@ class ServerConfig:
     def playback_token(self) -> str | None:
         """The bearer token of shared playback control (None: nobody may control it)."""
         return self.control_token or self.ingest_token
+
+    @property
+    def demo_codecs(self) -> list[str]:
+        """The demo's renditions, primary first ("hevc,vp9" -> ["hevc", "vp9"])."""
+        from viewer_py.format.renditions import parse_codecs
+
+        return parse_codecs(self.demo_codec, allowed=("hevc", "vp9"))
 
     @property
     def recordings_dir(self) -> Path:
@@ -169,8 +185,17 @@ class ServerConfig:
                 raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
         if self.demo_frames < 1:
             raise ConfigError("demo frames must be >= 1")
-        if self.demo_codec not in ("hevc", "vp9"):
-            raise ConfigError(f"demo codec must be hevc or vp9, got {self.demo_codec!r}")
+        try:
+            self.demo_codecs
+        except ValueError as e:
+            raise ConfigError(f"demo codec: {e}") from None
+        if self.demo:
+            from viewer_py.synth.profiles import get_profile
+
+            try:
+                get_profile(self.demo_profile)
+            except ValueError as e:  # fail at start, not later in the demo's encode thread
+                raise ConfigError(f"demo profile: {e}") from None
         if not 0 <= self.demo_qp <= 51:
             raise ConfigError(f"demo QP must be in 0..51, got {self.demo_qp}")
         if self.log_format not in ("kv", "json"):
@@ -215,8 +240,7 @@ class ServerConfig:
         kw: dict = {}
         if env.get("TELE360_INGEST_TOKEN"):
             kw["ingest_token"] = env["TELE360_INGEST_TOKEN"]
-        if env.get("TELE360_DATA_DIR"):
-            kw["data_dir"] = Path(env["TELE360_DATA_DIR"])
+        kw["data_dir"] = Path(env["TELE360_DATA_DIR"]) if env.get("TELE360_DATA_DIR") else default_data_dir(env)
         if env.get("TELE360_HOST"):
             kw["host"] = env["TELE360_HOST"]
         if env.get("TELE360_PORT"):

@@ -8,7 +8,8 @@ docs/SERVER.md "Playback" says which is which.
   ingest token; without either nobody can) and is rate-limited per stream.
 - **Per-viewer playback** (video on demand): a viewer connecting with ``?session=ID``
   (``/ws/{id}?session=ID``, ``/offer?session=ID``) watches its own cursor, a player of the same
-  file (sharing its reader) feeding a private stream; ``/api/streams/{id}/sessions/ID/control``
+  file (sharing its readers, one per rendition) feeding a private stream and its alternates
+  (``?codec=`` picks one, as without a session); ``/api/streams/{id}/sessions/ID/control``
   controls only that cursor. The viewer page gets a fresh ID at every load (pages.py), so the
   browser's controls drive its own cursor. The ID (128 random bits) is the credential: it
   is never listed. A session lives while it has viewers, and ``SESSION_LINGER_S`` after the
@@ -62,7 +63,7 @@ class PlaybackSession:
         return self.player.stream
 
     def viewers(self) -> int:
-        return len(self.stream.viewers) + self.decoded_viewers
+        return sum(len(r.viewers) for r in self.stream.renditions) + self.decoded_viewers
 
 
 class SessionRegistry:
@@ -95,7 +96,7 @@ class SessionRegistry:
             raise SessionError(f"stream {self.owner.stream.id} has {self.max_sessions} playback sessions: try again later")
         o = self.owner
         player = RecordingPlayer(o.stream.id, o.path, source=o.stream.source, loop=o.loop,
-                                 queue_frames=o.stream.queue_frames, reader=o.reader)
+                                 queue_frames=o.stream.queue_frames, readers=o.readers)
         player.stream.private = True  # not in the hub: its decoder (if any) watches this flag
         player.stream.decoder_key = f"{o.stream.id}/session/{sid[:8]}"
         player.start()

@@ -8,7 +8,9 @@ Sources publish frame records into a hub ``Stream`` at the stream's frame rate:
 - :class:`RecordingSource` -- any recording file served as a stream (looping or once),
   with playback controls (play / pause / step / seek).
 
-Both play through :class:`RecordingPlayer`. Conventions (docs/SERVER.md):
+Both play through :class:`RecordingPlayer`, which also plays a recording's renditions
+(docs/FORMAT.md 6.1: the same frames in other codecs, files beside it) into alternate
+streams, position by position with the same timestamps. Conventions (docs/SERVER.md):
 
 - **Frame indices are the recording's own.** At a loop the player calls
   ``stream.restart_sequence()`` and starts again at the first record (a keyframe), so the
@@ -43,6 +45,7 @@ from viewer_py.format.recording import RecordingError, RecordingReader, Recordin
 from viewer_py.format.records import (
     ENVELOPE_SIZE, FLAG_KEYFRAME, FORMAT_VERSION, RecordError, StreamHeader, retimestamp, verify_frame,
 )
+from viewer_py.format.renditions import check_aligned, rendition_files, rendition_path
 
 from .background import spawn
 from .config import ServerConfig, valid_name
@@ -79,29 +82,48 @@ MAX_TASK_RESTARTS = 10  # a player task that fails this often stays failed
 
 
 class RecordingPlayer:
-    """Plays a recording file into a hub Stream at the header's frame rate.
+    """Plays a recording file and its renditions into hub Streams at the header's frame rate.
 
     File reads and record checks run in worker threads (``asyncio.to_thread``), never on the
-    event loop. Every stored record is verified (envelope, CRC, payload) before it is
-    re-stamped: a damaged record is skipped (viewers resume at the next keyframe), counted
-    and listed in :meth:`state`, and logged (rate-limited). ``reader`` may be shared with
-    other players of the same file (per-viewer cursors, server/playback.py): reads are
-    positional, and only the player that opened it closes it."""
+    event loop. Every stored record of every rendition is verified (envelope, CRC, payload)
+    before it is re-stamped: a damaged record is skipped (that rendition's viewers resume at
+    the next keyframe), counted and listed in :meth:`state`, and logged (rate-limited).
+    ``readers`` (codec -> reader, primary first) may be shared with other players of the same
+    file (per-viewer cursors, server/playback.py): reads are positional, and only the player
+    that opened them closes them."""
 
     def __init__(self, stream_id: str, path: str | os.PathLike, *, source: str = "recording",
                  loop: bool = True, queue_frames: int = 90, start_paused: bool = False,
-                 max_payload: int | None = None, reader: RecordingReader | None = None):
+                 max_payload: int | None = None, readers: dict[str, RecordingReader] | None = None):
         kw = {"max_payload": max_payload} if max_payload else {}
-        self.owns_reader = reader is None
-        self.reader = reader if reader is not None else RecordingReader(path, **kw)
+        self.owns_reader = readers is None
+        if readers is None:
+            readers = {}
+            try:
+                for c, f in rendition_files(path).items():
+                    readers[c] = RecordingReader(f, **kw)
+                if len(readers) > 1:
+                    check_aligned(readers)
+            except RecordingError:
+                self._close(readers)
+                raise
+        self.readers = readers
+        self.reader = next(iter(readers.values()))  # the primary: positions, keyframes, state
         if len(self.reader) == 0:
             if self.owns_reader:
-                self.reader.close()
+                self._close(readers)
             raise RecordingError(f"{path}: the recording holds no frame records")
         self.path = Path(path)
         self.header = self.reader.header
         self.stream = Stream(stream_id, self.header, source, queue_frames)
         self.stream.controls = self
+        # (stream, reader, file) per rendition, primary first; alternates share the primary's controls
+        self.outputs = [(self.stream, self.reader, self.path)]
+        for c, r in list(readers.items())[1:]:
+            alt = Stream(stream_id, r.header, source, queue_frames)
+            alt.controls = self
+            self.stream.alternates[c] = alt
+            self.outputs.append((alt, r, rendition_path(path, c)))
         self.loop = loop
         self.playing = not start_paused
         self.ended = False
@@ -128,7 +150,7 @@ class RecordingPlayer:
             if action == "play":
                 if self.ended or self.pos >= len(self.reader):
                     self.pos, self.ended = 0, False
-                    self.stream.restart_sequence()
+                    self._restart()
                 self.playing = True
             elif action == "pause":
                 self.playing = False
@@ -153,7 +175,7 @@ class RecordingPlayer:
         key = self.reader.keyframe_at_or_before(target)
         if target - key + 1 > self.stream.queue_frames:
             target = key
-        self.stream.restart_sequence()
+        self._restart()
         for entry in await asyncio.to_thread(self._load, range(key, target + 1)):
             self._publish(entry)
         self.pos = target + 1
@@ -180,51 +202,70 @@ class RecordingPlayer:
         return d
 
     # ---- playing ----------------------------------------------------------------------
-    def _load(self, positions) -> list[tuple[int, bytes | None, FrameMeta | Exception]]:
-        """Worker thread: read, verify and re-stamp the records at ``positions``."""
+    def _load(self, positions) -> list[tuple[int, list[tuple[bytes | None, FrameMeta | Exception]]]]:
+        """Worker thread: read, verify and re-stamp the records at ``positions``, in every
+        rendition (one timestamp for all renditions of a frame): (position, [(data, meta) or
+        (None, error) per output])."""
         out = []
         now = time.time()
         for p in positions:
-            try:
-                raw = self.reader.raw_at(p)
-                rec = verify_frame(raw, self.reader.max_payload)
-                data = retimestamp(raw, now, verify=False)  # (verify_frame checked the CRC)
-                out.append((p, data, FrameMeta(rec.frame_index, rec.keyframe, now, rec.n_views)))
-            except (RecordError, OSError) as e:
-                out.append((p, None, e))
+            recs = []
+            for _, reader, _ in self.outputs:
+                try:
+                    raw = reader.raw_at(p)
+                    rec = verify_frame(raw, reader.max_payload)
+                    data = retimestamp(raw, now, verify=False)  # (verify_frame checked the CRC)
+                    recs.append((data, FrameMeta(rec.frame_index, rec.keyframe, now, rec.n_views)))
+                except (RecordError, OSError) as e:
+                    recs.append((None, e))
+            out.append((p, recs))
         return out
 
-    def _publish(self, entry) -> Item | None:
-        position, data, meta = entry
-        if data is not None:
-            try:
-                try:
-                    item = self.stream.publish(data, meta)
-                except OutOfOrderRecord:
-                    # A recording whose frame numbers start over (e.g. joined files): resync viewers.
-                    self.stream.restart_sequence()
-                    item = self.stream.publish(data, meta)
-            except ValueError as e:  # a view count other than the header's
-                meta = e
-            else:
-                self.shown = position
-                self.published += 1
-                if self.first_publish_at is None:
-                    self.first_publish_at = time.monotonic()
-                return item
-        self._damaged(position, meta)
-        return None
+    def _restart(self) -> None:
+        for stream, _, _ in self.outputs:
+            stream.restart_sequence()
 
-    def _damaged(self, position: int, err: Exception) -> None:
-        """Skip a damaged record: count and list it, log it, and resume viewers at the next
-        keyframe (a P-frame after a missing one would decode to garbage)."""
+    def _publish(self, entry) -> Item | None:
+        """Publish one loaded position in every rendition; the primary's item (None when
+        the primary's record was damaged)."""
+        position, recs = entry
+        first = None
+        for (stream, reader, path), (data, meta) in zip(self.outputs, recs):
+            if data is not None:
+                try:
+                    try:
+                        item = stream.publish(data, meta)
+                    except OutOfOrderRecord:
+                        # A recording whose frame numbers start over (e.g. joined files): resync viewers.
+                        stream.restart_sequence()
+                        item = stream.publish(data, meta)
+                except ValueError as e:  # a view count other than the header's
+                    meta = e
+                else:
+                    if stream is self.stream:
+                        first = item
+                        self.shown = position
+                        self.published += 1
+                        if self.first_publish_at is None:
+                            self.first_publish_at = time.monotonic()
+                    continue
+            self._damaged(position, meta, stream, reader, path)
+        return first
+
+    def _damaged(self, position: int, err: Exception, stream: Stream, reader: RecordingReader, path: Path) -> None:
+        """Skip a damaged record of one rendition: count and list it, log it, and resume that
+        rendition's viewers at the next keyframe (a P-frame after a missing one would decode
+        to garbage)."""
         self.damaged_count += 1
-        offset = int(self.reader.index[position]["offset"])
-        self.damaged.append({"position": position, "offset": offset, "error": f"{type(err).__name__}: {err}"})
+        offset = int(reader.index[position]["offset"])
+        d = {"position": position, "offset": offset, "error": f"{type(err).__name__}: {err}"}
+        if stream is not self.stream:
+            d["codec"] = stream.header.codec
+        self.damaged.append(d)
         del self.damaged[:-MAX_DAMAGED_LISTED]
-        self.stream.restart_sequence()
-        self._log(logging.WARNING, f"damaged:{self.path}", "recording: damaged record skipped", {
-            "stream": self.stream.id, "file": self.path.name, "position": position, "offset": offset,
+        stream.restart_sequence()
+        self._log(logging.WARNING, f"damaged:{path}", "recording: damaged record skipped", {
+            "stream": self.stream.id, "file": path.name, "position": position, "offset": offset,
             "kind": type(err).__name__, "error": str(err), "damaged_records": self.damaged_count})
 
     async def _advance(self) -> bool:
@@ -236,7 +277,7 @@ class RecordingPlayer:
                 return False
             self.pos = 0
             self.loops += 1
-            self.stream.restart_sequence()
+            self._restart()
         position = self.pos
         self.pos += 1  # past it even if it turns out damaged
         (entry,) = await asyncio.to_thread(self._load, (position,))
@@ -290,7 +331,12 @@ class RecordingPlayer:
             except (asyncio.CancelledError, Exception):  # noqa: BLE001
                 pass
         if self.owns_reader:
-            self.reader.close()
+            self._close(self.readers)
+
+    @staticmethod
+    def _close(readers: dict[str, RecordingReader]) -> None:
+        for r in readers.values():
+            r.close()
 
 
 class Source:
@@ -379,11 +425,11 @@ def demo_cache_key(config: ServerConfig) -> tuple[str, dict]:
     key = {
         "format_version": FORMAT_VERSION, "profile": config.demo_profile,
         "views": prof.views, "width": prof.width, "height": prof.height, "fps": prof.fps,
-        "frames": config.demo_frames, "codec": config.demo_codec, "qp": config.demo_qp, "gop": config.demo_gop,
+        "frames": config.demo_frames, "codec": "+".join(config.demo_codecs), "qp": config.demo_qp, "gop": config.demo_gop,
         "performer": perf_src,
     }
     digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:12]
-    name = f"demo-{config.demo_profile}-{config.demo_frames}f-{config.demo_codec}-qp{config.demo_qp}-v{FORMAT_VERSION}-{digest}"
+    name = f"demo-{config.demo_profile}-{config.demo_frames}f-{'+'.join(config.demo_codecs)}-qp{config.demo_qp}-v{FORMAT_VERSION}-{digest}"
     return name, key
 
 
@@ -391,38 +437,50 @@ class EncodeCancelled(Exception):
     """The server stopped while the demo was being encoded."""
 
 
-def ensure_demo_recording(config: ServerConfig, on_progress=None, cancel: threading.Event | None = None
-                          ) -> tuple[Path, dict]:
-    """The cached demo recording, encoding it first if needed. Runs in a worker thread;
-    setting ``cancel`` stops an encode between frames (raising EncodeCancelled).
+def ensure_demo_recording(config: ServerConfig, on_progress=None, cancel: threading.Event | None = None,
+                          on_headers=None) -> tuple[Path, dict]:
+    """The cached demo recording (its primary file; the other renditions lie beside it),
+    encoding it first if needed. Runs in a worker thread; setting ``cancel`` stops an
+    encode between frames (raising EncodeCancelled).
 
-    The encode goes to a temporary name and is renamed into place only when complete
-    (index first, then the file), so a killed encode never leaves a broken cache entry."""
-    from viewer_py.codec.encoder import StreamEncoder
+    The encode goes to temporary names and is renamed into place only when complete
+    (renditions and indexes first, the primary file last), so a killed encode never leaves
+    a broken cache entry."""
+    from viewer_py.codec.renditions import RenditionEncoder
     from viewer_py.synth.performer import SyntheticPerformer
 
+    if cancel is not None and cancel.is_set():  # the server stopped before the encode began
+        raise EncodeCancelled("demo encode cancelled before it started")
     name, key = demo_cache_key(config)
     cache = config.cache_dir
     final = cache / f"{name}.t360"
-    if final.is_file():
+    codecs = config.demo_codecs
+    finals = [final] + [rendition_path(final, c) for c in codecs[1:]]
+    if all(f.is_file() for f in finals):
         try:
-            with RecordingReader(final) as r:
-                if len(r) == config.demo_frames and r.report.clean:
-                    log.info("demo cache hit", extra={"kv": {"file": str(final), "frames": len(r)}})
-                    return final, {"cache": "hit", "file": final.name}
+            readers = [RecordingReader(f) for f in finals]
+            try:
+                ok = all(len(r) == config.demo_frames and r.report.clean for r in readers)
+            finally:
+                for r in readers:
+                    r.close()
+            if ok:
+                log.info("demo cache hit", extra={"kv": {"file": str(final), "frames": config.demo_frames,
+                                                         "renditions": ",".join(codecs)}})
+                return final, {"cache": "hit", "file": final.name, "renditions": codecs}
             log.warning("demo cache entry incomplete: re-encoding", extra={"kv": {"file": str(final)}})
         except RecordingError as e:
             log.warning("demo cache entry unreadable: re-encoding", extra={"kv": {"file": str(final), "error": str(e)}})
     cache.mkdir(parents=True, exist_ok=True)
-    tmp = cache / f".{name}.{os.getpid()}.tmp.t360"
-    for p in (tmp, index_path(tmp)):
+    tmps = [cache / f".{f.name[:-len('.t360')]}.{os.getpid()}.tmp.t360" for f in finals]
+    for p in tmps + [index_path(t) for t in tmps]:
         p.unlink(missing_ok=True)
     performer = SyntheticPerformer(config.demo_profile)
     prof = performer.profile
     n = config.demo_frames
     log.info("demo encode start", extra={"kv": {
         "profile": config.demo_profile, "views": prof.views, "tile": f"{prof.width}x{prof.height}", "frames": n,
-        "codec": config.demo_codec, "qp": config.demo_qp, "cache": str(final)}})
+        "codec": ",".join(codecs), "qp": config.demo_qp, "cache": str(final)}})
     bar = None
     if config.progress:
         try:
@@ -431,16 +489,19 @@ def ensure_demo_recording(config: ServerConfig, on_progress=None, cancel: thread
         except ImportError:
             bar = None
     t0 = time.perf_counter()
-    enc = StreamEncoder(prof.views, prof.width, prof.height, prof.fps, codec=config.demo_codec, qp=config.demo_qp,
-                        gop=config.demo_gop, profile=config.demo_profile)
-    writer = RecordingWriter(tmp, enc.header, fsync_keyframes=False)
+    enc = RenditionEncoder(prof.views, prof.width, prof.height, prof.fps, codecs=codecs, qp=config.demo_qp,
+                           gop=config.demo_gop, profile=config.demo_profile)
+    if on_headers:
+        on_headers(list(enc.headers.values()))  # viewers can pick a rendition while this runs
+    writers = [RecordingWriter(t, enc.headers[c], fsync_keyframes=False) for t, c in zip(tmps, codecs)]
     last_logged = -1
     try:
         for i in range(n):
             if cancel is not None and cancel.is_set():
                 raise EncodeCancelled(f"demo encode cancelled after {i} of {n} frames")
-            for rec in enc.encode(performer.frame(i)):
-                writer.append(rec)
+            for w, recs in zip(writers, enc.encode(performer.frame(i)).values()):
+                for rec in recs:
+                    w.append(rec)
             if bar is not None:
                 bar.update(1)
             pct = (i + 1) * 100 // n
@@ -451,24 +512,30 @@ def ensure_demo_recording(config: ServerConfig, on_progress=None, cancel: thread
                 log.info("demo encode progress", extra={"kv": {
                     "frames_done": i + 1, "frames": n, "percent": pct,
                     "elapsed_s": round(time.perf_counter() - t0, 1)}})
-        for rec in enc.flush():
-            writer.append(rec)
-        writer.close()
+        for w, recs in zip(writers, enc.flush().values()):
+            for rec in recs:
+                w.append(rec)
+        for w in writers:
+            w.close()
     except BaseException:
-        writer.close()
-        for p in (tmp, index_path(tmp)):
+        for w in writers:
+            w.close()
+        for p in tmps + [index_path(t) for t in tmps]:
             p.unlink(missing_ok=True)
         raise
     finally:
         if bar is not None:
             bar.close()
-    # Index first, then the data: a crash between the two leaves no final .t360 (a miss).
-    os.replace(index_path(tmp), index_path(final))
-    os.replace(tmp, final)
+    # Indexes first, then the data, the primary last: a crash on the way leaves no final
+    # primary .t360, or one whose renditions are all in place.
+    for t, f in reversed(list(zip(tmps, finals))):
+        os.replace(index_path(t), index_path(f))
+        os.replace(t, f)
     secs = time.perf_counter() - t0
     log.info("demo encode done", extra={"kv": {"file": str(final), "frames": n, "seconds": round(secs, 2),
-                                               "fps": round(n / secs, 2), "bytes": final.stat().st_size}})
-    return final, {"cache": "miss", "file": final.name, "encode_s": round(secs, 2)}
+                                               "fps": round(n / secs, 2), "renditions": ",".join(codecs),
+                                               "bytes": sum(f.stat().st_size for f in finals)}})
+    return final, {"cache": "miss", "file": final.name, "encode_s": round(secs, 2), "renditions": codecs}
 
 
 class DemoSource(Source):
@@ -478,6 +545,7 @@ class DemoSource(Source):
         super().__init__(stream_id)
         self.config = config
         self._cancel = threading.Event()
+        self.planned_headers: list[StreamHeader] = []  # the renditions' headers, once the encode starts
 
     async def stop(self) -> None:
         self._cancel.set()  # an encode still running stops at the next frame
@@ -486,10 +554,14 @@ class DemoSource(Source):
     def _progress(self, frac: float) -> None:
         self.progress = frac
 
+    def _planned(self, headers: list[StreamHeader]) -> None:
+        self.planned_headers = headers
+
     async def start(self, hub: Hub) -> None:
         self.state = "preparing"
         try:
-            path, info = await asyncio.to_thread(ensure_demo_recording, self.config, self._progress, self._cancel)
+            path, info = await asyncio.to_thread(ensure_demo_recording, self.config, self._progress, self._cancel,
+                                                 self._planned)
             self.progress = 1.0
             self.info.update(info)
             player = await asyncio.to_thread(RecordingPlayer, self.id, path, source="demo", loop=True,

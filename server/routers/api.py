@@ -50,6 +50,13 @@ def _check_name(name: str, what: str = "stream") -> None:
         raise HTTPException(400, f"invalid {what} name {name!r}: must match {NAME_RE.pattern}")
 
 
+def rendition_info(h, stream_id: str) -> dict:
+    """What a viewer needs to pick a rendition it can decode (docs/SERVER.md "Renditions")."""
+    return {"codec": h.codec, "codec_strings": h.codec_strings, "msb_pix_fmt": h.msb_pix_fmt,
+            "lsb_pix_fmt": h.lsb_pix_fmt, "views": h.views, "tile_width": h.tile_width,
+            "tile_height": h.tile_height, "ws_url": f"/ws/{stream_id}?codec={h.codec}"}
+
+
 def describe_stream(app, stream) -> dict:
     h = stream.header
     d = {
@@ -60,6 +67,7 @@ def describe_stream(app, stream) -> dict:
         "view_url": f"/view/{stream.id}", "ws_url": f"/ws/{stream.id}",
         # measured ingest rate (both video streams and metadata) and the encoder's target, if any
         "bitrate_bps": round(stream.ingest_rates()[1]), "target_bitrate_bps": (h.extra or {}).get("bitrate"),
+        "renditions": [rendition_info(r.header, stream.id) for r in stream.renditions],
     }
     if stream.controls is not None:
         st = stream.controls.state()
@@ -94,7 +102,8 @@ async def list_streams(request: Request):
     for sid, src in app.state.sources.items():
         if app.state.hub.get(sid) is None:
             out.append({"id": sid, "source": src.kind, "state": src.state, "startup": src.describe(),
-                        "view_url": f"/view/{sid}", "ws_url": f"/ws/{sid}"})
+                        "view_url": f"/view/{sid}", "ws_url": f"/ws/{sid}",
+                        "renditions": [rendition_info(h, sid) for h in getattr(src, "planned_headers", [])]})
     return out
 
 
@@ -114,17 +123,34 @@ async def get_stream(request: Request, stream_id: str):
     return describe_stream(request.app, _stream_or_404(request, stream_id))
 
 
+def _session_stats(ps, decoders) -> dict:
+    """One per-viewer playback cursor: its viewers per rendition, its decoder, its state."""
+    src = ps.stream
+    d = {"viewers": [v.stats() for v in src.viewers], "decoded_viewers": ps.decoded_viewers,
+         "playback": ps.player.state()}
+    if src.alternates:
+        d["renditions"] = {c: {"viewers": [v.stats() for v in alt.viewers]} for c, alt in src.alternates.items()}
+    if decoders is not None and src.decoder_key in decoders.decoders:
+        d["server_decoder"] = decoders.decoders[src.decoder_key].stats()
+    return d
+
+
 @router.get("/api/streams/{stream_id}/stats", tags=["streams"])
 async def stream_stats(request: Request, stream_id: str):
     """The hub's statistics: ingest rate, bitrate, per-viewer queue depth / drops / sent,
     server-added latency (ingest to WebSocket send returned) p50/p99 in ms."""
     s = _stream_or_404(request, stream_id)
     st = s.stats()
+    if s.alternates:  # the other renditions' own figures (their viewers, bitrate)
+        st["renditions"] = {c: alt.stats() for c, alt in s.alternates.items()}
     reg = getattr(request.app.state.hub, "server_decoders", None)
     if reg is not None and stream_id in reg.decoders:
         st["server_decoder"] = reg.decoders[stream_id].stats()
     if s.controls is not None:
         st["playback"] = s.controls.state()
+    sessions = sessions_of(s)
+    if sessions is not None and sessions.sessions:  # per-viewer cursors, without their ids (credentials)
+        st["sessions"] = [_session_stats(ps, reg) for ps in sessions.sessions.values()]
     src = request.app.state.sources.get(stream_id)
     if src is not None:
         st["startup"] = src.describe()

@@ -4,7 +4,8 @@ The server sends binary messages, one record per message: the stream header reco
 frame records (from the latest keyframe on: a late joiner starts at once), and a new header
 whenever the producer changes it. With ``?decoded=1`` the records are server-decoded records
 (docs/FORMAT.md 5.1) from ``server/server_decode.py``, after a header with
-``extra.delivery = "decoded"``.
+``extra.delivery = "decoded"``. With ``?codec=vp9`` (any codec the stream has a rendition in,
+docs/FORMAT.md 6.1) the records are those of that rendition; without it, the primary's.
 
 The send loop reads the viewer's own bounded hub queue: a slow viewer only fills its own
 queue, which the hub empties on overflow (skipping to the next keyframe); nothing here ever
@@ -22,6 +23,7 @@ Close codes (always after the upgrade, with a reason a person can read):
     1013  too many viewers on this stream, try again later
     4400  invalid stream name (must match [A-Za-z0-9_-]{1,64})
     4404  no such stream
+    4406  the stream has no rendition in the ?codec= asked for (reason lists those it has)
     4415  server-side decoding (?decoded=1) is not available on this server
     4500  the stream's source failed (reason says why)
 """
@@ -45,6 +47,7 @@ CLOSE_POLICY = 1008
 CLOSE_TRY_AGAIN = 1013
 CLOSE_BAD_NAME = 4400
 CLOSE_NO_STREAM = 4404
+CLOSE_NO_RENDITION = 4406
 CLOSE_NO_DECODER = 4415
 CLOSE_SOURCE_FAILED = 4500
 
@@ -67,9 +70,10 @@ async def refuse(ws: WebSocket, code: int, reason: str) -> None:
 
 
 def connected_viewers(hub, stream) -> int:
-    """Viewers of ``stream`` on every transport: its hub viewers, its server-decoded viewers
-    and the viewers of its per-viewer playback cursors (server/playback.py)."""
-    n = len(stream.viewers)
+    """Viewers of ``stream`` on every transport: the hub viewers of all its renditions, its
+    server-decoded viewers and the viewers of its per-viewer playback cursors
+    (server/playback.py)."""
+    n = sum(len(r.viewers) for r in stream.renditions)
     reg = getattr(hub, "server_decoders", None)
     if reg is not None:
         d = reg.decoders.get(stream.id)
@@ -128,6 +132,12 @@ async def view_stream(ws: WebSocket, stream_id: str):
         if src is not None and src.state == "failed":
             return await refuse(ws, CLOSE_SOURCE_FAILED, f"stream {stream_id} failed to start: {src.error}")
         return await refuse(ws, CLOSE_NO_STREAM, f"no stream named {stream_id}")
+    codec = ws.query_params.get("codec") or None
+    if decoded:
+        codec = None  # server decoding reads the primary, whatever was asked
+    if codec is not None and stream.rendition(codec) is None:
+        have = ", ".join(r.header.codec for r in stream.renditions)
+        return await refuse(ws, CLOSE_NO_RENDITION, f"stream {stream_id} has no {codec[:20]} rendition (it has {have})")
     if viewer_count(app, stream) >= cfg.max_viewers_per_stream:
         log.warning("viewer refused: full", extra={"kv": {"stream": stream_id, "max": cfg.max_viewers_per_stream}})
         return await refuse(ws, CLOSE_TRY_AGAIN,
@@ -144,6 +154,11 @@ async def view_stream(ws: WebSocket, stream_id: str):
             except SessionError as e:
                 return await refuse(ws, CLOSE_BAD_NAME if "invalid" in str(e) else CLOSE_TRY_AGAIN, str(e))
     source = psession.stream if psession is not None else stream
+    # a session's cursor plays the same renditions as the shared playback (server/sources.py)
+    rendition = source.rendition(codec)
+    if rendition is None:  # (a session's player failed to open a rendition's file)
+        sessions_of(stream).release(psession)
+        return await refuse(ws, CLOSE_NO_RENDITION, f"stream {stream_id}: this playback session has no {codec[:20]} rendition")
     if decoded:
         try:
             viewer = await sd.subscribe_decoded(app.state, source, maxsize=cfg.queue_frames, transport="ws")
@@ -153,11 +168,11 @@ async def view_stream(ws: WebSocket, stream_id: str):
         if psession is not None:
             psession.decoded_viewers += 1
     else:
-        viewer = source.subscribe(transport="ws", maxsize=cfg.queue_frames)
-        unsubscribe = source.unsubscribe
+        viewer = rendition.subscribe(transport="ws", maxsize=cfg.queue_frames)
+        unsubscribe = rendition.unsubscribe
     client = f"{ws.client.host}:{ws.client.port}" if ws.client else "?"
     log.info("viewer connected", extra={"kv": {"stream": stream_id, "viewer": viewer.id, "client": client,
-                                               "decoded": decoded, "viewers": viewer_count(app, stream)}})
+                                               "decoded": decoded, "codec": rendition.header.codec, "viewers": viewer_count(app, stream)}})
 
     async def drain_incoming():
         try:

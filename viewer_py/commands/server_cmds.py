@@ -22,15 +22,17 @@ def register(sub) -> None:
                                                   "0.0.0.0 serves other machines")
     p.add_argument("--port", type=int, default=None, help=f"port (default {DEFAULT_PORT}, or $TELE360_PORT; 0 picks a free one)")
     p.add_argument("--data-dir", type=Path, default=None,
-                   help="cache (encoded demo) and recordings folder (default ./cache, or $TELE360_DATA_DIR)")
+                   help="cache (encoded demo) and recordings folder (default $TELE360_DATA_DIR, else "
+                        "$XDG_CACHE_HOME/tele360 or ~/.cache/tele360: the demo is encoded once per machine)")
     p.add_argument("--recording", type=Path, action="append", default=[], metavar="FILE",
                    help="serve a .t360 recording as the stream named after the file (repeatable)")
     p.add_argument("--once", action="store_true", help="play --recording files once instead of looping")
     p.add_argument("--no-demo", action="store_true", help="do not serve the built-in synthetic demo stream")
     p.add_argument("--demo-profile", default="default", help="synthetic performer profile of the demo: tiny, default, paper (default: %(default)s)")
     p.add_argument("--demo-frames", type=int, default=90, help="frames in the demo loop (default: %(default)s = 3 s at 30 fps)")
-    p.add_argument("--demo-codec", choices=("hevc", "vp9"), default="hevc",
-                   help="demo codec (default: %(default)s); vp9 decodes in browsers without HEVC (WebCodecs)")
+    p.add_argument("--demo-codec", default="hevc,vp9", metavar="CODEC[,CODEC]",
+                   help="demo codec(s): hevc, vp9, or both as renditions, primary first (default: %(default)s; "
+                        "browsers without HEVC decode the VP9 rendition, docs/FORMAT.md 6.1)")
     p.add_argument("--demo-qp", type=int, default=28, help="demo LSB QP, 0 = lossless (default: %(default)s)")
     p.add_argument("--ingest-token", default=None,
                    help="bearer token producers must send (default $TELE360_INGEST_TOKEN); enables ingest")
@@ -82,7 +84,9 @@ def register(sub) -> None:
     q = sub.add_parser(
         "push", help="replay a recording to a server as a live producer",
         description="Send a .t360 recording to a server's ingest endpoint at the recording's frame rate, as a "
-                    "live producer would. The server's refusals (bad records) are printed; the push goes on.")
+                    "live producer would. The server's refusals (bad records) are printed; the push goes on. "
+                    "A recording with renditions (encode --codec hevc,vp9) is sent whole: every rendition over "
+                    "its own connection (URL?codec=CODEC); a URL that names ?codec= sends only that file.")
     q.add_argument("recording", type=Path, help=".t360 recording to send")
     q.add_argument("url", help="ingest URL, e.g. ws://127.0.0.1:8360/ingest/alice")
     q.add_argument("--token", default=None, help="ingest token (default $TELE360_INGEST_TOKEN)")
@@ -121,6 +125,23 @@ def build_config(args):
     return ServerConfig.from_env(**overrides).validate()
 
 
+def listen_socket(host: str, port: int):
+    """Bind the server's socket BEFORE anything starts (the demo encode runs in the app's
+    start-up): a port in use fails at once with one clear error."""
+    import socket
+
+    family = socket.AF_INET6 if ":" in host.strip("[]") else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn: restart while old ones linger
+    try:
+        sock.bind((host.strip("[]"), port))
+    except OSError as e:
+        sock.close()
+        raise OSError(e.errno, f"cannot listen on {host}:{port}: {e.strerror}") from None
+    sock.set_inheritable(True)
+    return sock
+
+
 def cmd_serve(args) -> int:
     import logging
 
@@ -133,6 +154,7 @@ def cmd_serve(args) -> int:
     for p in cfg.recordings:
         if not Path(p).is_file():
             raise FileNotFoundError(f"--recording {p}: no such file")
+    sock = listen_socket(cfg.host, cfg.port)
     setup_logging(cfg.log_format, logging.DEBUG if getattr(args, "verbose", False) else logging.INFO)
     if cfg.nats:
         from server.cluster.link import ClusterError, probe
@@ -159,6 +181,7 @@ def cmd_serve(args) -> int:
         app.state.base_url = base
         streams = ([] if not cfg.demo else ["demo"]) + [Path(p).stem for p in cfg.recordings]
         print(f"tele360 serve: listening on {base}", flush=True)
+        print(f"tele360 serve: data folder (demo cache, recordings): {cfg.data_dir}", flush=True)
         for sid in streams:
             print(f"tele360 serve: viewer: {base}/view/{sid}", flush=True)
         if cfg.ingest_enabled:
@@ -167,7 +190,7 @@ def cmd_serve(args) -> int:
     async def main():
         t = asyncio.get_running_loop().create_task(announce())
         try:
-            await server.serve()
+            await server.serve(sockets=[sock])
         finally:
             t.cancel()
 
@@ -177,12 +200,34 @@ def cmd_serve(args) -> int:
 
 # ---- push -------------------------------------------------------------------------------
 def cmd_push(args) -> int:
-    return asyncio.run(push(args))
+    return asyncio.run(push_renditions(args))
+
+
+async def push_renditions(args) -> int:
+    """Every rendition of the recording at once, one producer connection each (docs/SERVER.md
+    "Renditions"); a plain recording, or a URL naming ?codec=, is one push."""
+    from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
+
+    from viewer_py.cli import input_file
+    from viewer_py.format.renditions import rendition_files
+
+    u = urlsplit(args.url)
+    query = parse_qsl(u.query)
+    if any(k == "codec" for k, _ in query):
+        return await push(args)
+    files = rendition_files(input_file(args.recording))
+    if len(files) == 1:
+        return await push(args)
+    runs = []
+    for codec, path in files.items():
+        url = urlunsplit((u.scheme, u.netloc, u.path, urlencode(query + [("codec", codec)]), ""))
+        runs.append(push(argparse.Namespace(**{**vars(args), "recording": path, "url": url})))
+    return max(await asyncio.gather(*runs))
 
 
 async def push(args) -> int:
     from viewer_py.format.recording import RecordingReader
-    from viewer_py.transport.producer import Producer, ProducerError, retimestamp
+    from viewer_py.transport.producer import Producer, retimestamp
 
     token = args.token or os.environ.get("TELE360_INGEST_TOKEN")
 
@@ -191,17 +236,15 @@ async def push(args) -> int:
         where = f"frame {frame}" if frame is not None else "record"
         print(f"tele360 push: server refused {where}: {err.get('error')}", file=sys.stderr, flush=True)
 
-    with RecordingReader(args.recording) as reader:
+    from viewer_py.cli import input_file
+
+    with RecordingReader(input_file(args.recording)) as reader:
         if len(reader) == 0:
             raise ValueError(f"{args.recording}: no frame records to send")
         fps = args.fps or reader.header.fps
         period = 0.0 if args.fast else 1.0 / fps
         producer = Producer(args.url, token, on_error=show, record=args.record)
-        try:
-            await producer.connect()
-        except ProducerError as e:
-            print(f"tele360 push: {e}", file=sys.stderr)
-            return 1
+        await producer.connect()  # a ProducerError is reported by viewer_py/cli.py (exit code 4)
         print(f"tele360 push: sending {args.recording} ({len(reader)} frames, {reader.header.codec}, "
               f"{reader.header.views} views {reader.header.tile_width}x{reader.header.tile_height}) "
               f"to {producer.url} at {'max' if args.fast else f'{fps:g}'} fps{' looping' if args.loop else ''}",
@@ -230,9 +273,6 @@ async def push(args) -> int:
                 if not args.loop or (args.frames is not None and sent >= args.frames):
                     break
             await asyncio.sleep(0.2)  # let refusals of the last records arrive
-        except ProducerError as e:
-            print(f"tele360 push: {e}", file=sys.stderr)
-            return 1
         finally:
             await producer.close()
         secs = time.monotonic() - t0
