@@ -10,12 +10,11 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 
 import pytest
-from websockets.exceptions import ConnectionClosed
 
 from .nats_fixtures import FailoverViewer, NatsCluster
 from .server_fixtures import (
-    ROOT, ServerProcess, close_of, fake_frame, fake_header, frame_index, http_json, is_key, kind, open_producer, open_viewer, recv_n,
-    tiny_sequence, wait_for, write_tiny_recording,
+    ROOT, ServerProcess, close_code_of, fake_frame, fake_header, frame_index, http_json, is_key, kind, open_producer, open_viewer, recv_n,
+    raw_handshake, send_message_of, tiny_sequence, wait_for, write_tiny_recording,
 )
 
 pytestmark = pytest.mark.timeout(90)
@@ -158,12 +157,15 @@ def records_over_a_megabyte(origin, edge):
         prod.send(r)
     got = recv_n(v, 3, timeout=15)
     assert got[0] == header.to_bytes() and got[1:] == big
-    try:  # 9 MB: over the 8 MB NATS payload; the server closes as soon as the frame header
-        prod.send(fake_frame(2, au_bytes=4_500_000))  # arrives, so the send itself may fail
-    except (ConnectionClosed, OSError):
-        pass
-    code, reason = close_of(prod)  # as any record over a server's limit: 1009 and why
-    assert code == 1009 and "exceeds" in reason, (code, reason)
+    # 9 MB: over the 8 MB NATS payload. The server closes as soon as the frame header
+    # arrives, while a client library may still be sending (and then read a reset instead of
+    # the close frame): send it by hand and read the close frame off the raw socket.
+    prod.close()
+    s, status = raw_handshake(origin.port, "/ingest/big")
+    assert b" 101 " in status, status
+    send_message_of(s, 9_000_148)
+    assert close_code_of(s) == 1009  # as any record over a server's limit
+    s.close()
     p2 = open_producer(f"{origin.ws}/ingest/big", token=None)  # the stream and its viewer stay
     p2.send(header.to_bytes())
     key = fake_frame(10)  # (after a reconnect viewers resume at a keyframe)
