@@ -31,7 +31,7 @@ from viewer_py.format.gaussians import Gaussians
 from viewer_py.format.quantize import Codes, Ranges, compute_ranges, dequantize, quantize
 from viewer_py.format.records import FrameRecord, StreamHeader
 from viewer_py.render.camera import Camera
-from viewer_py.render.projection import depth_keys, project, sort_back_to_front
+from viewer_py.render.projection import draw_keys, project, sort_back_to_front
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(300)]
 
@@ -424,7 +424,10 @@ def test_preprocess_matches_projection(gpu_page, static_server):
     gpu_depths = np.array(out["depths"], np.float32)
     expect = idx[sort_back_to_front(gpu_depths[idx])]
     assert np.array_equal(np.array(out["order"]), expect)
-    assert np.all(np.diff(depth_keys(gpu_depths[expect]).astype(np.int64)) <= 0)
+    # the contract (docs/VIEWER.md "Draw order"): draw keys ascending, ties in descending index
+    q = draw_keys(gpu_depths[idx])[np.searchsorted(idx, expect)].astype(np.int64)
+    assert np.all(np.diff(q) >= 0)
+    assert np.all(np.diff(expect)[np.diff(q) == 0] < 0)
 
 
 # ---- the whole pipeline vs the Python moderngl renderer --------------------------------------

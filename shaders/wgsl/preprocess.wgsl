@@ -17,11 +17,20 @@
 //    boxes [u - r, u + r] x [v - r, v + r] holding no pixel centre.
 // Computed in float32 (Python: float64 by default; they agree to ~1e-5 relative).
 //
-// Sort keys: key = depth_keys(z) (IEEE-754 order-preserving u32). Python draws
-// reverse(stable_argsort(key)). Here Gaussian j writes slot n - 1 - j with key' = ~key and
-// value j (culled: key' = 0xffffffff, sorted last); a stable ascending sort of key' then
-// lists the visible Gaussians far to near with ties in descending index, exactly Python's
-// order, and the first instance_count entries are what render.wgsl draws.
+// Sort keys (docs/VIEWER.md "Draw order"): a drawn Gaussian j writes key = depth_key(z) (the
+// IEEE-754 order-preserving u32 of its float32 depth, >= 0x80000000 since z > near) at slot
+// n - 1 - j with value j; not drawn: key 0. The workgroups fold the drawn keys' max and min
+// into depth_range (atomics: a max does not depend on the order), from which sort.wgsl's
+// first pass makes the 16-bit draw keys; a stable ascending sort of those lists the drawn
+// Gaussians far to near with ties in descending index, exactly Python's order
+// (projection.sort_back_to_front), and the first instance_count entries are what
+// render.wgsl draws.
+//
+// Quad (not in Python: the pixels are the same): render.wgsl draws each splat as the
+// rectangle centre +- axis0 +- axis1, the smaller of (a) the ellipse where alpha can reach
+// 1/255 (d^T conic d <= 2 ln(255 opacity)) boxed along its own axes, (b) that ellipse's
+// axis-aligned box clipped to the |d| <= radius square; plus QUAD_MARGIN px. Every pixel
+// centre the fragment test keeps lies inside both, so only discarded fragments are saved.
 
 struct Params {
   view0: vec4<f32>,
@@ -48,11 +57,20 @@ struct DrawArgs {
 @group(0) @binding(4) var<storage, read_write> keys: array<u32>;
 @group(0) @binding(5) var<storage, read_write> vals: array<u32>;
 @group(0) @binding(6) var<storage, read_write> draw: DrawArgs;
+// [0] = max depth key, [1] = ~(min depth key) of the drawn splats; cleared to 0 per frame
+@group(0) @binding(7) var<storage, read_write> depth_range: array<atomic<u32>, 4>;
+
+//!constants
 
 const LOW_PASS: f32 = 0.3;
 const EXTENT_SIGMA: f32 = 3.0;
 const EIGEN_FLOOR: f32 = 0.1;
 const ALPHA_MIN: f32 = 1.0 / 255.0;
+const QUAD_MARGIN: f32 = 0.25;  // px: > the rasteriser's sub-pixel snapping and float error
+
+var<workgroup> wg_drawn: atomic<u32>;
+var<workgroup> wg_max: atomic<u32>;
+var<workgroup> wg_max_not: atomic<u32>;
 
 fn quat_to_matrix(q: vec4<f32>) -> mat3x3<f32> {
   // q = (w, x, y, z), normalised (zero -> identity, as projection.quats_to_matrices)
@@ -78,18 +96,47 @@ fn is_finite(v: f32) -> bool {
   return (bitcast<u32>(v) & 0x7f800000u) != 0x7f800000u;
 }
 
-@compute @workgroup_size(256)
+// The splat's quad half-axes (see the header): (axis0.xy, axis1.xy).
+fn quad_axes(cxx: f32, cxy: f32, cyy: f32, radius: f32, opacity: f32) -> vec4<f32> {
+  let thr = max(2.0 * log(255.0 * opacity), 0.0);  // d^T conic d beyond this: alpha < 1/255
+  // (b) axis-aligned box of the alpha ellipse (its half-widths sqrt(thr cov_xx), sqrt(thr cov_yy)), in the square
+  let bx = min(radius, sqrt(thr * cxx)) + QUAD_MARGIN;
+  let by = min(radius, sqrt(thr * cyy)) + QUAD_MARGIN;
+  // (a) the ellipse's own box: eigenvalues and the major eigenvector of the covariance
+  let mid = 0.5 * (cxx + cyy);
+  let half = 0.5 * (cxx - cyy);
+  let disc = sqrt(half * half + cxy * cxy);
+  let l0 = mid + disc;
+  let l1 = max(mid - disc, 0.0);
+  var e = vec2<f32>(1.0, 0.0);
+  if (disc > 0.0) {
+    let va = vec2<f32>(cxy, l0 - cxx);
+    let vb = vec2<f32>(l0 - cyy, cxy);
+    let v = select(vb, va, dot(va, va) > dot(vb, vb));
+    e = v / sqrt(dot(v, v));
+  }
+  let a0 = sqrt(thr * l0) + QUAD_MARGIN;
+  let a1 = sqrt(thr * l1) + QUAD_MARGIN;
+  if (a0 * a1 < bx * by) { return vec4<f32>(e * a0, vec2<f32>(-e.y, e.x) * a1); }
+  return vec4<f32>(bx, 0.0, 0.0, by);
+}
+
+@compute @workgroup_size(WG)
 fn preprocess(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
               @builtin(num_workgroups) nwg: vec3<u32>) {
-  let j = (wid.x + wid.y * nwg.x) * 256u + t;
-  if (j >= P.n) { return; }
-  let slot = P.n - 1u - j;
-  var key = 0xffffffffu;
-  if (j < total[0]) {
-    let g0 = gauss[4u * j];
-    let g1 = gauss[4u * j + 1u];
-    let g2 = gauss[4u * j + 2u];
-    let g3 = gauss[4u * j + 3u];
+  if (t == 0u) {
+    atomicStore(&wg_drawn, 0u);
+    atomicStore(&wg_max, 0u);
+    atomicStore(&wg_max_not, 0u);
+  }
+  workgroupBarrier();
+  let j = (wid.x + wid.y * nwg.x) * WG + t;
+  var key = 0u;
+  if (j < P.n && j < total[0]) {
+    let g0 = gauss[GAUSS_VEC4 * j];
+    let g1 = gauss[GAUSS_VEC4 * j + 1u];
+    let g2 = gauss[GAUSS_VEC4 * j + 2u];
+    let g3 = gauss[GAUSS_VEC4 * j + 3u];
     let pos = g0.xyz;
     let opacity = g0.w;
     let x = dot(P.view0.xyz, pos) + P.view0.w;
@@ -132,15 +179,31 @@ fn preprocess(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wi
         let on_screen = u + radius >= 0.5 && u - radius <= P.size.x - 0.5
           && v + radius >= 0.5 && v - radius <= P.size.y - 0.5;
         if (finite && on_screen && radius > 0.0) {
-          key = ~depth_key(z);
-          splats[3u * j] = vec4<f32>(u, v, radius, z);
-          splats[3u * j + 1u] = vec4<f32>(conic, opacity);
-          splats[3u * j + 2u] = vec4<f32>(g3.xyz, 0.0);
-          atomicAdd(&draw.instance_count, 1u);
+          key = depth_key(z);
+          let o = SPLAT_VEC4 * j;
+          splats[o] = vec4<f32>(u, v, radius, z);
+          splats[o + 1u] = vec4<f32>(conic, opacity);
+          splats[o + 2u] = vec4<f32>(g3.xyz, 0.0);
+          splats[o + 3u] = quad_axes(cxx, cxy, cyy, radius, opacity);
+          atomicAdd(&wg_drawn, 1u);
+          atomicMax(&wg_max, key);
+          atomicMax(&wg_max_not, ~key);
         }
       }
     }
   }
-  keys[slot] = key;
-  vals[slot] = j;
+  if (j < P.n) {
+    keys[P.n - 1u - j] = key;
+    vals[P.n - 1u - j] = j;
+  }
+  // one global atomic per workgroup, not per splat
+  workgroupBarrier();
+  if (t == 0u) {
+    let drawn = atomicLoad(&wg_drawn);
+    if (drawn > 0u) {
+      atomicAdd(&draw.instance_count, drawn);
+      atomicMax(&depth_range[0], atomicLoad(&wg_max));
+      atomicMax(&depth_range[1], atomicLoad(&wg_max_not));
+    }
+  }
 }

@@ -7,8 +7,8 @@
 // Python's exactly; tests/test_browser_gpu.py checks it.
 //
 // Pixels are visited in linear order g = view * H * W + y * W + x (view-major, then
-// row-major): the compaction order. Each workgroup owns a block of 2048 consecutive pixels
-// (8 per thread). count_*: valid pixels per block -> block_counts. The caller scans
+// row-major): the compaction order. Each workgroup owns a block of REASM_PER_WG consecutive
+// pixels (8 per thread). count_*: valid pixels per block -> block_counts. The caller scans
 // block_counts (scan.wgsl, exclusive) -> block offsets. scatter_*: recomputes the flags,
 // scans the threads' counts inside the workgroup and writes each valid pixel to its rank.
 // Deterministic (no atomics); ranks >= capacity are dropped (the count is still exact).
@@ -36,8 +36,8 @@ struct Params {
   fold: u32,         // 1: low bytes are folded (255 - low where the high byte is odd)
   capacity: u32,     // Gaussians the output buffers hold
   count_in: u32,     // decoded path: M (plane length)
-  num_blocks: u32,   // ceil(pixels / 2048)
-  _pad: u32,
+  num_blocks: u32,   // ceil(pixels / REASM_PER_WG)
+  aligned: u32,      // 1: width % 8 == 0 and msb_stride % 4 == 0: a thread's 8 MSB X bytes are 2 words
   pos_min: vec4<f32>,   // xyz
   pos_step: vec4<f32>,  // xyz: (max - min) / (65279, 65535, 65535), float32 as numpy
   ls_min: f32,
@@ -57,9 +57,8 @@ struct Params {
 // computed on the CPU: WGSL's division may be off by 2.5 ulp, numpy's is exact.
 @group(0) @binding(7) var<uniform> T: array<vec4<f32>, 128>;
 
-const WG: u32 = 256u;
-const PER_THREAD: u32 = 8u;   // consecutive pixels per thread (8 mask bits: one byte)
-const PER_WG: u32 = 2048u;
+//!constants
+// REASM_PER_THREAD = 8 consecutive pixels per thread: 8 mask bits, one byte
 const X_CODE_MIN: f32 = 256.0;
 
 //!include chunks/workgroup_scan.wgsl
@@ -83,10 +82,6 @@ fn valid_planes(g: u32) -> bool {
   return byteA(l.y * P.msb_stride + l.w) != 0u;
 }
 
-fn valid_mask(g: u32) -> bool {
-  return ((srcA[g >> 5u] >> (g & 31u)) & 1u) != 0u;
-}
-
 fn div255(c: u32) -> f32 { return T[c >> 2u][c & 3u]; }
 fn signed127(c: u32) -> f32 { return T[64u + (c >> 2u)][c & 3u]; }
 
@@ -98,7 +93,7 @@ fn unfold(high: u32, low: u32) -> u32 {
 // codes + float Gaussian j. pos: uint16 codes; sc: scale codes; rot: (w, x, y, z) codes.
 fn emit(j: u32, view: u32, pixel: u32, pos: vec3<u32>, sc: vec3<u32>, rot: vec4<u32>, col: vec3<u32>, op: u32) {
   if (j >= P.capacity) { return; }
-  let c = j * 6u;
+  let c = j * CODE_WORDS;
   codes[c] = pos.x | (pos.y << 16u);
   codes[c + 1u] = pos.z | (view << 16u);
   codes[c + 2u] = sc.x | (sc.y << 8u) | (sc.z << 16u) | (op << 24u);
@@ -112,7 +107,7 @@ fn emit(j: u32, view: u32, pixel: u32, pos: vec3<u32>, sc: vec3<u32>, rot: vec4<
   var q = vec4<f32>(div255(rot.x), signed127(rot.y), signed127(rot.z), signed127(rot.w));
   let n = sqrt(dot(q, q));
   if (n > 0.0) { q = q / n; } else { q = vec4<f32>(1.0, 0.0, 0.0, 0.0); }
-  let o = j * 4u;
+  let o = j * GAUSS_VEC4;
   gauss[o] = vec4<f32>(p, div255(op));
   gauss[o + 1u] = vec4<f32>(s, 0.0);
   gauss[o + 2u] = q;
@@ -166,35 +161,46 @@ fn wg_sum(t: u32, v: u32) -> u32 {
 
 // The two inputs (decoded planes, or a server-decoded mask + planes) share the count and
 // scatter passes; `from_mask` is a constant per entry point, so the branches are uniform.
-fn is_valid(g: u32, from_mask: bool) -> bool {
-  if (g >= P.pixels) { return false; }
-  if (from_mask) { return valid_mask(g); }
-  return valid_planes(g);
-}
-
-// This thread's PER_THREAD pixels: (bit k set where pixel base + k is valid, their count).
+// This thread's REASM_PER_THREAD pixels: (bit k set where pixel base + k is valid, their
+// count). base is a multiple of 8: its mask bits are one byte, and with aligned rows its
+// MSB X bytes are two words of one row, read at once instead of byte by byte.
 fn thread_flags(base: u32, from_mask: bool) -> vec2<u32> {
   var flags = 0u;
-  var cnt = 0u;
-  for (var k = 0u; k < PER_THREAD; k++) {
-    if (is_valid(base + k, from_mask)) { flags |= 1u << k; cnt += 1u; }
+  if (base >= P.pixels) { return vec2<u32>(0u); }
+  if (from_mask) {
+    flags = (srcA[base >> 5u] >> (base & 31u)) & 0xffu;
+  } else if (P.aligned != 0u) {
+    let l = locate(base);
+    let w = (l.y * P.msb_stride + l.w) >> 2u;
+    let x0 = srcA[w];
+    let x1 = srcA[w + 1u];
+    for (var k = 0u; k < 4u; k++) {
+      if (((x0 >> (8u * k)) & 0xffu) != 0u) { flags |= 1u << k; }
+      if (((x1 >> (8u * k)) & 0xffu) != 0u) { flags |= 16u << k; }
+    }
+  } else {
+    for (var k = 0u; k < REASM_PER_THREAD; k++) {
+      if (valid_planes(base + k)) { flags |= 1u << k; }
+    }
   }
-  return vec2<u32>(flags, cnt);
+  let left = P.pixels - base;  // the last thread may own fewer pixels
+  if (left < REASM_PER_THREAD) { flags &= (1u << left) - 1u; }
+  return vec2<u32>(flags, countOneBits(flags));
 }
 
 fn count_block(t: u32, b: u32, from_mask: bool) {
-  let s = wg_sum(t, thread_flags(b * PER_WG + t * PER_THREAD, from_mask).y);
+  let s = wg_sum(t, thread_flags(b * REASM_PER_WG + t * REASM_PER_THREAD, from_mask).y);
   if (t == 0u && b < P.num_blocks) { block_counts[b] = s; }
 }
 
 fn scatter_block(t: u32, b: u32, from_mask: bool) {
-  let base = b * PER_WG + t * PER_THREAD;
+  let base = b * REASM_PER_WG + t * REASM_PER_THREAD;
   let fc = thread_flags(base, from_mask);
   let excl = wg_exclusive(t, fc.y);
   if (b >= P.num_blocks) { return; }
   let offset = block_counts[b];
   var j = offset + excl;
-  for (var k = 0u; k < PER_THREAD; k++) {
+  for (var k = 0u; k < REASM_PER_THREAD; k++) {
     if ((fc.x & (1u << k)) != 0u) {
       if (from_mask) { emit_mask(base + k, j); } else { emit_planes(base + k, j); }
       j += 1u;
@@ -203,25 +209,25 @@ fn scatter_block(t: u32, b: u32, from_mask: bool) {
   if (t == WG - 1u && b == P.num_blocks - 1u) { total[0] = offset + excl + fc.y; }
 }
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG)
 fn count_planes(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
                 @builtin(num_workgroups) nwg: vec3<u32>) {
   count_block(t, wid.x + wid.y * nwg.x, false);
 }
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG)
 fn count_mask(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
               @builtin(num_workgroups) nwg: vec3<u32>) {
   count_block(t, wid.x + wid.y * nwg.x, true);
 }
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG)
 fn scatter_planes(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
                   @builtin(num_workgroups) nwg: vec3<u32>) {
   scatter_block(t, wid.x + wid.y * nwg.x, false);
 }
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG)
 fn scatter_mask(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
                 @builtin(num_workgroups) nwg: vec3<u32>) {
   scatter_block(t, wid.x + wid.y * nwg.x, true);

@@ -1,8 +1,9 @@
-// Splat rendering: one instanced quad per visible Gaussian, far to near, premultiplied.
+// Splat rendering: one quad per visible Gaussian, far to near, premultiplied.
 //
 // MIRRORS shaders/glsl/splat.vert + splat.frag (the Python viewer's moderngl renderer,
-// viewer_py/render/gl_renderer.py) and viewer_py/render/projection.py: the same quad
-// (+-(radius + 0.5) px around the mean), the same per-pixel test and alpha:
+// viewer_py/render/gl_renderer.py) and viewer_py/render/projection.py: the same per-pixel
+// test and alpha (the quad is tighter than GL's +-(radius + 0.5) px square: preprocess.wgsl
+// quad_axes, a rectangle holding every pixel centre the test below keeps):
 //   d = mean - pixel_centre; |d.x| or |d.y| > radius -> discard;
 //   power = -0.5 (a dx^2 + c dy^2) - b dx dy; power > 0 -> discard;
 //   alpha = min(0.99, opacity exp(power)); alpha < 1/255 -> discard;
@@ -23,6 +24,8 @@ struct Uniforms {
 @group(0) @binding(1) var<storage, read> order: array<u32>;
 @group(0) @binding(2) var<storage, read> splats: array<vec4<f32>>;  // preprocess.wgsl layout
 
+//!constants
+
 struct VOut {
   @builtin(position) pos: vec4<f32>,
   @location(0) @interpolate(flat) mean: vec2<f32>,
@@ -38,15 +41,15 @@ struct VOut {
 @vertex
 fn vs_splat(@builtin(vertex_index) vi: u32) -> VOut {
   let g = order[vi / 6u];
-  let s0 = splats[3u * g];
-  let s1 = splats[3u * g + 1u];
-  let s2 = splats[3u * g + 2u];
+  let s0 = splats[SPLAT_VEC4 * g];
+  let s1 = splats[SPLAT_VEC4 * g + 1u];
+  let s2 = splats[SPLAT_VEC4 * g + 2u];
+  let axes = splats[SPLAT_VEC4 * g + 3u];
   // corners (-1,-1), (1,-1), (-1,1) | (-1,1), (1,-1), (1,1)
   let k = vi % 6u;
   let cx = select(-1.0, 1.0, k == 1u || k == 4u || k == 5u);
   let cy = select(-1.0, 1.0, k == 2u || k == 3u || k == 5u);
-  let corner = vec2<f32>(cx, cy);
-  let p = s0.xy + corner * (s0.z + 0.5);
+  let p = s0.xy + cx * axes.xy + cy * axes.zw;
   var o: VOut;
   o.pos = vec4<f32>(p.x / U.size.x * 2.0 - 1.0, 1.0 - p.y / U.size.y * 2.0, 0.0, 1.0);
   o.mean = s0.xy;

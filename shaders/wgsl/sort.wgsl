@@ -1,25 +1,27 @@
 // Portable LSD radix sort of (key, value) u32 pairs, 4 bits per pass, stable.
 //
-// MIRRORS viewer_py/render/projection.py sort_back_to_front (numpy's stable argsort of the
-// uint32 depth keys): the preprocess pass writes keys such that a stable ASCENDING sort
-// yields the back-to-front draw order (see preprocess.wgsl), and this sort is stable, so
-// the order (ties included) equals Python's.
+// MIRRORS viewer_py/render/projection.py sort_back_to_front (draw_keys + a stable argsort):
+// the preprocess pass writes each splat's float depth key (depth_key, 0 = not drawn) and the
+// visible depth range; the first pass of the pipeline's sort (P.mode = 1) turns a depth key
+// into the 16-bit draw key of docs/VIEWER.md "Draw order" (depth_key16 below, written back
+// as the key), so 4 passes of 4 bits sort it. The sort is stable and the preprocess writes
+// Gaussian j at slot n - 1 - j, so ties end up in descending index: Python's order exactly.
+// P.mode = 0 sorts plain u32 keys (32 bits: 8 passes; tests/test_browser_gpu.py).
 //
-// One pass (shift = 0, 4, ..., 28), as PlayCanvas's portable radix sort: no decoupled
+// One pass (shift = 0, 4, ...), as PlayCanvas's portable radix sort: no decoupled
 // look-back, no one-sweep, no reliance on forward-progress guarantees between workgroups:
-//  1. histogram: each workgroup counts the 16 digits of its block of 2048 keys and writes
-//     hist[digit * num_blocks + block] (digit-major);
+//  1. histogram: each workgroup counts the 16 digits of its block of SORT_PER_WG keys and
+//     writes hist[digit * num_blocks + block] (digit-major);
 //  2. an exclusive scan of hist (scan.wgsl) gives every (digit, block) its global offset;
 //  3. scatter: each workgroup ranks its keys stably within the block (a workgroup scan of
 //     per-thread digit counters, 16 bits per digit, packed in two vec4<u32>; each thread
-//     owns 8 consecutive keys) and writes
-//     key and value to offset + rank.
+//     owns SORT_PER_THREAD consecutive keys) and writes key and value to offset + rank.
 
 struct Params {
   n: u32,
   shift: u32,
   num_blocks: u32,
-  _p: u32,
+  mode: u32,   // 1: keys are depth keys, sort their draw keys (depth_key16); 0: plain keys
 }
 
 @group(0) @binding(0) var<uniform> P: Params;
@@ -28,27 +30,48 @@ struct Params {
 @group(0) @binding(3) var<storage, read_write> keys_out: array<u32>;
 @group(0) @binding(4) var<storage, read_write> vals_out: array<u32>;
 @group(0) @binding(5) var<storage, read_write> hist: array<u32>;
+// [0] = max depth key, [1] = ~(min depth key) over the drawn splats (preprocess.wgsl)
+@group(0) @binding(6) var<storage, read> depth_range: array<u32, 4>;
 
-const WG: u32 = 256u;
-const PER_THREAD: u32 = 8u;
-const PER_WG: u32 = 2048u;   // <= 65535: the packed 16-bit counters cannot overflow
+//!constants
+
+// The draw key (docs/VIEWER.md "Draw order"): q = (kmax - k) >> s, s the smallest shift with
+// (kmax - kmin) >> s <= DEPTH_KEY_MAX; 0 = the farthest splat; not drawn (k = 0): 65535.
+fn key_shift(d: u32) -> u32 {
+  if (d <= DEPTH_KEY_MAX) { return 0u; }
+  var s = firstLeadingBit(d) - (DEPTH_KEY_BITS - 1u);
+  if ((d >> s) > DEPTH_KEY_MAX) { s += 1u; }
+  return s;
+}
+
+fn depth_key16(k: u32) -> u32 {
+  if (k == 0u) { return DEPTH_KEY_MAX + 1u; }
+  let kmax = depth_range[0];
+  let kmin = ~depth_range[1];
+  return min((kmax - k) >> key_shift(kmax - kmin), DEPTH_KEY_MAX);
+}
+
+fn sort_key(k: u32) -> u32 {
+  if (P.mode == 1u) { return depth_key16(k); }
+  return k;
+}
 
 var<workgroup> counts: array<atomic<u32>, 16>;
-var<workgroup> lo: array<vec4<u32>, 256>;  // digits 0..7: word d / 2, half d % 2
-var<workgroup> hi: array<vec4<u32>, 256>;  // digits 8..15
+var<workgroup> lo: array<vec4<u32>, WG>;  // digits 0..7: word d / 2, half d % 2
+var<workgroup> hi: array<vec4<u32>, WG>;  // digits 8..15
 var<workgroup> part_lo: array<vec4<u32>, 16>;
 var<workgroup> part_hi: array<vec4<u32>, 16>;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG)
 fn histogram(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
              @builtin(num_workgroups) nwg: vec3<u32>) {
   let b = wid.x + wid.y * nwg.x;
   if (t < 16u) { atomicStore(&counts[t], 0u); }
   workgroupBarrier();
-  let base = b * PER_WG + t * PER_THREAD;
-  for (var e = 0u; e < PER_THREAD; e++) {
+  let base = b * SORT_PER_WG + t * SORT_PER_THREAD;
+  for (var e = 0u; e < SORT_PER_THREAD; e++) {
     let i = base + e;
-    if (i < P.n) { atomicAdd(&counts[(keys_in[i] >> P.shift) & 15u], 1u); }
+    if (i < P.n) { atomicAdd(&counts[(sort_key(keys_in[i]) >> P.shift) & 15u], 1u); }
   }
   workgroupBarrier();
   if (t < 16u && b < P.num_blocks) { hist[t * P.num_blocks + b] = atomicLoad(&counts[t]); }
@@ -73,19 +96,19 @@ fn counter(a: vec4<u32>, b: vec4<u32>, d: u32) -> u32 {
   return (w[word] >> ((d & 1u) * 16u)) & 0xffffu;
 }
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG)
 fn scatter(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
            @builtin(num_workgroups) nwg: vec3<u32>) {
   let b = wid.x + wid.y * nwg.x;
-  let base = b * PER_WG + t * PER_THREAD;
-  var keys: array<u32, 8>;
-  var vals: array<u32, 8>;
+  let base = b * SORT_PER_WG + t * SORT_PER_THREAD;
+  var keys: array<u32, SORT_PER_THREAD>;
+  var vals: array<u32, SORT_PER_THREAD>;
   var mine_lo = vec4<u32>(0u);
   var mine_hi = vec4<u32>(0u);
-  for (var e = 0u; e < PER_THREAD; e++) {
+  for (var e = 0u; e < SORT_PER_THREAD; e++) {
     let i = base + e;
     if (i < P.n) {
-      keys[e] = keys_in[i];
+      keys[e] = sort_key(keys_in[i]);
       vals[e] = vals_in[i];
       let oh = one_hot((keys[e] >> P.shift) & 15u);
       mine_lo += oh[0];
@@ -130,7 +153,7 @@ fn scatter(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: 
   // exclusive counters: keys of earlier threads in this block, per digit
   var run_lo = lo[t] + part_lo[t / 16u];
   var run_hi = hi[t] + part_hi[t / 16u];
-  for (var e = 0u; e < PER_THREAD; e++) {
+  for (var e = 0u; e < SORT_PER_THREAD; e++) {
     let i = base + e;
     if (i < P.n) {
       let d = (keys[e] >> P.shift) & 15u;

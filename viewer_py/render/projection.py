@@ -200,16 +200,46 @@ def depth_keys(depths: np.ndarray) -> np.ndarray:
     return np.where(neg, ~bits, bits | np.uint32(0x80000000)).astype(np.uint32)
 
 
-def sort_back_to_front(depths: np.ndarray) -> np.ndarray:
-    """Indices that order ``depths`` far to near (the blending order), deterministic.
+#: Bits of the draw-order key (docs/VIEWER.md "Draw order"; web/gpu/constants.js DEPTH_KEY_BITS).
+DRAW_KEY_BITS = 16
+#: Largest draw key of a drawn splat (65535 is the GPU's "not drawn").
+DRAW_KEY_MAX = (1 << DRAW_KEY_BITS) - 2
 
-    Equal to the reverse of the reference's front-to-back order: a stable ascending sort of
-    the uint32 depth keys (the reference radix-sorts float depth bits, stably, ties in index
-    order), reversed. So among equal float32 depths the higher index is drawn first and the
-    lower index ends up in front, exactly as in the reference. A GPU port: stable ascending
-    radix sort of :func:`depth_keys`, then draw instance ``M - 1 - i``.
+
+def draw_key_shift(key_range: int) -> int:
+    """The smallest shift s with ``key_range >> s <= DRAW_KEY_MAX`` (sort.wgsl key_shift)."""
+    s = 0
+    while (int(key_range) >> s) > DRAW_KEY_MAX:
+        s += 1
+    return s
+
+
+def draw_keys(depths: np.ndarray) -> np.ndarray:
+    """The 16-bit draw-order keys of the drawn splats' depths (docs/VIEWER.md "Draw order",
+    the same integers as shaders/wgsl/sort.wgsl depth_key16): with k = depth_keys(depths),
+    q = (max(k) - k) >> s, s the smallest shift that brings max(k) - min(k) within
+    DRAW_KEY_MAX. 0 is the farthest splat; the range is that of the splats given."""
+    k = depth_keys(depths)
+    if k.size == 0:
+        return np.zeros(0, np.uint16)
+    kmax = k.max()
+    s = draw_key_shift(int(kmax) - int(k.min()))
+    return ((kmax - k) >> np.uint32(s)).astype(np.uint16)
+
+
+def sort_back_to_front(depths: np.ndarray) -> np.ndarray:
+    """Indices that order the drawn splats' ``depths`` far to near (the blending order), the
+    contract of docs/VIEWER.md "Draw order", which the browser's GPU sort reproduces exactly:
+    ascending 16-bit :func:`draw_keys`, ties (depths closer than one key step, 1/65535 of the
+    range in float-bit space) in descending index, so the lower index ends up in front as in
+    the reference's stable front-to-back sort. Where the range fits the key (shift 0) this is
+    the exact float32 depth order, the reversed stable ascending argsort of the depths.
+    A GPU port: write Gaussian j at slot M - 1 - j, stable ascending radix sort of the keys.
     """
-    return argsort_u32_stable(depth_keys(depths))[::-1]
+    q = draw_keys(depths)
+    m = q.shape[0]
+    # a stable sort of the reversed keys lists ties in descending index
+    return (m - 1 - np.argsort(q[::-1], kind="stable")).astype(np.int64)
 
 
 def argsort_u32_stable(keys: np.ndarray) -> np.ndarray:

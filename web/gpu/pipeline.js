@@ -15,13 +15,16 @@
 //   r.stats  // {count, drawn, total, capacity, maxGaussians, capped, message, frameIndex, ...}
 import { cameraFromJSON, resized } from '../camera.js';
 import { createDevice, planCapacity } from './device.js';
-import { Preprocessor, SPLAT_VEC4 } from './preprocess.js';
+import { SPLAT_VEC4 } from './constants.js';
+import { Preprocessor } from './preprocess.js';
 import { Reassembler } from './reassemble.js';
 import { SplatDrawer } from './render.js';
 import { RadixSort } from './sort.js';
+import { GpuTimer } from './timing.js';
 import { readBuffer, roundUp } from './util.js';
 
 const DEFAULT_INITIAL_CAPACITY = 1 << 18;
+const FRAME_STAGES = ['preprocess', 'sort', 'draw', 'composite'];
 
 export async function createSplatPipeline(options) {
   const p = new SplatPipeline(options);
@@ -83,6 +86,8 @@ export class SplatPipeline {
     device.queue.writeBuffer(this.drawArgs, 0, new Uint32Array([4, 0, 0, 0]));
     this.drawnStaging = device.createBuffer({ size: 16, usage: GPUBufferUsage.COPY_DST | GPUBufferUsage.MAP_READ });
     this.drawnBusy = false;
+    this.timer = new GpuTimer(device);
+    this.stats.timestampQuery = this.timer.enabled;
     this._allocate(cap);
     if (this.canvas) {
       this.presentMode = resolvePresentMode(o.present);
@@ -105,7 +110,7 @@ export class SplatPipeline {
     this.reasm.setCapacity(capacity);
     this.pre.setCapacity(capacity);
     this.sorter?.destroy();
-    this.sorter = new RadixSort(this.device, this.sortModules, capacity);
+    this.sorter = new RadixSort(this.device, this.sortModules, capacity, { depthRange: this.pre.depthRange });
     this.pre.bind({ gauss: this.reasm.gauss, total: this.reasm.total, keys: this.sorter.keys, values: this.sorter.values, drawArgs: this.drawArgs });
     this.generation++;
     this.stats.capacity = capacity;
@@ -173,8 +178,10 @@ export class SplatPipeline {
 
   _reassemble() {
     const enc = this.device.createCommandEncoder({ label: 'reassemble' });
-    this.reasm.encode(enc);
+    this.reasm.encode(enc, this.timer.passWrites('reassemble'));
+    this.timer.resolve(enc);
     this.device.queue.submit([enc.finish()]);
+    this.timer.collect(this.stats);
   }
 
   /** Locally decoded planes: msb Uint8Array (3H x N*W), lsb [Y, U, V] (5H x N*W each; or one
@@ -223,14 +230,26 @@ export class SplatPipeline {
     return cam;
   }
 
-  _encodeFrame(enc, cam, target) {
+  /** The frame graph, the one place that knows the sequence preprocess -> sort -> draw ->
+   *  composite: {name: (encoder) => void} for `cam`, into accumulation target `t`, composited
+   *  into `out` ({view, format, x, load, outWidth, outHeight}; null: no composite). Callers
+   *  record the stages they need (encodeStages), in one submission or split. The preprocess
+   *  writes its camera with queue.writeBuffer: one camera per submission. */
+  _frameStages(cam, t, out = null) {
     const n = this.count;
-    enc.clearBuffer(this.drawArgs, 4, 4);
-    this.pre.encode(enc, cam, n);
-    this.sorter.encode(enc, n);
-    this.drawer.encodeSplats(enc, target, {
-      order: this.sorter.values, splats: this.pre.splats, drawArgs: n ? this.drawArgs : null, generation: this.generation,
-    }, this.background);
+    const ts = (name) => this.timer.passWrites(name);
+    return {
+      preprocess: (enc) => { enc.clearBuffer(this.drawArgs, 4, 4); this.pre.encode(enc, cam, n, ts('preprocess')); },
+      sort: (enc) => this.sorter.encode(enc, n, ts('sort')),
+      draw: (enc) => this.drawer.encodeSplats(enc, t, {
+        order: this.sorter.values, splats: this.pre.splats, drawArgs: n ? this.drawArgs : null, generation: this.generation,
+      }, this.background, ts('draw')),
+      composite: out ? (enc) => this.drawer.encodeComposite(enc, t, out.view, out.format, this.background, out) : () => {},
+    };
+  }
+
+  _encodeStages(enc, stages, names = FRAME_STAGES) {
+    for (const name of names) stages[name](enc);
   }
 
   /** Draw the current frame for `camera` (camera.js JSON) into the canvas (its size wins:
@@ -266,25 +285,20 @@ export class SplatPipeline {
     const timed = typeof opts.onTimes === 'function';
     const t0 = performance.now();
     const marks = { sort: [], draw: [] };
-    const n = this.count;
     let staging = null, bytesPerRow = 0;
     views.forEach((v, i) => {
       // one submission (at least) per view: the preprocess camera is a queue.writeBuffer
       const cam = this._camera(v.camera, v.width, h);
       const t = this.drawer.target(v.width, h, views.length > 1 ? `screen${i}` : 'screen');
+      const stages = this._frameStages(cam, t, { view: outView, format, x: v.x ?? 0, load: i > 0, outWidth: w, outHeight: h });
       let enc = this.device.createCommandEncoder({ label: `frame view ${i}` });
-      enc.clearBuffer(this.drawArgs, 4, 4);
-      this.pre.encode(enc, cam, n);
-      this.sorter.encode(enc, n);
+      this._encodeStages(enc, stages, ['preprocess', 'sort']);
       if (timed) {
         q.submit([enc.finish()]);
         marks.sort.push(q.onSubmittedWorkDone().then(() => performance.now()));
         enc = this.device.createCommandEncoder({ label: `draw view ${i}` });
       }
-      this.drawer.encodeSplats(enc, t, {
-        order: this.sorter.values, splats: this.pre.splats, drawArgs: n ? this.drawArgs : null, generation: this.generation,
-      }, this.background);
-      this.drawer.encodeComposite(enc, t, outView, format, this.background, { x: v.x ?? 0, load: i > 0, outWidth: w, outHeight: h });
+      this._encodeStages(enc, stages, ['draw', 'composite']);
       const last = i === views.length - 1;
       if (last && is2d) {
         bytesPerRow = roundUp(w * 4, 256);
@@ -294,7 +308,9 @@ export class SplatPipeline {
       }
       const track = last && !is2d && !this.drawnBusy;
       if (track) enc.copyBufferToBuffer(this.drawArgs, 0, this.drawnStaging, 0, 16);
+      if (last) this.timer.resolve(enc);
       q.submit([enc.finish()]);
+      if (last) this.timer.collect(this.stats);
       if (timed) marks.draw.push(q.onSubmittedWorkDone().then(() => performance.now()));
       if (track) {
         this.drawnBusy = true;
@@ -348,13 +364,15 @@ export class SplatPipeline {
       const w = cam.width, h = cam.height;
       const t = this.drawer.target(w, h, 'capture');
       const enc = this.device.createCommandEncoder({ label: 'capture' });
-      this._encodeFrame(enc, cam, t);
+      this._encodeStages(enc, this._frameStages(cam, t), ['preprocess', 'sort', 'draw']);
       const f32 = this.drawer.accumFormat === 'rgba32float';
       const bpp = f32 ? 16 : 8;
       const bytesPerRow = roundUp(w * bpp, 256);
       const staging = this.device.createBuffer({ size: bytesPerRow * h, usage: GPUBufferUsage.COPY_DST | GPUBufferUsage.MAP_READ });
       enc.copyTextureToBuffer({ texture: t.texture }, { buffer: staging, bytesPerRow, rowsPerImage: h }, [w, h]);
+      this.timer.resolve(enc);
       this.device.queue.submit([enc.finish()]);
+      this.timer.collect(this.stats);
       const [, args] = await Promise.all([staging.mapAsync(GPUMapMode.READ), readBuffer(this.device, this.drawArgs, 16)]);
       const raw = staging.getMappedRange();
       const accum = new Float32Array(w * h * 4);
@@ -394,16 +412,18 @@ export class SplatPipeline {
     return this._enqueue(async () => {
       const cam = this._camera(camera, width, height);
       const n = this.count;
+      const stages = this._frameStages(cam, null);
       const enc = this.device.createCommandEncoder({ label: 'preprocess readback' });
-      enc.clearBuffer(this.drawArgs, 4, 4);
-      this.pre.encode(enc, cam, n);
+      stages.preprocess(enc);
       this.device.queue.submit([enc.finish()]);
       const [sp, keys, args] = await Promise.all([
         readBuffer(this.device, this.pre.splats, n * SPLAT_VEC4 * 16), readBuffer(this.device, this.sorter.keys, n * 4),
         readBuffer(this.device, this.drawArgs, 16)]);
       const enc2 = this.device.createCommandEncoder({ label: 'sort readback' });
-      this.sorter.encode(enc2, n);
+      stages.sort(enc2);
+      this.timer.resolve(enc2);
       this.device.queue.submit([enc2.finish()]);
+      this.timer.collect(this.stats);
       const drawn = new Uint32Array(args)[1];
       const order = new Uint32Array(await readBuffer(this.device, this.sorter.values, drawn * 4));
       const s = new Float32Array(sp);
@@ -413,8 +433,8 @@ export class SplatPipeline {
         depths: new Float32Array(n), conics: new Float32Array(3 * n), opacities: new Float32Array(n),
       };
       for (let j = 0; j < n; j++) {
-        out.visible[j] = k[n - 1 - j] !== 0xffffffff ? 1 : 0;
-        const o = j * 12;
+        out.visible[j] = k[n - 1 - j] !== 0 ? 1 : 0; // preprocess.wgsl: key 0 = not drawn
+        const o = j * SPLAT_VEC4 * 4;
         out.means[2 * j] = s[o]; out.means[2 * j + 1] = s[o + 1];
         out.radii[j] = s[o + 2]; out.depths[j] = s[o + 3];
         out.conics.set(s.subarray(o + 4, o + 7), 3 * j);
@@ -466,16 +486,15 @@ export class SplatPipeline {
       const out = dev.createTexture({ size: [cam.width, cam.height], format: 'rgba8unorm', usage: GPUTextureUsage.RENDER_ATTACHMENT });
       const outView = out.createView();
       const stages = {
-        reassemble: (enc) => this.reasm.encode(enc),
-        preprocess: (enc) => { enc.clearBuffer(this.drawArgs, 4, 4); this.pre.encode(enc, cam, this.count); },
-        sort: (enc) => this.sorter.encode(enc, this.count),
-        draw: (enc) => {
-          this.drawer.encodeSplats(enc, t, { order: this.sorter.values, splats: this.pre.splats, drawArgs: this.count ? this.drawArgs : null, generation: this.generation }, this.background);
-          this.drawer.encodeComposite(enc, t, outView, 'rgba8unorm', this.background);
-        },
+        reassemble: (enc) => this.reasm.encode(enc, this.timer.passWrites('reassemble')),
+        ...this._frameStages(cam, t, { view: outView, format: 'rgba8unorm' }),
       };
-      stages.frame = (enc) => { stages.preprocess(enc); stages.sort(enc); stages.draw(enc); };
+      const draw = stages.draw, composite = stages.composite;
+      stages.draw = (enc) => { draw(enc); composite(enc); }; // timed as one stage: splats + composite
+      delete stages.composite;
+      stages.frame = (enc) => this._encodeStages(enc, stages, ['preprocess', 'sort', 'draw']);
       const result = { nFrames, count: this.count, width: cam.width, height: cam.height, accumFormat: this.drawer.accumFormat };
+      this.timer.paused = true;
       for (const [name, fn] of Object.entries(stages)) {
         if (only && !only.includes(name)) continue;
         const warm = dev.createCommandEncoder();
@@ -488,6 +507,16 @@ export class SplatPipeline {
         dev.queue.submit([enc.finish()]);
         await dev.queue.onSubmittedWorkDone();
         result[name] = (performance.now() - t0) / nFrames;
+      }
+      this.timer.paused = false;
+      if (this.timer.enabled) {
+        // GPU timestamps of one more recorded frame: per-pass ms without the wall-clock overhead
+        const enc = dev.createCommandEncoder({ label: 'timestamps' });
+        stages.reassemble(enc);
+        stages.frame(enc);
+        this.timer.resolve(enc);
+        dev.queue.submit([enc.finish()]);
+        result.gpu = await this.timer.read();
       }
       result.drawn = new Uint32Array(await readBuffer(dev, this.drawArgs, 16))[1];
       out.destroy();
@@ -502,6 +531,7 @@ export class SplatPipeline {
     this.drawer?.destroy();
     this.drawArgs?.destroy();
     this.presentTex?.destroy();
+    this.timer?.destroy();
   }
 }
 

@@ -1,12 +1,14 @@
 // Preprocess pass (shaders/wgsl/preprocess.wgsl): float Gaussians + camera -> splats
-// (mean, radius, depth, conic, opacity, colour), sort keys/values, instance count.
+// (mean, radius, depth, conic, opacity, colour, quad axes), depth keys/values for the sort,
+// the drawn count (draw args) and the drawn depth range (the sort's draw keys).
 // Mirrors viewer_py/render/projection.py.
 import { focal, worldToCam } from '../camera.js';
-import { bindGroup, createBuffer, createShaderModule, dispatch, layout, STORAGE, UNIFORM } from './util.js';
+import { SPLAT_VEC4, WG } from './constants.js';
+import { bindGroup, createBuffer, createShaderModule, dispatch, layout, STORAGE, Uniforms } from './util.js';
 
 export const NEAR_PLANE = 0.2; // projection.NEAR_PLANE
 export const CLAMP_FOV = 1.3;
-export const SPLAT_VEC4 = 3;
+export { SPLAT_VEC4 };
 
 export class Preprocessor {
   static async create(device, shaderBase) {
@@ -16,12 +18,16 @@ export class Preprocessor {
 
   constructor(device, module) {
     this.device = device;
-    this.layout = layout(device, 'urrwwww', GPUShaderStage.COMPUTE, 'preprocess');
+    this.layout = layout(device, 'urrwwwww', GPUShaderStage.COMPUTE, 'preprocess');
     this.pipe = device.createComputePipeline({
       layout: device.createPipelineLayout({ bindGroupLayouts: [this.layout] }),
       compute: { module, entryPoint: 'preprocess' },
     });
-    this.params = createBuffer(device, 80, UNIFORM(), 'preprocess params');
+    this.params = new Uniforms(device, 'preprocess params', [
+      ['view0', 'vec4f'], ['view1', 'vec4f'], ['view2', 'vec4f'], ['focal', 'vec2f'], ['lim', 'vec2f'], ['size', 'vec2f'],
+      ['n', 'u32'], ['near', 'f32']]);
+    // [max depth key, ~min depth key] of the drawn splats (sort.wgsl's draw keys); zeroed per frame
+    this.depthRange = createBuffer(device, 16, STORAGE(), 'depth range');
     this.capacity = 0;
     this.splats = null;
     this.bg = null;
@@ -37,36 +43,36 @@ export class Preprocessor {
 
   /** Buffers: gauss (reassemble), total (GPU count), keys/values (sorter input), draw args. */
   bind({ gauss, total, keys, values, drawArgs }) {
-    this.bg = bindGroup(this.device, this.layout, [this.params, gauss, total, this.splats, keys, values, drawArgs]);
+    this.bg = bindGroup(this.device, this.layout, [this.params.buffer, gauss, total, this.splats, keys, values, drawArgs, this.depthRange]);
   }
 
   writeCamera(cam, n) {
     const v = worldToCam(cam);
     const [fx, fy] = focal(cam);
-    const buf = new ArrayBuffer(80);
-    const f = new Float32Array(buf);
-    const u = new Uint32Array(buf);
-    f.set(v.slice(0, 12), 0);
-    f.set([fx, fy, CLAMP_FOV * Math.tan(cam.fov[0] / 2), CLAMP_FOV * Math.tan(cam.fov[1] / 2), cam.width, cam.height], 12);
-    u[18] = n;
-    f[19] = NEAR_PLANE;
-    this.device.queue.writeBuffer(this.params, 0, buf);
+    this.params.write({
+      view0: v.slice(0, 4), view1: v.slice(4, 8), view2: v.slice(8, 12), focal: [fx, fy],
+      lim: [CLAMP_FOV * Math.tan(cam.fov[0] / 2), CLAMP_FOV * Math.tan(cam.fov[1] / 2)], size: [cam.width, cam.height],
+      n, near: NEAR_PLANE,
+    });
   }
 
   /** Record the preprocess of n Gaussians (n <= capacity) for `cam` (camera.js object).
-   *  The instance count in drawArgs must be zeroed before (the pipeline does it). */
-  encode(encoder, cam, n) {
+   *  The instance count in drawArgs must be zeroed before (the pipeline does it).
+   *  timestampWrites: timing.js GpuTimer.passWrites (optional). */
+  encode(encoder, cam, n, timestampWrites) {
     this.writeCamera(cam, n);
+    encoder.clearBuffer(this.depthRange);
     if (n === 0) return;
-    const pass = encoder.beginComputePass({ label: 'preprocess' });
+    const pass = encoder.beginComputePass({ label: 'preprocess', timestampWrites });
     pass.setPipeline(this.pipe);
     pass.setBindGroup(0, this.bg);
-    dispatch(pass, this.device, Math.ceil(n / 256));
+    dispatch(pass, this.device, Math.ceil(n / WG));
     pass.end();
   }
 
   destroy() {
     this.splats?.destroy();
+    this.depthRange.destroy();
     this.params.destroy();
   }
 }

@@ -1,15 +1,14 @@
 // Reassembly on the GPU (shaders/wgsl/reassemble.wgsl): decoded planes, or a server-decoded
 // record's mask + 17 planes, -> compact integer codes and float32 Gaussians in view-major,
 // row-major order. Mirrors viewer_py/decode/reassemble.py; docs/FORMAT.md sections 2, 3, 5.1.
+import { CODE_WORDS, GAUSS_VEC4, REASM_PER_WG } from './constants.js';
 import { Scanner } from './scan.js';
 import {
-  bindGroup, createBuffer, createShaderModule, dispatch, layout, readBuffer, roundUp, STORAGE, UNIFORM, writeBytes,
+  bindGroup, createBuffer, createShaderModule, dispatch, layout, readBuffer, roundUp, STORAGE, UNIFORM, Uniforms, writeBytes,
 } from './util.js';
 
-export const CODE_WORDS = 6; // u32 per Gaussian in the codes buffer
-export const GAUSS_VEC4 = 4; // vec4<f32> per Gaussian in the float buffer
+export { CODE_WORDS, GAUSS_VEC4 };
 export const GAUSS_BYTES = GAUSS_VEC4 * 16;
-const PX_PER_WG = 2048;
 const X_SPAN = 65279;
 const YZ_SPAN = 65535;
 const f32 = Math.fround;
@@ -38,7 +37,7 @@ export class Reassembler {
     this.height = tileHeight;
     this.fold = !!fold;
     this.pixels = views * tileWidth * tileHeight;
-    this.numBlocks = Math.ceil(this.pixels / PX_PER_WG);
+    this.numBlocks = Math.ceil(this.pixels / REASM_PER_WG);
     this.layout = layout(device, 'urrwwwwu', GPUShaderStage.COMPUTE, 'reassemble');
     this.tables = createBuffer(device, 512 * 4, UNIFORM(), 'dequantization tables');
     const tab = new Float32Array(512);
@@ -50,7 +49,10 @@ export class Reassembler {
       planes: [pipe('count_planes'), pipe('scatter_planes')],
       decoded: [pipe('count_mask'), pipe('scatter_mask')],
     };
-    this.params = createBuffer(device, 96, UNIFORM(), "reassemble params");
+    this.params = new Uniforms(device, 'reassemble params', [
+      ['views', 'u32'], ['width', 'u32'], ['height', 'u32'], ['pixels', 'u32'], ['msb_stride', 'u32'], ['lsb_stride', 'u32'],
+      ['lsb_plane', 'u32'], ['fold', 'u32'], ['capacity', 'u32'], ['count_in', 'u32'], ['num_blocks', 'u32'], ['aligned', 'u32'],
+      ['pos_min', 'vec4f'], ['pos_step', 'vec4f'], ['ls_min', 'f32'], ['ls_step', 'f32']]);
     this.blockCounts = createBuffer(device, this.numBlocks * 4, STORAGE(), 'block counts');
     this.total = createBuffer(device, 16, STORAGE(), 'gaussian count');
     this.srcA = null; this.srcB = null; this.srcBytes = [0, 0];
@@ -149,25 +151,25 @@ export class Reassembler {
 
   _writeParams() {
     const s = quantSteps(this.ranges);
-    const buf = new ArrayBuffer(96);
-    const u = new Uint32Array(buf);
-    const f = new Float32Array(buf);
-    u.set([this.views, this.width, this.height, this.pixels, this.strides[0], this.strides[1], this.lsbPlane,
-      this.fold ? 1 : 0, this.capacity, this.countIn, this.numBlocks, 0]);
-    f.set([...s.posMin, 0, ...s.step, 0, s.lsMin, s.lsStep, 0, 0], 12);
-    this.device.queue.writeBuffer(this.params, 0, buf);
+    this.params.write({
+      views: this.views, width: this.width, height: this.height, pixels: this.pixels, msb_stride: this.strides[0],
+      lsb_stride: this.strides[1], lsb_plane: this.lsbPlane, fold: this.fold ? 1 : 0, capacity: this.capacity,
+      count_in: this.countIn, num_blocks: this.numBlocks,
+      aligned: this.width % 8 === 0 && this.strides[0] % 4 === 0 ? 1 : 0, // reassemble.wgsl thread_flags
+      pos_min: s.posMin, pos_step: s.step, ls_min: s.lsMin, ls_step: s.lsStep,
+    });
   }
 
-  /** Record the reassembly of the uploaded data into `encoder`. */
-  encode(encoder) {
+  /** Record the reassembly of the uploaded data into `encoder` (timestampWrites: optional). */
+  encode(encoder, timestampWrites) {
     if (!this.mode) throw new Error('no planes uploaded');
     this._writeParams();
     if (!this.bg) {
       this.bg = bindGroup(this.device, this.layout,
-        [this.params, this.srcA, this.srcB, this.blockCounts, this.codes, this.gauss, this.total, this.tables]);
+        [this.params.buffer, this.srcA, this.srcB, this.blockCounts, this.codes, this.gauss, this.total, this.tables]);
     }
     const [count, scatter] = this.pipes[this.mode];
-    const pass = encoder.beginComputePass({ label: 'reassemble' });
+    const pass = encoder.beginComputePass({ label: 'reassemble', timestampWrites });
     pass.setBindGroup(0, this.bg);
     pass.setPipeline(count);
     dispatch(pass, this.device, this.numBlocks);

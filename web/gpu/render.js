@@ -3,6 +3,7 @@
 // near into a float target (rgba32float when float32-blendable, like the Python renderer's
 // RGBA32F; else rgba16float), then a composite over the background into a canvas.
 // Mirrors viewer_py/render/gl_renderer.py + shaders/glsl/splat.*.
+import { GpuTimer } from './timing.js';
 import { createBuffer, createShaderModule, UNIFORM } from './util.js';
 
 export class SplatDrawer {
@@ -95,8 +96,10 @@ export class SplatDrawer {
     return t;
   }
 
-  /** Record the splat draw into target `t` (cleared to 0). `bufs`: {order, splats, drawArgs}. */
-  encodeSplats(encoder, t, bufs, background) {
+  /** Record the splat draw into target `t` (cleared to 0). `bufs`: {order, splats, drawArgs};
+   *  timestampWrites: timing.js GpuTimer.passWrites (optional). */
+  encodeSplats(encoder, t, bufs, background, timestampWrites) {
+    const [tsFirst, tsLast] = bufs.drawArgs ? GpuTimer.split(timestampWrites) : [undefined, timestampWrites];
     const u = this._uniform(t.width, t.height, background);
     const key = bufs.generation;
     let bg = t.bgs.get(key);
@@ -118,14 +121,14 @@ export class SplatDrawer {
         });
         this.argsGroups.set(bufs.drawArgs, ag);
       }
-      const cp = encoder.beginComputePass({ label: 'expand draw args' });
+      const cp = encoder.beginComputePass({ label: 'expand draw args', timestampWrites: tsFirst });
       cp.setPipeline(this.argsPipe);
       cp.setBindGroup(0, ag);
       cp.dispatchWorkgroups(1);
       cp.end();
     }
     const pass = encoder.beginRenderPass({
-      label: 'splats',
+      label: 'splats', timestampWrites: tsLast,
       colorAttachments: [{ view: t.view, clearValue: [0, 0, 0, 0], loadOp: 'clear', storeOp: 'store' }],
     });
     if (bufs.drawArgs) {

@@ -1,7 +1,6 @@
 // Multi-level exclusive scan of a u32 storage buffer (shaders/wgsl/scan.wgsl).
-import { bindGroup, createBuffer, createShaderModule, dispatch, layout, STORAGE, UNIFORM } from './util.js';
-
-export const SCAN_BLOCK = 1024;
+import { SCAN_PER_WG } from './constants.js';
+import { bindGroup, createBuffer, createShaderModule, dispatch, layout, STORAGE, Uniforms } from './util.js';
 
 export class Scanner {
   /** Scans `data` (a GPUBuffer of >= capacity u32) in place. Level buffers are sized for
@@ -22,10 +21,10 @@ export class Scanner {
     let buf = data;
     let n = Math.max(1, capacity);
     for (;;) {
-      const blocks = Math.ceil(n / SCAN_BLOCK);
+      const blocks = Math.ceil(n / SCAN_PER_WG);
       const sums = createBuffer(device, blocks * 4, STORAGE(), 'scan sums');
-      const params = createBuffer(device, 16, UNIFORM(), 'scan params');
-      this.levels.push({ data: buf, sums, params, bg: bindGroup(device, this.layout, [buf, sums, params]) });
+      const params = new Uniforms(device, 'scan params', [['n', 'u32']]);
+      this.levels.push({ data: buf, sums, params, bg: bindGroup(device, this.layout, [buf, sums, params.buffer]) });
       if (blocks === 1) break;
       buf = sums;
       n = blocks;
@@ -41,19 +40,19 @@ export class Scanner {
     let m = Math.max(1, n);
     for (let k = 0; k < this.levels.length; k++) {
       sizes.push(m);
-      this.device.queue.writeBuffer(this.levels[k].params, 0, new Uint32Array([m, 0, 0, 0]));
-      if (m <= SCAN_BLOCK) break;
-      m = Math.ceil(m / SCAN_BLOCK);
+      this.levels[k].params.write({ n: m });
+      if (m <= SCAN_PER_WG) break;
+      m = Math.ceil(m / SCAN_PER_WG);
     }
     for (let k = 0; k < sizes.length; k++) {
       pass.setPipeline(this.scanPipe);
       pass.setBindGroup(0, this.levels[k].bg);
-      dispatch(pass, this.device, Math.ceil(sizes[k] / SCAN_BLOCK));
+      dispatch(pass, this.device, Math.ceil(sizes[k] / SCAN_PER_WG));
     }
     for (let k = sizes.length - 2; k >= 0; k--) {
       pass.setPipeline(this.addPipe);
       pass.setBindGroup(0, this.levels[k].bg);
-      dispatch(pass, this.device, Math.ceil(sizes[k] / SCAN_BLOCK));
+      dispatch(pass, this.device, Math.ceil(sizes[k] / SCAN_PER_WG));
     }
   }
 

@@ -1,19 +1,19 @@
 // GPU radix sort of (u32 key, u32 value) pairs, stable, ascending (shaders/wgsl/sort.wgsl):
-// 8 passes of 4 bits, each histogram -> scan (scan.js) -> scatter. Portable: no subgroups,
-// no inter-workgroup spinning.
+// passes of SORT_DIGIT_BITS bits, each histogram -> scan (scan.js) -> scatter. Portable: no
+// subgroups, no inter-workgroup spinning.
+//   plain (default): 32-bit keys, 8 passes (what tests/test_browser_gpu.py checks against numpy);
+//   depth keys ({depthRange}): the keys are preprocess.wgsl's depth keys, the first pass
+//   turns them into the 16-bit draw keys of docs/VIEWER.md "Draw order": 4 passes.
+import { DEPTH_KEY_BITS, SORT_DIGIT_BITS, SORT_PER_WG } from './constants.js';
 import { Scanner } from './scan.js';
-import { bindGroup, createBuffer, createShaderModule, dispatch, layout, STORAGE, UNIFORM } from './util.js';
-
-const PER_WG = 2048;
-const BITS = 4;
-const PASSES = 32 / BITS;
+import { bindGroup, createBuffer, createShaderModule, dispatch, layout, STORAGE, Uniforms } from './util.js';
 
 export class RadixSort {
   /** Sorts keys/values of up to `capacity` pairs. `keys`/`values` (GPUBuffers, >= capacity
    *  u32) hold the input and, after encode(), the sorted output; two scratch buffers are
-   *  allocated here. */
-  static async create(device, capacity, { keys, values, shaderBase } = {}) {
-    return new RadixSort(device, await RadixSort.loadModules(device, shaderBase), capacity, keys, values);
+   *  allocated here. `depthRange`: the preprocess pass's depth-range buffer: sort draw keys. */
+  static async create(device, capacity, { keys, values, depthRange, shaderBase } = {}) {
+    return new RadixSort(device, await RadixSort.loadModules(device, shaderBase), capacity, { keys, values, depthRange });
   }
 
   /** {sort, scan} shader modules, to construct sorters synchronously (e.g. on regrowth). */
@@ -23,54 +23,61 @@ export class RadixSort {
     return { sort, scan };
   }
 
-  constructor(device, modules, capacity, keys, values) {
+  constructor(device, modules, capacity, { keys, values, depthRange } = {}) {
     const module = modules.sort;
     this.device = device;
     this.capacity = Math.max(1, capacity);
-    this.maxBlocks = Math.ceil(this.capacity / PER_WG);
+    this.maxBlocks = Math.ceil(this.capacity / SORT_PER_WG);
+    this.depthKeys = !!depthRange;
+    this.numPasses = (this.depthKeys ? DEPTH_KEY_BITS : 32) / SORT_DIGIT_BITS;
     const bytes = this.capacity * 4;
     this.keys = keys ?? createBuffer(device, bytes, STORAGE(), 'sort keys');
     this.values = values ?? createBuffer(device, bytes, STORAGE(), 'sort values');
-    this.ownsIO = !keys;
+    this.owned = [keys ? null : this.keys, values ? null : this.values].filter(Boolean);
+    this.range = depthRange ?? createBuffer(device, 16, STORAGE(), 'sort depth range (unused)');
+    if (!depthRange) this.owned.push(this.range);
     this.keys2 = createBuffer(device, bytes, STORAGE(), 'sort keys scratch');
     this.values2 = createBuffer(device, bytes, STORAGE(), 'sort values scratch');
-    this.hist = createBuffer(device, 16 * this.maxBlocks * 4, STORAGE(), 'sort histogram');
-    this.layout = layout(device, 'urrwww', GPUShaderStage.COMPUTE, 'sort');
+    const digits = 1 << SORT_DIGIT_BITS;
+    this.hist = createBuffer(device, digits * this.maxBlocks * 4, STORAGE(), 'sort histogram');
+    this.layout = layout(device, 'urrwwwr', GPUShaderStage.COMPUTE, 'sort');
     const pl = device.createPipelineLayout({ bindGroupLayouts: [this.layout] });
     this.histPipe = device.createComputePipeline({ layout: pl, compute: { module, entryPoint: 'histogram' } });
     this.scatterPipe = device.createComputePipeline({ layout: pl, compute: { module, entryPoint: 'scatter' } });
+    // an even number of passes ends in keys / values again
     this.passes = [];
-    for (let p = 0; p < PASSES; p++) {
-      const params = createBuffer(device, 16, UNIFORM(), `sort pass ${p}`);
+    for (let p = 0; p < this.numPasses; p++) {
+      const params = new Uniforms(device, `sort pass ${p}`, [['n', 'u32'], ['shift', 'u32'], ['num_blocks', 'u32'], ['mode', 'u32']]);
       const src = p % 2 === 0 ? [this.keys, this.values] : [this.keys2, this.values2];
       const dst = p % 2 === 0 ? [this.keys2, this.values2] : [this.keys, this.values];
-      this.passes.push({ params, bg: bindGroup(device, this.layout, [params, ...src, ...dst, this.hist]) });
+      this.passes.push({ params, bg: bindGroup(device, this.layout, [params.buffer, ...src, ...dst, this.hist, this.range]) });
     }
-    this.scanner = new Scanner(device, modules.scan, this.hist, 16 * this.maxBlocks);
+    this.scanner = new Scanner(device, modules.scan, this.hist, digits * this.maxBlocks);
   }
 
-  /** Record the sort of the first n pairs (in this.keys / this.values, sorted in place). */
-  encode(encoder, n) {
+  /** Record the sort of the first n pairs (in this.keys / this.values, sorted in place);
+   *  timestampWrites: timing.js GpuTimer.passWrites (optional). */
+  encode(encoder, n, timestampWrites) {
     if (n > this.capacity) throw new Error(`sort of ${n} > capacity ${this.capacity}`);
     if (n <= 1) return;
-    const blocks = Math.ceil(n / PER_WG);
-    const pass = encoder.beginComputePass({ label: 'radix sort' });
-    for (let p = 0; p < PASSES; p++) {
-      this.device.queue.writeBuffer(this.passes[p].params, 0, new Uint32Array([n, p * BITS, blocks, 0]));
+    const blocks = Math.ceil(n / SORT_PER_WG);
+    const pass = encoder.beginComputePass({ label: 'radix sort', timestampWrites });
+    this.passes.forEach(({ params, bg }, p) => {
+      params.write({ n, shift: p * SORT_DIGIT_BITS, num_blocks: blocks, mode: this.depthKeys && p === 0 ? 1 : 0 });
       pass.setPipeline(this.histPipe);
-      pass.setBindGroup(0, this.passes[p].bg);
+      pass.setBindGroup(0, bg);
       dispatch(pass, this.device, blocks);
-      this.scanner.encode(pass, 16 * blocks);
+      this.scanner.encode(pass, (1 << SORT_DIGIT_BITS) * blocks);
       pass.setPipeline(this.scatterPipe);
-      pass.setBindGroup(0, this.passes[p].bg);
+      pass.setBindGroup(0, bg);
       dispatch(pass, this.device, blocks);
-    }
+    });
     pass.end();
   }
 
   destroy() {
-    const own = this.ownsIO ? [this.keys, this.values] : [];
-    for (const b of [...own, this.keys2, this.values2, this.hist, ...this.passes.map((p) => p.params)]) b.destroy();
+    for (const b of [...this.owned, this.keys2, this.values2, this.hist]) b.destroy();
+    for (const p of this.passes) p.params.destroy();
     this.scanner.destroy();
   }
 }

@@ -1,4 +1,5 @@
 // Small WebGPU helpers shared by the passes (web/gpu/*.js).
+import { wgslConstants } from './constants.js';
 
 const shaderCache = new Map();
 
@@ -19,8 +20,10 @@ export async function loadShaderSource(name, base = DEFAULT_SHADER_BASE) {
 }
 
 /** Shader chunks (PlayCanvas style): a line `//!include chunks/NAME.wgsl` is replaced by
- *  that file, so logic two passes share (the workgroup scan) is written once. */
+ *  that file, so logic two passes share (the workgroup scan) is written once; the line
+ *  `//!constants` by the constants of constants.js (block sizes JS relies on too). */
 async function resolveIncludes(code, base) {
+  code = code.replace(/^\/\/!constants\s*$/m, () => wgslConstants());
   const re = /^\/\/!include (\S+)\s*$/m;
   for (let guard = 0; re.test(code); guard++) {
     if (guard > 16) throw new Error('shader includes nest too deeply');
@@ -45,6 +48,51 @@ export async function createShaderModule(device, name, base) {
 }
 
 export const roundUp = (n, a) => Math.ceil(n / a) * a;
+
+// WGSL host-shareable layout of the uniform field types: [size, alignment, float?]
+const FIELD = {
+  f32: [4, 4, true], u32: [4, 4, false], vec2f: [8, 8, true], vec2u: [8, 8, false],
+  vec3f: [12, 16, true], vec4f: [16, 16, true], vec4u: [16, 16, false],
+};
+
+/** A uniform buffer written by field name, with WGSL's layout rules, instead of hand
+ *  offsets: `new Uniforms(device, 'label', [['view0', 'vec4f'], ['n', 'u32'], ...])` must list
+ *  the WGSL struct's members in order; write({view0: [..], n: 5}) writes all fields (missing
+ *  ones as 0) with one queue.writeBuffer. */
+export class Uniforms {
+  constructor(device, label, fields) {
+    this.device = device;
+    let off = 0;
+    this.fields = fields.map(([name, type]) => {
+      const t = FIELD[type];
+      if (!t) throw new Error(`Uniforms ${label}: unknown type ${type}`);
+      off = roundUp(off, t[1]);
+      const f = { name, offset: off / 4, length: t[0] / 4, float: t[2] };
+      off += t[0];
+      return f;
+    });
+    this.size = Math.max(16, roundUp(off, 16));
+    this.data = new ArrayBuffer(this.size);
+    this.f32 = new Float32Array(this.data);
+    this.u32 = new Uint32Array(this.data);
+    this.buffer = device.createBuffer({ label, size: this.size, usage: UNIFORM() });
+  }
+
+  write(values) {
+    this.u32.fill(0);
+    for (const f of this.fields) {
+      const v = values[f.name];
+      if (v === undefined) continue;
+      const view = f.float ? this.f32 : this.u32;
+      if (f.length === 1) view[f.offset] = v;
+      else view.set(Array.from(v).slice(0, f.length), f.offset);
+    }
+    this.device.queue.writeBuffer(this.buffer, 0, this.data);
+    return this.buffer;
+  }
+
+  destroy() { this.buffer.destroy(); }
+}
 
 /** A buffer of at least `size` bytes (rounded up to 16, min 16). */
 export function createBuffer(device, size, usage, label) {
