@@ -27,10 +27,12 @@
 // render.wgsl draws.
 //
 // Quad (not in Python: the pixels are the same): render.wgsl draws each splat as the
-// rectangle centre +- axis0 +- axis1, the smaller of (a) the ellipse where alpha can reach
-// 1/255 (d^T conic d <= 2 ln(255 opacity)) boxed along its own axes, (b) that ellipse's
-// axis-aligned box clipped to the |d| <= radius square; plus QUAD_MARGIN px. Every pixel
-// centre the fragment test keeps lies inside both, so only discarded fragments are saved.
+// rectangle centre +- (hx, hy): the axis-aligned box of the ellipse where alpha can reach
+// 1/255 (d^T conic d <= 2 ln(255 opacity)) clipped to the |d| <= radius square, plus
+// QUAD_MARGIN px. Every pixel centre the fragment test keeps lies inside it, so only
+// fragments it would discard are saved (about 40% of them on the performer). A box along
+// the ellipse's own axes has fewer fragments still (about 44% fewer than the square) but
+// drew slower on SwiftShader (rotated quads), so it is not used.
 
 struct Params {
   view0: vec4<f32>,
@@ -68,10 +70,6 @@ const EIGEN_FLOOR: f32 = 0.1;
 const ALPHA_MIN: f32 = 1.0 / 255.0;
 const QUAD_MARGIN: f32 = 0.25;  // px: > the rasteriser's sub-pixel snapping and float error
 
-var<workgroup> wg_drawn: atomic<u32>;
-var<workgroup> wg_max: atomic<u32>;
-var<workgroup> wg_max_not: atomic<u32>;
-
 fn quat_to_matrix(q: vec4<f32>) -> mat3x3<f32> {
   // q = (w, x, y, z), normalised (zero -> identity, as projection.quats_to_matrices)
   let n = sqrt(dot(q, q));
@@ -96,40 +94,17 @@ fn is_finite(v: f32) -> bool {
   return (bitcast<u32>(v) & 0x7f800000u) != 0x7f800000u;
 }
 
-// The splat's quad half-axes (see the header): (axis0.xy, axis1.xy).
-fn quad_axes(cxx: f32, cxy: f32, cyy: f32, radius: f32, opacity: f32) -> vec4<f32> {
-  let thr = max(2.0 * log(255.0 * opacity), 0.0);  // d^T conic d beyond this: alpha < 1/255
-  // (b) axis-aligned box of the alpha ellipse (its half-widths sqrt(thr cov_xx), sqrt(thr cov_yy)), in the square
-  let bx = min(radius, sqrt(thr * cxx)) + QUAD_MARGIN;
-  let by = min(radius, sqrt(thr * cyy)) + QUAD_MARGIN;
-  // (a) the ellipse's own box: eigenvalues and the major eigenvector of the covariance
-  let mid = 0.5 * (cxx + cyy);
-  let half = 0.5 * (cxx - cyy);
-  let disc = sqrt(half * half + cxy * cxy);
-  let l0 = mid + disc;
-  let l1 = max(mid - disc, 0.0);
-  var e = vec2<f32>(1.0, 0.0);
-  if (disc > 0.0) {
-    let va = vec2<f32>(cxy, l0 - cxx);
-    let vb = vec2<f32>(l0 - cyy, cxy);
-    let v = select(vb, va, dot(va, va) > dot(vb, vb));
-    e = v / sqrt(dot(v, v));
-  }
-  let a0 = sqrt(thr * l0) + QUAD_MARGIN;
-  let a1 = sqrt(thr * l1) + QUAD_MARGIN;
-  if (a0 * a1 < bx * by) { return vec4<f32>(e * a0, vec2<f32>(-e.y, e.x) * a1); }
-  return vec4<f32>(bx, 0.0, 0.0, by);
+// The splat's quad half-sizes (see the header): the axis-aligned box of the ellipse where
+// alpha can reach 1/255, d^T conic d <= thr = 2 ln(255 opacity) (half-widths sqrt(thr cov_xx),
+// sqrt(thr cov_yy)), clipped to the radius square, plus QUAD_MARGIN.
+fn quad_half(cxx: f32, cyy: f32, radius: f32, opacity: f32) -> vec2<f32> {
+  let thr = max(2.0 * log(255.0 * opacity), 0.0);
+  return min(vec2<f32>(radius), sqrt(thr * vec2<f32>(cxx, cyy))) + QUAD_MARGIN;
 }
 
 @compute @workgroup_size(WG)
 fn preprocess(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
               @builtin(num_workgroups) nwg: vec3<u32>) {
-  if (t == 0u) {
-    atomicStore(&wg_drawn, 0u);
-    atomicStore(&wg_max, 0u);
-    atomicStore(&wg_max_not, 0u);
-  }
-  workgroupBarrier();
   let j = (wid.x + wid.y * nwg.x) * WG + t;
   var key = 0u;
   if (j < P.n && j < total[0]) {
@@ -184,10 +159,12 @@ fn preprocess(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wi
           splats[o] = vec4<f32>(u, v, radius, z);
           splats[o + 1u] = vec4<f32>(conic, opacity);
           splats[o + 2u] = vec4<f32>(g3.xyz, 0.0);
-          splats[o + 3u] = quad_axes(cxx, cxy, cyy, radius, opacity);
-          atomicAdd(&wg_drawn, 1u);
-          atomicMax(&wg_max, key);
-          atomicMax(&wg_max_not, ~key);
+          splats[o + 3u] = vec4<f32>(quad_half(cxx, cyy, radius, opacity), 0.0, 0.0);
+          // global atomics per splat: a workgroup pre-reduction needs barriers, which cost
+          // SwiftShader far more (40x the whole pass, measured) than the contention
+          atomicAdd(&draw.instance_count, 1u);
+          atomicMax(&depth_range[0], key);
+          atomicMax(&depth_range[1], ~key);
         }
       }
     }
@@ -195,15 +172,5 @@ fn preprocess(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wi
   if (j < P.n) {
     keys[P.n - 1u - j] = key;
     vals[P.n - 1u - j] = j;
-  }
-  // one global atomic per workgroup, not per splat
-  workgroupBarrier();
-  if (t == 0u) {
-    let drawn = atomicLoad(&wg_drawn);
-    if (drawn > 0u) {
-      atomicAdd(&draw.instance_count, drawn);
-      atomicMax(&depth_range[0], atomicLoad(&wg_max));
-      atomicMax(&depth_range[1], atomicLoad(&wg_max_not));
-    }
   }
 }

@@ -7,10 +7,10 @@
 // Python's exactly; tests/test_browser_gpu.py checks it.
 //
 // Pixels are visited in linear order g = view * H * W + y * W + x (view-major, then
-// row-major): the compaction order. Each workgroup owns a block of REASM_PER_WG consecutive
-// pixels (8 per thread). count_*: valid pixels per block -> block_counts. The caller scans
-// block_counts (scan.wgsl, exclusive) -> block offsets. scatter_*: recomputes the flags,
-// scans the threads' counts inside the workgroup and writes each valid pixel to its rank.
+// row-major): the compaction order. Thread i owns the REASM_PER_THREAD (16) consecutive
+// pixels from 16 i. count_*: its valid pixels -> thread_counts[i]. The caller scans
+// thread_counts (scan.wgsl, exclusive) -> offsets. scatter_*: recomputes the flags and
+// writes each valid pixel to its rank, offset + the valid pixels before it in the thread.
 // Deterministic (no atomics); ranks >= capacity are dropped (the count is still exact).
 //
 // Two sources, one layout:
@@ -36,8 +36,8 @@ struct Params {
   fold: u32,         // 1: low bytes are folded (255 - low where the high byte is odd)
   capacity: u32,     // Gaussians the output buffers hold
   count_in: u32,     // decoded path: M (plane length)
-  num_blocks: u32,   // ceil(pixels / REASM_PER_WG)
-  aligned: u32,      // 1: width % 8 == 0 and msb_stride % 4 == 0: a thread's 8 MSB X bytes are 2 words
+  num_threads: u32,  // ceil(pixels / REASM_PER_THREAD)
+  aligned: u32,      // 1: width % 16 == 0 and msb_stride % 4 == 0: a thread's 16 MSB X bytes are 4 words
   pos_min: vec4<f32>,   // xyz
   pos_step: vec4<f32>,  // xyz: (max - min) / (65279, 65535, 65535), float32 as numpy
   ls_min: f32,
@@ -49,7 +49,7 @@ struct Params {
 @group(0) @binding(0) var<uniform> P: Params;
 @group(0) @binding(1) var<storage, read> srcA: array<u32>;
 @group(0) @binding(2) var<storage, read> srcB: array<u32>;
-@group(0) @binding(3) var<storage, read_write> block_counts: array<u32>;
+@group(0) @binding(3) var<storage, read_write> thread_counts: array<u32>;  // then their exclusive scan
 @group(0) @binding(4) var<storage, read_write> codes: array<u32>;
 @group(0) @binding(5) var<storage, read_write> gauss: array<vec4<f32>>;
 @group(0) @binding(6) var<storage, read_write> total: array<u32>;  // [0] = M (valid pixels)
@@ -58,11 +58,8 @@ struct Params {
 @group(0) @binding(7) var<uniform> T: array<vec4<f32>, 128>;
 
 //!constants
-// REASM_PER_THREAD = 8 consecutive pixels per thread: 8 mask bits, one byte
 const X_CODE_MIN: f32 = 256.0;
 
-//!include chunks/workgroup_scan.wgsl
-var<workgroup> wg_count: atomic<u32>;
 
 fn byteA(i: u32) -> u32 { return (srcA[i >> 2u] >> ((i & 3u) * 8u)) & 0xffu; }
 fn byteB(i: u32) -> u32 { return (srcB[i >> 2u] >> ((i & 3u) * 8u)) & 0xffu; }
@@ -150,33 +147,25 @@ fn emit_mask(g: u32, j: u32) {
   emit(j, l.x, l.y * P.width + l.z, pos, sc, rot, col, op);
 }
 
-// Block count: a workgroup atomic (a sum does not depend on the order of the additions).
-fn wg_sum(t: u32, v: u32) -> u32 {
-  if (t == 0u) { atomicStore(&wg_count, 0u); }
-  workgroupBarrier();
-  if (v != 0u) { atomicAdd(&wg_count, v); }
-  workgroupBarrier();
-  return atomicLoad(&wg_count);
-}
-
 // The two inputs (decoded planes, or a server-decoded mask + planes) share the count and
 // scatter passes; `from_mask` is a constant per entry point, so the branches are uniform.
-// This thread's REASM_PER_THREAD pixels: (bit k set where pixel base + k is valid, their
-// count). base is a multiple of 8: its mask bits are one byte, and with aligned rows its
-// MSB X bytes are two words of one row, read at once instead of byte by byte.
-fn thread_flags(base: u32, from_mask: bool) -> vec2<u32> {
+// Pixels base .. base + 15 of thread i = base / 16: (bit k set where pixel base + k is
+// valid, their count). Their mask bits are half a word, and with aligned rows their MSB X
+// bytes are four words of one row, read at once instead of byte by byte.
+fn thread_flags(i: u32, from_mask: bool) -> vec2<u32> {
+  let base = i * REASM_PER_THREAD;
   var flags = 0u;
   if (base >= P.pixels) { return vec2<u32>(0u); }
   if (from_mask) {
-    flags = (srcA[base >> 5u] >> (base & 31u)) & 0xffu;
+    flags = (srcA[base >> 5u] >> (base & 31u)) & 0xffffu;
   } else if (P.aligned != 0u) {
     let l = locate(base);
     let w = (l.y * P.msb_stride + l.w) >> 2u;
-    let x0 = srcA[w];
-    let x1 = srcA[w + 1u];
-    for (var k = 0u; k < 4u; k++) {
-      if (((x0 >> (8u * k)) & 0xffu) != 0u) { flags |= 1u << k; }
-      if (((x1 >> (8u * k)) & 0xffu) != 0u) { flags |= 16u << k; }
+    for (var q = 0u; q < 4u; q++) {
+      let x = srcA[w + q];
+      for (var k = 0u; k < 4u; k++) {
+        if (((x >> (8u * k)) & 0xffu) != 0u) { flags |= 1u << (4u * q + k); }
+      }
     }
   } else {
     for (var k = 0u; k < REASM_PER_THREAD; k++) {
@@ -188,47 +177,46 @@ fn thread_flags(base: u32, from_mask: bool) -> vec2<u32> {
   return vec2<u32>(flags, countOneBits(flags));
 }
 
-fn count_block(t: u32, b: u32, from_mask: bool) {
-  let s = wg_sum(t, thread_flags(b * REASM_PER_WG + t * REASM_PER_THREAD, from_mask).y);
-  if (t == 0u && b < P.num_blocks) { block_counts[b] = s; }
+// No workgroup barriers anywhere here (SwiftShader pays dearly for each): every thread
+// writes its count, scan.wgsl turns the counts into offsets, every thread scatters its own.
+fn count_thread(i: u32, from_mask: bool) {
+  if (i < P.num_threads) { thread_counts[i] = thread_flags(i, from_mask).y; }
 }
 
-fn scatter_block(t: u32, b: u32, from_mask: bool) {
-  let base = b * REASM_PER_WG + t * REASM_PER_THREAD;
-  let fc = thread_flags(base, from_mask);
-  let excl = wg_exclusive(t, fc.y);
-  if (b >= P.num_blocks) { return; }
-  let offset = block_counts[b];
-  var j = offset + excl;
+fn scatter_thread(i: u32, from_mask: bool) {
+  if (i >= P.num_threads) { return; }
+  let fc = thread_flags(i, from_mask);
+  let base = i * REASM_PER_THREAD;
+  var j = thread_counts[i];
   for (var k = 0u; k < REASM_PER_THREAD; k++) {
     if ((fc.x & (1u << k)) != 0u) {
       if (from_mask) { emit_mask(base + k, j); } else { emit_planes(base + k, j); }
       j += 1u;
     }
   }
-  if (t == WG - 1u && b == P.num_blocks - 1u) { total[0] = offset + excl + fc.y; }
+  if (i == P.num_threads - 1u) { total[0] = j; }
 }
 
 @compute @workgroup_size(WG)
 fn count_planes(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
                 @builtin(num_workgroups) nwg: vec3<u32>) {
-  count_block(t, wid.x + wid.y * nwg.x, false);
+  count_thread((wid.x + wid.y * nwg.x) * WG + t, false);
 }
 
 @compute @workgroup_size(WG)
 fn count_mask(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
               @builtin(num_workgroups) nwg: vec3<u32>) {
-  count_block(t, wid.x + wid.y * nwg.x, true);
+  count_thread((wid.x + wid.y * nwg.x) * WG + t, true);
 }
 
 @compute @workgroup_size(WG)
 fn scatter_planes(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
                   @builtin(num_workgroups) nwg: vec3<u32>) {
-  scatter_block(t, wid.x + wid.y * nwg.x, false);
+  scatter_thread((wid.x + wid.y * nwg.x) * WG + t, false);
 }
 
 @compute @workgroup_size(WG)
 fn scatter_mask(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
                 @builtin(num_workgroups) nwg: vec3<u32>) {
-  scatter_block(t, wid.x + wid.y * nwg.x, true);
+  scatter_thread((wid.x + wid.y * nwg.x) * WG + t, true);
 }

@@ -34,22 +34,22 @@ struct VOut {
   @location(3) @interpolate(flat) color: vec3<f32>,
 }
 
-// Not instanced: six vertices (two triangles) per splat, splat = vertex_index / 6 (the
-// draw's vertex count is 6 x the preprocess pass's visible count, written by expand_args).
-// Many 4-vertex instances are slow to set up (SwiftShader, and small instances waste GPU
-// vertex batches); the triangles cover exactly the strip's quad, so the pixels are the same.
+// Not instanced, indexed: four vertices per splat (splat = vertex_index / 4, corner
+// vertex_index % 4), two triangles through the index buffer 4i + (0, 1, 2, 2, 1, 3)
+// (render.js); the draw's index count is 6 x the preprocess pass's visible count, written by
+// expand_args. Many 4-vertex instances are slow to set up (SwiftShader, and small instances
+// waste GPU vertex batches), and indexing shades 4 vertices per splat, not 6.
 @vertex
 fn vs_splat(@builtin(vertex_index) vi: u32) -> VOut {
-  let g = order[vi / 6u];
+  let g = order[vi / 4u];
   let s0 = splats[SPLAT_VEC4 * g];
   let s1 = splats[SPLAT_VEC4 * g + 1u];
   let s2 = splats[SPLAT_VEC4 * g + 2u];
-  let axes = splats[SPLAT_VEC4 * g + 3u];
-  // corners (-1,-1), (1,-1), (-1,1) | (-1,1), (1,-1), (1,1)
-  let k = vi % 6u;
-  let cx = select(-1.0, 1.0, k == 1u || k == 4u || k == 5u);
-  let cy = select(-1.0, 1.0, k == 2u || k == 3u || k == 5u);
-  let p = s0.xy + cx * axes.xy + cy * axes.zw;
+  let half = splats[SPLAT_VEC4 * g + 3u].xy;
+  // corners (-1,-1), (1,-1), (-1,1), (1,1)
+  let k = vi % 4u;
+  let corner = vec2<f32>(select(-1.0, 1.0, (k & 1u) != 0u), select(-1.0, 1.0, k >= 2u));
+  let p = s0.xy + corner * half;
   var o: VOut;
   o.pos = vec4<f32>(p.x / U.size.x * 2.0 - 1.0, 1.0 - p.y / U.size.y * 2.0, 0.0, 1.0);
   o.mean = s0.xy;
@@ -59,10 +59,10 @@ fn vs_splat(@builtin(vertex_index) vi: u32) -> VOut {
   return o;
 }
 
-// drawIndirect arguments of the splat draw from the preprocess pass's (vertex_count 4,
-// instance_count = visible splats): [6 x visible, 1, 0, 0].
+// drawIndexedIndirect arguments of the splat draw from the preprocess pass's (vertex_count 4,
+// instance_count = visible splats): [6 x visible, 1, 0, 0, 0].
 @group(0) @binding(4) var<storage, read> args_in: array<u32, 4>;
-@group(0) @binding(5) var<storage, read_write> args_out: array<u32, 4>;
+@group(0) @binding(5) var<storage, read_write> args_out: array<u32, 5>;
 
 @compute @workgroup_size(1)
 fn expand_args() {
@@ -70,6 +70,7 @@ fn expand_args() {
   args_out[1] = 1u;
   args_out[2] = 0u;
   args_out[3] = 0u;
+  args_out[4] = 0u;
 }
 
 @fragment

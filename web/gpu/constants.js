@@ -11,15 +11,14 @@ export const WGSL_CONSTANTS = Object.freeze({
   SORT_DIGIT_BITS: 4,   // bits per radix pass
   DEPTH_KEY_BITS: 16,   // the draw-order key (docs/VIEWER.md "Draw order"): 16-bit quantized depth
   DEPTH_KEY_MAX: 65534, // largest key of a drawn splat; 65535 = not drawn (sorted last)
-  REASM_PER_THREAD: 8,  // reassemble.wgsl: consecutive pixels per thread (one mask byte)
-  REASM_PER_WG: 2048,   //   = WG * REASM_PER_THREAD
+  REASM_PER_THREAD: 16, // reassemble.wgsl: consecutive pixels per thread (half a mask word)
   SPLAT_VEC4: 4,        // vec4<f32> per projected splat (preprocess.wgsl layout)
   GAUSS_VEC4: 4,        // vec4<f32> per float Gaussian (reassemble.wgsl layout)
   CODE_WORDS: 6,        // u32 per Gaussian in the codes buffer
 });
 
 export const {
-  WG, SCAN_PER_WG, SORT_PER_WG, SORT_DIGIT_BITS, DEPTH_KEY_BITS, DEPTH_KEY_MAX, REASM_PER_WG, SPLAT_VEC4, GAUSS_VEC4,
+  WG, SCAN_PER_WG, SORT_PER_WG, SORT_DIGIT_BITS, DEPTH_KEY_BITS, DEPTH_KEY_MAX, REASM_PER_THREAD, SPLAT_VEC4, GAUSS_VEC4,
   CODE_WORDS,
 } = WGSL_CONSTANTS;
 

@@ -109,6 +109,7 @@ export class SplatPipeline {
     this.capacity = capacity;
     this.reasm.setCapacity(capacity);
     this.pre.setCapacity(capacity);
+    this.drawer.ensureIndices(capacity);
     this.sorter?.destroy();
     this.sorter = new RadixSort(this.device, this.sortModules, capacity, { depthRange: this.pre.depthRange });
     this.pre.bind({ gauss: this.reasm.gauss, total: this.reasm.total, keys: this.sorter.keys, values: this.sorter.values, drawArgs: this.drawArgs });

@@ -1,7 +1,7 @@
 // Reassembly on the GPU (shaders/wgsl/reassemble.wgsl): decoded planes, or a server-decoded
 // record's mask + 17 planes, -> compact integer codes and float32 Gaussians in view-major,
 // row-major order. Mirrors viewer_py/decode/reassemble.py; docs/FORMAT.md sections 2, 3, 5.1.
-import { CODE_WORDS, GAUSS_VEC4, REASM_PER_WG } from './constants.js';
+import { CODE_WORDS, GAUSS_VEC4, REASM_PER_THREAD, WG } from './constants.js';
 import { Scanner } from './scan.js';
 import {
   bindGroup, createBuffer, createShaderModule, dispatch, layout, readBuffer, roundUp, STORAGE, UNIFORM, Uniforms, writeBytes,
@@ -25,7 +25,7 @@ export class Reassembler {
   static async create(device, opts) {
     const module = await createShaderModule(device, 'reassemble.wgsl', opts.shaderBase);
     const r = new Reassembler(device, module, opts);
-    r.scanner = await Scanner.create(device, r.blockCounts, r.numBlocks, opts.shaderBase);
+    r.scanner = await Scanner.create(device, r.threadCounts, r.numThreads, opts.shaderBase);
     return r;
   }
 
@@ -37,7 +37,7 @@ export class Reassembler {
     this.height = tileHeight;
     this.fold = !!fold;
     this.pixels = views * tileWidth * tileHeight;
-    this.numBlocks = Math.ceil(this.pixels / REASM_PER_WG);
+    this.numThreads = Math.ceil(this.pixels / REASM_PER_THREAD); // one count each (reassemble.wgsl)
     this.layout = layout(device, 'urrwwwwu', GPUShaderStage.COMPUTE, 'reassemble');
     this.tables = createBuffer(device, 512 * 4, UNIFORM(), 'dequantization tables');
     const tab = new Float32Array(512);
@@ -51,9 +51,9 @@ export class Reassembler {
     };
     this.params = new Uniforms(device, 'reassemble params', [
       ['views', 'u32'], ['width', 'u32'], ['height', 'u32'], ['pixels', 'u32'], ['msb_stride', 'u32'], ['lsb_stride', 'u32'],
-      ['lsb_plane', 'u32'], ['fold', 'u32'], ['capacity', 'u32'], ['count_in', 'u32'], ['num_blocks', 'u32'], ['aligned', 'u32'],
+      ['lsb_plane', 'u32'], ['fold', 'u32'], ['capacity', 'u32'], ['count_in', 'u32'], ['num_threads', 'u32'], ['aligned', 'u32'],
       ['pos_min', 'vec4f'], ['pos_step', 'vec4f'], ['ls_min', 'f32'], ['ls_step', 'f32']]);
-    this.blockCounts = createBuffer(device, this.numBlocks * 4, STORAGE(), 'block counts');
+    this.threadCounts = createBuffer(device, this.numThreads * 4, STORAGE(), 'thread counts');
     this.total = createBuffer(device, 16, STORAGE(), 'gaussian count');
     this.srcA = null; this.srcB = null; this.srcBytes = [0, 0];
     this.mode = null;
@@ -154,8 +154,8 @@ export class Reassembler {
     this.params.write({
       views: this.views, width: this.width, height: this.height, pixels: this.pixels, msb_stride: this.strides[0],
       lsb_stride: this.strides[1], lsb_plane: this.lsbPlane, fold: this.fold ? 1 : 0, capacity: this.capacity,
-      count_in: this.countIn, num_blocks: this.numBlocks,
-      aligned: this.width % 8 === 0 && this.strides[0] % 4 === 0 ? 1 : 0, // reassemble.wgsl thread_flags
+      count_in: this.countIn, num_threads: this.numThreads,
+      aligned: this.width % REASM_PER_THREAD === 0 && this.strides[0] % 4 === 0 ? 1 : 0, // reassemble.wgsl thread_flags
       pos_min: s.posMin, pos_step: s.step, ls_min: s.lsMin, ls_step: s.lsStep,
     });
   }
@@ -166,17 +166,18 @@ export class Reassembler {
     this._writeParams();
     if (!this.bg) {
       this.bg = bindGroup(this.device, this.layout,
-        [this.params.buffer, this.srcA, this.srcB, this.blockCounts, this.codes, this.gauss, this.total, this.tables]);
+        [this.params.buffer, this.srcA, this.srcB, this.threadCounts, this.codes, this.gauss, this.total, this.tables]);
     }
     const [count, scatter] = this.pipes[this.mode];
     const pass = encoder.beginComputePass({ label: 'reassemble', timestampWrites });
     pass.setBindGroup(0, this.bg);
+    const groups = Math.ceil(this.numThreads / WG);
     pass.setPipeline(count);
-    dispatch(pass, this.device, this.numBlocks);
-    this.scanner.encode(pass, this.numBlocks);
+    dispatch(pass, this.device, groups);
+    this.scanner.encode(pass, this.numThreads);
     pass.setPipeline(scatter);
     pass.setBindGroup(0, this.bg);
-    dispatch(pass, this.device, this.numBlocks);
+    dispatch(pass, this.device, groups);
     pass.end();
   }
 
@@ -234,7 +235,7 @@ export class Reassembler {
   }
 
   destroy() {
-    for (const b of [this.params, this.tables, this.blockCounts, this.total, this.srcA, this.srcB, this.codes, this.gauss]) b?.destroy();
+    for (const b of [this.params, this.tables, this.threadCounts, this.total, this.srcA, this.srcB, this.codes, this.gauss]) b?.destroy();
     this.scanner?.destroy();
   }
 }

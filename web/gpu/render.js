@@ -1,5 +1,5 @@
-// Splat draw (shaders/wgsl/render.wgsl): one quad (two triangles) per splat, drawIndirect with the
-// count written by the preprocess pass, premultiplied alpha ONE / ONE_MINUS_SRC_ALPHA far to
+// Splat draw (shaders/wgsl/render.wgsl): one quad (two indexed triangles) per splat,
+// drawIndexedIndirect with the count written by the preprocess pass, premultiplied alpha ONE / ONE_MINUS_SRC_ALPHA far to
 // near into a float target (rgba32float when float32-blendable, like the Python renderer's
 // RGBA32F; else rgba16float), then a composite over the background into a canvas.
 // Mirrors viewer_py/render/gl_renderer.py + shaders/glsl/splat.*.
@@ -58,8 +58,10 @@ export class SplatDrawer {
       layout: device.createPipelineLayout({ bindGroupLayouts: [this.argsLayout] }),
       compute: { module, entryPoint: 'expand_args' },
     });
-    this.flatArgs = device.createBuffer({ label: 'splat draw args', size: 16,
+    this.flatArgs = device.createBuffer({ label: 'splat draw args', size: 20,
       usage: GPUBufferUsage.STORAGE | GPUBufferUsage.INDIRECT | GPUBufferUsage.COPY_DST });
+    this.indexCapacity = 0;
+    this.indices = null;
     this.argsGroups = new WeakMap();
     this.compPipes = new Map();
     this.uniforms = new Map(); // per target size
@@ -79,6 +81,19 @@ export class SplatDrawer {
     const bg = background ?? [0, 0, 0];
     this.device.queue.writeBuffer(u, 0, new Float32Array([width, height, x, y, bg[0], bg[1], bg[2], 1]));
     return u;
+  }
+
+  /** Index buffer for `splats` quads: splat i = vertices 4i..4i+3, triangles (0, 1, 2) (2, 1, 3). */
+  ensureIndices(splats) {
+    if (splats <= this.indexCapacity) return;
+    this.indices?.destroy();
+    const idx = new Uint32Array(6 * splats);
+    for (let i = 0, v = 0; i < idx.length; i += 6, v += 4) {
+      idx[i] = v; idx[i + 1] = v + 1; idx[i + 2] = v + 2; idx[i + 3] = v + 2; idx[i + 4] = v + 1; idx[i + 5] = v + 3;
+    }
+    this.indices = this.device.createBuffer({ label: 'splat quad indices', size: idx.byteLength, usage: GPUBufferUsage.INDEX | GPUBufferUsage.COPY_DST });
+    this.device.queue.writeBuffer(this.indices, 0, idx);
+    this.indexCapacity = splats;
   }
 
   /** The float accumulation texture for a size (cached; 'screen' and 'capture' slots). */
@@ -134,7 +149,8 @@ export class SplatDrawer {
     if (bufs.drawArgs) {
       pass.setPipeline(this.splatPipe);
       pass.setBindGroup(0, bg);
-      pass.drawIndirect(this.flatArgs, 0);
+      pass.setIndexBuffer(this.indices, 'uint32');
+      pass.drawIndexedIndirect(this.flatArgs, 0);
     }
     pass.end();
   }
@@ -178,6 +194,7 @@ export class SplatDrawer {
 
   destroy() {
     this.flatArgs?.destroy();
+    this.indices?.destroy();
     for (const t of this.targets.values()) t.texture.destroy();
     for (const u of this.uniforms.values()) u.destroy();
   }
