@@ -131,6 +131,23 @@ def ensure_playcanvas(version: str) -> str:
     return json.loads(pkg.read_text())["version"]
 
 
+def ensure_baseline(ref: str) -> tuple[str, str]:
+    """An older commit's web/ and shaders/ under cache/bench_browser/baseline-SHA/ (git archive):
+    its pipeline is timed in the same run as this checkout's. Returns (short sha, web/ URL)."""
+    r = subprocess.run(["git", "rev-parse", "--short", ref], cwd=ROOT, capture_output=True, text=True)
+    if r.returncode != 0:
+        raise SystemExit(f"--baseline {ref}: not a commit of this repository ({r.stderr.strip()})")
+    sha = r.stdout.strip()
+    dest = CACHE / f"baseline-{sha}"
+    if not (dest / "web" / "gpu" / "pipeline.js").exists():
+        dest.mkdir(parents=True, exist_ok=True)
+        arch = subprocess.run(["git", "archive", sha, "web", "shaders"], cwd=ROOT, capture_output=True)
+        if arch.returncode != 0:
+            raise SystemExit(f"git archive {sha} failed: {arch.stderr.decode()}")
+        subprocess.run(["tar", "-x", "-C", str(dest)], input=arch.stdout, check=True)
+    return sha, "/" + str(dest.relative_to(ROOT)) + "/web/"
+
+
 def camera_json(size: int) -> dict:
     from viewer_py.render.camera import Camera
 
@@ -158,6 +175,7 @@ def run(args) -> dict:
     profiles = [p.strip() for p in args.profiles.split(",") if p.strip()]
     sizes = [int(s) for s in args.sizes.split(",")]
     pc_version = None if args.skip_playcanvas else ensure_playcanvas(args.playcanvas_version)
+    baseline = ensure_baseline(args.baseline) if args.baseline else None
     data = {}
     for prof in profiles:
         rec = ensure_recording(prof, args.record_frames)
@@ -168,14 +186,15 @@ def run(args) -> dict:
     page.goto(srv.url())
     out = {"machine": {"platform": platform.platform(), "python": platform.python_version(),
                        "chromium": browser.browser.version, "cores": __import__("os").cpu_count()},
-           "camera": CAMERA, "playcanvas": pc_version, "profiles": {}}
+           "camera": CAMERA, "playcanvas": pc_version, "baseline": baseline[0] if baseline else None, "profiles": {}}
     rel = lambda p: "/" + str(Path(p).resolve().relative_to(ROOT))  # noqa: E731
     try:
         for prof in profiles:
             rec, ply = data[prof]
             frames = args.paper_frames if prof == "paper" else args.frames
             stages = None if prof != "paper" else ["reassemble", "preprocess", "sort", "draw"]
-            entry = out["profiles"][prof] = {"nFrames": frames, "reps": args.reps, "runs": {"ours": [], "playcanvas": []}}
+            entry = out["profiles"][prof] = {"nFrames": frames, "reps": args.reps,
+                                             "runs": {"ours": [], "playcanvas": [], "baseline": []}}
             ours_img = None
             for rep in range(args.reps):
                 # ours and PlayCanvas alternate, so a busy spell of the shared machine hits both
@@ -191,6 +210,21 @@ def run(args) -> dict:
                     save_artifact(f"bench_browser_{prof}_ours_{sizes[0]}.png", ours_img)
                 entry["runs"]["ours"].append(ours)
                 log(f"{prof}: ours done in {time.time() - t:.0f} s: {ours['count']:,} Gaussians")
+                if baseline:
+                    t = time.time()
+                    log(f"{prof} [{rep + 1}/{args.reps}]: ours at {baseline[0]} (before)")
+                    base = run_js(page, """
+                        const m = await import('/benchmarks/bench_browser_page.js');
+                        return await m.benchOurs(arg);
+                    """, {"recording": rel(rec), "sizes": [[s, s] for s in sizes], "nFrames": frames,
+                          "camera": camera_json(sizes[0]), "frame": EXPORT_FRAME, "stages": stages, "capture": rep == 0,
+                          "webBase": baseline[1]})
+                    if rep == 0:
+                        base_img = rgba_from_b64(base.pop("capture"))
+                        save_artifact(f"bench_browser_{prof}_before_{sizes[0]}.png", base_img)
+                        entry["psnr_new_vs_before_db"] = round(psnr(ours_img, base_img), 2)
+                    entry["runs"]["baseline"].append(base)
+                    log(f"{prof}: before done in {time.time() - t:.0f} s")
                 if pc_version:
                     t = time.time()
                     log(f"{prof} [{rep + 1}/{args.reps}]: PlayCanvas {pc_version} (WebGPU)")
@@ -207,6 +241,8 @@ def run(args) -> dict:
                     entry["runs"]["playcanvas"].append(pc)
                     log(f"{prof}: PlayCanvas done in {time.time() - t:.0f} s")
             entry["ours"] = best_ours(entry["runs"]["ours"])
+            if entry["runs"]["baseline"]:
+                entry["baseline"] = best_ours(entry["runs"]["baseline"])
             if entry["runs"]["playcanvas"]:
                 entry["playcanvas"] = best_pc(entry["runs"]["playcanvas"])
             if args.attribution and prof == "default":
@@ -253,55 +289,82 @@ def best_pc(runs: list[dict]) -> dict:
     return best
 
 
+def frame_rows(o: dict) -> dict:
+    """Per canvas size of one of our runs: {size: {decode, reassemble, ..., ours_static, ours_dynamic}}."""
+    rows = {}
+    for s in o["sizes"]:
+        sort = s["preprocess"] + s["sort"]
+        # static: the 'frame' stage (preprocess + sort + draw in one batch) where measured,
+        # else the sum of the stages; dynamic: decode + reassemble + static
+        static = s.get("frame") or (sort + s["draw"])
+        rows[s["width"]] = {"size": s["width"], "decode": o["decodeMs"], "reassemble": o["setPlanesMs"],
+                            "reassemble_gpu": s["reassemble"], "sort": sort, "draw": s["draw"], "ours_static": static,
+                            "ours_dynamic": o["decodeMs"] + o["setPlanesMs"] + static, "gpu_timestamps": s.get("gpu")}
+    return rows
+
+
 def summarize(out: dict) -> None:
-    """Per profile and size: our dynamic frame, its parts, PlayCanvas' static frame, ratios."""
+    """Per profile and size: our dynamic frame, its parts, the peers' static frames, ratios
+    (and the same for the --baseline commit, measured in the same run)."""
     for prof, e in out["profiles"].items():
-        o = e["ours"]
-        rows = []
         pcs = {s["width"]: s for s in e.get("playcanvas", {}).get("sizes", [])}
-        for s in o["sizes"]:
-            sort = s["preprocess"] + s["sort"]
-            # static: the 'frame' stage (preprocess + sort + draw in one batch) where measured,
-            # else the sum of the stages; dynamic: decode + reassemble + static
-            static = s.get("frame") or (sort + s["draw"])
-            dyn = o["decodeMs"] + o["setPlanesMs"] + static
-            row = {"size": s["width"], "decode": o["decodeMs"], "reassemble": o["setPlanesMs"], "reassemble_gpu": s["reassemble"],
-                   "sort": sort, "draw": s["draw"], "ours_static": static, "ours_dynamic": dyn}
-            p = pcs.get(s["width"])
+        before = frame_rows(e["baseline"]) if e.get("baseline") else {}
+        rows = []
+        for size, row in frame_rows(e["ours"]).items():
+            p = pcs.get(size)
             if p:
                 row["playcanvas_static"] = p["frame"]
-                row["ratio_dynamic_over_pc_static"] = dyn / p["frame"]
-                row["ratio_static_over_pc_static"] = static / p["frame"]
+                row["ratio_dynamic_over_pc_static"] = row["ours_dynamic"] / p["frame"]
+                row["ratio_static_over_pc_static"] = row["ours_static"] / p["frame"]
+                b = before.get(size)
+                if b:
+                    row["before"] = b
+                    row["before_ratio_dynamic_over_pc_static"] = b["ours_dynamic"] / p["frame"]
+                    row["before_ratio_static_over_pc_static"] = b["ours_static"] / p["frame"]
             rows.append(row)
         e["summary"] = rows
 
 
 def table(out: dict) -> str:
-    lines = ["| profile (Gaussians) | canvas | decode | reassemble (GPU) | sort | draw | ours static | ours dynamic "
-             "| PlayCanvas static | dynamic / PlayCanvas | static / PlayCanvas |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    """Per profile and size our stages (and the --baseline commit's, "before", same run), the
+    peers' static frames and the ratios to PlayCanvas'."""
+    lines = ["| profile (Gaussians) | canvas | pipeline | decode | reassemble (GPU) | sort | draw | static | dynamic "
+             "| PlayCanvas static | Spark static | dynamic / PlayCanvas | static / PlayCanvas |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     f = lambda v: "–" if v is None else (f"{v:,.0f}" if v >= 100 else f"{v:.1f}")  # noqa: E731
     for prof, e in out["profiles"].items():
         n = e["ours"]["count"]
+        sparks = {s["width"]: s["frame"] for s in e.get("spark", {}).get("sizes", [])}
         for r in e["summary"]:
-            lines.append(
-                f"| {prof} ({n:,}) | {r['size']}² | {f(r['decode'])} | {f(r['reassemble'])} ({f(r['reassemble_gpu'])}) "
-                f"| {f(r['sort'])} | {f(r['draw'])} | {f(r['ours_static'])} | {f(r['ours_dynamic'])} "
-                f"| {f(r.get('playcanvas_static'))} | {r['ratio_dynamic_over_pc_static']:.2f} | {r['ratio_static_over_pc_static']:.2f} |"
-                if "playcanvas_static" in r else
-                f"| {prof} ({n:,}) | {r['size']}² | {f(r['decode'])} | {f(r['reassemble'])} ({f(r['reassemble_gpu'])}) "
-                f"| {f(r['sort'])} | {f(r['draw'])} | {f(r['ours_static'])} | {f(r['ours_dynamic'])} | – | – | – |")
+            pc = r.get("playcanvas_static")
+            for name, x in (("this commit", r), (f"before ({out.get('baseline')})", r.get("before"))):
+                if x is None:
+                    continue
+                ratios = (f"{x['ours_dynamic'] / pc:.2f} | {x['ours_static'] / pc:.2f}" if pc else "– | –")
+                lines.append(f"| {prof} ({n:,}) | {r['size']}² | {name} | {f(x['decode'])} | {f(x['reassemble'])} "
+                             f"({f(x['reassemble_gpu'])}) | {f(x['sort'])} | {f(x['draw'])} | {f(x['ours_static'])} "
+                             f"| {f(x['ours_dynamic'])} | {f(pc)} | {f(sparks.get(r['size']))} | {ratios} |")
     return "\n".join(lines)
 
 
 def short_table(out: dict) -> str:
-    """The README's version: ratios only."""
-    lines = ["| profile | canvas | ours dynamic / PlayCanvas static | ours static / PlayCanvas static |", "|---|---|---|---|"]
+    """The README's version: ratios only (with the --baseline commit's, same run, where timed)."""
+    has_before = any("before" in r for e in out["profiles"].values() for r in e["summary"])
+    head = "| profile | canvas | ours dynamic / PlayCanvas static | ours static / PlayCanvas static |"
+    sep = "|---|---|---|---|"
+    if has_before:
+        head += f" before ({out.get('baseline')}): dynamic / PlayCanvas | before: static / PlayCanvas |"
+        sep += "---|---|"
+    lines = [head, sep]
     for prof, e in out["profiles"].items():
         for r in e["summary"]:
             if "playcanvas_static" in r:
-                lines.append(f"| {prof} ({e['ours']['count'] / 1000:.0f}K Gaussians) | {r['size']}² "
-                             f"| {r['ratio_dynamic_over_pc_static']:.2f} | {r['ratio_static_over_pc_static']:.2f} |")
+                line = (f"| {prof} ({e['ours']['count'] / 1000:.0f}K Gaussians) | {r['size']}² "
+                        f"| {r['ratio_dynamic_over_pc_static']:.2f} | {r['ratio_static_over_pc_static']:.2f} |")
+                if has_before:
+                    line += (f" {r['before_ratio_dynamic_over_pc_static']:.2f} | {r['before_ratio_static_over_pc_static']:.2f} |"
+                             if "before" in r else " – | – |")
+                lines.append(line)
     return "\n".join(lines)
 
 
@@ -330,6 +393,8 @@ def main(argv=None) -> int:
     ap.add_argument("--record-frames", type=int, default=6, help="frames encoded per profile (default 6: 1 key + 5 P)")
     ap.add_argument("--reps", type=int, default=2, help="repetitions (ours and PlayCanvas alternating); best of them (default 2)")
     ap.add_argument("--playcanvas-version", default=PLAYCANVAS_VERSION)
+    ap.add_argument("--baseline", default=None, metavar="REF",
+                    help="also time the GPU pipeline (web/, shaders/) of this commit in the same run (before / after)")
     ap.add_argument("--skip-playcanvas", action="store_true", help="ours only")
     ap.add_argument("--no-attribution", dest="attribution", action="store_false",
                     help="skip the extra draw timing with rgba16float accumulation")

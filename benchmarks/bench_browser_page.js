@@ -12,8 +12,6 @@
 // once (rAF is capped at the display rate); time per frame = elapsed / nFrames.
 
 import { createDecoder } from "../web/decode/decoder.js";
-import { createSplatPipeline } from "../web/gpu/pipeline.js";
-import { createDevice } from "../web/gpu/device.js";
 import { cameraFromJSON, resized, quatToMatrix } from "../web/camera.js";
 
 /** Split a recording file's bytes into its records (raw ArrayBuffers, as a transport delivers). */
@@ -75,10 +73,14 @@ function toB64(u8) {
 
 /** The viewer's path on a recording. frame: the frame index whose Gaussians are timed (the
  * exported PLY's); stages: timeStages names; accumFormat: override (attribution runs);
- * capture: also return our picture at the first size (RGBA base64). */
+ * capture: also return our picture at the first size (RGBA base64); webBase: where the
+ * GPU pipeline's web/ folder is (default this checkout's; bench_browser.py --baseline puts
+ * an older commit's web/ + shaders/ under cache/ to time before and after in one run). */
 export async function benchOurs({ recording, sizes = [[1024, 1024]], nFrames = 3, camera, frame = 1, framesToUse = null,
-  stages = null, accumFormat = null, capture = false }) {
+  stages = null, accumFormat = null, capture = false, webBase = "/web/" }) {
   const t0 = performance.now();
+  const { createSplatPipeline } = await import(`${webBase}gpu/pipeline.js`);
+  const { createDevice } = await import(`${webBase}gpu/device.js`);
   const buf = await (await fetch(recording)).arrayBuffer();
   let records = splitRecords(buf);
   if (framesToUse) records = records.slice(0, 1 + framesToUse);

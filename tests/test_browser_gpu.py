@@ -31,7 +31,7 @@ from viewer_py.format.gaussians import Gaussians
 from viewer_py.format.quantize import Codes, Ranges, compute_ranges, dequantize, quantize
 from viewer_py.format.records import FrameRecord, StreamHeader
 from viewer_py.render.camera import Camera
-from viewer_py.render.projection import draw_keys, project, sort_back_to_front
+from viewer_py.render.projection import depth_keys, draw_keys, project, sort_back_to_front
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(300)]
 
@@ -367,6 +367,54 @@ def test_radix_sort_is_stable_argsort(gpu_page, static_server, n, kind):
     order = np.argsort(keys, kind="stable")
     assert np.array_equal(np.array(out["v"]), order)
     assert np.array_equal(np.array(out["k"], np.uint32), keys[order])
+
+
+@pytest.mark.parametrize("spread", ["wide", "narrow"])
+def test_radix_sort_draw_keys_equal_python_order(gpu_page, static_server, spread):
+    """The draw-order contract (docs/VIEWER.md "Draw order"): the GPU sort of preprocess-style
+    input (depth keys at slot n - 1 - j, 0 = not drawn, the drawn range in depth_range) lists
+    exactly viewer_py's sort_back_to_front order, ties from the 16-bit quantization included."""
+    rng = np.random.default_rng(11 if spread == "wide" else 12)
+    n = 9001
+    if spread == "wide":  # 0.3 .. 60: shift > 0, clusters closer than a key step tie
+        d = rng.uniform(0.3, 60, n).astype(np.float32)
+        d[0:-1:5] = (d[1::5] * np.float32(1 + 2e-7)).astype(np.float32)
+    else:  # within 65534 float steps: shift 0, the exact float32 order
+        d = (np.float32(2.0) + np.arange(n, dtype=np.float32) * np.float32(2.4e-7))[rng.permutation(n)]
+        d[::7] = d[3]
+    drawn = rng.random(n) < 0.8
+    keys = np.where(drawn, depth_keys(d), 0).astype(np.uint32)
+    k = keys[drawn]
+    rng_buf = np.array([k.max(), ~k.min(), 0, 0], np.uint32)
+    out = run_js(gpu_page, """
+        const {createDevice} = await import('/web/gpu/device.js');
+        const {RadixSort} = await import('/web/gpu/sort.js');
+        const {createBuffer, readBuffer, STORAGE} = await import('/web/gpu/util.js');
+        const {device} = await createDevice();
+        const keys = new Uint32Array(await (await fetch(arg.keys)).arrayBuffer());
+        const range = createBuffer(device, 16, STORAGE());
+        device.queue.writeBuffer(range, 0, new Uint32Array(await (await fetch(arg.range)).arrayBuffer()));
+        const n = keys.length;
+        const s = await RadixSort.create(device, n, {depthRange: range});
+        // preprocess.wgsl's layout: Gaussian j at slot n - 1 - j
+        device.queue.writeBuffer(s.keys, 0, keys.slice().reverse());
+        device.queue.writeBuffer(s.values, 0, Uint32Array.from(keys, (_, i) => n - 1 - i));
+        const enc = device.createCommandEncoder();
+        s.encode(enc, n);
+        device.queue.submit([enc.finish()]);
+        return {passes: s.numPasses, v: Array.from(new Uint32Array(await readBuffer(device, s.values, 4 * n)))};
+    """, {"keys": static_server.add_blob(f"dkeys_{spread}.bin", keys), "range": static_server.add_blob(f"drange_{spread}.bin", rng_buf)})
+    idx = np.nonzero(drawn)[0]
+    expect = idx[sort_back_to_front(d[idx])]
+    q = draw_keys(d[idx])
+    assert out["passes"] == 4
+    assert np.array_equal(np.array(out["v"][: len(idx)]), expect)
+    assert sorted(out["v"][len(idx):]) == sorted(np.nonzero(~drawn)[0].tolist())  # not drawn: last
+    ties = int(len(q) - len(np.unique(q)))
+    if spread == "wide":
+        assert ties > 1000 and int(len(np.unique(d[idx]))) > len(np.unique(q))  # quantization made ties
+    else:
+        assert np.array_equal(expect, idx[np.argsort(d[idx], kind="stable")[::-1]])  # exact order
 
 
 # ---- preprocess vs projection.project; draw order vs sort_back_to_front --------------------------

@@ -268,6 +268,24 @@ def test_sort_back_to_front_keys_and_ties():
     np.testing.assert_array_equal(argsort_u32_stable(keys), np.argsort(keys, kind="stable"))
 
 
+def test_draw_keys_contract():
+    """docs/VIEWER.md "Draw order": 16-bit keys over the drawn depth range, ties (closer than
+    a key step) in descending index; exact float32 order while the range fits the key."""
+    from viewer_py.render.projection import DRAW_KEY_MAX, draw_key_shift, draw_keys
+    assert draw_key_shift(DRAW_KEY_MAX) == 0 and draw_key_shift(DRAW_KEY_MAX + 1) == 1
+    assert all((r >> draw_key_shift(r)) <= DRAW_KEY_MAX for r in (65535, 131069, 131070, 2**31, 2**32 - 1))
+    d = np.array([1.0, np.nextafter(np.float32(1), np.float32(0)), 100.0, 50.0], np.float32)
+    q = draw_keys(d)
+    assert q.dtype == np.uint16 and q[2] == 0 and q.max() <= DRAW_KEY_MAX
+    assert q[0] == q[1]  # 1.0 and the float below it: far closer than a key step (1/65535 of the range)
+    assert list(sort_back_to_front(d)) == [2, 3, 1, 0]  # the tie: higher index first (drawn behind)
+    # a narrow range: shift 0, keys = the float32 bit distance to the farthest splat
+    near = np.float32(3.0) + np.arange(5, dtype=np.float32) * np.float32(2.4e-7)
+    qn = draw_keys(near)
+    assert list(qn.astype(int)) == list((depth_keys(near).max() - depth_keys(near)).astype(int))
+    assert list(sort_back_to_front(near)) == [4, 3, 2, 1, 0]
+
+
 # ---------------------------------------------------------------------------------------
 # the reference rasterizer itself
 

@@ -10,8 +10,8 @@
 //
 // One pass (shift = 0, 4, ...), as PlayCanvas's portable radix sort: no decoupled
 // look-back, no one-sweep, no reliance on forward-progress guarantees between workgroups:
-//  1. histogram: each workgroup counts the 16 digits of its block of SORT_PER_WG keys and
-//     writes hist[digit * num_blocks + block] (digit-major);
+//  1. histogram: the 16 digits of each block of SORT_PER_WG keys are counted into
+//     hist[digit * num_blocks + block] (digit-major; global atomics, no barriers);
 //  2. an exclusive scan of hist (scan.wgsl) gives every (digit, block) its global offset;
 //  3. scatter: each workgroup ranks its keys stably within the block (a workgroup scan of
 //     per-thread digit counters, 16 bits per digit, packed in two vec4<u32>; each thread
@@ -29,7 +29,7 @@ struct Params {
 @group(0) @binding(2) var<storage, read> vals_in: array<u32>;
 @group(0) @binding(3) var<storage, read_write> keys_out: array<u32>;
 @group(0) @binding(4) var<storage, read_write> vals_out: array<u32>;
-@group(0) @binding(5) var<storage, read_write> hist: array<u32>;
+@group(0) @binding(5) var<storage, read_write> hist: array<atomic<u32>>;
 // [0] = max depth key, [1] = ~(min depth key) over the drawn splats (preprocess.wgsl)
 @group(0) @binding(6) var<storage, read> depth_range: array<u32, 4>;
 
@@ -56,7 +56,6 @@ fn sort_key(k: u32) -> u32 {
   return k;
 }
 
-var<workgroup> counts: array<atomic<u32>, 16>;
 var<workgroup> lo: array<vec4<u32>, WG>;  // digits 0..7: word d / 2, half d % 2
 var<workgroup> hi: array<vec4<u32>, WG>;  // digits 8..15
 var<workgroup> part_lo: array<vec4<u32>, 16>;
@@ -65,16 +64,27 @@ var<workgroup> part_hi: array<vec4<u32>, 16>;
 @compute @workgroup_size(WG)
 fn histogram(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
              @builtin(num_workgroups) nwg: vec3<u32>) {
+  // no workgroup barrier (SwiftShader pays dearly for each): each thread counts its keys'
+  // digits in registers and adds them to the block's global counters (hist is cleared
+  // before each pass; a sum does not depend on the order of the additions)
   let b = wid.x + wid.y * nwg.x;
-  if (t < 16u) { atomicStore(&counts[t], 0u); }
-  workgroupBarrier();
+  if (b >= P.num_blocks) { return; }
   let base = b * SORT_PER_WG + t * SORT_PER_THREAD;
+  var d: array<u32, SORT_PER_THREAD>;
+  var m = 0u;
   for (var e = 0u; e < SORT_PER_THREAD; e++) {
     let i = base + e;
-    if (i < P.n) { atomicAdd(&counts[(sort_key(keys_in[i]) >> P.shift) & 15u], 1u); }
+    if (i < P.n) { d[m] = (sort_key(keys_in[i]) >> P.shift) & 15u; m += 1u; }
   }
-  workgroupBarrier();
-  if (t < 16u && b < P.num_blocks) { hist[t * P.num_blocks + b] = atomicLoad(&counts[t]); }
+  // runs of equal digits add once (keys of a block are often in few digits)
+  var run = 0u;
+  for (var e = 0u; e < m; e++) {
+    run += 1u;
+    if (e + 1u == m || d[e + 1u] != d[e]) {
+      atomicAdd(&hist[d[e] * P.num_blocks + b], run);
+      run = 0u;
+    }
+  }
 }
 
 fn one_hot(d: u32) -> array<vec4<u32>, 2> {
@@ -157,7 +167,7 @@ fn scatter(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: 
     let i = base + e;
     if (i < P.n) {
       let d = (keys[e] >> P.shift) & 15u;
-      let dst = hist[d * P.num_blocks + b] + counter(run_lo, run_hi, d);
+      let dst = atomicLoad(&hist[d * P.num_blocks + b]) + counter(run_lo, run_hi, d);
       keys_out[dst] = keys[e];
       vals_out[dst] = vals[e];
       let oh = one_hot(d);

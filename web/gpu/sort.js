@@ -6,6 +6,7 @@
 //   turns them into the 16-bit draw keys of docs/VIEWER.md "Draw order": 4 passes.
 import { DEPTH_KEY_BITS, SORT_DIGIT_BITS, SORT_PER_WG } from './constants.js';
 import { Scanner } from './scan.js';
+import { GpuTimer } from './timing.js';
 import { bindGroup, createBuffer, createShaderModule, dispatch, layout, STORAGE, Uniforms } from './util.js';
 
 export class RadixSort {
@@ -61,9 +62,14 @@ export class RadixSort {
     if (n > this.capacity) throw new Error(`sort of ${n} > capacity ${this.capacity}`);
     if (n <= 1) return;
     const blocks = Math.ceil(n / SORT_PER_WG);
-    const pass = encoder.beginComputePass({ label: 'radix sort', timestampWrites });
+    const [tsFirst, tsLast] = GpuTimer.split(timestampWrites);
+    const histBytes = (1 << SORT_DIGIT_BITS) * blocks * 4;
     this.passes.forEach(({ params, bg }, p) => {
       params.write({ n, shift: p * SORT_DIGIT_BITS, num_blocks: blocks, mode: this.depthKeys && p === 0 ? 1 : 0 });
+      encoder.clearBuffer(this.hist, 0, histBytes); // the histogram pass adds into it
+      const last = p === this.passes.length - 1;
+      const pass = encoder.beginComputePass({ label: `radix sort pass ${p}`,
+        timestampWrites: p === 0 && last ? timestampWrites : p === 0 ? tsFirst : last ? tsLast : undefined });
       pass.setPipeline(this.histPipe);
       pass.setBindGroup(0, bg);
       dispatch(pass, this.device, blocks);
@@ -71,8 +77,8 @@ export class RadixSort {
       pass.setPipeline(this.scatterPipe);
       pass.setBindGroup(0, bg);
       dispatch(pass, this.device, blocks);
+      pass.end();
     });
-    pass.end();
   }
 
   destroy() {
