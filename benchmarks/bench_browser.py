@@ -60,9 +60,14 @@ CACHE = ROOT / "cache" / "bench_browser"
 NODE_DIR = ROOT / "benchmarks" / ".node"
 PLAYCANVAS_VERSION = "2.24.3"
 PC_MODULE = NODE_DIR / "node_modules" / "playcanvas" / "build" / "playcanvas.mjs"
+SPARK_VERSION = "2.2.0"    # npm @sparkjsdev/spark (three.js, WebGL2)
+THREE_VERSION = "0.187.0"  # its peer dependency (>= 0.180)
+SPARK_PAGE = "/benchmarks/bench_browser_spark.html"
 RESULTS = ROOT / "benchmarks" / "results" / "bench_browser.json"
 DOC = ROOT / "docs" / "BROWSER.md"
 DOC_START, DOC_END = "<!-- BENCH_BROWSER_START -->", "<!-- BENCH_BROWSER_END -->"
+GPU_DOC_START, GPU_DOC_END = "<!-- BENCH_BROWSER_GPU_START -->", "<!-- BENCH_BROWSER_GPU_END -->"
+GPU_RESULTS = ROOT / "benchmarks" / "results" / "bench_browser_gpu.json"
 EXPORT_FRAME = 1
 CAMERA = dict(azimuth=30.0, elevation=10.0, distance=3.6, target=(0.0, 0.9, 0.0), fov_y_deg=40.0)
 
@@ -111,24 +116,35 @@ def ensure_ply(recording: Path, frame: int) -> Path:
     return out
 
 
-def ensure_playcanvas(version: str) -> str:
-    """npm install playcanvas@VERSION into benchmarks/.node/ (gitignored); the version installed."""
-    pkg = NODE_DIR / "node_modules" / "playcanvas" / "package.json"
-    if pkg.exists() and json.loads(pkg.read_text()).get("version") == version and PC_MODULE.exists():
+def ensure_npm(package: str, version: str, entry: Path) -> str:
+    """npm install PACKAGE@VERSION into benchmarks/.node/ (gitignored) unless there; the version."""
+    pkg = NODE_DIR / "node_modules" / package / "package.json"
+    if pkg.exists() and json.loads(pkg.read_text()).get("version") == version and entry.exists():
         return version
     npm = shutil.which("npm")
     if npm is None:
-        raise SystemExit("the PlayCanvas peer needs npm (node 18+): install it, or pass --skip-playcanvas")
+        raise SystemExit(f"the {package} peer needs npm (node 18+): install it, or skip that peer")
     NODE_DIR.mkdir(parents=True, exist_ok=True)
     pj = NODE_DIR / "package.json"
     if not pj.exists():
         pj.write_text(json.dumps({"name": "tele360-bench-node", "private": True}) + "\n")
-    log(f"npm install playcanvas@{version} into {NODE_DIR.relative_to(ROOT)}/")
-    r = subprocess.run([npm, "install", "--no-audit", "--no-fund", f"playcanvas@{version}"], cwd=NODE_DIR,
+    log(f"npm install {package}@{version} into {NODE_DIR.relative_to(ROOT)}/")
+    r = subprocess.run([npm, "install", "--no-audit", "--no-fund", f"{package}@{version}"], cwd=NODE_DIR,
                        capture_output=True, text=True)
-    if r.returncode != 0 or not PC_MODULE.exists():
-        raise SystemExit(f"npm install playcanvas failed:\n{r.stdout}\n{r.stderr}")
+    if r.returncode != 0 or not entry.exists():
+        raise SystemExit(f"npm install {package} failed:\n{r.stdout}\n{r.stderr}")
     return json.loads(pkg.read_text())["version"]
+
+
+def ensure_playcanvas(version: str) -> str:
+    return ensure_npm("playcanvas", version, PC_MODULE)
+
+
+def ensure_spark(version: str) -> str:
+    """Spark and three.js (bare imports, resolved by bench_browser_spark.html's import map)."""
+    mods = NODE_DIR / "node_modules"
+    ensure_npm("three", THREE_VERSION, mods / "three" / "build" / "three.module.js")
+    return ensure_npm("@sparkjsdev/spark", version, mods / "@sparkjsdev" / "spark" / "dist" / "spark.module.js")
 
 
 def ensure_baseline(ref: str) -> tuple[str, str]:
@@ -146,6 +162,37 @@ def ensure_baseline(ref: str) -> tuple[str, str]:
             raise SystemExit(f"git archive {sha} failed: {arch.stderr.decode()}")
         subprocess.run(["tar", "-x", "-C", str(dest)], input=arch.stdout, check=True)
     return sha, "/" + str(dest.relative_to(ROOT)) + "/web/"
+
+
+#: Chromium on an NVIDIA GPU, headless: Vulkan for ANGLE (WebGL, the Spark peer) and Dawn
+#: (WebGPU), no GPU blocklist, no software fallback.
+GPU_FLAGS = ["--enable-features=Vulkan,VulkanFromANGLE,DefaultANGLEVulkan", "--use-angle=vulkan", "--use-vulkan=native",
+             "--disable-vulkan-surface", "--ignore-gpu-blocklist", "--enable-gpu", "--disable-software-rasterizer"]
+
+
+def require_nvidia() -> str:
+    """--gpu preflight: the NVIDIA GPU's name (nvidia-smi), or SystemExit saying what is missing."""
+    smi = shutil.which("nvidia-smi")
+    if smi is None:
+        raise SystemExit("--gpu: no NVIDIA GPU here (nvidia-smi not found): run this on a machine with an NVIDIA "
+                         "GPU and its driver; without --gpu the benchmark runs on SwiftShader (CPU)")
+    r = subprocess.run([smi, "--query-gpu=name,driver_version", "--format=csv,noheader"], capture_output=True, text=True)
+    if r.returncode != 0 or not r.stdout.strip():
+        raise SystemExit(f"--gpu: nvidia-smi finds no usable GPU ({(r.stderr or r.stdout).strip() or 'no output'})")
+    return r.stdout.strip().splitlines()[0]
+
+
+def require_gpu_adapter(page) -> dict:
+    """--gpu: Chromium's WebGPU adapter must be the hardware one, not SwiftShader."""
+    from tests.browser_support import webgpu_info
+
+    info = webgpu_info(page)
+    text = " ".join(str(info.get(k) or "") for k in ("vendor", "architecture")).lower()
+    if not info.get("adapter") or "swiftshader" in text or not text.strip() or info.get("vendor") == "google":
+        raise SystemExit(f"--gpu: Chromium's WebGPU adapter is not the GPU ({info}); Chromium was started with "
+                         f"{' '.join(GPU_FLAGS)}: check the NVIDIA Vulkan driver (vulkaninfo --summary lists the GPU) "
+                         "and that this Chromium build has Vulkan/Dawn support")
+    return info
 
 
 def camera_json(size: int) -> dict:
@@ -174,19 +221,24 @@ def run(args) -> dict:
 
     profiles = [p.strip() for p in args.profiles.split(",") if p.strip()]
     sizes = [int(s) for s in args.sizes.split(",")]
+    gpu_name = require_nvidia() if args.gpu else None  # before any slow preparation
     pc_version = None if args.skip_playcanvas else ensure_playcanvas(args.playcanvas_version)
     baseline = ensure_baseline(args.baseline) if args.baseline else None
+    spark_version = None if args.skip_spark else ensure_spark(args.spark_version)
     data = {}
     for prof in profiles:
         rec = ensure_recording(prof, args.record_frames)
         data[prof] = (rec, ensure_ply(rec, EXPORT_FRAME))
     srv = StaticServer(ROOT)
-    browser = launch_browser()
+    browser = launch_browser(extra_flags=GPU_FLAGS if args.gpu else ())
     page = browser.new_page(viewport=(640, 480))
     page.goto(srv.url())
+    adapter = require_gpu_adapter(page) if args.gpu else None
     out = {"machine": {"platform": platform.platform(), "python": platform.python_version(),
-                       "chromium": browser.browser.version, "cores": __import__("os").cpu_count()},
-           "camera": CAMERA, "playcanvas": pc_version, "baseline": baseline[0] if baseline else None, "profiles": {}}
+                       "chromium": browser.browser.version, "cores": __import__("os").cpu_count(),
+                       "gpu": gpu_name, "adapter": adapter},
+           "camera": CAMERA, "playcanvas": pc_version, "baseline": baseline[0] if baseline else None,
+           "spark": spark_version, "profiles": {}}
     rel = lambda p: "/" + str(Path(p).resolve().relative_to(ROOT))  # noqa: E731
     try:
         for prof in profiles:
@@ -194,7 +246,7 @@ def run(args) -> dict:
             frames = args.paper_frames if prof == "paper" else args.frames
             stages = None if prof != "paper" else ["reassemble", "preprocess", "sort", "draw"]
             entry = out["profiles"][prof] = {"nFrames": frames, "reps": args.reps,
-                                             "runs": {"ours": [], "playcanvas": [], "baseline": []}}
+                                             "runs": {"ours": [], "playcanvas": [], "baseline": [], "spark": []}}
             ours_img = None
             for rep in range(args.reps):
                 # ours and PlayCanvas alternate, so a busy spell of the shared machine hits both
@@ -240,11 +292,34 @@ def run(args) -> dict:
                         pc["psnr_vs_ours_db"] = round(psnr(pc_img, ours_img), 2)
                     entry["runs"]["playcanvas"].append(pc)
                     log(f"{prof}: PlayCanvas done in {time.time() - t:.0f} s")
+                if spark_version:
+                    # its own page: the import map that resolves "three" must come before any module
+                    t = time.time()
+                    log(f"{prof} [{rep + 1}/{args.reps}]: Spark {spark_version} (three.js, WebGL2)")
+                    sp_page = browser.new_page(viewport=(640, 480))
+                    try:
+                        sp_page.goto(srv.url(SPARK_PAGE))
+                        sp = run_js(sp_page, """
+                            const m = await import('/benchmarks/bench_browser_spark.js');
+                            return await m.benchSpark(arg);
+                        """, {"ply": rel(ply), "sizes": [[s, s] for s in sizes], "nFrames": frames,
+                              "camera": camera_json(sizes[0]), "capture": rep == 0})
+                    finally:
+                        sp_page.context.close()
+                    cap = sp.pop("capture", None)
+                    if cap:
+                        sp_img = rgba_from_b64(cap)
+                        save_artifact(f"bench_browser_{prof}_spark_{cap['width']}.png", sp_img)
+                        sp["psnr_vs_ours_db"] = round(psnr(sp_img, ours_img), 2)
+                    entry["runs"]["spark"].append(sp)
+                    log(f"{prof}: Spark done in {time.time() - t:.0f} s")
             entry["ours"] = best_ours(entry["runs"]["ours"])
             if entry["runs"]["baseline"]:
                 entry["baseline"] = best_ours(entry["runs"]["baseline"])
             if entry["runs"]["playcanvas"]:
                 entry["playcanvas"] = best_pc(entry["runs"]["playcanvas"])
+            if entry["runs"]["spark"]:
+                entry["spark"] = best_pc(entry["runs"]["spark"])
             if args.attribution and prof == "default":
                 t = time.time()
                 log(f"{prof}: ours with rgba16float accumulation (attribution)")
@@ -369,18 +444,24 @@ def short_table(out: dict) -> str:
 
 
 def write_doc(out: dict) -> None:
+    """The tables into docs/BROWSER.md between the markers (the --gpu run's between its own)."""
+    gpu = out["machine"].get("gpu")
+    start, end = (GPU_DOC_START, GPU_DOC_END) if gpu else (DOC_START, DOC_END)
     if not DOC.exists():
         return
     text = DOC.read_text()
-    if DOC_START not in text or DOC_END not in text:
+    if start not in text or end not in text:
         return
     m = out["machine"]
-    body = (f"{DOC_START}\n{table(out)}\n\nms per frame, best of {max(e.get('reps', 1) for e in out['profiles'].values())} runs; Chromium {m['chromium']}, WebGPU on SwiftShader (CPU, {m['cores']} cores), "
-            f"PlayCanvas {out['playcanvas']}; frames per stage: "
+    device = (f"WebGPU on {gpu} ({(m.get('adapter') or {}).get('vendor')} {(m.get('adapter') or {}).get('architecture')})"
+              if gpu else f"WebGPU on SwiftShader (CPU, {m['cores']} cores)")
+    peers = f"PlayCanvas {out['playcanvas']}" + (f", Spark {out['spark']} (WebGL2)" if out.get("spark") else "")
+    body = (f"{start}\n{table(out)}\n\nms per frame, best of {max(e.get('reps', 1) for e in out['profiles'].values())} runs; "
+            f"Chromium {m['chromium']}, {device}, {peers}; frames per stage: "
             + ", ".join(f"{p} {e['nFrames']}" for p, e in out["profiles"].items())
             + f"; run {time.strftime('%Y-%m-%d')}, {out.get('wall_s', '?')} s.\n\nFor the README (ratios, same device, same run):\n\n"
-            + f"{short_table(out)}\n{DOC_END}")
-    a, b = text.index(DOC_START), text.index(DOC_END) + len(DOC_END)
+            + f"{short_table(out)}\n{end}")
+    a, b = text.index(start), text.index(end) + len(end)
     DOC.write_text(text[:a] + body + text[b:])
 
 
@@ -395,10 +476,15 @@ def main(argv=None) -> int:
     ap.add_argument("--playcanvas-version", default=PLAYCANVAS_VERSION)
     ap.add_argument("--baseline", default=None, metavar="REF",
                     help="also time the GPU pipeline (web/, shaders/) of this commit in the same run (before / after)")
-    ap.add_argument("--skip-playcanvas", action="store_true", help="ours only")
+    ap.add_argument("--skip-playcanvas", action="store_true", help="no PlayCanvas peer")
+    ap.add_argument("--spark-version", default=SPARK_VERSION)
+    ap.add_argument("--skip-spark", action="store_true", help="no Spark peer")
     ap.add_argument("--no-attribution", dest="attribution", action="store_false",
                     help="skip the extra draw timing with rgba16float accumulation")
-    ap.add_argument("--json", default=str(RESULTS), help=f"results JSON (default {RESULTS.relative_to(ROOT)})")
+    ap.add_argument("--gpu", action="store_true",
+                    help="Chromium on the NVIDIA GPU (Vulkan) instead of SwiftShader; fails clearly without one")
+    ap.add_argument("--json", default=None, help=f"results JSON (default {RESULTS.relative_to(ROOT)}, "
+                                                 f"--gpu: {GPU_RESULTS.relative_to(ROOT)})")
     ap.add_argument("--write-doc", action="store_true", help="put the table into docs/BROWSER.md (between its markers)")
     ap.add_argument("--from-json", default=None, help="no run: print (and --write-doc) the tables of a results JSON")
     args = ap.parse_args(argv)
@@ -409,6 +495,8 @@ def main(argv=None) -> int:
         if args.write_doc:
             write_doc(out)
         return 0
+    if args.json is None:
+        args.json = str(GPU_RESULTS if args.gpu else RESULTS)
     t0 = time.time()
     out = run(args)
     out["wall_s"] = round(time.time() - t0, 1)

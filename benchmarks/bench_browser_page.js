@@ -122,13 +122,13 @@ export async function benchOurs({ recording, sizes = [[1024, 1024]], nFrames = 3
 // ---- PlayCanvas -------------------------------------------------------------------------------
 /** Our camera (OpenCV axes: x right, y down, z forward, camera-to-world wxyz) -> a PlayCanvas
  * camera entity pose (OpenGL axes: looks down -z, y up): R_gl = R_cv diag(1, -1, -1). */
-function glPose(cam) {
+export function glPose(cam) {
   const r = quatToMatrix(cam.rotation);
   const m = [r[0], -r[1], -r[2], r[3], -r[4], -r[5], r[6], -r[7], -r[8]];
   return { position: cam.center, matrix3: m };
 }
 
-function quatFromMatrix(m) {
+export function quatFromMatrix(m) {
   const M = (a, b) => m[a * 3 + b];
   const t = M(0, 0) + M(1, 1) + M(2, 2);
   let q;
