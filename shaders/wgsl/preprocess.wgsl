@@ -161,7 +161,8 @@ fn preprocess(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wi
           splats[o + 2u] = vec4<f32>(g3.xyz, 0.0);
           splats[o + 3u] = vec4<f32>(quad_half(cxx, cyy, radius, opacity), 0.0, 0.0);
           // global atomics per splat: a workgroup pre-reduction needs barriers, which cost
-          // SwiftShader far more (40x the whole pass, measured) than the contention
+          // SwiftShader far more than the contention (one barrier: about 300 ms against 15 ms
+          // for 100K splats, measured)
           atomicAdd(&draw.instance_count, 1u);
           atomicMax(&depth_range[0], key);
           atomicMax(&depth_range[1], ~key);
