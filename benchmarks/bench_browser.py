@@ -456,10 +456,11 @@ def write_doc(out: dict) -> None:
     device = (f"WebGPU on {gpu} ({(m.get('adapter') or {}).get('vendor')} {(m.get('adapter') or {}).get('architecture')})"
               if gpu else f"WebGPU on SwiftShader (CPU, {m['cores']} cores)")
     peers = f"PlayCanvas {out['playcanvas']}" + (f", Spark {out['spark']} (WebGL2)" if out.get("spark") else "")
-    body = (f"{start}\n{table(out)}\n\nms per frame, best of {max(e.get('reps', 1) for e in out['profiles'].values())} runs; "
+    reps = ", ".join(f"{p} {e.get('reps', 1)}" for p, e in out["profiles"].items())
+    body = (f"{start}\n{table(out)}\n\nms per frame, best of the runs ({reps}); "
             f"Chromium {m['chromium']}, {device}, {peers}; frames per stage: "
             + ", ".join(f"{p} {e['nFrames']}" for p, e in out["profiles"].items())
-            + f"; run {time.strftime('%Y-%m-%d')}, {out.get('wall_s', '?')} s.\n\nFor the README (ratios, same device, same run):\n\n"
+            + f"; run {time.strftime('%Y-%m-%d')}, {out.get('wall_s', '?')} s.\n\nFor the README (ratios; same device, each profile's rows from one run):\n\n"
             + f"{short_table(out)}\n{end}")
     a, b = text.index(start), text.index(end) + len(end)
     DOC.write_text(text[:a] + body + text[b:])

@@ -4,7 +4,7 @@
 // RGBA32F; else rgba16float), then a composite over the background into a canvas.
 // Mirrors viewer_py/render/gl_renderer.py + shaders/glsl/splat.*.
 import { GpuTimer } from './timing.js';
-import { createBuffer, createShaderModule, UNIFORM } from './util.js';
+import { createShaderModule, Uniforms } from './util.js';
 
 export class SplatDrawer {
   /** accumFormat: override the accumulation format (benchmarks only: 'rgba16float'; the
@@ -75,12 +75,11 @@ export class SplatDrawer {
     const key = `${width}x${height}@${x},${y}`;
     let u = this.uniforms.get(key);
     if (!u) {
-      u = createBuffer(this.device, 32, UNIFORM(), `draw uniforms ${key}`);
+      u = new Uniforms(this.device, `draw uniforms ${key}`, [['size', 'vec2f'], ['origin', 'vec2f'], ['background', 'vec4f']]);
       this.uniforms.set(key, u);
     }
     const bg = background ?? [0, 0, 0];
-    this.device.queue.writeBuffer(u, 0, new Float32Array([width, height, x, y, bg[0], bg[1], bg[2], 1]));
-    return u;
+    return u.write({ size: [width, height], origin: [x, y], background: [bg[0], bg[1], bg[2], 1] });
   }
 
   /** Index buffer for `splats` quads: splat i = vertices 4i..4i+3, triangles (0, 1, 2) (2, 1, 3). */
