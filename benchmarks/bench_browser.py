@@ -25,7 +25,13 @@ context presents, so PlayCanvas draws into its ``externalBackbuffer`` (its hook 
 hosts) with a canvas stand-in. Its frame = one ``app.tick`` (update, sort, draw); the camera
 turns by 0.05 degrees between frames so every frame sorts.
 
-Timing, both sides: nFrames frames recorded, then one ``device.queue.onSubmittedWorkDone()``;
+Second peer: Spark (npm ``@sparkjsdev/spark`` on three.js, WebGL2; benchmarks/bench_browser_spark.js
+in its own page, bench_browser_spark.html, whose import map resolves ``three``); it sorts in a
+worker, so its frame holds no sort. ``--baseline REF`` also times commit REF's web/ + shaders/
+(git archive into cache/) in the same run; ``--gpu`` runs Chromium on an NVIDIA GPU (Vulkan)
+and stops with a clear message where there is none.
+
+Timing, all sides: nFrames frames recorded, then one ``device.queue.onSubmittedWorkDone()``;
 time per frame = elapsed / nFrames (rAF is capped at the display rate). The WebGPU adapter is
 SwiftShader, a CPU renderer on this machine's 2 cores: read ratios, not frame rates.
 
@@ -37,6 +43,8 @@ stream costs) over PlayCanvas' static frame (sort + draw of a loaded splat).
 
     python benchmarks/bench_browser.py                     # default + paper, 1024^2 and 2048^2
     python benchmarks/bench_browser.py --profiles default --sizes 1024 --frames 3
+    python benchmarks/bench_browser.py --baseline 84f0521 --write-doc   # before / after in one run
+    python benchmarks/bench_browser.py --gpu                             # on an NVIDIA GPU
 """
 from __future__ import annotations
 
