@@ -25,7 +25,13 @@ context presents, so PlayCanvas draws into its ``externalBackbuffer`` (its hook 
 hosts) with a canvas stand-in. Its frame = one ``app.tick`` (update, sort, draw); the camera
 turns by 0.05 degrees between frames so every frame sorts.
 
-Timing, both sides: nFrames frames recorded, then one ``device.queue.onSubmittedWorkDone()``;
+Second peer: Spark (npm ``@sparkjsdev/spark`` on three.js, WebGL2; benchmarks/bench_browser_spark.js
+in its own page, bench_browser_spark.html, whose import map resolves ``three``); it sorts in a
+worker, so its frame holds no sort. ``--baseline REF`` also times commit REF's web/ + shaders/
+(git archive into cache/) in the same run; ``--gpu`` runs Chromium on an NVIDIA GPU (Vulkan)
+and stops with a clear message where there is none.
+
+Timing, all sides: nFrames frames recorded, then one ``device.queue.onSubmittedWorkDone()``;
 time per frame = elapsed / nFrames (rAF is capped at the display rate). The WebGPU adapter is
 SwiftShader, a CPU renderer on this machine's 2 cores: read ratios, not frame rates.
 
@@ -37,6 +43,8 @@ stream costs) over PlayCanvas' static frame (sort + draw of a loaded splat).
 
     python benchmarks/bench_browser.py                     # default + paper, 1024^2 and 2048^2
     python benchmarks/bench_browser.py --profiles default --sizes 1024 --frames 3
+    python benchmarks/bench_browser.py --baseline 84f0521 --write-doc   # before / after in one run
+    python benchmarks/bench_browser.py --gpu                             # on an NVIDIA GPU
 """
 from __future__ import annotations
 
@@ -59,9 +67,14 @@ CACHE = ROOT / "cache" / "bench_browser"
 from viewer_py.node_tools import NODE_DIR  # noqa: E402 (after the sys.path line)
 PLAYCANVAS_VERSION = "2.24.3"
 PC_MODULE = NODE_DIR / "node_modules" / "playcanvas" / "build" / "playcanvas.mjs"
+SPARK_VERSION = "2.2.0"    # npm @sparkjsdev/spark (three.js, WebGL2)
+THREE_VERSION = "0.187.0"  # its peer dependency (>= 0.180)
+SPARK_PAGE = "/benchmarks/bench_browser_spark.html"
 RESULTS = ROOT / "benchmarks" / "results" / "bench_browser.json"
 DOC = ROOT / "docs" / "BROWSER.md"
 DOC_START, DOC_END = "<!-- BENCH_BROWSER_START -->", "<!-- BENCH_BROWSER_END -->"
+GPU_DOC_START, GPU_DOC_END = "<!-- BENCH_BROWSER_GPU_START -->", "<!-- BENCH_BROWSER_GPU_END -->"
+GPU_RESULTS = ROOT / "benchmarks" / "results" / "bench_browser_gpu.json"
 EXPORT_FRAME = 1
 CAMERA = dict(azimuth=30.0, elevation=10.0, distance=3.6, target=(0.0, 0.9, 0.0), fov_y_deg=40.0)
 
@@ -110,17 +123,77 @@ def ensure_ply(recording: Path, frame: int) -> Path:
     return out
 
 
-def ensure_playcanvas(version: str) -> str:
-    """npm install playcanvas@VERSION into benchmarks/.node/ (gitignored); the version installed."""
+def ensure_npm(package: str, version: str, entry: Path) -> str:
+    """npm install PACKAGE@VERSION into benchmarks/.node/ (gitignored, viewer_py/node_tools.py)
+    unless there; the version installed."""
     from viewer_py.node_tools import NodeToolMissing, ensure_npm_package
 
     try:
-        got = ensure_npm_package("playcanvas", version, log=log)
+        got = ensure_npm_package(package, version, log=log)
     except NodeToolMissing as e:
-        raise SystemExit(f"the PlayCanvas peer: {e} (or pass --skip-playcanvas)") from None
-    if not PC_MODULE.exists():
-        raise SystemExit(f"npm installed playcanvas {got} without {PC_MODULE.relative_to(ROOT)}")
+        raise SystemExit(f"the {package} peer: {e} (or skip that peer)") from None
+    if not entry.exists():
+        raise SystemExit(f"npm installed {package} {got} without {entry.relative_to(ROOT)}")
     return got
+
+
+def ensure_playcanvas(version: str) -> str:
+    return ensure_npm("playcanvas", version, PC_MODULE)
+
+
+def ensure_spark(version: str) -> str:
+    """Spark and three.js (bare imports, resolved by bench_browser_spark.html's import map)."""
+    mods = NODE_DIR / "node_modules"
+    ensure_npm("three", THREE_VERSION, mods / "three" / "build" / "three.module.js")
+    return ensure_npm("@sparkjsdev/spark", version, mods / "@sparkjsdev" / "spark" / "dist" / "spark.module.js")
+
+
+def ensure_baseline(ref: str) -> tuple[str, str]:
+    """An older commit's web/ and shaders/ under cache/bench_browser/baseline-SHA/ (git archive):
+    its pipeline is timed in the same run as this checkout's. Returns (short sha, web/ URL)."""
+    r = subprocess.run(["git", "rev-parse", "--short", ref], cwd=ROOT, capture_output=True, text=True)
+    if r.returncode != 0:
+        raise SystemExit(f"--baseline {ref}: not a commit of this repository ({r.stderr.strip()})")
+    sha = r.stdout.strip()
+    dest = CACHE / f"baseline-{sha}"
+    if not (dest / "web" / "gpu" / "pipeline.js").exists():
+        dest.mkdir(parents=True, exist_ok=True)
+        arch = subprocess.run(["git", "archive", sha, "web", "shaders"], cwd=ROOT, capture_output=True)
+        if arch.returncode != 0:
+            raise SystemExit(f"git archive {sha} failed: {arch.stderr.decode()}")
+        subprocess.run(["tar", "-x", "-C", str(dest)], input=arch.stdout, check=True)
+    return sha, "/" + str(dest.relative_to(ROOT)) + "/web/"
+
+
+#: Chromium on an NVIDIA GPU, headless: Vulkan for ANGLE (WebGL, the Spark peer) and Dawn
+#: (WebGPU), no GPU blocklist, no software fallback.
+GPU_FLAGS = ["--enable-features=Vulkan,VulkanFromANGLE,DefaultANGLEVulkan", "--use-angle=vulkan", "--use-vulkan=native",
+             "--disable-vulkan-surface", "--ignore-gpu-blocklist", "--enable-gpu", "--disable-software-rasterizer"]
+
+
+def require_nvidia() -> str:
+    """--gpu preflight: the NVIDIA GPU's name (nvidia-smi), or SystemExit saying what is missing."""
+    smi = shutil.which("nvidia-smi")
+    if smi is None:
+        raise SystemExit("--gpu: no NVIDIA GPU here (nvidia-smi not found): run this on a machine with an NVIDIA "
+                         "GPU and its driver; without --gpu the benchmark runs on SwiftShader (CPU)")
+    r = subprocess.run([smi, "--query-gpu=name,driver_version", "--format=csv,noheader"], capture_output=True, text=True)
+    if r.returncode != 0 or not r.stdout.strip():
+        raise SystemExit(f"--gpu: nvidia-smi finds no usable GPU ({(r.stderr or r.stdout).strip() or 'no output'})")
+    return r.stdout.strip().splitlines()[0]
+
+
+def require_gpu_adapter(page) -> dict:
+    """--gpu: Chromium's WebGPU adapter must be the hardware one, not SwiftShader."""
+    from tests.browser_support import webgpu_info
+
+    info = webgpu_info(page)
+    text = " ".join(str(info.get(k) or "") for k in ("vendor", "architecture")).lower()
+    if not info.get("adapter") or "swiftshader" in text or not text.strip() or info.get("vendor") == "google":
+        raise SystemExit(f"--gpu: Chromium's WebGPU adapter is not the GPU ({info}); Chromium was started with "
+                         f"{' '.join(GPU_FLAGS)}: check the NVIDIA Vulkan driver (vulkaninfo --summary lists the GPU) "
+                         "and that this Chromium build has Vulkan/Dawn support")
+    return info
 
 
 def camera_json(size: int) -> dict:
@@ -149,25 +222,32 @@ def run(args) -> dict:
 
     profiles = [p.strip() for p in args.profiles.split(",") if p.strip()]
     sizes = [int(s) for s in args.sizes.split(",")]
+    gpu_name = require_nvidia() if args.gpu else None  # before any slow preparation
     pc_version = None if args.skip_playcanvas else ensure_playcanvas(args.playcanvas_version)
+    baseline = ensure_baseline(args.baseline) if args.baseline else None
+    spark_version = None if args.skip_spark else ensure_spark(args.spark_version)
     data = {}
     for prof in profiles:
         rec = ensure_recording(prof, args.record_frames)
         data[prof] = (rec, ensure_ply(rec, EXPORT_FRAME))
     srv = StaticServer(ROOT)
-    browser = launch_browser()
+    browser = launch_browser(extra_flags=GPU_FLAGS if args.gpu else ())
     page = browser.new_page(viewport=(640, 480))
     page.goto(srv.url())
+    adapter = require_gpu_adapter(page) if args.gpu else None
     out = {"machine": {"platform": platform.platform(), "python": platform.python_version(),
-                       "chromium": browser.browser.version, "cores": __import__("os").cpu_count()},
-           "camera": CAMERA, "playcanvas": pc_version, "profiles": {}}
+                       "chromium": browser.browser.version, "cores": __import__("os").cpu_count(),
+                       "gpu": gpu_name, "adapter": adapter},
+           "camera": CAMERA, "playcanvas": pc_version, "baseline": baseline[0] if baseline else None,
+           "spark": spark_version, "profiles": {}}
     rel = lambda p: "/" + str(Path(p).resolve().relative_to(ROOT))  # noqa: E731
     try:
         for prof in profiles:
             rec, ply = data[prof]
             frames = args.paper_frames if prof == "paper" else args.frames
             stages = None if prof != "paper" else ["reassemble", "preprocess", "sort", "draw"]
-            entry = out["profiles"][prof] = {"nFrames": frames, "reps": args.reps, "runs": {"ours": [], "playcanvas": []}}
+            entry = out["profiles"][prof] = {"nFrames": frames, "reps": args.reps,
+                                             "runs": {"ours": [], "playcanvas": [], "baseline": [], "spark": []}}
             ours_img = None
             for rep in range(args.reps):
                 # ours and PlayCanvas alternate, so a busy spell of the shared machine hits both
@@ -183,6 +263,21 @@ def run(args) -> dict:
                     save_artifact(f"bench_browser_{prof}_ours_{sizes[0]}.png", ours_img)
                 entry["runs"]["ours"].append(ours)
                 log(f"{prof}: ours done in {time.time() - t:.0f} s: {ours['count']:,} Gaussians")
+                if baseline:
+                    t = time.time()
+                    log(f"{prof} [{rep + 1}/{args.reps}]: ours at {baseline[0]} (before)")
+                    base = run_js(page, """
+                        const m = await import('/benchmarks/bench_browser_page.js');
+                        return await m.benchOurs(arg);
+                    """, {"recording": rel(rec), "sizes": [[s, s] for s in sizes], "nFrames": frames,
+                          "camera": camera_json(sizes[0]), "frame": EXPORT_FRAME, "stages": stages, "capture": rep == 0,
+                          "webBase": baseline[1]})
+                    if rep == 0:
+                        base_img = rgba_from_b64(base.pop("capture"))
+                        save_artifact(f"bench_browser_{prof}_before_{sizes[0]}.png", base_img)
+                        entry["psnr_new_vs_before_db"] = round(psnr(ours_img, base_img), 2)
+                    entry["runs"]["baseline"].append(base)
+                    log(f"{prof}: before done in {time.time() - t:.0f} s")
                 if pc_version:
                     t = time.time()
                     log(f"{prof} [{rep + 1}/{args.reps}]: PlayCanvas {pc_version} (WebGPU)")
@@ -198,9 +293,34 @@ def run(args) -> dict:
                         pc["psnr_vs_ours_db"] = round(psnr(pc_img, ours_img), 2)
                     entry["runs"]["playcanvas"].append(pc)
                     log(f"{prof}: PlayCanvas done in {time.time() - t:.0f} s")
+                if spark_version:
+                    # its own page: the import map that resolves "three" must come before any module
+                    t = time.time()
+                    log(f"{prof} [{rep + 1}/{args.reps}]: Spark {spark_version} (three.js, WebGL2)")
+                    sp_page = browser.new_page(viewport=(640, 480))
+                    try:
+                        sp_page.goto(srv.url(SPARK_PAGE))
+                        sp = run_js(sp_page, """
+                            const m = await import('/benchmarks/bench_browser_spark.js');
+                            return await m.benchSpark(arg);
+                        """, {"ply": rel(ply), "sizes": [[s, s] for s in sizes], "nFrames": frames,
+                              "camera": camera_json(sizes[0]), "capture": rep == 0})
+                    finally:
+                        sp_page.context.close()
+                    cap = sp.pop("capture", None)
+                    if cap:
+                        sp_img = rgba_from_b64(cap)
+                        save_artifact(f"bench_browser_{prof}_spark_{cap['width']}.png", sp_img)
+                        sp["psnr_vs_ours_db"] = round(psnr(sp_img, ours_img), 2)
+                    entry["runs"]["spark"].append(sp)
+                    log(f"{prof}: Spark done in {time.time() - t:.0f} s")
             entry["ours"] = best_ours(entry["runs"]["ours"])
+            if entry["runs"]["baseline"]:
+                entry["baseline"] = best_ours(entry["runs"]["baseline"])
             if entry["runs"]["playcanvas"]:
                 entry["playcanvas"] = best_pc(entry["runs"]["playcanvas"])
+            if entry["runs"]["spark"]:
+                entry["spark"] = best_pc(entry["runs"]["spark"])
             if args.attribution and prof == "default":
                 t = time.time()
                 log(f"{prof}: ours with rgba16float accumulation (attribution)")
@@ -245,71 +365,105 @@ def best_pc(runs: list[dict]) -> dict:
     return best
 
 
+def frame_rows(o: dict) -> dict:
+    """Per canvas size of one of our runs: {size: {decode, reassemble, ..., ours_static, ours_dynamic}}."""
+    rows = {}
+    for s in o["sizes"]:
+        sort = s["preprocess"] + s["sort"]
+        # static: the 'frame' stage (preprocess + sort + draw in one batch) where measured,
+        # else the sum of the stages; dynamic: decode + reassemble + static
+        static = s.get("frame") or (sort + s["draw"])
+        rows[s["width"]] = {"size": s["width"], "decode": o["decodeMs"], "reassemble": o["setPlanesMs"],
+                            "reassemble_gpu": s["reassemble"], "sort": sort, "draw": s["draw"], "ours_static": static,
+                            "ours_dynamic": o["decodeMs"] + o["setPlanesMs"] + static, "gpu_timestamps": s.get("gpu")}
+    return rows
+
+
 def summarize(out: dict) -> None:
-    """Per profile and size: our dynamic frame, its parts, PlayCanvas' static frame, ratios."""
+    """Per profile and size: our dynamic frame, its parts, the peers' static frames, ratios
+    (and the same for the --baseline commit, measured in the same run)."""
     for prof, e in out["profiles"].items():
-        o = e["ours"]
-        rows = []
         pcs = {s["width"]: s for s in e.get("playcanvas", {}).get("sizes", [])}
-        for s in o["sizes"]:
-            sort = s["preprocess"] + s["sort"]
-            # static: the 'frame' stage (preprocess + sort + draw in one batch) where measured,
-            # else the sum of the stages; dynamic: decode + reassemble + static
-            static = s.get("frame") or (sort + s["draw"])
-            dyn = o["decodeMs"] + o["setPlanesMs"] + static
-            row = {"size": s["width"], "decode": o["decodeMs"], "reassemble": o["setPlanesMs"], "reassemble_gpu": s["reassemble"],
-                   "sort": sort, "draw": s["draw"], "ours_static": static, "ours_dynamic": dyn}
-            p = pcs.get(s["width"])
+        before = frame_rows(e["baseline"]) if e.get("baseline") else {}
+        rows = []
+        for size, row in frame_rows(e["ours"]).items():
+            p = pcs.get(size)
             if p:
                 row["playcanvas_static"] = p["frame"]
-                row["ratio_dynamic_over_pc_static"] = dyn / p["frame"]
-                row["ratio_static_over_pc_static"] = static / p["frame"]
+                row["ratio_dynamic_over_pc_static"] = row["ours_dynamic"] / p["frame"]
+                row["ratio_static_over_pc_static"] = row["ours_static"] / p["frame"]
+                b = before.get(size)
+                if b:
+                    row["before"] = b
+                    row["before_ratio_dynamic_over_pc_static"] = b["ours_dynamic"] / p["frame"]
+                    row["before_ratio_static_over_pc_static"] = b["ours_static"] / p["frame"]
             rows.append(row)
         e["summary"] = rows
 
 
 def table(out: dict) -> str:
-    lines = ["| profile (Gaussians) | canvas | decode | reassemble (GPU) | sort | draw | ours static | ours dynamic "
-             "| PlayCanvas static | dynamic / PlayCanvas | static / PlayCanvas |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    """Per profile and size our stages (and the --baseline commit's, "before", same run), the
+    peers' static frames and the ratios to PlayCanvas'."""
+    lines = ["| profile (Gaussians) | canvas | pipeline | decode | reassemble (GPU) | sort | draw | static | dynamic "
+             "| PlayCanvas static | Spark static | dynamic / PlayCanvas | static / PlayCanvas |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     f = lambda v: "–" if v is None else (f"{v:,.0f}" if v >= 100 else f"{v:.1f}")  # noqa: E731
     for prof, e in out["profiles"].items():
         n = e["ours"]["count"]
+        sparks = {s["width"]: s["frame"] for s in e.get("spark", {}).get("sizes", [])}
         for r in e["summary"]:
-            lines.append(
-                f"| {prof} ({n:,}) | {r['size']}² | {f(r['decode'])} | {f(r['reassemble'])} ({f(r['reassemble_gpu'])}) "
-                f"| {f(r['sort'])} | {f(r['draw'])} | {f(r['ours_static'])} | {f(r['ours_dynamic'])} "
-                f"| {f(r.get('playcanvas_static'))} | {r['ratio_dynamic_over_pc_static']:.2f} | {r['ratio_static_over_pc_static']:.2f} |"
-                if "playcanvas_static" in r else
-                f"| {prof} ({n:,}) | {r['size']}² | {f(r['decode'])} | {f(r['reassemble'])} ({f(r['reassemble_gpu'])}) "
-                f"| {f(r['sort'])} | {f(r['draw'])} | {f(r['ours_static'])} | {f(r['ours_dynamic'])} | – | – | – |")
+            pc = r.get("playcanvas_static")
+            for name, x in (("this commit", r), (f"before ({out.get('baseline')})", r.get("before"))):
+                if x is None:
+                    continue
+                ratios = (f"{x['ours_dynamic'] / pc:.2f} | {x['ours_static'] / pc:.2f}" if pc else "– | –")
+                lines.append(f"| {prof} ({n:,}) | {r['size']}² | {name} | {f(x['decode'])} | {f(x['reassemble'])} "
+                             f"({f(x['reassemble_gpu'])}) | {f(x['sort'])} | {f(x['draw'])} | {f(x['ours_static'])} "
+                             f"| {f(x['ours_dynamic'])} | {f(pc)} | {f(sparks.get(r['size']))} | {ratios} |")
     return "\n".join(lines)
 
 
 def short_table(out: dict) -> str:
-    """The README's version: ratios only."""
-    lines = ["| profile | canvas | ours dynamic / PlayCanvas static | ours static / PlayCanvas static |", "|---|---|---|---|"]
+    """The README's version: ratios only (with the --baseline commit's, same run, where timed)."""
+    has_before = any("before" in r for e in out["profiles"].values() for r in e["summary"])
+    head = "| profile | canvas | ours dynamic / PlayCanvas static | ours static / PlayCanvas static |"
+    sep = "|---|---|---|---|"
+    if has_before:
+        head += f" before ({out.get('baseline')}): dynamic / PlayCanvas | before: static / PlayCanvas |"
+        sep += "---|---|"
+    lines = [head, sep]
     for prof, e in out["profiles"].items():
         for r in e["summary"]:
             if "playcanvas_static" in r:
-                lines.append(f"| {prof} ({e['ours']['count'] / 1000:.0f}K Gaussians) | {r['size']}² "
-                             f"| {r['ratio_dynamic_over_pc_static']:.2f} | {r['ratio_static_over_pc_static']:.2f} |")
+                line = (f"| {prof} ({e['ours']['count'] / 1000:.0f}K Gaussians) | {r['size']}² "
+                        f"| {r['ratio_dynamic_over_pc_static']:.2f} | {r['ratio_static_over_pc_static']:.2f} |")
+                if has_before:
+                    line += (f" {r['before_ratio_dynamic_over_pc_static']:.2f} | {r['before_ratio_static_over_pc_static']:.2f} |"
+                             if "before" in r else " – | – |")
+                lines.append(line)
     return "\n".join(lines)
 
 
 def write_doc(out: dict) -> None:
+    """The tables into docs/BROWSER.md between the markers (the --gpu run's between its own)."""
+    gpu = out["machine"].get("gpu")
+    start, end = (GPU_DOC_START, GPU_DOC_END) if gpu else (DOC_START, DOC_END)
     if not DOC.exists():
         return
     text = DOC.read_text()
-    if DOC_START not in text or DOC_END not in text:
+    if start not in text or end not in text:
         return
     m = out["machine"]
-    body = (f"{DOC_START}\n{table(out)}\n\nms per frame, best of {max(e.get('reps', 1) for e in out['profiles'].values())} runs; Chromium {m['chromium']}, WebGPU on SwiftShader (CPU, {m['cores']} cores), "
-            f"PlayCanvas {out['playcanvas']}; frames per stage: "
+    device = (f"WebGPU on {gpu} ({(m.get('adapter') or {}).get('vendor')} {(m.get('adapter') or {}).get('architecture')})"
+              if gpu else f"WebGPU on SwiftShader (CPU, {m['cores']} cores)")
+    peers = f"PlayCanvas {out['playcanvas']}" + (f", Spark {out['spark']} (WebGL2)" if out.get("spark") else "")
+    reps = ", ".join(f"{p} {e.get('reps', 1)}" for p, e in out["profiles"].items())
+    body = (f"{start}\n{table(out)}\n\nms per frame, best of the runs ({reps}); "
+            f"Chromium {m['chromium']}, {device}, {peers}; frames per stage: "
             + ", ".join(f"{p} {e['nFrames']}" for p, e in out["profiles"].items())
-            + f"; run {time.strftime('%Y-%m-%d')}, {out.get('wall_s', '?')} s.\n\nFor the README (ratios, same device, same run):\n\n"
-            + f"{short_table(out)}\n{DOC_END}")
-    a, b = text.index(DOC_START), text.index(DOC_END) + len(DOC_END)
+            + f"; run {time.strftime('%Y-%m-%d')}, {out.get('wall_s', '?')} s.\n\nFor the README (ratios; same device, each profile's rows from one run):\n\n"
+            + f"{short_table(out)}\n{end}")
+    a, b = text.index(start), text.index(end) + len(end)
     DOC.write_text(text[:a] + body + text[b:])
 
 
@@ -322,10 +476,17 @@ def main(argv=None) -> int:
     ap.add_argument("--record-frames", type=int, default=6, help="frames encoded per profile (default 6: 1 key + 5 P)")
     ap.add_argument("--reps", type=int, default=2, help="repetitions (ours and PlayCanvas alternating); best of them (default 2)")
     ap.add_argument("--playcanvas-version", default=PLAYCANVAS_VERSION)
-    ap.add_argument("--skip-playcanvas", action="store_true", help="ours only")
+    ap.add_argument("--baseline", default=None, metavar="REF",
+                    help="also time the GPU pipeline (web/, shaders/) of this commit in the same run (before / after)")
+    ap.add_argument("--skip-playcanvas", action="store_true", help="no PlayCanvas peer")
+    ap.add_argument("--spark-version", default=SPARK_VERSION)
+    ap.add_argument("--skip-spark", action="store_true", help="no Spark peer")
     ap.add_argument("--no-attribution", dest="attribution", action="store_false",
                     help="skip the extra draw timing with rgba16float accumulation")
-    ap.add_argument("--json", default=str(RESULTS), help=f"results JSON (default {RESULTS.relative_to(ROOT)})")
+    ap.add_argument("--gpu", action="store_true",
+                    help="Chromium on the NVIDIA GPU (Vulkan) instead of SwiftShader; fails clearly without one")
+    ap.add_argument("--json", default=None, help=f"results JSON (default {RESULTS.relative_to(ROOT)}, "
+                                                 f"--gpu: {GPU_RESULTS.relative_to(ROOT)})")
     ap.add_argument("--write-doc", action="store_true", help="put the table into docs/BROWSER.md (between its markers)")
     ap.add_argument("--from-json", default=None, help="no run: print (and --write-doc) the tables of a results JSON")
     args = ap.parse_args(argv)
@@ -336,6 +497,8 @@ def main(argv=None) -> int:
         if args.write_doc:
             write_doc(out)
         return 0
+    if args.json is None:
+        args.json = str(GPU_RESULTS if args.gpu else RESULTS)
     t0 = time.time()
     out = run(args)
     out["wall_s"] = round(time.time() - t0, 1)

@@ -12,8 +12,6 @@
 // once (rAF is capped at the display rate); time per frame = elapsed / nFrames.
 
 import { createDecoder } from "../web/decode/decoder.js";
-import { createSplatPipeline } from "../web/gpu/pipeline.js";
-import { createDevice } from "../web/gpu/device.js";
 import { cameraFromJSON, resized, quatToMatrix } from "../web/camera.js";
 
 /** Split a recording file's bytes into its records (raw ArrayBuffers, as a transport delivers). */
@@ -75,10 +73,14 @@ function toB64(u8) {
 
 /** The viewer's path on a recording. frame: the frame index whose Gaussians are timed (the
  * exported PLY's); stages: timeStages names; accumFormat: override (attribution runs);
- * capture: also return our picture at the first size (RGBA base64). */
+ * capture: also return our picture at the first size (RGBA base64); webBase: where the
+ * GPU pipeline's web/ folder is (default this checkout's; bench_browser.py --baseline puts
+ * an older commit's web/ + shaders/ under cache/ to time before and after in one run). */
 export async function benchOurs({ recording, sizes = [[1024, 1024]], nFrames = 3, camera, frame = 1, framesToUse = null,
-  stages = null, accumFormat = null, capture = false }) {
+  stages = null, accumFormat = null, capture = false, webBase = "/web/" }) {
   const t0 = performance.now();
+  const { createSplatPipeline } = await import(`${webBase}gpu/pipeline.js`);
+  const { createDevice } = await import(`${webBase}gpu/device.js`);
   const buf = await (await fetch(recording)).arrayBuffer();
   let records = splitRecords(buf);
   if (framesToUse) records = records.slice(0, 1 + framesToUse);
@@ -120,13 +122,13 @@ export async function benchOurs({ recording, sizes = [[1024, 1024]], nFrames = 3
 // ---- PlayCanvas -------------------------------------------------------------------------------
 /** Our camera (OpenCV axes: x right, y down, z forward, camera-to-world wxyz) -> a PlayCanvas
  * camera entity pose (OpenGL axes: looks down -z, y up): R_gl = R_cv diag(1, -1, -1). */
-function glPose(cam) {
+export function glPose(cam) {
   const r = quatToMatrix(cam.rotation);
   const m = [r[0], -r[1], -r[2], r[3], -r[4], -r[5], r[6], -r[7], -r[8]];
   return { position: cam.center, matrix3: m };
 }
 
-function quatFromMatrix(m) {
+export function quatFromMatrix(m) {
   const M = (a, b) => m[a * 3 + b];
   const t = M(0, 0) + M(1, 1) + M(2, 2);
   let q;

@@ -49,7 +49,7 @@ function record(views) {  // what the viewer does per view (pipeline.render, xr.
     const cam = p._camera(v.camera, v.width, v.height);
     const t = p.drawer.target(v.width, v.height, `bench${i % 2}`);
     const enc = dev.createCommandEncoder();
-    p._encodeFrame(enc, cam, t);
+    p.encodeView(enc, cam, t);
     p.drawer.encodeComposite(enc, t, ov, 'rgba8unorm', p.background, { x: v.x, y: v.y, load: i > 0, outWidth: W, outHeight: H });
     dev.queue.submit([enc.finish()]);
   });

@@ -140,7 +140,7 @@ export class XRPresenter {
       const t = p.drawer.target(vp.width, vp.height, `xr${i}`);
       const out = sub.colorTexture.createView(sub.getViewDescriptor());
       const enc = p.device.createCommandEncoder({ label: `xr view ${i}` });
-      p._encodeFrame(enc, p._camera(cam), t); // one preprocess + sort + draw per eye (own camera)
+      p.encodeView(enc, p._camera(cam), t); // one preprocess + sort + draw per eye (own camera)
       p.drawer.encodeComposite(enc, t, out, this.format, p.background, {
         x: vp.x, y: vp.y, load: i > 0, outWidth: sub.colorTexture.width, outHeight: sub.colorTexture.height,
       });

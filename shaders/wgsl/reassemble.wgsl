@@ -7,10 +7,10 @@
 // Python's exactly; tests/test_browser_gpu.py checks it.
 //
 // Pixels are visited in linear order g = view * H * W + y * W + x (view-major, then
-// row-major): the compaction order. Each workgroup owns a block of 2048 consecutive pixels
-// (8 per thread). count_*: valid pixels per block -> block_counts. The caller scans
-// block_counts (scan.wgsl, exclusive) -> block offsets. scatter_*: recomputes the flags,
-// scans the threads' counts inside the workgroup and writes each valid pixel to its rank.
+// row-major): the compaction order. Thread i owns the REASM_PER_THREAD (16) consecutive
+// pixels from 16 i. count_*: its valid pixels -> thread_counts[i]. The caller scans
+// thread_counts (scan.wgsl, exclusive) -> offsets. scatter_*: recomputes the flags and
+// writes each valid pixel to its rank, offset + the valid pixels before it in the thread.
 // Deterministic (no atomics); ranks >= capacity are dropped (the count is still exact).
 //
 // Two sources, one layout:
@@ -36,8 +36,8 @@ struct Params {
   fold: u32,         // 1: low bytes are folded (255 - low where the high byte is odd)
   capacity: u32,     // Gaussians the output buffers hold
   count_in: u32,     // decoded path: M (plane length)
-  num_blocks: u32,   // ceil(pixels / 2048)
-  _pad: u32,
+  num_threads: u32,  // ceil(pixels / REASM_PER_THREAD)
+  aligned: u32,      // 1: width % 16 == 0 and msb_stride % 4 == 0: a thread's 16 MSB X bytes are 4 words
   pos_min: vec4<f32>,   // xyz
   pos_step: vec4<f32>,  // xyz: (max - min) / (65279, 65535, 65535), float32 as numpy
   ls_min: f32,
@@ -49,7 +49,7 @@ struct Params {
 @group(0) @binding(0) var<uniform> P: Params;
 @group(0) @binding(1) var<storage, read> srcA: array<u32>;
 @group(0) @binding(2) var<storage, read> srcB: array<u32>;
-@group(0) @binding(3) var<storage, read_write> block_counts: array<u32>;
+@group(0) @binding(3) var<storage, read_write> thread_counts: array<u32>;  // then their exclusive scan
 @group(0) @binding(4) var<storage, read_write> codes: array<u32>;
 @group(0) @binding(5) var<storage, read_write> gauss: array<vec4<f32>>;
 @group(0) @binding(6) var<storage, read_write> total: array<u32>;  // [0] = M (valid pixels)
@@ -57,13 +57,9 @@ struct Params {
 // computed on the CPU: WGSL's division may be off by 2.5 ulp, numpy's is exact.
 @group(0) @binding(7) var<uniform> T: array<vec4<f32>, 128>;
 
-const WG: u32 = 256u;
-const PER_THREAD: u32 = 8u;   // consecutive pixels per thread (8 mask bits: one byte)
-const PER_WG: u32 = 2048u;
+//!constants
 const X_CODE_MIN: f32 = 256.0;
 
-//!include chunks/workgroup_scan.wgsl
-var<workgroup> wg_count: atomic<u32>;
 
 fn byteA(i: u32) -> u32 { return (srcA[i >> 2u] >> ((i & 3u) * 8u)) & 0xffu; }
 fn byteB(i: u32) -> u32 { return (srcB[i >> 2u] >> ((i & 3u) * 8u)) & 0xffu; }
@@ -83,10 +79,6 @@ fn valid_planes(g: u32) -> bool {
   return byteA(l.y * P.msb_stride + l.w) != 0u;
 }
 
-fn valid_mask(g: u32) -> bool {
-  return ((srcA[g >> 5u] >> (g & 31u)) & 1u) != 0u;
-}
-
 fn div255(c: u32) -> f32 { return T[c >> 2u][c & 3u]; }
 fn signed127(c: u32) -> f32 { return T[64u + (c >> 2u)][c & 3u]; }
 
@@ -98,7 +90,7 @@ fn unfold(high: u32, low: u32) -> u32 {
 // codes + float Gaussian j. pos: uint16 codes; sc: scale codes; rot: (w, x, y, z) codes.
 fn emit(j: u32, view: u32, pixel: u32, pos: vec3<u32>, sc: vec3<u32>, rot: vec4<u32>, col: vec3<u32>, op: u32) {
   if (j >= P.capacity) { return; }
-  let c = j * 6u;
+  let c = j * CODE_WORDS;
   codes[c] = pos.x | (pos.y << 16u);
   codes[c + 1u] = pos.z | (view << 16u);
   codes[c + 2u] = sc.x | (sc.y << 8u) | (sc.z << 16u) | (op << 24u);
@@ -112,7 +104,7 @@ fn emit(j: u32, view: u32, pixel: u32, pos: vec3<u32>, sc: vec3<u32>, rot: vec4<
   var q = vec4<f32>(div255(rot.x), signed127(rot.y), signed127(rot.z), signed127(rot.w));
   let n = sqrt(dot(q, q));
   if (n > 0.0) { q = q / n; } else { q = vec4<f32>(1.0, 0.0, 0.0, 0.0); }
-  let o = j * 4u;
+  let o = j * GAUSS_VEC4;
   gauss[o] = vec4<f32>(p, div255(op));
   gauss[o + 1u] = vec4<f32>(s, 0.0);
   gauss[o + 2u] = q;
@@ -155,74 +147,76 @@ fn emit_mask(g: u32, j: u32) {
   emit(j, l.x, l.y * P.width + l.z, pos, sc, rot, col, op);
 }
 
-// Block count: a workgroup atomic (a sum does not depend on the order of the additions).
-fn wg_sum(t: u32, v: u32) -> u32 {
-  if (t == 0u) { atomicStore(&wg_count, 0u); }
-  workgroupBarrier();
-  if (v != 0u) { atomicAdd(&wg_count, v); }
-  workgroupBarrier();
-  return atomicLoad(&wg_count);
-}
-
 // The two inputs (decoded planes, or a server-decoded mask + planes) share the count and
 // scatter passes; `from_mask` is a constant per entry point, so the branches are uniform.
-fn is_valid(g: u32, from_mask: bool) -> bool {
-  if (g >= P.pixels) { return false; }
-  if (from_mask) { return valid_mask(g); }
-  return valid_planes(g);
-}
-
-// This thread's PER_THREAD pixels: (bit k set where pixel base + k is valid, their count).
-fn thread_flags(base: u32, from_mask: bool) -> vec2<u32> {
+// Pixels base .. base + 15 of thread i = base / 16: (bit k set where pixel base + k is
+// valid, their count). Their mask bits are half a word, and with aligned rows their MSB X
+// bytes are four words of one row, read at once instead of byte by byte.
+fn thread_flags(i: u32, from_mask: bool) -> vec2<u32> {
+  let base = i * REASM_PER_THREAD;
   var flags = 0u;
-  var cnt = 0u;
-  for (var k = 0u; k < PER_THREAD; k++) {
-    if (is_valid(base + k, from_mask)) { flags |= 1u << k; cnt += 1u; }
+  if (base >= P.pixels) { return vec2<u32>(0u); }
+  if (from_mask) {
+    flags = (srcA[base >> 5u] >> (base & 31u)) & 0xffffu;
+  } else if (P.aligned != 0u) {
+    let l = locate(base);
+    let w = (l.y * P.msb_stride + l.w) >> 2u;
+    for (var q = 0u; q < 4u; q++) {
+      let x = srcA[w + q];
+      for (var k = 0u; k < 4u; k++) {
+        if (((x >> (8u * k)) & 0xffu) != 0u) { flags |= 1u << (4u * q + k); }
+      }
+    }
+  } else {
+    for (var k = 0u; k < REASM_PER_THREAD; k++) {
+      if (valid_planes(base + k)) { flags |= 1u << k; }
+    }
   }
-  return vec2<u32>(flags, cnt);
+  let left = P.pixels - base;  // the last thread may own fewer pixels
+  if (left < REASM_PER_THREAD) { flags &= (1u << left) - 1u; }
+  return vec2<u32>(flags, countOneBits(flags));
 }
 
-fn count_block(t: u32, b: u32, from_mask: bool) {
-  let s = wg_sum(t, thread_flags(b * PER_WG + t * PER_THREAD, from_mask).y);
-  if (t == 0u && b < P.num_blocks) { block_counts[b] = s; }
+// No workgroup barriers anywhere here (SwiftShader pays dearly for each): every thread
+// writes its count, scan.wgsl turns the counts into offsets, every thread scatters its own.
+fn count_thread(i: u32, from_mask: bool) {
+  if (i < P.num_threads) { thread_counts[i] = thread_flags(i, from_mask).y; }
 }
 
-fn scatter_block(t: u32, b: u32, from_mask: bool) {
-  let base = b * PER_WG + t * PER_THREAD;
-  let fc = thread_flags(base, from_mask);
-  let excl = wg_exclusive(t, fc.y);
-  if (b >= P.num_blocks) { return; }
-  let offset = block_counts[b];
-  var j = offset + excl;
-  for (var k = 0u; k < PER_THREAD; k++) {
+fn scatter_thread(i: u32, from_mask: bool) {
+  if (i >= P.num_threads) { return; }
+  let fc = thread_flags(i, from_mask);
+  let base = i * REASM_PER_THREAD;
+  var j = thread_counts[i];
+  for (var k = 0u; k < REASM_PER_THREAD; k++) {
     if ((fc.x & (1u << k)) != 0u) {
       if (from_mask) { emit_mask(base + k, j); } else { emit_planes(base + k, j); }
       j += 1u;
     }
   }
-  if (t == WG - 1u && b == P.num_blocks - 1u) { total[0] = offset + excl + fc.y; }
+  if (i == P.num_threads - 1u) { total[0] = j; }
 }
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG)
 fn count_planes(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
                 @builtin(num_workgroups) nwg: vec3<u32>) {
-  count_block(t, wid.x + wid.y * nwg.x, false);
+  count_thread((wid.x + wid.y * nwg.x) * WG + t, false);
 }
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG)
 fn count_mask(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
               @builtin(num_workgroups) nwg: vec3<u32>) {
-  count_block(t, wid.x + wid.y * nwg.x, true);
+  count_thread((wid.x + wid.y * nwg.x) * WG + t, true);
 }
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG)
 fn scatter_planes(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
                   @builtin(num_workgroups) nwg: vec3<u32>) {
-  scatter_block(t, wid.x + wid.y * nwg.x, false);
+  scatter_thread((wid.x + wid.y * nwg.x) * WG + t, false);
 }
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG)
 fn scatter_mask(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
                 @builtin(num_workgroups) nwg: vec3<u32>) {
-  scatter_block(t, wid.x + wid.y * nwg.x, true);
+  scatter_thread((wid.x + wid.y * nwg.x) * WG + t, true);
 }

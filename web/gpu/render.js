@@ -1,9 +1,10 @@
-// Splat draw (shaders/wgsl/render.wgsl): one quad (two triangles) per splat, drawIndirect with the
-// count written by the preprocess pass, premultiplied alpha ONE / ONE_MINUS_SRC_ALPHA far to
+// Splat draw (shaders/wgsl/render.wgsl): one quad (two indexed triangles) per splat,
+// drawIndexedIndirect with the count written by the preprocess pass, premultiplied alpha ONE / ONE_MINUS_SRC_ALPHA far to
 // near into a float target (rgba32float when float32-blendable, like the Python renderer's
 // RGBA32F; else rgba16float), then a composite over the background into a canvas.
 // Mirrors viewer_py/render/gl_renderer.py + shaders/glsl/splat.*.
-import { createBuffer, createShaderModule, UNIFORM } from './util.js';
+import { GpuTimer } from './timing.js';
+import { createShaderModule, Uniforms } from './util.js';
 
 export class SplatDrawer {
   /** accumFormat: override the accumulation format (benchmarks only: 'rgba16float'; the
@@ -57,8 +58,10 @@ export class SplatDrawer {
       layout: device.createPipelineLayout({ bindGroupLayouts: [this.argsLayout] }),
       compute: { module, entryPoint: 'expand_args' },
     });
-    this.flatArgs = device.createBuffer({ label: 'splat draw args', size: 16,
+    this.flatArgs = device.createBuffer({ label: 'splat draw args', size: 20,
       usage: GPUBufferUsage.STORAGE | GPUBufferUsage.INDIRECT | GPUBufferUsage.COPY_DST });
+    this.indexCapacity = 0;
+    this.indices = null;
     this.argsGroups = new WeakMap();
     this.compPipes = new Map();
     this.uniforms = new Map(); // per target size
@@ -72,12 +75,24 @@ export class SplatDrawer {
     const key = `${width}x${height}@${x},${y}`;
     let u = this.uniforms.get(key);
     if (!u) {
-      u = createBuffer(this.device, 32, UNIFORM(), `draw uniforms ${key}`);
+      u = new Uniforms(this.device, `draw uniforms ${key}`, [['size', 'vec2f'], ['origin', 'vec2f'], ['background', 'vec4f']]);
       this.uniforms.set(key, u);
     }
     const bg = background ?? [0, 0, 0];
-    this.device.queue.writeBuffer(u, 0, new Float32Array([width, height, x, y, bg[0], bg[1], bg[2], 1]));
-    return u;
+    return u.write({ size: [width, height], origin: [x, y], background: [bg[0], bg[1], bg[2], 1] });
+  }
+
+  /** Index buffer for `splats` quads: splat i = vertices 4i..4i+3, triangles (0, 1, 2) (2, 1, 3). */
+  ensureIndices(splats) {
+    if (splats <= this.indexCapacity) return;
+    this.indices?.destroy();
+    const idx = new Uint32Array(6 * splats);
+    for (let i = 0, v = 0; i < idx.length; i += 6, v += 4) {
+      idx[i] = v; idx[i + 1] = v + 1; idx[i + 2] = v + 2; idx[i + 3] = v + 2; idx[i + 4] = v + 1; idx[i + 5] = v + 3;
+    }
+    this.indices = this.device.createBuffer({ label: 'splat quad indices', size: idx.byteLength, usage: GPUBufferUsage.INDEX | GPUBufferUsage.COPY_DST });
+    this.device.queue.writeBuffer(this.indices, 0, idx);
+    this.indexCapacity = splats;
   }
 
   /** The float accumulation texture for a size (cached; 'screen' and 'capture' slots). */
@@ -95,8 +110,10 @@ export class SplatDrawer {
     return t;
   }
 
-  /** Record the splat draw into target `t` (cleared to 0). `bufs`: {order, splats, drawArgs}. */
-  encodeSplats(encoder, t, bufs, background) {
+  /** Record the splat draw into target `t` (cleared to 0). `bufs`: {order, splats, drawArgs};
+   *  timestampWrites: timing.js GpuTimer.passWrites (optional). */
+  encodeSplats(encoder, t, bufs, background, timestampWrites) {
+    const [tsFirst, tsLast] = bufs.drawArgs ? GpuTimer.split(timestampWrites) : [undefined, timestampWrites];
     const u = this._uniform(t.width, t.height, background);
     const key = bufs.generation;
     let bg = t.bgs.get(key);
@@ -118,20 +135,21 @@ export class SplatDrawer {
         });
         this.argsGroups.set(bufs.drawArgs, ag);
       }
-      const cp = encoder.beginComputePass({ label: 'expand draw args' });
+      const cp = encoder.beginComputePass({ label: 'expand draw args', timestampWrites: tsFirst });
       cp.setPipeline(this.argsPipe);
       cp.setBindGroup(0, ag);
       cp.dispatchWorkgroups(1);
       cp.end();
     }
     const pass = encoder.beginRenderPass({
-      label: 'splats',
+      label: 'splats', timestampWrites: tsLast,
       colorAttachments: [{ view: t.view, clearValue: [0, 0, 0, 0], loadOp: 'clear', storeOp: 'store' }],
     });
     if (bufs.drawArgs) {
       pass.setPipeline(this.splatPipe);
       pass.setBindGroup(0, bg);
-      pass.drawIndirect(this.flatArgs, 0);
+      pass.setIndexBuffer(this.indices, 'uint32');
+      pass.drawIndexedIndirect(this.flatArgs, 0);
     }
     pass.end();
   }
@@ -175,6 +193,7 @@ export class SplatDrawer {
 
   destroy() {
     this.flatArgs?.destroy();
+    this.indices?.destroy();
     for (const t of this.targets.values()) t.texture.destroy();
     for (const u of this.uniforms.values()) u.destroy();
   }
