@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import logging
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from fractions import Fraction
 
 import av
@@ -61,6 +62,15 @@ class PlaneEncoder:
         return list(self.ctx.encode(None))
 
 
+class _Inline:
+    """The executor interface, run at once in the caller's thread (``parallel=False``)."""
+
+    def submit(self, fn, *args) -> Future:
+        f = Future()
+        f.set_result(fn(*args))
+        return f
+
+
 def make_plane_encoder(backend: Backend, *args, **kwargs):
     """PlaneEncoder (PyAV, in process) or, for libaom-av1, the ffmpeg-subprocess encoder."""
     if backend.encoder == "libaom-av1":
@@ -84,14 +94,15 @@ class StreamEncoder:
     every keyframe from the MSB stream's rate over the GOP before). ``preset`` "live" |
     "offline", ``tuning`` "data" | "legacy": see Backend.options. ``padding``: fill empty
     LSB pixels smoothly (format/padding.py) instead of leaving them 0; default per codec
-    (DEFAULT_PADDING)."""
+    (DEFAULT_PADDING). ``parallel``: encode the MSB stream in a second thread while this
+    one pads and encodes the LSB stream (False: one after the other, for measuring)."""
 
     def __init__(self, views: int, width: int, height: int, fps: float = 30.0, *, codec: str = "hevc",
                  qp: int = 28, gop: int = 30, fold: bool = True, range_mode: str = "keyframe",
                  hardware: str = "auto", profile: str = "", range_margin: float = DEFAULT_RANGE_MARGIN,
                  ranges: Ranges | None = None,
                  preset: str = "live", tuning: str = "data", padding: bool | None = None, bitrate: int = 0,
-                 lsb_overrides: dict | None = None, msb_overrides: dict | None = None):
+                 lsb_overrides: dict | None = None, msb_overrides: dict | None = None, parallel: bool = True):
         if not 0 <= qp <= MAX_QP:
             raise ValueError(f"LSB QP must be in 0..{MAX_QP} (0 = lossless), got {qp}")
         if gop < 1:
@@ -136,6 +147,11 @@ class StreamEncoder:
         self.last_codes = None  # codes of the last encoded frame (tests compare decodes to them)
         self.last_canvases = None  # (msb, lsb) canvases of the last frame, as sent to the encoders
         self.forced_keyframes = 0
+        # The MSB encode runs in this thread while the caller's thread pads and encodes the
+        # LSB canvas: PyAV drops the GIL in avcodec_send_frame, numpy in its loops, so the two
+        # streams' encodes overlap (docs/RATE_DISTORTION.md, "Encode speed"). Each stream's
+        # frames still go through its own encoder in order, so the bytes are unchanged.
+        self._msb_thread = ThreadPoolExecutor(1, thread_name_prefix="msb-encode") if parallel else None
 
     def _choose_ranges(self, maps: GaussianMaps) -> tuple[Ranges, bool]:
         m = maps.mask
@@ -167,9 +183,6 @@ class StreamEncoder:
         codes = quantize(maps.positions[m], maps.scales[m], maps.rotations[m], maps.colors[m], maps.opacities[m], ranges)
         self.last_codes = codes
         msb, lsb = pack(codes, m, self.fold)
-        if self.padding:
-            pad_lsb(lsb, m, inplace=True)  # pack's fresh canvas
-        self.last_canvases = (msb, lsb)
         pts = self._count
         self._count += 1
         self._since_key = 1 if key else self._since_key + 1
@@ -180,15 +193,32 @@ class StreamEncoder:
         if hasattr(self.msb_encoder, "send"):
             # out-of-process encoders (AV1 through ffmpeg): both streams encode in parallel
             self.msb_encoder.send(msb, pts, key)
+            self._pad(lsb, m, msb)
             self.lsb_encoder.send(lsb, pts, key)
             self._collect("msb", self.msb_encoder.receive())
             self._collect("lsb", self.lsb_encoder.receive())
-        else:
-            self._collect("msb", self.msb_encoder.encode(msb, pts, key))
+            return self._drain()
+        msb_job = (self._msb_thread or _Inline()).submit(self.msb_encoder.encode, msb, pts, key)
+        try:
+            self._pad(lsb, m, msb)
+            if self.bitrate and key:
+                # the new GOP's LSB budget depends on this keyframe's MSB size: wait for it
+                self._collect("msb", msb_job.result())
+                self._rebudget(pts, key)
+            lsb_packets = self.lsb_encoder.encode(lsb, pts, key)
+        finally:
+            msb_packets = msb_job.result()  # never leave the MSB encoder busy on an error
+        if not (self.bitrate and key):
+            self._collect("msb", msb_packets)
             if self.bitrate:
                 self._rebudget(pts, key)
-            self._collect("lsb", self.lsb_encoder.encode(lsb, pts, key))
+        self._collect("lsb", lsb_packets)
         return self._drain()
+
+    def _pad(self, lsb: np.ndarray, mask: np.ndarray, msb: np.ndarray) -> None:
+        if self.padding:
+            pad_lsb(lsb, mask, inplace=True)  # pack's fresh canvas
+        self.last_canvases = (msb, lsb)
 
     def _lsb_plane_encoder(self, bitrate: int):
         lw, lh = self._lsb_shape
@@ -215,6 +245,8 @@ class StreamEncoder:
         self._collect("msb", self.msb_encoder.flush())
         if self.lsb_encoder is not None:
             self._collect("lsb", self.lsb_encoder.flush())
+        if self._msb_thread is not None:
+            self._msb_thread.shutdown()
         out = self._drain()
         if self._pending:
             raise RuntimeError(f"encoder lost frames {sorted(self._pending)}: a stream produced no packet")

@@ -18,23 +18,27 @@ from .canvas import LSB_ROWS
 
 
 def _halve(a: np.ndarray) -> np.ndarray:
-    """Sums of 2x2 blocks over axes 1 (rows) and 3 (columns) of (R, H, N, W, C); odd sides
-    get one more row/column of zeros (weight 0) first. Rows first, then columns as the two
-    halves of (W/2, 2C): numpy's inner loops stay long (a C-long inner loop is slow)."""
-    r, hh, n, ww, c = a.shape
+    """Sums of 2x2 blocks over axes 1 (rows) and 3 (columns) of planar (K, H, N, W); odd
+    sides get one more row/column of zeros (weight 0) first. Planar, so every inner loop
+    runs along W (an interleaved C=3 axis innermost makes numpy's loops 3 long and slow)."""
+    k, hh, n, ww = a.shape
     if hh % 2 or ww % 2:
-        a = np.pad(a, ((0, 0), (0, hh % 2), (0, 0), (0, ww % 2), (0, 0)))
-        hh, ww = hh + hh % 2, ww + ww % 2
-    rows = np.add(a[:, 0::2], a[:, 1::2], dtype=np.uint16 if a.dtype == np.uint8 else a.dtype)
-    pairs = rows.reshape(r, hh // 2, n, ww // 2, 2 * c)
-    return pairs[..., :c] + pairs[..., c:]
+        a = np.pad(a, ((0, 0), (0, hh % 2), (0, 0), (0, ww % 2)))
+    rows = a[:, 0::2] + a[:, 1::2]
+    return rows[..., 0::2] + rows[..., 1::2]
 
 
-def _pull(dst: np.ndarray, coarse: np.ndarray, where: np.ndarray) -> None:
-    """dst[where] = coarse upsampled 2x (nearest). ``where`` broadcasts over axis 0 only."""
-    hh, ww = dst.shape[1], dst.shape[3]
-    up = coarse.repeat(2, axis=1)[:, :hh].repeat(2, axis=3)[:, :, :, :ww]
-    np.copyto(dst, up, where=where)
+def _upsample(coarse: np.ndarray, hh: int, ww: int) -> np.ndarray:
+    """Planar (K, h, N, w) -> (K, hh, N, ww), each value into its 2x2 block (nearest), by
+    strided assignments (np.repeat copies element by element)."""
+    k, h, n, w = coarse.shape
+    cols = np.empty((k, h, n, 2 * w), coarse.dtype)
+    cols[..., 0::2] = coarse
+    cols[..., 1::2] = coarse
+    up = np.empty((k, 2 * h, n, 2 * w), coarse.dtype)
+    up[:, 0::2] = cols
+    up[:, 1::2] = cols
+    return up[:, :hh, :, :ww]
 
 
 def push_pull(planes: np.ndarray, mask: np.ndarray) -> None:
@@ -42,12 +46,21 @@ def push_pull(planes: np.ndarray, mask: np.ndarray) -> None:
     layout (R tile rows, N views, C channels), 0 where ``mask`` (1, H, N, W, 1) is False
     (as canvas.pack leaves them). Pixels where the mask is set are not written.
 
-    Level 0 -> 1 runs in integers (the empty pixels are already 0, so the premultiplied sum
-    is a plain sum); the coarser levels, a quarter of the data and less, in float32, in
-    place: this runs on every frame of a live encode."""
-    c = planes.shape[4]
-    acc = _halve(planes).astype(np.float32)
-    weight = _halve(mask.astype(np.uint8)).astype(np.float32)
+    Level 0 -> 1 runs in integers on the interleaved canvas (the empty pixels are already 0,
+    so the premultiplied sum is a plain sum); the coarser levels, a quarter of the data and
+    less, in planar float32 (R*C, H, N, W): this runs on every frame of a live encode."""
+    r, hh, n, ww, c = planes.shape
+    m = mask[..., 0]  # (1, H, N, W)
+    # level 1: 2x2 sums of the interleaved canvas, rows then columns as the two halves of
+    # (W/2, 2C), in uint16 (4 x 255 fits)
+    src = planes if hh % 2 == 0 and ww % 2 == 0 else np.pad(planes, ((0, 0), (0, hh % 2), (0, 0), (0, ww % 2), (0, 0)))
+    rows = np.add(src[:, 0::2], src[:, 1::2], dtype=np.uint16)
+    pairs = rows.reshape(r, rows.shape[1], n, rows.shape[3] // 2, 2 * c)
+    acc = np.empty((r, c) + pairs.shape[1:4], np.float32)  # planar (R, C, H/2, N, W/2)
+    for ch in range(c):
+        np.add(pairs[..., ch], pairs[..., c + ch], out=acc[:, ch], dtype=np.float32)
+    acc = acc.reshape(r * c, *acc.shape[2:])
+    weight = _halve(m.astype(np.float32))
     levels = []  # (premultiplied sums, weights), level 1 first
     while True:
         levels.append((acc, weight))
@@ -58,10 +71,27 @@ def push_pull(planes: np.ndarray, mask: np.ndarray) -> None:
     for acc, weight in reversed(levels):
         acc *= np.float32(1) / np.maximum(weight, np.float32(1e-12))  # sums -> means
         if filled is not None:
-            _pull(acc, filled, np.repeat(weight == 0, c, axis=4))
+            np.copyto(acc, _upsample(filled, acc.shape[1], acc.shape[3]), where=weight == 0)
         filled = acc
-    fill = np.clip(np.floor(filled + np.float32(0.5)), 0, 255).astype(np.uint8)
-    _pull(planes, fill, np.repeat(~mask, c, axis=4))
+    # means of bytes lie in 0..255: adding 0.5 and truncating rounds them
+    fill = np.add(filled, np.float32(0.5), out=filled).astype(np.uint8)
+    # level 0: back to interleaved at level 1's size, then upsampled with each pixel's C
+    # bytes as one (void) element, so the copies move whole pixels
+    fill = np.ascontiguousarray(fill.reshape(r, c, *fill.shape[1:]).transpose(0, 2, 3, 4, 1))
+    up = np.empty((r, 2 * fill.shape[1], n, 2 * fill.shape[3], c), np.uint8)
+    px = np.dtype((np.void, c))
+    src, dst = fill.view(px)[..., 0], up.view(px)[..., 0]
+    dst[:, 0::2, :, 0::2] = src
+    dst[:, 0::2, :, 1::2] = src
+    up[:, 1::2] = up[:, 0::2]
+    up = up[:, :hh, :, :ww]
+    # written where the mask is empty: a bitwise select with a 0/255 mask (np.copyto's
+    # where=, with the mask broadcast over C, is 3x slower)
+    empty = np.repeat(~mask, c, axis=4).view(np.uint8)
+    np.negative(empty, out=empty)  # True -> 255
+    up ^= planes
+    up &= empty
+    planes ^= up
 
 
 def pad_lsb(lsb: np.ndarray, mask: np.ndarray, inplace: bool = False) -> np.ndarray:
