@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -215,9 +216,12 @@ def run_levers(clip: Clip, names: list[str] | None = None) -> dict:
 def run_speed(clip: Clip, reps: int) -> dict:
     """Encode speed of "before" and "after" (live), alternated rep by rep on the same frames
     (a shared machine's load changes by the second): wall fps and CPU seconds per frame of
-    this process (PyAV encoders run in process, x265's threads included), medians."""
+    this process (PyAV encoders run in process, x265's threads included), medians, and the
+    load average during the run (wall fps mean little on a loaded machine)."""
     p = clip.profile
-    configs = [(f"{codec} {name} (live)", codec, kw) for codec in ("hevc", "vp9") for name, kw in (("before", BEFORE), ("after", AFTER))]
+    # "serial": the two streams one after the other, as the encoder ran before it threaded them
+    configs = [("hevc before, serial (live)", "hevc", {**BEFORE, "parallel": False})]
+    configs += [(f"{codec} {name} (live)", codec, kw) for codec in ("hevc", "vp9") for name, kw in (("before", BEFORE), ("after", AFTER))]
     samples = {name: [] for name, _, _ in configs}
     for _ in range(reps):
         for name, codec, kw in configs:
@@ -229,7 +233,7 @@ def run_speed(clip: Clip, reps: int) -> dict:
             samples[name].append(((time.process_time() - c), time.perf_counter() - t))
             enc.flush()
     n = len(clip.maps) - 1
-    out = {}
+    out = {"load_average": [round(v, 2) for v in os.getloadavg()]}
     for name, s in samples.items():
         cpu, wall = np.median([a for a, _ in s]), np.median([b for _, b in s])
         out[name] = {"cpu_s_per_frame": float(cpu / n), "wall_fps": float(n / wall), "reps": reps, "p_frames": n}
@@ -326,7 +330,10 @@ def report(res: dict) -> str:
                              f"| {s['per_100k_over_32']:.1f} | {max(s['max_colour'], s['max_opacity'])} |")
     if "speed" in res:
         lines += ["", "| encoder (QP 28, P-frames) | CPU-s per frame | wall fps |", "|---|---|---|"]
-        lines += [f"| {k} | {v['cpu_s_per_frame']:.3f} | {v['wall_fps']:.2f} |" for k, v in res["speed"].items()]
+        lines += [f"| {k} | {v['cpu_s_per_frame']:.3f} | {v['wall_fps']:.2f} |" for k, v in res["speed"].items()
+                  if isinstance(v, dict)]
+        if "load_average" in res["speed"]:
+            lines += ["", f"load average (1, 5, 15 min) at the end of the run: {res['speed']['load_average']}"]
     return "\n".join(lines)
 
 

@@ -29,9 +29,11 @@ AV1_CPU_USED = {"live": "6", "offline": "4"}  # 6: libaom's fastest speed in "go
 # x265 for data, not eyes (docs/RATE_DISTORTION.md has the measurements): no psycho-visual
 # rate-distortion or adaptive quantization (they spend bits where eyes look, on canvases no
 # eye sees); transform trees 3 levels deep instead of ultrafast's 1 (sharp texture and
-# silhouettes code in small transforms: fewer bits and fewer specks). The keyframe QP:
-# see keyframe_qp_offset.
-X265_DATA_TUNING = ["psy-rd=0", "psy-rdoq=0", "aq-mode=0", "pbratio=1", "tu-intra-depth=3", "tu-inter-depth=3"]
+# silhouettes code in small transforms: fewer bits and fewer specks); 8x8 smallest CUs
+# instead of ultrafast's 16x16 (-9% LSB bits, +0.4 dB, for about 5% more LSB encode time;
+# x265 medium has them already). The keyframe QP: see keyframe_qp_offset.
+X265_DATA_TUNING = ["psy-rd=0", "psy-rdoq=0", "aq-mode=0", "pbratio=1", "tu-intra-depth=3", "tu-inter-depth=3",
+                    "min-cu-size=8"]
 
 
 def keyframe_qp_offset(qp: int) -> float:
@@ -39,9 +41,10 @@ def keyframe_qp_offset(qp: int) -> float:
     2^(-offset/6)). x265's default ipratio 1.4 puts it 3 below; P-frames also inherit their
     reference's error, so the keyframe rendered up to 4 dB better and quality pulsed once
     per GOP. With the keyframe 2 above, the gap measured 1.7 dB at QP 20 down to 0.1 dB at
-    QP 40 (larger at low QP, where the P-frames' inherited error weighs more); this offset
-    grows towards low QPs to keep it under 1 dB everywhere."""
-    return 2.0 + max(0, 30 - qp) / 5.0
+    QP 40 (larger at low QP, where the P-frames' inherited error weighs more); with 8x8 CUs
+    (which help the keyframe most) it was 1.4 dB at QP 28. This offset grows towards low
+    QPs to keep it under 1 dB everywhere."""
+    return 3.0 + max(0, 30 - qp) / 5.0
 # The lossless MSB stream: ultrafast's 16x16 smallest CU and rd level 2 cost 40% more bits
 # than 8x8 CUs with rd level 3, for 0.05 CPU-s per default-profile frame; offline adds
 # rectangular/asymmetric partitions and more references to x265's medium preset.
