@@ -142,3 +142,19 @@ def test_offline_preset_round_trips(codec, performer_frames):
     enc, out = run(performer_frames[:3], codec=codec, qp=28, gop=3, preset="offline")
     assert enc.header.extra["preset"] == "offline"
     check_lossy_round_trip(out)
+
+
+@pytest.mark.parametrize("codec", ["hevc", "vp9"])
+def test_parallel_stream_encodes_give_the_serial_bytes_in_order(codec, performer_frames):
+    """The MSB stream encodes in a second thread (StreamEncoder parallel=True): same records,
+    byte for byte and in frame order, as one stream after the other, keyframes included."""
+    first = performer_frames[0]
+    records = {}
+    for parallel in (True, False):
+        enc = StreamEncoder(first.n_views, first.width, first.height, codec=codec, gop=4, hardware="never",
+                            parallel=parallel)
+        records[parallel] = [r for m in performer_frames for r in enc.encode(m)] + enc.flush()
+    assert len(records[True]) == len(performer_frames)
+    assert [parse_record(r)[0].frame_index for r in records[True]] == [m.frame_index for m in performer_frames]
+    assert [parse_record(r)[0].keyframe for r in records[True]] == [True, False, False, False, True, False]
+    assert records[True] == records[False]
