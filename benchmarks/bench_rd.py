@@ -59,6 +59,9 @@ CURVES = [
     ("vp9 before (live)", "vp9", BEFORE, [24, 32, 40, 48]),
     ("vp9 after (live)", "vp9", AFTER, [24, 32, 40, 48]),
     ("hevc after (offline)", "hevc", {**AFTER, "preset": "offline"}, [28, 32, 36, 40]),
+    # not shipped: what would take live past -50% (docs/RATE_DISTORTION.md, "Levers")
+    ("hevc after + rd 3 (live)", "hevc", {**AFTER, "lsb_overrides": {"rd": 3}}, [24, 28, 36, 44]),
+    ("hevc after + rskip 2 (live)", "hevc", {**AFTER, "lsb_overrides": {"rskip": 2}}, [24, 28, 36, 44]),
     ("av1 before (live)", "av1", BEFORE, [20, 28, 36, 44]),
     ("av1 padded (live)", "av1", AFTER, [20, 28, 36, 44]),
 ]
