@@ -149,7 +149,7 @@ class StreamEncoder:
         self.forced_keyframes = 0
         # The MSB encode runs in this thread while the caller's thread pads and encodes the
         # LSB canvas: PyAV drops the GIL in avcodec_send_frame, numpy in its loops, so the two
-        # streams' encodes overlap (docs/RATE_DISTORTION.md, "Encode speed"). Each stream's
+        # streams' encodes overlap (docs/RATE_DISTORTION.md, "Speed"). Each stream's
         # frames still go through its own encoder in order, so the bytes are unchanged.
         self._msb_thread = ThreadPoolExecutor(1, thread_name_prefix="msb-encode") if parallel else None
 
