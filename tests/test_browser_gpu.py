@@ -337,9 +337,12 @@ def test_capacity_plan_for_paper_profile(gpu_page):
 
 
 # ---- radix sort ---------------------------------------------------------------------------------
+# keys per thread: the GPU default (8) and SwiftShader's (64, constants.js sortConstants), so both
+# block sizes sort right whatever adapter runs the tests
+@pytest.mark.parametrize("kpt", [8, 64])
 @pytest.mark.parametrize("n,kind", [(1, "random"), (2, "random"), (1000, "random"), (1025, "dup"),
-                                    (5003, "dup"), (30001, "random"), (3001, "extremes")])
-def test_radix_sort_is_stable_argsort(gpu_page, static_server, n, kind):
+                                    (5003, "dup"), (30001, "random"), (3001, "extremes"), (40000, "dup")])
+def test_radix_sort_is_stable_argsort(gpu_page, static_server, n, kind, kpt):
     rng = np.random.default_rng(n)
     if kind == "dup":  # few distinct keys differing in several digits: stability matters
         keys = (rng.integers(0, 7, n).astype(np.uint32) * np.uint32(0x10101001)).astype(np.uint32)
@@ -354,7 +357,7 @@ def test_radix_sort_is_stable_argsort(gpu_page, static_server, n, kind):
         const {readBuffer} = await import('/web/gpu/util.js');
         const {device} = await createDevice();
         const keys = new Uint32Array(await (await fetch(arg.keys)).arrayBuffer());
-        const s = await RadixSort.create(device, keys.length + 100);  // capacity > n
+        const s = await RadixSort.create(device, keys.length + 100, {keysPerThread: arg.kpt});  // capacity > n
         device.queue.writeBuffer(s.keys, 0, keys);
         device.queue.writeBuffer(s.values, 0, Uint32Array.from(keys, (_, i) => i));
         const enc = device.createCommandEncoder();
@@ -363,19 +366,20 @@ def test_radix_sort_is_stable_argsort(gpu_page, static_server, n, kind):
         const k = new Uint32Array(await readBuffer(device, s.keys, 4 * keys.length));
         const v = new Uint32Array(await readBuffer(device, s.values, 4 * keys.length));
         return {k: Array.from(k), v: Array.from(v)};
-    """, {"keys": static_server.add_blob(f"keys{n}{kind}.bin", keys)})
+    """, {"keys": static_server.add_blob(f"keys{n}{kind}.bin", keys), "kpt": kpt})
     order = np.argsort(keys, kind="stable")
     assert np.array_equal(np.array(out["v"]), order)
     assert np.array_equal(np.array(out["k"], np.uint32), keys[order])
 
 
+@pytest.mark.parametrize("kpt", [8, 64])
 @pytest.mark.parametrize("spread", ["wide", "narrow"])
-def test_radix_sort_draw_keys_equal_python_order(gpu_page, static_server, spread):
+def test_radix_sort_draw_keys_equal_python_order(gpu_page, static_server, spread, kpt):
     """The draw-order contract (docs/VIEWER.md "Draw order"): the GPU sort of preprocess-style
     input (depth keys at slot n - 1 - j, 0 = not drawn, the drawn range in depth_range) lists
     exactly viewer_py's sort_back_to_front order, ties from the 16-bit quantization included."""
     rng = np.random.default_rng(11 if spread == "wide" else 12)
-    n = 9001
+    n = 40001  # several blocks at either block size
     if spread == "wide":  # 0.3 .. 60: shift > 0, clusters closer than a key step tie
         d = rng.uniform(0.3, 60, n).astype(np.float32)
         d[0:-1:5] = (d[1::5] * np.float32(1 + 2e-7)).astype(np.float32)
@@ -395,7 +399,7 @@ def test_radix_sort_draw_keys_equal_python_order(gpu_page, static_server, spread
         const range = createBuffer(device, 16, STORAGE());
         device.queue.writeBuffer(range, 0, new Uint32Array(await (await fetch(arg.range)).arrayBuffer()));
         const n = keys.length;
-        const s = await RadixSort.create(device, n, {depthRange: range});
+        const s = await RadixSort.create(device, n, {depthRange: range, keysPerThread: arg.kpt});
         // preprocess.wgsl's layout: Gaussian j at slot n - 1 - j
         device.queue.writeBuffer(s.keys, 0, keys.slice().reverse());
         device.queue.writeBuffer(s.values, 0, Uint32Array.from(keys, (_, i) => n - 1 - i));
@@ -403,7 +407,8 @@ def test_radix_sort_draw_keys_equal_python_order(gpu_page, static_server, spread
         s.encode(enc, n);
         device.queue.submit([enc.finish()]);
         return {passes: s.numPasses, v: Array.from(new Uint32Array(await readBuffer(device, s.values, 4 * n)))};
-    """, {"keys": static_server.add_blob(f"dkeys_{spread}.bin", keys), "range": static_server.add_blob(f"drange_{spread}.bin", rng_buf)})
+    """, {"keys": static_server.add_blob(f"dkeys_{spread}.bin", keys), "range": static_server.add_blob(f"drange_{spread}.bin", rng_buf),
+          "kpt": kpt})
     idx = np.nonzero(drawn)[0]
     expect = idx[sort_back_to_front(d[idx])]
     q = draw_keys(d[idx])

@@ -1,10 +1,11 @@
 // GPU radix sort of (u32 key, u32 value) pairs, stable, ascending (shaders/wgsl/sort.wgsl):
 // passes of SORT_DIGIT_BITS bits, each histogram -> scan (scan.js) -> scatter. Portable: no
-// subgroups, no inter-workgroup spinning.
+// subgroups, no inter-workgroup spinning. Keys per thread (the block size) by the adapter:
+// constants.js sortConstants (SwiftShader sorts in few large blocks, a GPU in many small).
 //   plain (default): 32-bit keys, 8 passes (what tests/test_browser_gpu.py checks against numpy);
 //   depth keys ({depthRange}): the keys are preprocess.wgsl's depth keys, the first pass
 //   turns them into the 16-bit draw keys of docs/VIEWER.md "Draw order": 4 passes.
-import { DEPTH_KEY_BITS, SORT_DIGIT_BITS, SORT_PER_WG } from './constants.js';
+import { DEPTH_KEY_BITS, SORT_DIGIT_BITS, sortConstants } from './constants.js';
 import { Scanner } from './scan.js';
 import { GpuTimer } from './timing.js';
 import { bindGroup, createBuffer, createShaderModule, dispatch, layout, STORAGE, Uniforms } from './util.js';
@@ -12,23 +13,28 @@ import { bindGroup, createBuffer, createShaderModule, dispatch, layout, STORAGE,
 export class RadixSort {
   /** Sorts keys/values of up to `capacity` pairs. `keys`/`values` (GPUBuffers, >= capacity
    *  u32) hold the input and, after encode(), the sorted output; two scratch buffers are
-   *  allocated here. `depthRange`: the preprocess pass's depth-range buffer: sort draw keys. */
-  static async create(device, capacity, { keys, values, depthRange, shaderBase } = {}) {
-    return new RadixSort(device, await RadixSort.loadModules(device, shaderBase), capacity, { keys, values, depthRange });
+   *  allocated here. `depthRange`: the preprocess pass's depth-range buffer: sort draw keys.
+   *  `keysPerThread`: the block size (default by the adapter, constants.js sortConstants). */
+  static async create(device, capacity, { keys, values, depthRange, shaderBase, keysPerThread } = {}) {
+    const modules = await RadixSort.loadModules(device, shaderBase, keysPerThread);
+    return new RadixSort(device, modules, capacity, { keys, values, depthRange });
   }
 
-  /** {sort, scan} shader modules, to construct sorters synchronously (e.g. on regrowth). */
-  static async loadModules(device, shaderBase) {
-    const [sort, scan] = await Promise.all([createShaderModule(device, 'sort.wgsl', shaderBase),
+  /** {sort, scan, perWorkgroup} (shader modules and keys per block), to construct sorters
+   *  synchronously (e.g. on regrowth). */
+  static async loadModules(device, shaderBase, keysPerThread) {
+    const consts = sortConstants(device, keysPerThread);
+    const [sort, scan] = await Promise.all([createShaderModule(device, 'sort.wgsl', shaderBase, consts),
       createShaderModule(device, 'scan.wgsl', shaderBase)]);
-    return { sort, scan };
+    return { sort, scan, perWorkgroup: consts.SORT_PER_WG };
   }
 
   constructor(device, modules, capacity, { keys, values, depthRange } = {}) {
     const module = modules.sort;
     this.device = device;
     this.capacity = Math.max(1, capacity);
-    this.maxBlocks = Math.ceil(this.capacity / SORT_PER_WG);
+    this.perWorkgroup = modules.perWorkgroup;
+    this.maxBlocks = Math.ceil(this.capacity / this.perWorkgroup);
     this.depthKeys = !!depthRange;
     this.numPasses = (this.depthKeys ? DEPTH_KEY_BITS : 32) / SORT_DIGIT_BITS;
     const bytes = this.capacity * 4;
@@ -61,7 +67,7 @@ export class RadixSort {
   encode(encoder, n, timestampWrites) {
     if (n > this.capacity) throw new Error(`sort of ${n} > capacity ${this.capacity}`);
     if (n <= 1) return;
-    const blocks = Math.ceil(n / SORT_PER_WG);
+    const blocks = Math.ceil(n / this.perWorkgroup);
     const [tsFirst, tsLast] = GpuTimer.split(timestampWrites);
     const histBytes = (1 << SORT_DIGIT_BITS) * blocks * 4;
     this.passes.forEach(({ params, bg }, p) => {

@@ -7,7 +7,8 @@ const shaderCache = new Map();
  *  layout; a server must serve /shaders/wgsl/ beside /web/), unless overridden. */
 export const DEFAULT_SHADER_BASE = new URL('../../shaders/wgsl/', import.meta.url).href;
 
-/** Fetch a WGSL file (cached per URL). */
+/** Fetch a WGSL file (cached per URL), includes resolved; its `//!constants` line is
+ *  substituted by createShaderModule. */
 export async function loadShaderSource(name, base = DEFAULT_SHADER_BASE) {
   const url = new URL(name, base).href;
   if (!shaderCache.has(url)) {
@@ -21,9 +22,9 @@ export async function loadShaderSource(name, base = DEFAULT_SHADER_BASE) {
 
 /** Shader chunks (PlayCanvas style): a line `//!include chunks/NAME.wgsl` is replaced by
  *  that file, so logic two passes share (the workgroup scan) is written once; the line
- *  `//!constants` by the constants of constants.js (block sizes JS relies on too). */
+ *  `//!constants` (createShaderModule) by the constants of constants.js (block sizes JS
+ *  relies on too). */
 async function resolveIncludes(code, base) {
-  code = code.replace(/^\/\/!constants\s*$/m, () => wgslConstants());
   const re = /^\/\/!include (\S+)\s*$/m;
   for (let guard = 0; re.test(code); guard++) {
     if (guard > 16) throw new Error('shader includes nest too deeply');
@@ -33,9 +34,10 @@ async function resolveIncludes(code, base) {
   return code;
 }
 
-/** Create a shader module and fail loudly on WGSL compile errors. */
-export async function createShaderModule(device, name, base) {
-  const code = await loadShaderSource(name, base);
+/** Create a shader module and fail loudly on WGSL compile errors. `constants`: entries of
+ *  constants.js WGSL_CONSTANTS replaced in this module (sortConstants). */
+export async function createShaderModule(device, name, base, constants = {}) {
+  const code = (await loadShaderSource(name, base)).replace(/^\/\/!constants\s*$/m, () => wgslConstants(constants));
   const module = device.createShaderModule({ label: name, code });
   if (module.getCompilationInfo) {
     const info = await module.getCompilationInfo();
