@@ -337,6 +337,35 @@ def test_capacity_plan_for_paper_profile(gpu_page):
 
 
 # ---- radix sort ---------------------------------------------------------------------------------
+@pytest.mark.parametrize("per_thread", [4, 64])  # the GPU default and SwiftShader's (blockConstants)
+@pytest.mark.parametrize("n", [1, 1000, 300001, 5000001])  # 1 to 3 levels at either block size
+def test_scan_is_exclusive_cumsum(gpu_page, static_server, n, per_thread):
+    data = np.random.default_rng(n).integers(0, 17, n).astype(np.uint32)
+    out = run_js(gpu_page, """
+        const {createDevice} = await import('/web/gpu/device.js');
+        const {Scanner} = await import('/web/gpu/scan.js');
+        const {createBuffer, readBuffer, STORAGE} = await import('/web/gpu/util.js');
+        const {device} = await createDevice();
+        const data = new Uint32Array(await (await fetch(arg.data)).arrayBuffer());
+        const buf = createBuffer(device, 4 * data.length + 64, STORAGE());
+        device.queue.writeBuffer(buf, 0, data);
+        const s = await Scanner.create(device, buf, data.length + 16, undefined, arg.per);  // capacity > n
+        const enc = device.createCommandEncoder();
+        const pass = enc.beginComputePass();
+        s.encode(pass, data.length);
+        pass.end();
+        device.queue.submit([enc.finish()]);
+        const v = new Uint32Array(await readBuffer(device, buf, 4 * data.length));
+        const want = new Uint32Array(data.length);
+        for (let i = 1; i < data.length; i++) want[i] = want[i - 1] + data[i - 1];
+        let bad = -1;
+        for (let i = 0; i < data.length && bad < 0; i++) if (v[i] !== want[i]) bad = i;
+        return {bad, levels: s.levels.length, last: v[data.length - 1]};
+    """, {"data": static_server.add_blob(f"scan{n}.bin", data), "per": per_thread})
+    assert out["bad"] == -1, f"first wrong element {out['bad']}"
+    assert out["last"] == int(data[:-1].sum())
+
+
 # keys per thread: the GPU default (8) and SwiftShader's (64, constants.js sortConstants), so both
 # block sizes sort right whatever adapter runs the tests
 @pytest.mark.parametrize("kpt", [8, 64])

@@ -22,25 +22,31 @@ export const {
   CODE_WORDS,
 } = WGSL_CONSTANTS;
 
-// Keys per thread of the sort on a CPU adapter (SwiftShader): it runs a workgroup's threads
-// as coroutines on a few cores and pays per workgroup and per barrier, so few large blocks
-// sort fastest (99K keys: 8 per thread 169 ms, 16: 111, 32: 69, 64: 51, 128: 48; 643K:
-// 8: 1,074 ms, 64: 284; same order). A GPU wants many workgroups and few registers: 8.
-export const SORT_PER_THREAD_CPU = 64;
+// Block sizes on a CPU adapter (SwiftShader): it runs a workgroup's threads as coroutines on
+// a few cores and pays per workgroup and per barrier, so few large blocks run fastest. Sort of
+// 99K draw keys, keys per thread 8: 169 ms, 16: 111, 32: 69, 64: 51, 128: 48 (643K: 8: 1,074,
+// 64: 284); scan of 65,536 counts (the reassembly's), elements per thread 4: 26 ms, 16: 8.5,
+// 64: 3.9; same results. A GPU wants many workgroups and few registers: WGSL_CONSTANTS'.
+export const CPU_BLOCKS = Object.freeze({ SORT_PER_THREAD: 64, SCAN_PER_THREAD: 64 });
 
 /** Whether an adapter info (GPUDevice.adapterInfo) is a CPU implementation of WebGPU. */
 export function isCpuAdapter(info) {
   return !!info && (info.isFallbackAdapter === true || /swiftshader/i.test(`${info.architecture} ${info.vendor} ${info.description}`));
 }
 
-/** The sort's block constants for `keysPerThread` keys a thread (default: by the device's
- *  adapter, SORT_PER_THREAD or SORT_PER_THREAD_CPU), as WGSL_CONSTANTS overrides. */
-export function sortConstants(device, keysPerThread) {
-  const kpt = keysPerThread ?? (isCpuAdapter(device?.adapterInfo) ? SORT_PER_THREAD_CPU : WGSL_CONSTANTS.SORT_PER_THREAD);
-  if (!(Number.isInteger(kpt) && kpt >= 1 && WGSL_CONSTANTS.WG * kpt <= 65535)) {
-    throw new Error(`sort keysPerThread: an integer 1..${Math.floor(65535 / WGSL_CONSTANTS.WG)} (16-bit digit counters), got ${kpt}`);
+/** The sort's and scan's block constants for `device` (WGSL_CONSTANTS on a GPU, CPU_BLOCKS on
+ *  a CPU adapter; `perThread` {SORT_PER_THREAD?, SCAN_PER_THREAD?} wins), as overrides of
+ *  WGSL_CONSTANTS for createShaderModule: {SORT_PER_THREAD, SORT_PER_WG, SCAN_PER_THREAD, SCAN_PER_WG}. */
+export function blockConstants(device, perThread = {}) {
+  const base = isCpuAdapter(device?.adapterInfo) ? CPU_BLOCKS : WGSL_CONSTANTS;
+  const sort = perThread.SORT_PER_THREAD ?? base.SORT_PER_THREAD;
+  const scan = perThread.SCAN_PER_THREAD ?? base.SCAN_PER_THREAD;
+  const maxSort = Math.floor(65535 / WG);
+  if (!(Number.isInteger(sort) && sort >= 1 && sort <= maxSort)) {
+    throw new Error(`SORT_PER_THREAD: an integer 1..${maxSort} (16-bit digit counters), got ${sort}`);
   }
-  return { SORT_PER_THREAD: kpt, SORT_PER_WG: WGSL_CONSTANTS.WG * kpt };
+  if (!(Number.isInteger(scan) && scan >= 1 && scan <= 256)) throw new Error(`SCAN_PER_THREAD: an integer 1..256, got ${scan}`);
+  return { SORT_PER_THREAD: sort, SORT_PER_WG: WG * sort, SCAN_PER_THREAD: scan, SCAN_PER_WG: WG * scan };
 }
 
 /** The WGSL text that replaces `//!constants` (`overrides`: some entries replaced). */

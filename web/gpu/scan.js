@@ -1,18 +1,26 @@
 // Multi-level exclusive scan of a u32 storage buffer (shaders/wgsl/scan.wgsl).
-import { SCAN_PER_WG } from './constants.js';
+import { blockConstants } from './constants.js';
 import { bindGroup, createBuffer, createShaderModule, dispatch, layout, STORAGE, Uniforms } from './util.js';
 
 export class Scanner {
   /** Scans `data` (a GPUBuffer of >= capacity u32) in place. Level buffers are sized for
-   *  `capacity`; encode() takes the actual element count each time. */
-  static async create(device, data, capacity, shaderBase) {
-    const module = await createShaderModule(device, 'scan.wgsl', shaderBase);
-    return new Scanner(device, module, data, capacity);
+   *  `capacity`; encode() takes the actual element count each time. `perThread`: elements
+   *  per thread (default by the adapter, constants.js blockConstants). */
+  static async create(device, data, capacity, shaderBase, perThread) {
+    return new Scanner(device, await Scanner.loadModule(device, shaderBase, perThread), data, capacity);
   }
 
-  constructor(device, module, data, capacity) {
+  /** {module, perWorkgroup}: scan.wgsl with the device's block size (SCAN_PER_WG). */
+  static async loadModule(device, shaderBase, perThread) {
+    const consts = blockConstants(device, { SCAN_PER_THREAD: perThread });
+    return { module: await createShaderModule(device, 'scan.wgsl', shaderBase, consts), perWorkgroup: consts.SCAN_PER_WG };
+  }
+
+  constructor(device, { module, perWorkgroup }, data, capacity) {
     this.device = device;
     this.capacity = capacity;
+    this.perWorkgroup = perWorkgroup;
+    const per = perWorkgroup;
     this.layout = layout(device, 'wwu', GPUShaderStage.COMPUTE, 'scan');
     const pl = device.createPipelineLayout({ bindGroupLayouts: [this.layout] });
     this.scanPipe = device.createComputePipeline({ layout: pl, compute: { module, entryPoint: 'scan_blocks' } });
@@ -21,7 +29,7 @@ export class Scanner {
     let buf = data;
     let n = Math.max(1, capacity);
     for (;;) {
-      const blocks = Math.ceil(n / SCAN_PER_WG);
+      const blocks = Math.ceil(n / per);
       const sums = createBuffer(device, blocks * 4, STORAGE(), 'scan sums');
       const params = new Uniforms(device, 'scan params', [['n', 'u32']]);
       this.levels.push({ data: buf, sums, params, bg: bindGroup(device, this.layout, [buf, sums, params.buffer]) });
@@ -36,23 +44,24 @@ export class Scanner {
    *  submission must use the same n). */
   encode(pass, n) {
     if (n > this.capacity) throw new Error(`scan of ${n} > capacity ${this.capacity}`);
+    const per = this.perWorkgroup;
     const sizes = [];
     let m = Math.max(1, n);
     for (let k = 0; k < this.levels.length; k++) {
       sizes.push(m);
       this.levels[k].params.write({ n: m });
-      if (m <= SCAN_PER_WG) break;
-      m = Math.ceil(m / SCAN_PER_WG);
+      if (m <= per) break;
+      m = Math.ceil(m / per);
     }
     for (let k = 0; k < sizes.length; k++) {
       pass.setPipeline(this.scanPipe);
       pass.setBindGroup(0, this.levels[k].bg);
-      dispatch(pass, this.device, Math.ceil(sizes[k] / SCAN_PER_WG));
+      dispatch(pass, this.device, Math.ceil(sizes[k] / per));
     }
     for (let k = sizes.length - 2; k >= 0; k--) {
       pass.setPipeline(this.addPipe);
       pass.setBindGroup(0, this.levels[k].bg);
-      dispatch(pass, this.device, Math.ceil(sizes[k] / SCAN_PER_WG));
+      dispatch(pass, this.device, Math.ceil(sizes[k] / per));
     }
   }
 

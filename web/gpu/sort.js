@@ -1,11 +1,11 @@
 // GPU radix sort of (u32 key, u32 value) pairs, stable, ascending (shaders/wgsl/sort.wgsl):
 // passes of SORT_DIGIT_BITS bits, each histogram -> scan (scan.js) -> scatter. Portable: no
 // subgroups, no inter-workgroup spinning. Keys per thread (the block size) by the adapter:
-// constants.js sortConstants (SwiftShader sorts in few large blocks, a GPU in many small).
+// constants.js blockConstants (SwiftShader sorts in few large blocks, a GPU in many small).
 //   plain (default): 32-bit keys, 8 passes (what tests/test_browser_gpu.py checks against numpy);
 //   depth keys ({depthRange}): the keys are preprocess.wgsl's depth keys, the first pass
 //   turns them into the 16-bit draw keys of docs/VIEWER.md "Draw order": 4 passes.
-import { DEPTH_KEY_BITS, SORT_DIGIT_BITS, sortConstants } from './constants.js';
+import { blockConstants, DEPTH_KEY_BITS, SORT_DIGIT_BITS } from './constants.js';
 import { Scanner } from './scan.js';
 import { GpuTimer } from './timing.js';
 import { bindGroup, createBuffer, createShaderModule, dispatch, layout, STORAGE, Uniforms } from './util.js';
@@ -14,18 +14,18 @@ export class RadixSort {
   /** Sorts keys/values of up to `capacity` pairs. `keys`/`values` (GPUBuffers, >= capacity
    *  u32) hold the input and, after encode(), the sorted output; two scratch buffers are
    *  allocated here. `depthRange`: the preprocess pass's depth-range buffer: sort draw keys.
-   *  `keysPerThread`: the block size (default by the adapter, constants.js sortConstants). */
+   *  `keysPerThread`: the block size (default by the adapter, constants.js blockConstants). */
   static async create(device, capacity, { keys, values, depthRange, shaderBase, keysPerThread } = {}) {
     const modules = await RadixSort.loadModules(device, shaderBase, keysPerThread);
     return new RadixSort(device, modules, capacity, { keys, values, depthRange });
   }
 
-  /** {sort, scan, perWorkgroup} (shader modules and keys per block), to construct sorters
-   *  synchronously (e.g. on regrowth). */
+  /** {sort, scan, perWorkgroup} (the sort's module and keys per block, Scanner.loadModule),
+   *  to construct sorters synchronously (e.g. on regrowth). */
   static async loadModules(device, shaderBase, keysPerThread) {
-    const consts = sortConstants(device, keysPerThread);
+    const consts = blockConstants(device, { SORT_PER_THREAD: keysPerThread });
     const [sort, scan] = await Promise.all([createShaderModule(device, 'sort.wgsl', shaderBase, consts),
-      createShaderModule(device, 'scan.wgsl', shaderBase)]);
+      Scanner.loadModule(device, shaderBase)]);
     return { sort, scan, perWorkgroup: consts.SORT_PER_WG };
   }
 
