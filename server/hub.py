@@ -133,6 +133,11 @@ class OutOfOrderRecord(ValueError):
     pass
 
 
+class NoRendition(LookupError):
+    """The stream has no rendition in the codec a viewer asked for (the message lists those it
+    has). WebSocket viewers get close code 4406, WebRTC offers HTTP 406."""
+
+
 class Stream:
     """One live stream: its header, its current GOP, its viewers and its statistics."""
 
@@ -240,6 +245,15 @@ class Stream:
         if codec is None or codec == self.header.codec:
             return self
         return self.alternates.get(codec)
+
+    def require_rendition(self, codec: str | None) -> "Stream":
+        """:meth:`rendition`, raising :class:`NoRendition` (naming the codecs there are) when
+        there is none: what every viewer transport answers to an unknown ``?codec=``."""
+        r = self.rendition(codec)
+        if r is None:
+            have = ", ".join(x.header.codec for x in self.renditions)
+            raise NoRendition(f"stream {self.id} has no {str(codec)[:20]} rendition (it has {have})")
+        return r
 
     # ---- viewer side ------------------------------------------------------------------
     def subscribe(self, transport: str = "ws", maxsize: int | None = None, decoded: bool = False) -> Viewer:

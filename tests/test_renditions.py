@@ -249,3 +249,66 @@ def test_damaged_record_in_one_rendition_is_skipped_there_only(recs, tmp_path):
         assert st["frame_index"] == got["hevc"][-1]
     finally:
         player._close(player.readers)
+
+
+def test_webrtc_viewer_gets_any_rendition(recs, tmp_path):
+    """POST /offer?codec=vp9: an aiortc data channel on 127.0.0.1 (the client and the server
+    gather on loopback only, server/routers/webrtc.py) carries the VP9 rendition's header and
+    records, the same as the WebSocket's ?codec=vp9; an unknown codec is refused with 406."""
+    pytest.importorskip("aiortc")
+    import asyncio
+    import shutil
+
+    from viewer_py.format.records import parse_record
+    from viewer_py.transport.live import LiveError, open_live, snapshot_frame
+    from viewer_py.transport.webrtc_client import SignalingError, iter_webrtc_records, webrtc_records
+
+    for f in ("q28.t360", "q28.vp9.t360"):
+        shutil.copy(recs / f, tmp_path / f.replace("q28", "clip"))
+    files = {c: RecordingReader(tmp_path / n) for c, n in (("hevc", "clip.t360"), ("vp9", "clip.vp9.t360"))}
+    frames = {c: {r.frame_index: r for r in (parse_record(r.raw_at(i))[0] for i in range(len(r)))}
+              for c, r in files.items()}
+    srv = ServerThread(ServerConfig(demo=False, progress=False, data_dir=tmp_path / "data", control_token=TOKEN,
+                                    recordings=[tmp_path / "clip.t360"])).start()
+    try:
+        wait_for(lambda: srv.app.state.hub.get("clip") is not None, timeout=20)
+        v = open_viewer(f"{srv.ws}/ws/clip?codec=vp9")
+        try:
+            ws_header = recv_n(v, 1, timeout=60)[0]
+        finally:
+            v.close()
+        for codec in ("vp9", "hevc", None):
+            it = iter_webrtc_records(srv.http, "clip", codec=codec, max_records=4, timeout=30)
+            try:
+                raw = list(it)
+            finally:
+                it.close()
+            got = [parse_record(d)[0] for d in raw]
+            want = codec or "hevc"  # no codec: the primary
+            assert len(got) == 4 and isinstance(got[0], StreamHeader) and got[0].codec == want
+            if want == "vp9":
+                assert raw[0] == ws_header  # the header the WebSocket sends for ?codec=vp9
+            assert all(isinstance(r, FrameRecord) for r in got[1:]) and got[1].keyframe
+            for r in got[1:]:  # the rendition file's own pictures, not the primary's
+                ref = frames[want][r.frame_index]
+                assert (r.msb, r.lsb) == (ref.msb, ref.lsb)
+            other = frames["hevc" if want == "vp9" else "vp9"][got[1].frame_index]
+            assert got[1].msb != other.msb
+        # an unknown codec: refused at signaling, with the codecs the stream has
+        async def offer_av1():
+            async for _ in webrtc_records(srv.http, "clip", codec="av1", timeout=20):
+                pass
+        with pytest.raises(SignalingError, match=r"HTTP 406: stream clip has no av1 rendition \(it has hevc, vp9\)") as e:
+            asyncio.run(offer_av1())
+        assert e.value.status == 406
+        assert not srv.app.state.webrtc.sessions  # nothing was reserved for it
+        # tele360 snapshot webrtc+http://HOST:PORT/NAME?codec=vp9
+        a = snapshot_frame(f"webrtc+{srv.http}/clip?codec=vp9")
+        local = {f.record.frame_index: f for f in iter_recording(tmp_path / "clip.vp9.t360")}
+        assert a.header.codec == "vp9" and len(a) > 0
+        assert a.codes.equals(local[a.record.frame_index].codes)  # decoded here, as from the file
+        with pytest.raises(LiveError, match="no av1 rendition"):
+            with open_live(f"webrtc+{srv.http}/clip?codec=av1", retries=3) as live:
+                live.next_frame(30)
+    finally:
+        srv.stop()

@@ -5,12 +5,14 @@ docs/WEBRTC_AND_DECODE.md).
 Signaling: the client creates an ordered, reliable data channel (any label; "tele360" by
 convention), gathers its candidates (no trickle ICE), and posts
 
-    POST /offer  {"sdp": "...", "type": "offer", "stream": "demo", "decoded": false}
+    POST /offer[?session=ID][&codec=CODEC]  {"sdp": "...", "type": "offer", "stream": "demo", "decoded": false}
 
 The answer is ``{"sdp": "...", "type": "answer"}`` with the server's candidates in it.
 When the channel opens the server subscribes a hub viewer (``decoded`` true: a
 server-decoded viewer, server/server_decode.py) and sends the stream header, the cached GOP,
-then live frames, each record split into chunks.
+then live frames, each record split into chunks. ``?codec=vp9`` picks a rendition
+(docs/FORMAT.md 6.1) as ``/ws/NAME?codec=vp9`` does (``Stream.require_rendition``): an
+unknown one is answered 406 naming those the stream has; server decoding reads the primary.
 
 Backpressure: a record's chunks are handed to the channel only while its
 ``bufferedAmount`` stays under ``HIGH_WATER``; above it the sender waits for the
@@ -47,6 +49,7 @@ from viewer_py.transport.webrtc_client import (  # noqa: F401  (re-exported)
 )
 
 from ..background import spawn
+from ..hub import NoRendition
 from ..limits import LogLimiter
 
 log = logging.getLogger("tele360.webrtc")
@@ -111,7 +114,7 @@ class Session:
     _ids = 0
 
     def __init__(self, manager: "WebRTCManager", pc: RTCPeerConnection, stream_id: str, decoded: bool,
-                 client: str = "?", playback: str | None = None):
+                 client: str = "?", playback: str | None = None, codec: str | None = None):
         Session._ids += 1
         self.id = Session._ids
         self.manager = manager
@@ -120,6 +123,7 @@ class Session:
         self.decoded = decoded
         self.client = client  # the offer's client address (pending offers are capped per address)
         self.playback = playback  # a per-viewer playback session id (server/playback.py), if any
+        self.codec = None if decoded else codec  # the rendition (None: the primary)
         self.psession = None
         self.viewer = None
         self.sender: ChannelSender | None = None
@@ -152,6 +156,11 @@ class Session:
             await self.close()
             return
         source = stream if self.psession is None else self.psession.stream
+        rendition = source.rendition(self.codec)
+        if rendition is None:  # (a session's player failed to open a rendition's file)
+            log.warning("webrtc session %s: stream %s has no %s rendition here", self.id, self.stream_id, self.codec)
+            await self.close()
+            return
         if self.decoded:
             from ..server_decode import subscribe_decoded
 
@@ -159,7 +168,7 @@ class Session:
             if self.psession is not None:
                 self.psession.decoded_viewers += 1
         else:
-            self.viewer = source.subscribe(transport="webrtc", decoded=False)
+            self.viewer = rendition.subscribe(transport="webrtc", decoded=False)
         self.sender = ChannelSender(channel, self.manager.chunk_bytes)
         try:
             while True:
@@ -209,7 +218,7 @@ class Session:
         self.manager.sessions.pop(self.id, None)
 
     def stats(self) -> dict:
-        return {"id": self.id, "stream": self.stream_id, "decoded": self.decoded,
+        return {"id": self.id, "stream": self.stream_id, "decoded": self.decoded, "codec": self.codec,
                 "connection": self.pc.connectionState,
                 "records": self.sender.records if self.sender else 0,
                 "bytes": self.sender.bytes if self.sender else 0,
@@ -264,9 +273,9 @@ class WebRTCManager:
         raise HTTPException(status, msg)
 
     async def answer(self, sdp: str, type_: str, stream_id: str, decoded: bool, client: str = "?",
-                     playback: str | None = None) -> RTCSessionDescription:
+                     playback: str | None = None, codec: str | None = None) -> RTCSessionDescription:
         pc = RTCPeerConnection(rtc_configuration())
-        session = Session(self, pc, stream_id, decoded, client, playback)
+        session = Session(self, pc, stream_id, decoded, client, playback, codec)
         self.sessions[session.id] = session
 
         @pc.on("datachannel")
@@ -384,11 +393,14 @@ class Answer(BaseModel):
 @router.post("/offer", response_model=Answer, responses={
     400: {"description": "not an offer, no data channel, invalid stream name or unparsable SDP"},
     404: {"description": "no such stream"},
+    406: {"description": "the stream has no rendition in the ?codec= asked for (the detail lists those it has)"},
     429: {"description": "this client address has too many offers waiting to connect"},
     503: {"description": "the stream is full (viewers + offers) or the server has too many offers waiting"}})
-async def offer(body: Offer, request: Request, session: str | None = None) -> dict:
+async def offer(body: Offer, request: Request, session: str | None = None, codec: str | None = None) -> dict:
     """WebRTC signaling: an SDP offer with a data channel in, the answer out. ``?session=ID``
-    (the viewer page's own playback session) plays a recording with this viewer's cursor."""
+    (the viewer page's own playback session) plays a recording with this viewer's cursor;
+    ``?codec=CODEC`` sends that rendition (ignored with ``decoded``: server decoding reads the
+    primary)."""
     if body.type != "offer":
         raise HTTPException(400, f"expected an SDP offer, got type {body.type!r}")
     if "m=application" not in body.sdp:
@@ -408,6 +420,11 @@ async def offer(body: Offer, request: Request, session: str | None = None) -> di
         stream = hub.get(body.stream)
     if stream is None:
         raise HTTPException(404, f"no stream {body.stream!r}")
+    codec = None if body.decoded else (codec or None)
+    try:
+        stream.require_rendition(codec)
+    except NoRendition as e:
+        raise HTTPException(406, str(e)) from None
     manager = get_manager(request.app)
     client = request.client.host if request.client else "?"
     try:
@@ -426,7 +443,7 @@ async def offer(body: Offer, request: Request, session: str | None = None) -> di
         except SessionError as e:
             raise HTTPException(400, str(e)) from None
     try:
-        desc = await manager.answer(body.sdp, body.type, body.stream, body.decoded, client, playback)
+        desc = await manager.answer(body.sdp, body.type, body.stream, body.decoded, client, playback, codec)
     except HTTPException:
         raise
     except Exception as e:  # noqa: BLE001 - aiortc raises AssertionError & co. on malformed SDP

@@ -36,6 +36,7 @@ import time
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
 from ..config import origin_allowed, valid_name
+from ..hub import NoRendition
 from ..playback import MAX_DECODED_SESSIONS, SessionError, decoded_sessions, open_session, sessions_of
 from ..sources import find_stream
 
@@ -135,9 +136,10 @@ async def view_stream(ws: WebSocket, stream_id: str):
     codec = ws.query_params.get("codec") or None
     if decoded:
         codec = None  # server decoding reads the primary, whatever was asked
-    if codec is not None and stream.rendition(codec) is None:
-        have = ", ".join(r.header.codec for r in stream.renditions)
-        return await refuse(ws, CLOSE_NO_RENDITION, f"stream {stream_id} has no {codec[:20]} rendition (it has {have})")
+    try:
+        stream.require_rendition(codec)
+    except NoRendition as e:
+        return await refuse(ws, CLOSE_NO_RENDITION, str(e))
     if viewer_count(app, stream) >= cfg.max_viewers_per_stream:
         log.warning("viewer refused: full", extra={"kv": {"stream": stream_id, "max": cfg.max_viewers_per_stream}})
         return await refuse(ws, CLOSE_TRY_AGAIN,

@@ -7,7 +7,8 @@
 URLs:
 - ``ws://HOST[:PORT]/ws/STREAM`` and ``wss://...``: the WebSocket transport;
 - ``webrtc+http://HOST:PORT/STREAM`` (and ``webrtc+https://``): an aiortc data channel,
-  signaled with ``POST http(s)://HOST:PORT/offer``;
+  signaled with ``POST http(s)://HOST:PORT/offer``; ``?codec=vp9`` on either transport asks
+  for that rendition (docs/FORMAT.md 6.1);
 - ``?decoded=1`` on either (or ``decoded=True``): the server decodes (docs/FORMAT.md 5.1)
   and the frames are rebuilt with ``reassemble_decoded``; otherwise the records are decoded
   here with ``StreamDecoder`` (PyAV). Both give bit-identical DecodedFrames.
@@ -51,6 +52,7 @@ class LiveURL:
     url: str  # ws(s)://... for ws; http(s)://HOST:PORT for webrtc
     stream: str
     decoded: bool
+    codec: str | None = None  # webrtc: the rendition asked for (ws keeps ?codec= in its url)
 
 
 def parse_live_url(url: str, decoded: bool | None = None) -> LiveURL:
@@ -69,7 +71,7 @@ def parse_live_url(url: str, decoded: bool | None = None) -> LiveURL:
         scheme = "https" if u.scheme == "webrtc+https" else "http"
         prefix = "/".join(parts[:-1])
         base = urlunsplit((scheme, u.netloc, ("/" + prefix) if prefix else "", "", ""))
-        return LiveURL("webrtc", base, parts[-1], dec)
+        return LiveURL("webrtc", base, parts[-1], dec, q.get("codec") or None)
     raise ValueError(f"{url!r}: not a live stream URL (ws://HOST/ws/STREAM, wss://..., webrtc+http://HOST:PORT/STREAM)")
 
 
@@ -155,7 +157,7 @@ class LiveStream:
         from .webrtc_client import webrtc_records
 
         return webrtc_records(t.url, t.stream, decoded=t.decoded, timeout=self.timeout,
-                              max_queue=self.max_queue, stats=self.stats)
+                              max_queue=self.max_queue, stats=self.stats, codec=t.codec)
 
     async def _records(self) -> AsyncIterator[bytes]:
         failures = 0

@@ -54,7 +54,7 @@ export class StreamSession {
     }
     const decoded = this.state.mode === "server-decoded";
     if (cfg.transport === "webrtc") {
-      return new WebRTCTransport({ offerUrl: cfg.webrtc_offer, stream: cfg.stream, decoded, onRecord, onState });
+      return new WebRTCTransport({ offerUrl: cfg.webrtc_offer, stream: cfg.stream, codec: this.state.rendition, decoded, onRecord, onState });
     }
     // on an edge server the page lists the other edges: the transport fails over along them
     return new WsTransport({ url: wsUrl(decoded ? cfg.ws_decoded : cfg.ws), onRecord, onState, alternates: cfg.edges || [] });

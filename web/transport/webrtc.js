@@ -1,7 +1,8 @@
 // WebRTC data-channel transport (docs/FORMAT.md section 5.2, server/routers/webrtc.py).
 //
 // Signaling: an ordered, reliable data channel "tele360" is created, every ICE candidate is
-// gathered (no trickle), and the offer is POSTed to /offer as
+// gathered (no trickle), and the offer is POSTed to /offer (?session=ID: the page's playback
+// cursor; ?codec=CODEC: the rendition web/decode/renditions.js chose, as /ws/NAME?codec=) as
 //   {"sdp": ..., "type": "offer", "stream": ID, "decoded": bool}
 // The answer {"sdp", "type": "answer"} carries the server's candidates. No STUN/TURN server
 // is configured: nothing leaves the addresses the two ends have.
@@ -13,10 +14,12 @@
 // a chunk of another record before the current one is complete discards the partial record
 // (a whole record is lost, never half of one), and a record whose start was missed is skipped.
 //
-//   const t = new WebRTCTransport({offerUrl, stream, decoded, onRecord, onState});
+//   const t = new WebRTCTransport({offerUrl, stream, codec, decoded, onRecord, onState});
 //   t.start(); t.setDecoded(true) /* reconnects */; t.close();
 // onState receives the same states as WsTransport ("connecting", "open", "retrying",
 // "failed", "closed").
+
+import { withCodec } from "../decode/renditions.js";
 
 export const CHUNK_HEADER_SIZE = 16;
 export const MAX_RECORD_BYTES = 64 << 20;
@@ -115,9 +118,9 @@ function waitIceComplete(pc, timeoutMs) {
 }
 
 export class WebRTCTransport {
-  constructor({ offerUrl = "/offer", stream, decoded = false, onRecord, onState = () => {}, backoff = {} }) {
+  constructor({ offerUrl = "/offer", stream, codec = null, decoded = false, onRecord, onState = () => {}, backoff = {} }) {
     this.kind = "webrtc";
-    this.offerUrl = offerUrl;
+    this.offerUrl = codec ? withCodec(offerUrl, codec) : offerUrl; // a rendition (null: the primary)
     this.stream = stream;
     this.decoded = decoded;
     this.onRecord = onRecord;
@@ -242,6 +245,10 @@ export class WebRTCTransport {
         try { detail = (await resp.json()).detail || ""; } catch (_) { /* not JSON */ }
         if (resp.status === 404) return this.retry("stream-missing", 4404, detail || `no stream ${this.stream}`);
         if (resp.status === 503) return this.retry("busy", 1013, detail);
+        if (resp.status === 406) { // no rendition in that codec (the detail lists those there are)
+          this.onState("failed", { code: 4406, reason: detail, why: "no-rendition" });
+          return;
+        }
         if (resp.status === 400) {
           this.onState("failed", { code: 400, reason: detail, why: "bad-offer" });
           return;
