@@ -189,6 +189,7 @@ def create_app(config: ServerConfig | None = None) -> FastAPI:
     from .routers import api, ingest, pages, webrtc, ws
 
     app.state.plugins = {"webrtc": True, "server_decode": ws.load_server_decode() is not None}
+    app.state.webrtc = webrtc.WebRTCManager(app.state.hub, config)  # peer connections (server/deps.py: WebRTCDep)
     for r in (api.router, ws.router, ingest.router, pages.router, webrtc.router):
         app.include_router(r)
     if config.nats:  # origin/edge over a NATS cluster (server/cluster, docs/SCALING.md)

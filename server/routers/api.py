@@ -10,7 +10,9 @@ from fastapi import APIRouter, HTTPException, Request
 from pydantic import BaseModel, Field
 
 from ..config import NAME_RE, valid_name
-from ..deps import ConfigDep, HubDep, SourcesDep
+from ..deps import (
+    ConfigDep, ControlLimitsDep, FirstServedDep, HubDep, ProducersDep, SourcesDep, StartedAtDep, WebRTCDep,
+)
 from ..playback import sessions_of
 from ..serving import bearer, token_matches
 from ..sources import RecordingSource, list_recordings, recording_path
@@ -57,12 +59,14 @@ def rendition_info(h, stream_id: str) -> dict:
             "tile_height": h.tile_height, "ws_url": f"/ws/{stream_id}?codec={h.codec}"}
 
 
-def describe_stream(app, stream) -> dict:
+def describe_stream(stream, hub, sources: dict, webrtc=None) -> dict:
+    """A stream as ``/api/streams`` lists it (``webrtc``: the WebRTCManager, whose pending
+    offers count as viewers)."""
     h = stream.header
     d = {
         "id": stream.id, "source": stream.source, "profile": h.profile, "codec": h.codec, "fps": h.fps,
         "views": h.views, "tile_width": h.tile_width, "tile_height": h.tile_height, "gop": h.gop,
-        "codec_strings": h.codec_strings, "viewers": viewer_count(app, stream),
+        "codec_strings": h.codec_strings, "viewers": viewer_count(hub, stream, webrtc),
         "producer_connected": stream.producer_connected, "last_frame_index": stream.last_frame_index,
         "view_url": f"/view/{stream.id}", "ws_url": f"/ws/{stream.id}",
         # measured ingest rate (both video streams and metadata) and the encoder's target, if any
@@ -75,7 +79,7 @@ def describe_stream(app, stream) -> dict:
         d["playback"] = st
         reg = sessions_of(stream)
         d["playback_sessions"] = len(reg.sessions) if reg is not None else 0
-    src = app.state.sources.get(stream.id)
+    src = sources.get(stream.id)
     if src is not None:
         d["startup"] = src.describe()
     return d
@@ -89,29 +93,28 @@ class Health(BaseModel):
 
 
 @router.get("/healthz", tags=["server"], response_model=Health)
-async def healthz(request: Request, hub: HubDep, sources: SourcesDep):
-    return {"ok": True, "uptime_s": round(time.monotonic() - request.app.state.started_at, 3),
+async def healthz(hub: HubDep, sources: SourcesDep, started_at: StartedAtDep):
+    return {"ok": True, "uptime_s": round(time.monotonic() - started_at, 3),
             "streams": len(hub.streams), "sources": {sid: s.state for sid, s in sources.items()}}
 
 
 @router.get("/api/streams", tags=["streams"])
-async def list_streams(request: Request):
+async def list_streams(hub: HubDep, sources: SourcesDep, webrtc: WebRTCDep):
     """Every stream: live ones and server sources still being prepared (``state``)."""
-    app = request.app
-    out = [describe_stream(app, s) for s in app.state.hub.streams.values()]
-    for sid, src in app.state.sources.items():
-        if app.state.hub.get(sid) is None:
+    out = [describe_stream(s, hub, sources, webrtc) for s in hub.streams.values()]
+    for sid, src in sources.items():
+        if hub.get(sid) is None:
             out.append({"id": sid, "source": src.kind, "state": src.state, "startup": src.describe(),
                         "view_url": f"/view/{sid}", "ws_url": f"/ws/{sid}",
                         "renditions": [rendition_info(h, sid) for h in getattr(src, "planned_headers", [])]})
     return out
 
 
-def _stream_or_404(request: Request, stream_id: str):
+def _stream_or_404(hub, sources: dict, stream_id: str):
     _check_name(stream_id)
-    s = request.app.state.hub.get(stream_id)
+    s = hub.get(stream_id)
     if s is None:
-        src = request.app.state.sources.get(stream_id)
+        src = sources.get(stream_id)
         if src is not None:
             raise HTTPException(503, f"stream {stream_id} is not ready yet ({src.state}, {src.progress:.0%})")
         raise HTTPException(404, f"no stream named {stream_id}")
@@ -119,8 +122,8 @@ def _stream_or_404(request: Request, stream_id: str):
 
 
 @router.get("/api/streams/{stream_id}", tags=["streams"])
-async def get_stream(request: Request, stream_id: str):
-    return describe_stream(request.app, _stream_or_404(request, stream_id))
+async def get_stream(stream_id: str, hub: HubDep, sources: SourcesDep, webrtc: WebRTCDep):
+    return describe_stream(_stream_or_404(hub, sources, stream_id), hub, sources, webrtc)
 
 
 def _session_stats(ps, decoders) -> dict:
@@ -136,14 +139,15 @@ def _session_stats(ps, decoders) -> dict:
 
 
 @router.get("/api/streams/{stream_id}/stats", tags=["streams"])
-async def stream_stats(request: Request, stream_id: str):
+async def stream_stats(stream_id: str, hub: HubDep, sources: SourcesDep, producers: ProducersDep,
+                       first_served: FirstServedDep):
     """The hub's statistics: ingest rate, bitrate, per-viewer queue depth / drops / sent,
     server-added latency (ingest to WebSocket send returned) p50/p99 in ms."""
-    s = _stream_or_404(request, stream_id)
+    s = _stream_or_404(hub, sources, stream_id)
     st = s.stats()
     if s.alternates:  # the other renditions' own figures (their viewers, bitrate)
         st["renditions"] = {c: alt.stats() for c, alt in s.alternates.items()}
-    reg = getattr(request.app.state.hub, "server_decoders", None)
+    reg = getattr(hub, "server_decoders", None)
     if reg is not None and stream_id in reg.decoders:
         st["server_decoder"] = reg.decoders[stream_id].stats()
     if s.controls is not None:
@@ -151,27 +155,27 @@ async def stream_stats(request: Request, stream_id: str):
     sessions = sessions_of(s)
     if sessions is not None and sessions.sessions:  # per-viewer cursors, without their ids (credentials)
         st["sessions"] = [_session_stats(ps, reg) for ps in sessions.sessions.values()]
-    src = request.app.state.sources.get(stream_id)
+    src = sources.get(stream_id)
     if src is not None:
         st["startup"] = src.describe()
-    if stream_id in request.app.state.first_served:
-        st["first_frame_served_s"] = request.app.state.first_served[stream_id]
-    prod = request.app.state.producers.get(stream_id)
+    if stream_id in first_served:
+        st["first_frame_served_s"] = first_served[stream_id]
+    prod = producers.get(stream_id)
     if prod is not None:
         st["producer"] = dict(prod)
     return st
 
 
-def _controls_or_409(request: Request, stream_id: str):
-    s = _stream_or_404(request, stream_id)
+def _controls_or_409(hub, sources: dict, stream_id: str):
+    s = _stream_or_404(hub, sources, stream_id)
     if s.controls is None:
         raise HTTPException(409, f"stream {stream_id} is live ({s.source}): it has no playback controls")
     return s
 
 
-def _require_control_token(request: Request) -> None:
+def _require_control_token(request: Request, cfg) -> None:
     """Shared playback changes what every viewer sees: it needs the control token."""
-    expected = request.app.state.config.playback_token
+    expected = cfg.playback_token
     if not expected:
         raise HTTPException(403, "shared playback control is disabled on this server (no control token: set "
                                  "TELE360_CONTROL_TOKEN or --control-token); viewers control their own playback "
@@ -210,27 +214,28 @@ PLAYBACK_ERRORS = {400: {"description": "seek without a frame"}, 404: {"descript
 
 @router.get("/api/streams/{stream_id}/control", tags=["playback"], response_model=PlaybackState,
             responses=PLAYBACK_ERRORS)
-async def get_control(request: Request, stream_id: str):
+async def get_control(stream_id: str, hub: HubDep, sources: SourcesDep):
     """The shared playback state (what viewers without a session see)."""
-    return _controls_or_409(request, stream_id).controls.state()
+    return _controls_or_409(hub, sources, stream_id).controls.state()
 
 
 @router.post("/api/streams/{stream_id}/control", tags=["playback"], response_model=PlaybackState, responses={
     **PLAYBACK_ERRORS, 401: {"description": "no control token presented"},
     403: {"description": "wrong control token, or shared control disabled (no token configured)"}})
-async def control(request: Request, stream_id: str, body: Control):
+async def control(request: Request, stream_id: str, body: Control, cfg: ConfigDep, hub: HubDep,
+                  sources: SourcesDep, limits: ControlLimitsDep):
     """**Shared** playback of a recording-backed stream (also the demo), seen by every viewer
     without a session: play, pause, step one frame (pauses), seek to a frame index. Needs
     ``Authorization: Bearer CONTROL_TOKEN``; rate-limited per stream. Returns the playback
     state, including ``frame_index`` (the frame last sent)."""
-    s = _controls_or_409(request, stream_id)
-    _require_control_token(request)
-    _rate_limited(request.app.state.control_limits.get(stream_id), "shared playback control")
+    s = _controls_or_409(hub, sources, stream_id)
+    _require_control_token(request, cfg)
+    _rate_limited(limits.get(stream_id), "shared playback control")
     return await _apply(s.controls, stream_id, body, "shared")
 
 
-def _session_or_404(request: Request, stream_id: str, session: str):
-    s = _controls_or_409(request, stream_id)
+def _session_or_404(hub, sources: dict, stream_id: str, session: str):
+    s = _controls_or_409(hub, sources, stream_id)
     reg = sessions_of(s)
     ps = reg.get(session) if reg is not None else None
     if ps is None:
@@ -242,18 +247,18 @@ def _session_or_404(request: Request, stream_id: str, session: str):
 
 @router.get("/api/streams/{stream_id}/sessions/{session}/control", tags=["playback"], response_model=PlaybackState,
             responses=PLAYBACK_ERRORS)
-async def get_session_control(request: Request, stream_id: str, session: str):
+async def get_session_control(stream_id: str, session: str, hub: HubDep, sources: SourcesDep):
     """The playback state of one viewer's own cursor."""
-    return _session_or_404(request, stream_id, session).player.state()
+    return _session_or_404(hub, sources, stream_id, session).player.state()
 
 
 @router.post("/api/streams/{stream_id}/sessions/{session}/control", tags=["playback"], response_model=PlaybackState,
              responses=PLAYBACK_ERRORS)
-async def session_control(request: Request, stream_id: str, session: str, body: Control):
+async def session_control(stream_id: str, session: str, body: Control, hub: HubDep, sources: SourcesDep):
     """**Per-viewer** playback: the same actions on the cursor of the viewer that connected
     with ``?session=SESSION`` (the viewer page's own); nobody else sees them. The session id
     is the credential. Rate-limited per session."""
-    ps = _session_or_404(request, stream_id, session)
+    ps = _session_or_404(hub, sources, stream_id, session)
     _rate_limited(ps.bucket, "playback")
     return await _apply(ps.player, stream_id, body, "session")
 
@@ -273,25 +278,25 @@ async def recordings(cfg: ConfigDep):
 @router.post("/api/recordings/{name}/open", tags=["recordings"], responses={
     400: {"description": "invalid name, or a symbolic link"}, 404: {"description": "no such recording"},
     409: {"description": "a stream of that name exists"}, 422: {"description": "the file cannot be played"}})
-async def open_recording(request: Request, name: str, paused: bool = False):
+async def open_recording(name: str, cfg: ConfigDep, hub: HubDep, sources: SourcesDep, webrtc: WebRTCDep,
+                         paused: bool = False):
     """Serve DATA/recordings/NAME.t360 as the stream NAME (looping like --recording)."""
     _check_name(name, "recording")
-    app = request.app
     try:
-        path = recording_path(app.state.config.recordings_dir, name)
+        path = recording_path(cfg.recordings_dir, name)
     except ValueError as e:
         raise HTTPException(400, str(e)) from e
     if not path.is_file():
         raise HTTPException(404, f"no recording named {name}")
-    if app.state.hub.get(name) is not None or name in app.state.sources:
+    if hub.get(name) is not None or name in sources:
         raise HTTPException(409, f"a stream named {name} already exists")
-    src = RecordingSource(name, path, app.state.config, start_paused=paused)
+    src = RecordingSource(name, path, cfg, start_paused=paused)
     try:
-        await src.start(app.state.hub)
+        await src.start(hub)
     except Exception as e:  # noqa: BLE001
         raise HTTPException(422, f"recording {name} cannot be played: {e}") from e
-    app.state.sources[name] = src
-    return describe_stream(app, src.player.stream)
+    sources[name] = src
+    return describe_stream(src.player.stream, hub, sources, webrtc)
 
 
 class ServerInfo(BaseModel):

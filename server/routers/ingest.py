@@ -44,9 +44,11 @@ from viewer_py.format.records import FrameRecord, RecordError, StreamHeader, par
 
 from ..config import origin_allowed, valid_name
 from ..serving import bearer, ingest_authorized
-from ..hub import OutOfOrderRecord, Stream
+from ..config import ServerConfig
+from ..deps import ConfigDep, HubDep, ProducersDep, RecordersDep, SourcesDep
+from ..hub import Hub, OutOfOrderRecord, Stream
 from ..sources import StreamRecorder
-from .ws import CLOSE_BAD_NAME, CLOSE_POLICY, refuse
+from .ws import CLOSE_BAD_NAME, CLOSE_POLICY, truthy, refuse
 
 log = logging.getLogger("tele360.server")
 router = APIRouter()
@@ -57,10 +59,8 @@ CLOSE_IDLE = 4408
 
 
 @router.websocket("/ingest/{stream_id}")
-async def ingest(ws: WebSocket, stream_id: str):
-    app = ws.app
-    cfg = app.state.config
-    hub = app.state.hub
+async def ingest(ws: WebSocket, stream_id: str, cfg: ConfigDep, hub: HubDep, sources: SourcesDep,
+                 producers: ProducersDep, recorders: RecordersDep, codec: str | None = None, record: str | None = None):
     if not valid_name(stream_id):
         return await refuse(ws, CLOSE_BAD_NAME, "invalid stream name: use 1-64 characters of A-Z a-z 0-9 _ -")
     if not cfg.ingest_enabled:
@@ -76,29 +76,29 @@ async def ingest(ws: WebSocket, stream_id: str):
     existing = hub.get(stream_id)
     if existing is not None and existing.source != "ingest":
         return await refuse(ws, CLOSE_CONFLICT, f"stream {stream_id} is a {existing.source} stream of this server; choose another name")
-    if stream_id in app.state.sources:
+    if stream_id in sources:
         return await refuse(ws, CLOSE_CONFLICT, f"stream {stream_id} is reserved for a server source; choose another name")
-    codec = ws.query_params.get("codec") or None
+    codec = codec or None
     producer_key = stream_id if codec is None else f"{stream_id}?codec={codec}"
     # a producer without ?codec= feeds the primary, so it conflicts with ?codec=PRIMARY's
     primary = existing.header.codec if existing is not None else None
     same = {producer_key, stream_id if codec == primary else producer_key,
             f"{stream_id}?codec={primary}" if codec is None and primary else producer_key}
-    if any(k in app.state.producers for k in same):
+    if any(k in producers for k in same):
         return await refuse(ws, CLOSE_CONFLICT, f"another producer is connected to stream {stream_id}"
                                                 + (f" (rendition {codec[:20]})" if codec else ""))
     # Claim the rendition before the first await: two producers racing through accept()
     # would otherwise both pass the check above.
-    record = cfg.record or ws.query_params.get("record", "").lower() in ("1", "true", "yes", "on")
+    recording = cfg.record or truthy(record)
     client = f"{ws.client.host}:{ws.client.port}" if ws.client else "?"
-    session = {"client": client, "records": 0, "refused": 0, "record": record}
-    app.state.producers[producer_key] = session
+    session = {"client": client, "records": 0, "refused": 0, "record": recording}
+    producers[producer_key] = session
     try:
         await ws.accept()
     except BaseException:
-        _release(app, producer_key, session)
+        _release(producers, producer_key, session)
         raise
-    log.info("producer connected", extra={"kv": {"stream": stream_id, "client": client, "record": record}})
+    log.info("producer connected", extra={"kv": {"stream": stream_id, "client": client, "record": recording}})
     stream: Stream | None = None
     recorder: StreamRecorder | None = None
     limit = cfg.max_record_bytes
@@ -138,10 +138,10 @@ async def ingest(ws: WebSocket, stream_id: str):
                     await refuse_record(ValueError(f"this connection carries the {codec} rendition "
                                                    f"(?codec={codec}) but the header is {rec.codec}"), None)
                     continue
-                stream = _on_header(app, stream_id, rec, stream, codec)
-                if record and recorder is None and hub.get(stream_id) is stream:
+                stream = _on_header(hub, cfg, stream_id, rec, stream, codec)
+                if recording and recorder is None and hub.get(stream_id) is stream:
                     recorder = StreamRecorder(stream, cfg.recordings_dir, limit)
-                    app.state.recorders.add(recorder)
+                    recorders.add(recorder)
                 continue
             if not isinstance(rec, FrameRecord):
                 await refuse_record(ValueError("producers send frame records, not server-decoded records"), rec.frame_index)
@@ -159,25 +159,24 @@ async def ingest(ws: WebSocket, stream_id: str):
     except (RuntimeError, OSError) as e:  # send on a closing connection
         log.info("producer connection error", extra={"kv": {"stream": stream_id, "error": str(e)}})
     finally:
-        _release(app, producer_key, session)
+        _release(producers, producer_key, session)
         if stream is not None:
             stream.producer_gone()  # frees the GOP cache; the stream expires if nobody resumes it
         if recorder is not None:
             recorder.close()
-            app.state.recorders.discard(recorder)
+            recorders.discard(recorder)
         log.info("producer disconnected", extra={"kv": {"stream": stream_id, "records": session["records"],
                                                         "refused": session["refused"]}})
 
 
-def _release(app, producer_key: str, session: dict) -> None:
+def _release(producers: dict, producer_key: str, session: dict) -> None:
     """Free exactly the producer key this connection claimed (not a successor's)."""
-    if app.state.producers.get(producer_key) is session:
-        del app.state.producers[producer_key]
+    if producers.get(producer_key) is session:
+        del producers[producer_key]
 
 
-def _on_header(app, stream_id: str, header: StreamHeader, current: Stream | None, codec: str | None = None) -> Stream:
-    hub = app.state.hub
-    cfg = app.state.config
+def _on_header(hub: Hub, cfg: ServerConfig, stream_id: str, header: StreamHeader, current: Stream | None,
+               codec: str | None = None) -> Stream:
     stream = hub.get(stream_id)
     if stream is not None and codec is not None and stream.rendition(codec) is None:
         alt = stream.alternates[codec] = Stream(stream_id, header, "ingest", cfg.queue_frames,

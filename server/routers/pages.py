@@ -24,7 +24,8 @@ router = APIRouter()
 
 
 def _streams(app) -> list[dict]:
-    out = [describe_stream(app, s) for s in app.state.hub.streams.values()]
+    out = [describe_stream(s, app.state.hub, app.state.sources, getattr(app.state, "webrtc", None))
+           for s in app.state.hub.streams.values()]
     for sid, src in app.state.sources.items():
         if app.state.hub.get(sid) is None:
             out.append({"id": sid, "source": src.kind, "state": src.state, "progress": src.progress,

@@ -34,11 +34,12 @@ import contextlib
 import logging
 import os
 import time
-from typing import Any
+from typing import Annotated, Any
 
 from aiortc import RTCPeerConnection, RTCSessionDescription
 from aiortc.exceptions import InvalidStateError
-from fastapi import APIRouter, HTTPException, Request
+from fastapi import APIRouter, Depends, HTTPException, Request
+from starlette.requests import HTTPConnection
 from pydantic import BaseModel, Field
 
 from viewer_py.format.chunks import (  # noqa: F401  (re-exported)
@@ -49,6 +50,7 @@ from viewer_py.transport.webrtc_client import (  # noqa: F401  (re-exported)
 )
 
 from ..background import spawn
+from ..deps import HubDep
 from ..hub import NoRendition
 from ..limits import LogLimiter
 
@@ -351,11 +353,24 @@ def check_offer_sdp(sdp: str) -> None:
 
 
 def get_manager(app) -> WebRTCManager:
+    """``app.state.webrtc`` (create_app makes it), made here for an app of this router alone."""
     m = getattr(app.state, "webrtc", None)
     if m is None:
         m = WebRTCManager(app.state.hub, getattr(app.state, "config", None))
         app.state.webrtc = m
     return m
+
+
+async def _manager(conn: HTTPConnection) -> WebRTCManager:
+    return get_manager(conn.app)
+
+
+async def _sources(conn: HTTPConnection) -> "dict | None":
+    return getattr(conn.app.state, "sources", None)  # (None: an app of this router alone)
+
+
+ManagerDep = Annotated[WebRTCManager, Depends(_manager)]
+OptionalSourcesDep = Annotated[dict | None, Depends(_sources)]
 
 
 @contextlib.asynccontextmanager
@@ -396,7 +411,8 @@ class Answer(BaseModel):
     406: {"description": "the stream has no rendition in the ?codec= asked for (the detail lists those it has)"},
     429: {"description": "this client address has too many offers waiting to connect"},
     503: {"description": "the stream is full (viewers + offers) or the server has too many offers waiting"}})
-async def offer(body: Offer, request: Request, session: str | None = None, codec: str | None = None) -> dict:
+async def offer(body: Offer, request: Request, hub: HubDep, sources: OptionalSourcesDep, manager: ManagerDep,
+                session: str | None = None, codec: str | None = None) -> dict:
     """WebRTC signaling: an SDP offer with a data channel in, the answer out. ``?session=ID``
     (the viewer page's own playback session) plays a recording with this viewer's cursor;
     ``?codec=CODEC`` sends that rendition (ignored with ``decoded``: server decoding reads the
@@ -405,13 +421,10 @@ async def offer(body: Offer, request: Request, session: str | None = None, codec
         raise HTTPException(400, f"expected an SDP offer, got type {body.type!r}")
     if "m=application" not in body.sdp:
         raise HTTPException(400, "the offer has no data channel (m=application): create one before createOffer()")
-    state = request.app.state
-    hub = state.hub
     from ..config import valid_name
 
     if not valid_name(body.stream):
         raise HTTPException(400, "invalid stream name: use 1-64 characters of A-Z a-z 0-9 _ -")
-    sources = getattr(state, "sources", None)
     if sources is not None:  # the demo may still be preparing: wait for it like /ws does
         from ..sources import find_stream
 
@@ -425,7 +438,6 @@ async def offer(body: Offer, request: Request, session: str | None = None, codec
         stream.require_rendition(codec)
     except NoRendition as e:
         raise HTTPException(406, str(e)) from None
-    manager = get_manager(request.app)
     client = request.client.host if request.client else "?"
     try:
         check_offer_sdp(body.sdp)

@@ -36,6 +36,7 @@ import time
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
 from ..config import origin_allowed, valid_name
+from ..deps import ConfigDep, FirstServedDep, HubDep, SourcesDep, StartedAtDep, WebRTCDep
 from ..hub import NoRendition
 from ..playback import MAX_DECODED_SESSIONS, SessionError, decoded_sessions, open_session, sessions_of
 from ..sources import find_stream
@@ -53,7 +54,7 @@ CLOSE_NO_DECODER = 4415
 CLOSE_SOURCE_FAILED = 4500
 
 
-def _truthy(v: str | None) -> bool:
+def truthy(v: str | None) -> bool:
     return (v or "").lower() in ("1", "true", "yes", "on")
 
 
@@ -86,13 +87,13 @@ def connected_viewers(hub, stream) -> int:
     return n
 
 
-def viewer_count(app, stream) -> int:
+def viewer_count(hub, stream, webrtc=None) -> int:
     """What ``--max-viewers`` limits: connected viewers plus WebRTC offers waiting for their
-    data channel (each holds sockets and a reserved place)."""
-    n = connected_viewers(app.state.hub, stream)
-    m = getattr(app.state, "webrtc", None)
-    if m is not None:
-        n += m.pending(stream.id)
+    data channel (each holds sockets and a reserved place; ``webrtc``: the WebRTCManager,
+    None before the first offer)."""
+    n = connected_viewers(hub, stream)
+    if webrtc is not None:
+        n += webrtc.pending(stream.id)
     return n
 
 
@@ -110,9 +111,9 @@ def load_server_decode():
 
 
 @router.websocket("/ws/{stream_id}")
-async def view_stream(ws: WebSocket, stream_id: str):
-    app = ws.app
-    cfg = app.state.config
+async def view_stream(ws: WebSocket, stream_id: str, cfg: ConfigDep, hub: HubDep, sources: SourcesDep,
+                      webrtc: WebRTCDep, first_served: FirstServedDep, started_at: StartedAtDep,
+                      codec: str | None = None, decoded: str | None = None, session: str | None = None):
     if not valid_name(stream_id):
         return await refuse(ws, CLOSE_BAD_NAME, "invalid stream name: use 1-64 characters of A-Z a-z 0-9 _ -")
     origin = ws.headers.get("origin")
@@ -121,38 +122,37 @@ async def view_stream(ws: WebSocket, stream_id: str):
         return await refuse(ws, CLOSE_POLICY, f"origin {origin} is not allowed (start the server with --allowed-origin {origin})")
     # Accept now: a viewer of a demo that is still encoding waits on an open connection.
     await ws.accept()
-    decoded = _truthy(ws.query_params.get("decoded"))
+    decoded = truthy(decoded)
     sd = None
     if decoded:
         sd = load_server_decode()
         if sd is None:
             return await refuse(ws, CLOSE_NO_DECODER, "server-side decoding is not available on this server")
-    stream = await find_stream(app.state.hub, app.state.sources, stream_id)
+    stream = await find_stream(hub, sources, stream_id)
     if stream is None:
-        src = app.state.sources.get(stream_id)
+        src = sources.get(stream_id)
         if src is not None and src.state == "failed":
             return await refuse(ws, CLOSE_SOURCE_FAILED, f"stream {stream_id} failed to start: {src.error}")
         return await refuse(ws, CLOSE_NO_STREAM, f"no stream named {stream_id}")
-    codec = ws.query_params.get("codec") or None
+    codec = codec or None
     if decoded:
         codec = None  # server decoding reads the primary, whatever was asked
     try:
         stream.require_rendition(codec)
     except NoRendition as e:
         return await refuse(ws, CLOSE_NO_RENDITION, str(e))
-    if viewer_count(app, stream) >= cfg.max_viewers_per_stream:
+    if viewer_count(hub, stream, webrtc) >= cfg.max_viewers_per_stream:
         log.warning("viewer refused: full", extra={"kv": {"stream": stream_id, "max": cfg.max_viewers_per_stream}})
         return await refuse(ws, CLOSE_TRY_AGAIN,
                             f"stream {stream_id} has its maximum of {cfg.max_viewers_per_stream} viewers: try again later")
     # ?session=ID on a recording-backed stream: this viewer's own playback cursor.
     psession = None
-    session_id = ws.query_params.get("session")
-    if session_id is not None and stream.controls is not None:
-        if decoded and decoded_sessions(app.state.hub) >= MAX_DECODED_SESSIONS:
+    if session is not None and stream.controls is not None:
+        if decoded and decoded_sessions(hub) >= MAX_DECODED_SESSIONS:
             log.info("decoded viewer watches the shared playback (decoded sessions full)", extra={"kv": {"stream": stream_id}})
         else:
             try:
-                psession = open_session(stream, session_id)
+                psession = open_session(stream, session)
             except SessionError as e:
                 return await refuse(ws, CLOSE_BAD_NAME if "invalid" in str(e) else CLOSE_TRY_AGAIN, str(e))
     source = psession.stream if psession is not None else stream
@@ -163,7 +163,7 @@ async def view_stream(ws: WebSocket, stream_id: str):
         return await refuse(ws, CLOSE_NO_RENDITION, f"stream {stream_id}: this playback session has no {codec[:20]} rendition")
     if decoded:
         try:
-            viewer = await sd.subscribe_decoded(app.state, source, maxsize=cfg.queue_frames, transport="ws")
+            viewer = await sd.subscribe_decoded(hub, source, maxsize=cfg.queue_frames, transport="ws")
         except KeyError:
             return await ws.close(code=CLOSE_NO_STREAM, reason=f"no stream named {stream_id}")
         unsubscribe = getattr(sd, "unsubscribe_decoded", None) or (lambda v: v.stream.unsubscribe(v))
@@ -174,7 +174,7 @@ async def view_stream(ws: WebSocket, stream_id: str):
         unsubscribe = rendition.unsubscribe
     client = f"{ws.client.host}:{ws.client.port}" if ws.client else "?"
     log.info("viewer connected", extra={"kv": {"stream": stream_id, "viewer": viewer.id, "client": client,
-                                               "decoded": decoded, "codec": rendition.header.codec, "viewers": viewer_count(app, stream)}})
+                                               "decoded": decoded, "codec": rendition.header.codec, "viewers": viewer_count(hub, stream, webrtc)}})
 
     async def drain_incoming():
         try:
@@ -205,9 +205,9 @@ async def view_stream(ws: WebSocket, stream_id: str):
                 break
             await ws.send_bytes(item.data)
             viewer.mark_sent(item)
-            if item.kind == "frame" and stream_id not in app.state.first_served:
-                secs = round(time.monotonic() - app.state.started_at, 3)
-                app.state.first_served[stream_id] = secs
+            if item.kind == "frame" and stream_id not in first_served:
+                secs = round(time.monotonic() - started_at, 3)
+                first_served[stream_id] = secs
                 log.info("first frame served", extra={"kv": {"stream": stream_id, "since_startup_s": secs}})
     except (WebSocketDisconnect, RuntimeError, OSError) as e:
         reason = f"send failed: {type(e).__name__}"
