@@ -41,6 +41,106 @@ class PlaybackState(BaseModel):
     error: str | None = Field(None, description="the last failure of the playing task (it restarts)")
 
 
+class RenditionInfo(BaseModel):
+    """One rendition of a stream (docs/SERVER.md "Renditions"): what a viewer needs to ask its
+    decoder before connecting."""
+
+    model_config = {"extra": "allow"}
+    codec: str = Field(description="hevc | vp9 | av1")
+    codec_strings: dict[str, str] = Field(description="WebCodecs codec strings {msb, lsb}")
+    msb_pix_fmt: str
+    lsb_pix_fmt: str
+    views: int
+    tile_width: int
+    tile_height: int
+    ws_url: str = Field(description="/ws/{id}?codec=CODEC")
+
+
+class StreamInfo(BaseModel):
+    """A stream as ``/api/streams`` lists it. A server source still being prepared (the demo's
+    first encode) has only ``id, source, state, startup, view_url, ws_url, renditions``;
+    keys that do not apply are left out (never null for that reason)."""
+
+    model_config = {"extra": "allow"}
+    id: str
+    source: str = Field(description="demo | recording | ingest")
+    state: str | None = Field(None, description="a source still being prepared: starting | preparing | failed")
+    profile: str | None = None
+    codec: str | None = Field(None, description="the primary rendition's codec")
+    fps: float | int | None = None
+    views: int | None = None
+    tile_width: int | None = None
+    tile_height: int | None = None
+    gop: int | None = None
+    codec_strings: dict[str, str] | None = None
+    viewers: int | None = Field(None, description="viewers on every transport and rendition, plus WebRTC offers "
+                                                   "waiting to connect (what --max-viewers limits)")
+    producer_connected: bool | None = None
+    last_frame_index: int | None = None
+    view_url: str
+    ws_url: str
+    bitrate_bps: int | float | None = Field(None, description="measured ingest rate, video and metadata")
+    target_bitrate_bps: int | float | None = Field(None, description="the encoder's target, if known")
+    renditions: list[RenditionInfo] = Field(default_factory=list, description="primary first")
+    frame_count: int | None = Field(None, description="recording-backed streams")
+    playback: PlaybackState | None = Field(None, description="recording-backed streams: the shared playback")
+    playback_sessions: int | None = Field(None, description="recording-backed streams: per-viewer cursors")
+    startup: dict | None = Field(None, description="server sources: state, cache hit/miss, encode_s, ready_s, "
+                                                   "first_frame_published_s")
+
+
+class ViewerStats(BaseModel):
+    model_config = {"extra": "allow"}
+    id: int
+    transport: str = Field(description="ws | webrtc | nats")
+    decoded: bool
+    queue_depth: int
+    dropped: int
+    overflows: int
+    sent: int
+    bytes_sent: int
+    waiting_for_keyframe: bool
+
+
+class LatencyStats(BaseModel):
+    p50: float
+    p99: float
+    samples: int
+
+
+class StreamStats(BaseModel):
+    """The hub's statistics of a stream (``Stream.stats()``) and what else applies to it;
+    keys that do not apply are left out."""
+
+    model_config = {"extra": "allow"}
+    id: str
+    source: str
+    producer_connected: bool
+    codec: str
+    views: int
+    tile: list[int] = Field(description="[tile_width, tile_height]")
+    fps: float | int
+    profile: str
+    ingest_fps: float | int
+    bitrate_bps: int | float
+    frames_in: int
+    bytes_in: int
+    last_frame_index: int | None
+    gop_cached: int
+    gop_bytes: int
+    gop_overflows: int
+    viewers: list[ViewerStats]
+    server_latency_ms: LatencyStats | None = Field(description="hub publish to WebSocket send returned, last 2000 "
+                                                               "frames (null before any)")
+    renditions: dict[str, dict] | None = Field(None, description="the other renditions' own stats, by codec")
+    server_decoder: dict | None = None
+    playback: PlaybackState | None = None
+    sessions: list[dict] | None = Field(None, description="per-viewer playback cursors (without their ids)")
+    startup: dict | None = None
+    first_frame_served_s: float | int | None = None
+    producer: dict | None = Field(None, description="the connected producer: client, records, refused, record")
+
+
 class Control(BaseModel):
     action: Literal["play", "pause", "step", "seek"]
     frame: int | None = Field(None, description="frame index to show (seek only); the player restarts "
@@ -98,7 +198,7 @@ async def healthz(hub: HubDep, sources: SourcesDep, started_at: StartedAtDep):
             "streams": len(hub.streams), "sources": {sid: s.state for sid, s in sources.items()}}
 
 
-@router.get("/api/streams", tags=["streams"])
+@router.get("/api/streams", tags=["streams"], response_model=list[StreamInfo], response_model_exclude_unset=True)
 async def list_streams(hub: HubDep, sources: SourcesDep, webrtc: WebRTCDep):
     """Every stream: live ones and server sources still being prepared (``state``)."""
     out = [describe_stream(s, hub, sources, webrtc) for s in hub.streams.values()]
@@ -108,6 +208,10 @@ async def list_streams(hub: HubDep, sources: SourcesDep, webrtc: WebRTCDep):
                         "view_url": f"/view/{sid}", "ws_url": f"/ws/{sid}",
                         "renditions": [rendition_info(h, sid) for h in getattr(src, "planned_headers", [])]})
     return out
+
+
+STREAM_ERRORS = {400: {"description": "invalid stream name"}, 404: {"description": "no such stream"},
+                 503: {"description": "the stream is still being prepared"}}
 
 
 def _stream_or_404(hub, sources: dict, stream_id: str):
@@ -121,7 +225,8 @@ def _stream_or_404(hub, sources: dict, stream_id: str):
     return s
 
 
-@router.get("/api/streams/{stream_id}", tags=["streams"])
+@router.get("/api/streams/{stream_id}", tags=["streams"], response_model=StreamInfo, response_model_exclude_unset=True,
+            responses=STREAM_ERRORS)
 async def get_stream(stream_id: str, hub: HubDep, sources: SourcesDep, webrtc: WebRTCDep):
     return describe_stream(_stream_or_404(hub, sources, stream_id), hub, sources, webrtc)
 
@@ -138,7 +243,8 @@ def _session_stats(ps, decoders) -> dict:
     return d
 
 
-@router.get("/api/streams/{stream_id}/stats", tags=["streams"])
+@router.get("/api/streams/{stream_id}/stats", tags=["streams"], response_model=StreamStats,
+            response_model_exclude_unset=True, responses=STREAM_ERRORS)
 async def stream_stats(stream_id: str, hub: HubDep, sources: SourcesDep, producers: ProducersDep,
                        first_served: FirstServedDep):
     """The hub's statistics: ingest rate, bitrate, per-viewer queue depth / drops / sent,
@@ -275,7 +381,8 @@ async def recordings(cfg: ConfigDep):
     return list_recordings(cfg.recordings_dir)
 
 
-@router.post("/api/recordings/{name}/open", tags=["recordings"], responses={
+@router.post("/api/recordings/{name}/open", tags=["recordings"], response_model=StreamInfo,
+             response_model_exclude_unset=True, responses={
     400: {"description": "invalid name, or a symbolic link"}, 404: {"description": "no such recording"},
     409: {"description": "a stream of that name exists"}, 422: {"description": "the file cannot be played"}})
 async def open_recording(name: str, cfg: ConfigDep, hub: HubDep, sources: SourcesDep, webrtc: WebRTCDep,
