@@ -69,6 +69,17 @@ async def get_webrtc(conn: HTTPConnection) -> "WebRTCManager | None":
     return getattr(conn.app.state, "webrtc", None)
 
 
+async def get_plugins(conn: HTTPConnection) -> dict[str, bool]:
+    """Which optional routers work on this server: {"webrtc": ..., "server_decode": ...}."""
+    return conn.app.state.plugins
+
+
+async def get_cluster(conn: HTTPConnection) -> Any:
+    """This server's cluster role (server/cluster: an Origin or an Edge), None outside a
+    NATS cluster or before it connected."""
+    return getattr(conn.app.state, "cluster", None)
+
+
 ConfigDep = Annotated[ServerConfig, Depends(get_config)]
 HubDep = Annotated[Hub, Depends(get_hub)]
 SourcesDep = Annotated[dict, Depends(get_sources)]
@@ -78,3 +89,5 @@ FirstServedDep = Annotated[dict, Depends(get_first_served)]
 StartedAtDep = Annotated[float, Depends(get_started_at)]
 ControlLimitsDep = Annotated[KeyedBuckets, Depends(get_control_limits)]
 WebRTCDep = Annotated[Any, Depends(get_webrtc)]  # WebRTCManager | None
+PluginsDep = Annotated[dict, Depends(get_plugins)]
+ClusterDep = Annotated[Any, Depends(get_cluster)]  # Origin | Edge | None

@@ -2,14 +2,27 @@
 edge's viewer counts (from the key-value buckets, docs/SCALING.md)."""
 from __future__ import annotations
 
-from fastapi import APIRouter, HTTPException, Request
+from fastapi import APIRouter, HTTPException
+from pydantic import BaseModel, Field
+
+from ..deps import ClusterDep
 
 router = APIRouter()
 
 
-@router.get("/api/cluster", tags=["cluster"])
-async def cluster(request: Request):
-    role = getattr(request.app.state, "cluster", None)
+class ClusterInfo(BaseModel):
+    model_config = {"extra": "allow"}
+    self_: dict = Field(alias="self", description="this server's role, NATS link and streams (its stats())")
+    streams: dict[str, dict] = Field(description="the cluster's streams (key-value bucket), by id")
+    edges: dict[str, dict] = Field(description="every edge's viewer counts (key-value bucket), by edge id")
+    total_viewers: int | None = Field(description="viewers on every edge (null when the buckets cannot be read)")
+    kv_error: str | None = Field(None, description="why the buckets could not be read (NATS reconnecting...)")
+
+
+@router.get("/api/cluster", tags=["cluster"], response_model=ClusterInfo, response_model_exclude_unset=True,
+            response_model_by_alias=True,
+            responses={503: {"description": "this server is not connected to a NATS cluster yet"}})
+async def cluster(role: ClusterDep):
     if role is None:
         raise HTTPException(503, "this server is not connected to a NATS cluster yet")
     link = role.link

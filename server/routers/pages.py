@@ -16,6 +16,7 @@ from fastapi.templating import Jinja2Templates
 from viewer_py.assets import web_dir
 
 from ..config import valid_name
+from ..deps import ClusterDep, HubDep, PluginsDep, SourcesDep, WebRTCDep
 from ..playback import new_session_id
 from .api import describe_stream
 
@@ -23,11 +24,10 @@ TEMPLATES = Jinja2Templates(directory=str(Path(__file__).resolve().parent.parent
 router = APIRouter()
 
 
-def _streams(app) -> list[dict]:
-    out = [describe_stream(s, app.state.hub, app.state.sources, getattr(app.state, "webrtc", None))
-           for s in app.state.hub.streams.values()]
-    for sid, src in app.state.sources.items():
-        if app.state.hub.get(sid) is None:
+def _streams(hub, sources: dict, webrtc) -> list[dict]:
+    out = [describe_stream(s, hub, sources, webrtc) for s in hub.streams.values()]
+    for sid, src in sources.items():
+        if hub.get(sid) is None:
             out.append({"id": sid, "source": src.kind, "state": src.state, "progress": src.progress,
                         "error": src.error, "view_url": f"/view/{sid}"})
     return out
@@ -40,19 +40,21 @@ async def favicon():
 
 
 @router.get("/", response_class=HTMLResponse, include_in_schema=False)
-async def index(request: Request):
-    return TEMPLATES.TemplateResponse(request, "index.html", {"streams": _streams(request.app)})
+async def index(request: Request, hub: HubDep, sources: SourcesDep, webrtc: WebRTCDep):
+    return TEMPLATES.TemplateResponse(request, "index.html", {"streams": _streams(hub, sources, webrtc)})
 
 
-def viewer_config(app, stream_id: str) -> dict:
-    s = app.state.hub.get(stream_id)
-    src = app.state.sources.get(stream_id)
+def viewer_config(stream_id: str, hub, sources: dict, plugins: dict, cluster=None) -> dict:
+    """The viewer page's settings (web/app reads them; ``cluster``: this server's role in a
+    NATS cluster, whose edges the viewer fails over along)."""
+    s = hub.get(stream_id)
+    src = sources.get(stream_id)
     cfg = {
         "stream": stream_id,
         "ws": f"/ws/{stream_id}",
         "ws_decoded": f"/ws/{stream_id}?decoded=1",
-        "webrtc_offer": "/offer" if app.state.plugins.get("webrtc") else None,  # POST {sdp, type, stream, decoded}
-        "server_decode": bool(app.state.plugins.get("server_decode")),
+        "webrtc_offer": "/offer" if plugins.get("webrtc") else None,  # POST {sdp, type, stream, decoded}
+        "server_decode": bool(plugins.get("server_decode")),
         "api": f"/api/streams/{stream_id}",
         "stats": f"/api/streams/{stream_id}/stats",
         "control": f"/api/streams/{stream_id}/control",
@@ -62,7 +64,7 @@ def viewer_config(app, stream_id: str) -> dict:
         "source": s.source if s is not None else (src.kind if src is not None else None),
         "controls": bool(s is not None and s.controls is not None) or (src is not None),
     }
-    edges = getattr(getattr(app.state, "cluster", None), "edge_urls", None)
+    edges = getattr(cluster, "edge_urls", None)
     if edges is not None:
         cfg["edges"] = edges()  # an edge of a cluster: the viewer fails over along this list
     if cfg["controls"]:
@@ -86,11 +88,12 @@ def viewer_config(app, stream_id: str) -> dict:
 
 
 @router.get("/view/{stream_id}", response_class=HTMLResponse, include_in_schema=False)
-async def view(request: Request, stream_id: str):
+async def view(request: Request, stream_id: str, hub: HubDep, sources: SourcesDep, plugins: PluginsDep,
+               cluster: ClusterDep):
     if not valid_name(stream_id):
         return HTMLResponse("<h1>400: invalid stream name</h1><p>Stream names are 1-64 characters of "
                             "A-Z a-z 0-9 _ -.</p><p><a href='/'>All streams</a></p>", status_code=400)
-    cfg = viewer_config(request.app, stream_id)
+    cfg = viewer_config(stream_id, hub, sources, plugins, cluster)
     # Inline JSON inside <script>: escape '<' so no value can close the element.
     cfg_json = json.dumps(cfg).replace("<", "\\u003c")
     return TEMPLATES.TemplateResponse(
