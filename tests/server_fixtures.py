@@ -300,9 +300,11 @@ def raw_handshake(port: int, path: str, host: str | None = None, origin: str | N
         lines.append(f"Origin: {origin}")
     lines += [f"{k}: {v}" for k, v in (headers or {}).items()]
     s.sendall(("\r\n".join(lines) + "\r\n\r\n").encode())
+    # Byte by byte: the server may send its first WebSocket frames right after the 101, and
+    # bytes read past the blank line would be lost to close_code_of (a desynced frame walk).
     resp = b""
-    while b"\r\n\r\n" not in resp:
-        chunk = s.recv(4096)
+    while not resp.endswith(b"\r\n\r\n"):
+        chunk = s.recv(1)
         if not chunk:
             break
         resp += chunk
