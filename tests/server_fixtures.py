@@ -16,6 +16,7 @@ import urllib.request
 from pathlib import Path
 
 import numpy as np
+import pytest
 import uvicorn
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
@@ -373,3 +374,28 @@ def proc_mem_kib(pid: int) -> dict:
 
 def parse(data: bytes):
     return parse_record(data)[0]
+
+
+# ---- a server per test ------------------------------------------------------------------
+def make_config(tmp_path, **kw):
+    """A ServerConfig for tests: data in tmp_path, the test token, no demo."""
+    from server.config import ServerConfig
+
+    base = dict(data_dir=tmp_path, ingest_token=TOKEN, demo=False, progress=False)
+    base.update(kw)
+    return ServerConfig(**base)
+
+
+@pytest.fixture
+def server(tmp_path):
+    """server(**config) -> a started ServerThread; all stopped at the end of the test."""
+    servers = []
+
+    def make(**kw) -> ServerThread:
+        s = ServerThread(make_config(tmp_path, **kw)).start()
+        servers.append(s)
+        return s
+
+    yield make
+    for s in servers:
+        s.stop()

@@ -10,37 +10,17 @@ import time
 import numpy as np
 import pytest
 
-from server.config import ServerConfig
 from viewer_py.format.recording import INDEX_DTYPE, RecordingReader, index_path
 from viewer_py.format.records import parse_record
 
-from .server_fixtures import (
-    TOKEN, ServerThread, close_code_of, close_of, frame_index, kind, open_producer, open_viewer, proc_mem_kib,
+from .server_fixtures import (  # noqa: F401 (server: a fixture)
+    server,
+    TOKEN, close_code_of, close_of, frame_index, kind, open_producer, open_viewer, proc_mem_kib,
     raw_handshake, recv_n, recv_until_quiet, send_message_of, tiny_sequence, wait_for, write_tiny_recording,
 )
 
 pytestmark = pytest.mark.timeout(90)
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
-
-
-def make_config(tmp_path, **kw) -> ServerConfig:
-    base = dict(data_dir=tmp_path, ingest_token=TOKEN, demo=False, progress=False)
-    base.update(kw)
-    return ServerConfig(**base)
-
-
-@pytest.fixture
-def server(tmp_path):
-    servers = []
-
-    def make(**kw) -> ServerThread:
-        s = ServerThread(make_config(tmp_path, **kw)).start()
-        servers.append(s)
-        return s
-
-    yield make
-    for s in servers:
-        s.stop()
 
 
 def without_timestamp(data: bytes) -> bytes:

@@ -14,7 +14,8 @@ from server.sources import demo_cache_key, ensure_demo_recording, recording_path
 from viewer_py.format.recording import RecordingReader
 from viewer_py.format.records import DecodedRecord, FrameRecord, StreamHeader, envelope, KIND_HEADER
 
-from .server_fixtures import (
+from .server_fixtures import (  # noqa: F401 (server: a fixture)
+    make_config, server,
     ROOT, TOKEN, Collector, ServerProcess, ServerThread, close_of, fake_frame, fake_header, frame_index, is_key,
     kind, open_producer, open_viewer, parse, recv_n, recv_until_quiet, tiny_sequence, wait_for,
     write_tiny_recording,
@@ -22,26 +23,6 @@ from .server_fixtures import (
 
 pytestmark = pytest.mark.timeout(60)
 AUTH = {"Authorization": f"Bearer {TOKEN}"}  # shared playback control: the ingest token doubles as control token
-
-
-def make_config(tmp_path, **kw) -> ServerConfig:
-    base = dict(data_dir=tmp_path, ingest_token=TOKEN, demo=False, progress=False)
-    base.update(kw)
-    return ServerConfig(**base)
-
-
-@pytest.fixture
-def server(tmp_path):
-    servers = []
-
-    def make(**kw) -> ServerThread:
-        s = ServerThread(make_config(tmp_path, **kw)).start()
-        servers.append(s)
-        return s
-
-    yield make
-    for s in servers:
-        s.stop()
 
 
 def start_stream(srv, name="live", header=None):
