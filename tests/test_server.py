@@ -561,3 +561,21 @@ def test_push_cli(server, tmp_path):
                         "--token", "nope"], cwd=ROOT, capture_output=True, text=True, timeout=60,
                        env={"PATH": "/usr/bin:/bin", "PYTHONPATH": str(ROOT)})
     assert r.returncode == 4 and "1008" in r.stderr and "wrong ingest token" in r.stderr  # network error
+
+
+def test_openapi_documents_every_json_answer(tmp_path):
+    """/docs documents every answer: each route's success response declares a schema (a
+    response model), not FastAPI's empty placeholder."""
+    from server.app import create_app
+
+    spec = create_app(make_config(tmp_path)).openapi()
+    missing = []
+    for path, ops in spec["paths"].items():
+        for method, op in ops.items():
+            ok = {c: r for c, r in op.get("responses", {}).items() if c.startswith("2")}
+            assert ok, f"{method.upper()} {path}: no success response documented"
+            for code, r in ok.items():
+                schema = r.get("content", {}).get("application/json", {}).get("schema") or {}
+                if not ({"$ref", "type", "properties", "anyOf", "allOf"} & set(schema)):
+                    missing.append(f"{method.upper()} {path} {code}")
+    assert not missing, f"answers without a response model: {missing}"
