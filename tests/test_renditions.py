@@ -124,9 +124,11 @@ def test_server_serves_every_rendition(recs, tmp_path):
         a = snapshot_frame(f"{srv.ws}/ws/clip?codec=hevc")
         b = snapshot_frame(f"{srv.ws}/ws/clip?codec=vp9")
         assert a.header.codec == "hevc" and b.header.codec == "vp9" and len(a) == len(b) > 0
-        # playback controls act on every rendition together (shared playback: the control token)
-        st = srv.post("/api/streams/clip/control", {"action": "seek", "frame": 7},
-                      headers={"Authorization": f"Bearer {TOKEN}"})[1]
+        # playback controls act on every rendition together (shared playback: the control token);
+        # paused first, so the player does not move on between the seek and the check
+        auth = {"Authorization": f"Bearer {TOKEN}"}
+        srv.post("/api/streams/clip/control", {"action": "pause"}, headers=auth)
+        st = srv.post("/api/streams/clip/control", {"action": "seek", "frame": 7}, headers=auth)[1]
         assert st["frame_index"] == 7
         alt = srv.app.state.hub.get("clip").alternates["vp9"]
         assert alt.last_frame_index == 7
