@@ -17,7 +17,7 @@ export function pageApi(app) {
     resetView: () => app.resetView(),
     setAutoOrbit: (on) => app.setAutoOrbit(on),
     setStereo: (mode, baseline) => app.setStereo(mode, baseline),
-    enterXR: (mode) => app.xr.enter(mode), // hook i15
+    enterXR: (mode) => app.xr.enter(mode),
     eyeViews: (camera) => app.eyeViews(camera || app.cameraJson()),
     setQuality: (q) => app.setQuality(q),
     setInfo: (on) => app.setInfo(on),

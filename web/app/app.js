@@ -21,8 +21,8 @@ import { FrameStats } from "./stats.js";
 import { Quality } from "./quality.js";
 import { UrlSync, cameraParam, parseCameraParam, withParam } from "./url_state.js";
 import { PlaybackClient, fetchStreams } from "./playback.js";
-import { QuiltDisplay } from "./quilt.js"; // hook i15: ?display=quilt
-import { XRPresenter, addXRButtons } from "../xr.js"; // hook i15: WebXR
+import { QuiltDisplay } from "./quilt.js"; // ?display=quilt
+import { XRPresenter, addXRButtons } from "../xr.js"; // WebXR
 
 const STATUS_MS = 500; // the status line and the overlay refresh
 const STREAMS_MS = 15000; // the stream picker's refresh
@@ -81,9 +81,9 @@ export class ViewerApp {
     this.frameStats = new FrameStats();
     this.quality = new Quality({ scale: config.scale, dprCap: config.dpr, auto: config.autoscale });
     this.stereo = { mode: config.stereo || null, baseline: config.baseline ?? DEFAULT_BASELINE };
-    this.quilt = QuiltDisplay.fromPage(this); // hook i15: null unless ?display=quilt
-    this.xr = new XRPresenter(this); // hook i15: WebXR sessions
-    addXRButtons(this, this.xr).catch(() => {}); // hook i15
+    this.quilt = QuiltDisplay.fromPage(this); // null unless ?display=quilt
+    this.xr = new XRPresenter(this); // WebXR sessions
+    addXRButtons(this, this.xr).catch(() => {});
     this.autoOrbit = new AutoOrbit({ speed: config.orbitSpeed, turn: (deg) => this.moveCamera((c) => c.orbitBy(deg, 0), false) });
     this.urlSync = new UrlSync(() => (this.cameraTouched ? cameraParam(this.cam, this.cameraJson()) : null));
     this.decoderStats = null;
@@ -149,7 +149,7 @@ export class ViewerApp {
       const canvas = this.canvas;
       const max = this.gpu.device.limits.maxTextureDimension2D;
       let [w, h] = this.quality.size(canvas.clientWidth || 640, canvas.clientHeight || 480, window.devicePixelRatio || 1, max);
-      if (this.quilt && this.quilt.size) [w, h] = this.quilt.size.map((v) => Math.min(max, v)); // hook i15: ?quilt_size
+      if (this.quilt && this.quilt.size) [w, h] = this.quilt.size.map((v) => Math.min(max, v)); // ?quilt_size
       w = Math.max(16, w);
       h = Math.max(16, h);
       if (canvas.width !== w || canvas.height !== h) {
@@ -436,7 +436,7 @@ export class ViewerApp {
       } else {
         cam = this.cam.camera(w || this.canvas.width, h || this.canvas.height);
       }
-      if (this.quilt && !(opts && opts.quilt === false)) return this.quilt.capture(cam); // hook i15
+      if (this.quilt && !(opts && opts.quilt === false)) return this.quilt.capture(cam);
       const stereo = opts && typeof opts === "object" && "stereo" in opts ? stereoMode(opts.stereo) : this.stereo.mode;
       const p = this.gpu.pipeline;
       if (!stereo) return p.capture(cam, cam.width, cam.height);

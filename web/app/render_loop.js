@@ -118,7 +118,7 @@ export class RenderLoop {
     // needs the queue idle
     if (p.lastPresented) await p.lastPresented;
     await app.gpu.device.queue.onSubmittedWorkDone();
-    const views = app.quilt ? app.quilt.views(cam) : app.stereo.mode ? app.eyeViews(cam) : null; // hook i15: quilt tiles
+    const views = app.quilt ? app.quilt.views(cam) : app.stereo.mode ? app.eyeViews(cam) : null; // quilt tiles
     const budget = app.config.frameBudgetMs || 1000 / Math.max(1, (app.state.header && app.state.header.fps) || 30);
     const onTimes = (t) => {
       app.frameStats.onDrawn(t, shown);
