@@ -10,8 +10,14 @@
 // row-major): the compaction order. Thread i owns the REASM_PER_THREAD (16) consecutive
 // pixels from 16 i. count_*: its valid pixels -> thread_counts[i]. The caller scans
 // thread_counts (scan.wgsl, exclusive) -> offsets. scatter_*: recomputes the flags and
-// writes each valid pixel to its rank, offset + the valid pixels before it in the thread.
+// writes each valid pixel's g to its rank j (offset + the valid pixels before it in the
+// thread), in codes[6j + 5]. emit_args turns the count into an indirect dispatch of emit_*:
+// one thread per Gaussian j reads its g and writes its codes and float Gaussian.
 // Deterministic (no atomics); ranks >= capacity are dropped (the count is still exact).
+// Why two passes and not emit inside the scatter loop: only ~10% of pixels are valid, so a
+// SIMD group of scatter threads would run the long emit body for every pixel slot any of
+// its lanes holds (SwiftShader: 4-8 lanes, a third of the slots): dense emit threads cost
+// about a third of that (default profile: 137 -> 40-odd ms of reassembly).
 //
 // Two sources, one layout:
 //  planes path: srcA = MSB canvas bytes (3H x NW, row stride msb_stride), srcB = the three
@@ -38,6 +44,7 @@ struct Params {
   count_in: u32,     // decoded path: M (plane length)
   num_threads: u32,  // ceil(pixels / REASM_PER_THREAD)
   aligned: u32,      // 1: width % 16 == 0 and msb_stride % 4 == 0: a thread's 16 MSB X bytes are 4 words
+  max_groups: u32,   // the device's maxComputeWorkgroupsPerDimension (emit_args' grid)
   pos_min: vec4<f32>,   // xyz
   pos_step: vec4<f32>,  // xyz: (max - min) / (65279, 65535, 65535), float32 as numpy
   ls_min: f32,
@@ -56,6 +63,9 @@ struct Params {
 // Correctly rounded float32 c / 255 (vec4 k: codes 4k..4k+3) and (c - 128) / 127 (k + 64),
 // computed on the CPU: WGSL's division may be off by 2.5 ulp, numpy's is exact.
 @group(0) @binding(7) var<uniform> T: array<vec4<f32>, 128>;
+// dispatchWorkgroupsIndirect arguments (x, y, z) of emit_*, written by emit_args. Its own
+// group: the emit dispatch reads it as INDIRECT, which may not meet a writable binding of it.
+@group(1) @binding(0) var<storage, read_write> emit_dispatch: array<u32, 4>;
 
 //!constants
 const X_CODE_MIN: f32 = 256.0;
@@ -190,11 +200,18 @@ fn scatter_thread(i: u32, from_mask: bool) {
   var j = thread_counts[i];
   for (var k = 0u; k < REASM_PER_THREAD; k++) {
     if ((fc.x & (1u << k)) != 0u) {
-      if (from_mask) { emit_mask(base + k, j); } else { emit_planes(base + k, j); }
+      if (j < P.capacity) { codes[j * CODE_WORDS + 5u] = base + k; }  // emit_thread reads it
       j += 1u;
     }
   }
   if (i == P.num_threads - 1u) { total[0] = j; }
+}
+
+// Gaussian j (< the count, < capacity): its pixel g from the scatter, then codes + floats.
+fn emit_thread(j: u32, from_mask: bool) {
+  if (j >= min(total[0], P.capacity)) { return; }
+  let g = codes[j * CODE_WORDS + 5u];
+  if (from_mask) { emit_mask(g, j); } else { emit_planes(g, j); }
 }
 
 @compute @workgroup_size(WG)
@@ -219,4 +236,33 @@ fn scatter_planes(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id
 fn scatter_mask(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
                 @builtin(num_workgroups) nwg: vec3<u32>) {
   scatter_thread((wid.x + wid.y * nwg.x) * WG + t, true);
+}
+
+@compute @workgroup_size(WG)
+fn emit_planes_dense(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
+                     @builtin(num_workgroups) nwg: vec3<u32>) {
+  emit_thread((wid.x + wid.y * nwg.x) * WG + t, false);
+}
+
+@compute @workgroup_size(WG)
+fn emit_mask_dense(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
+                   @builtin(num_workgroups) nwg: vec3<u32>) {
+  emit_thread((wid.x + wid.y * nwg.x) * WG + t, true);
+}
+
+// The emit grid from the GPU's count (no read-back): ceil(n / WG) workgroups as (x, y)
+// within max_groups per dimension, as util.js grid() lays them out.
+@compute @workgroup_size(1)
+fn emit_args() {
+  let n = min(total[0], P.capacity);
+  let groups = (n + WG - 1u) / WG;
+  var x = groups;
+  var y = 1u;
+  if (groups > P.max_groups) {
+    y = (groups + P.max_groups - 1u) / P.max_groups;
+    x = (groups + y - 1u) / y;
+  }
+  emit_dispatch[0] = x;
+  emit_dispatch[1] = select(y, 0u, groups == 0u);
+  emit_dispatch[2] = 1u;
 }

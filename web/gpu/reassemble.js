@@ -39,20 +39,30 @@ export class Reassembler {
     this.pixels = views * tileWidth * tileHeight;
     this.numThreads = Math.ceil(this.pixels / REASM_PER_THREAD); // one count each (reassemble.wgsl)
     this.layout = layout(device, 'urrwwwwu', GPUShaderStage.COMPUTE, 'reassemble');
+    this.argsLayout = layout(device, 'w', GPUShaderStage.COMPUTE, 'reassemble emit args');
     this.tables = createBuffer(device, 512 * 4, UNIFORM(), 'dequantization tables');
     const tab = new Float32Array(512);
     for (let c = 0; c < 256; c++) { tab[c] = f32(c / 255); tab[256 + c] = f32((c - 128) / 127); }
     device.queue.writeBuffer(this.tables, 0, tab);
     const pl = device.createPipelineLayout({ bindGroupLayouts: [this.layout] });
     const pipe = (entryPoint) => device.createComputePipeline({ layout: pl, compute: { module, entryPoint } });
+    // count -> (scan) -> scatter (ranks) -> emit (one thread per Gaussian, indirect grid)
     this.pipes = {
-      planes: [pipe('count_planes'), pipe('scatter_planes')],
-      decoded: [pipe('count_mask'), pipe('scatter_mask')],
+      planes: [pipe('count_planes'), pipe('scatter_planes'), pipe('emit_planes_dense')],
+      decoded: [pipe('count_mask'), pipe('scatter_mask'), pipe('emit_mask_dense')],
     };
+    this.emitDispatch = device.createBuffer({
+      label: 'reassemble emit dispatch', size: 16, usage: GPUBufferUsage.STORAGE | GPUBufferUsage.INDIRECT,
+    });
+    this.argsPipe = device.createComputePipeline({
+      layout: device.createPipelineLayout({ bindGroupLayouts: [this.layout, this.argsLayout] }),
+      compute: { module, entryPoint: 'emit_args' },
+    });
+    this.argsBg = bindGroup(device, this.argsLayout, [this.emitDispatch]);
     this.params = new Uniforms(device, 'reassemble params', [
       ['views', 'u32'], ['width', 'u32'], ['height', 'u32'], ['pixels', 'u32'], ['msb_stride', 'u32'], ['lsb_stride', 'u32'],
       ['lsb_plane', 'u32'], ['fold', 'u32'], ['capacity', 'u32'], ['count_in', 'u32'], ['num_threads', 'u32'], ['aligned', 'u32'],
-      ['pos_min', 'vec4f'], ['pos_step', 'vec4f'], ['ls_min', 'f32'], ['ls_step', 'f32']]);
+      ['max_groups', 'u32'], ['pos_min', 'vec4f'], ['pos_step', 'vec4f'], ['ls_min', 'f32'], ['ls_step', 'f32']]);
     this.threadCounts = createBuffer(device, this.numThreads * 4, STORAGE(), 'thread counts');
     this.total = createBuffer(device, 16, STORAGE(), 'gaussian count');
     this.srcA = null; this.srcB = null; this.srcBytes = [0, 0];
@@ -156,6 +166,7 @@ export class Reassembler {
       lsb_stride: this.strides[1], lsb_plane: this.lsbPlane, fold: this.fold ? 1 : 0, capacity: this.capacity,
       count_in: this.countIn, num_threads: this.numThreads,
       aligned: this.width % REASM_PER_THREAD === 0 && this.strides[0] % 4 === 0 ? 1 : 0, // reassemble.wgsl thread_flags
+      max_groups: this.device.limits.maxComputeWorkgroupsPerDimension,
       pos_min: s.posMin, pos_step: s.step, ls_min: s.lsMin, ls_step: s.lsStep,
     });
   }
@@ -168,7 +179,7 @@ export class Reassembler {
       this.bg = bindGroup(this.device, this.layout,
         [this.params.buffer, this.srcA, this.srcB, this.threadCounts, this.codes, this.gauss, this.total, this.tables]);
     }
-    const [count, scatter] = this.pipes[this.mode];
+    const [count, scatter, emit] = this.pipes[this.mode];
     const pass = encoder.beginComputePass({ label: 'reassemble', timestampWrites });
     pass.setBindGroup(0, this.bg);
     const groups = Math.ceil(this.numThreads / WG);
@@ -178,6 +189,11 @@ export class Reassembler {
     pass.setPipeline(scatter);
     pass.setBindGroup(0, this.bg);
     dispatch(pass, this.device, groups);
+    pass.setPipeline(this.argsPipe);
+    pass.setBindGroup(1, this.argsBg);
+    pass.dispatchWorkgroups(1);
+    pass.setPipeline(emit);
+    pass.dispatchWorkgroupsIndirect(this.emitDispatch, 0);
     pass.end();
   }
 
@@ -235,7 +251,8 @@ export class Reassembler {
   }
 
   destroy() {
-    for (const b of [this.params, this.tables, this.threadCounts, this.total, this.srcA, this.srcB, this.codes, this.gauss]) b?.destroy();
+    for (const b of [this.params, this.tables, this.threadCounts, this.total, this.srcA, this.srcB, this.codes, this.gauss,
+      this.emitDispatch]) b?.destroy();
     this.scanner?.destroy();
   }
 }
