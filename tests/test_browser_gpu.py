@@ -5,7 +5,8 @@ one test per pass against its Python mirror:
 - reassemble.wgsl == viewer_py.format.canvas.unpack_valid (codes, views, pixels, bit-exact;
   fold on and off, random masks, random "lossy" LSB bytes everywhere, odd sizes, strides),
   server-decoded path == reassemble_decoded, floats == quantize.dequantize (float32);
-- sort.wgsl == numpy's stable argsort (duplicates, sizes not multiples of a workgroup);
+- sort.wgsl == numpy's stable argsort (duplicates, sizes not multiples of a workgroup); the
+  CPU sort backend (sort_cpu.js) == the GPU sort element by element (ties, not drawn);
 - preprocess.wgsl == viewer_py.render.projection.project (float tolerance), draw order ==
   sort_back_to_front;
 - the whole pipeline == viewer_py.render.gl_renderer.SplatRenderer (PSNR >= 35 dB; PNGs
@@ -71,7 +72,8 @@ JS_GET = "const get = async (p) => new Uint8Array(await (await fetch(p)).arrayBu
 JS_PIPELINE_PLANES = JS_GET + """
 const {createSplatPipeline} = await import('/web/gpu/pipeline.js');
 const r = await createSplatPipeline({views: arg.n, tileWidth: arg.w, tileHeight: arg.h, fold: arg.fold,
-    background: arg.bg ?? [0, 0, 0], initialCapacity: arg.initialCapacity, maxGaussians: arg.maxGaussians});
+    background: arg.bg ?? [0, 0, 0], initialCapacity: arg.initialCapacity, maxGaussians: arg.maxGaussians,
+    sortBackend: arg.sortBackend});
 const msb = await get(arg.msb), lsb = await get(arg.lsb);
 const P = arg.h * 5 * arg.lsbStride;
 const stats = await r.setPlanes(msb, [lsb.subarray(0, P), lsb.subarray(P, 2 * P), lsb.subarray(2 * P, 3 * P)],
@@ -451,6 +453,65 @@ def test_radix_sort_draw_keys_equal_python_order(gpu_page, static_server, spread
         assert np.array_equal(expect, idx[np.argsort(d[idx], kind="stable")[::-1]])  # exact order
 
 
+@pytest.mark.parametrize("case", ["wide", "narrow", "one_depth", "none_drawn", "single", "pair"])
+def test_cpu_sort_backend_equals_gpu_sort(gpu_page, static_server, case):
+    """The two sort backends (sort_backend.js: the GPU radix sort, sort_cpu.js's JS counting
+    sort) on the same preprocess-style input give the same drawn order element by element,
+    and it is sort_back_to_front's: 16-bit quantization ties, one depth for every splat
+    (all tie), nothing drawn (every key 0, the GPU's 65535), one and two keys."""
+    rng = np.random.default_rng(21)
+    n = {"single": 1, "pair": 2}.get(case, 20011)
+    if case == "wide":  # shift > 0 and many ties
+        d = rng.uniform(0.3, 60, n).astype(np.float32)
+        d[0:-1:3] = (d[1::3] * np.float32(1 + 1e-7)).astype(np.float32)
+    elif case == "narrow":  # shift 0: the exact float32 order, with repeats
+        d = (np.float32(1.5) + rng.integers(0, 3000, n).astype(np.float32) * np.float32(1.2e-7)).astype(np.float32)
+    else:
+        d = np.full(n, 2.5, np.float32)
+    drawn = rng.random(n) < (0 if case == "none_drawn" else 1 if n <= 2 else 0.7)
+    keys = np.where(drawn, depth_keys(d), 0).astype(np.uint32)
+    k = keys[drawn]
+    rng_buf = np.array([k.max(), ~k.min(), 0, 0] if len(k) else [0, 0, 0, 0], np.uint32)
+    out = run_js(gpu_page, """
+        const {createDevice} = await import('/web/gpu/device.js');
+        const {DrawSorter} = await import('/web/gpu/sort_backend.js');
+        const {RadixSort} = await import('/web/gpu/sort.js');
+        const {createBuffer, readBuffer, STORAGE} = await import('/web/gpu/util.js');
+        const {device} = await createDevice();
+        const keys = new Uint32Array(await (await fetch(arg.keys)).arrayBuffer());
+        const range = createBuffer(device, 16, STORAGE());
+        device.queue.writeBuffer(range, 0, new Uint32Array(await (await fetch(arg.range)).arrayBuffer()));
+        const modules = await RadixSort.loadModules(device);
+        const n = keys.length, out = {};
+        for (const backend of ['gpu', 'cpu']) {
+          const s = new DrawSorter(device, modules, n + 5, {depthRange: range, backend});
+          // preprocess.wgsl's layout: Gaussian j at slot n - 1 - j, value j
+          device.queue.writeBuffer(s.keys, 0, keys.slice().reverse());
+          device.queue.writeBuffer(s.values, 0, Uint32Array.from(keys, (_, i) => n - 1 - i));
+          const enc = device.createCommandEncoder();
+          s.encode(enc, n);
+          device.queue.submit([enc.finish()]);
+          const drawn = await s.finish();
+          out[backend] = {async: s.async, drawn, v: Array.from(new Uint32Array(await readBuffer(device, s.values, 4 * n)))};
+          s.destroy();
+        }
+        return out;
+    """, {"keys": static_server.add_blob(f"bkeys_{case}.bin", keys), "range": static_server.add_blob(f"brange_{case}.bin", rng_buf)})
+    idx = np.nonzero(drawn)[0]
+    expect = idx[sort_back_to_front(d[idx])]
+    gpu, cpu = out["gpu"], out["cpu"]
+    assert not gpu["async"] and gpu["drawn"] is None and cpu["async"]
+    assert cpu["drawn"] == len(idx)
+    m = len(idx)  # the draw reads the first `drawn` entries (the CPU sort writes only those)
+    assert np.array_equal(np.array(cpu["v"][:m]), np.array(gpu["v"][:m]))
+    assert np.array_equal(np.array(cpu["v"][:m]), expect)
+    if case == "wide":
+        q = draw_keys(d[idx])
+        assert len(q) - len(np.unique(q)) > 1000  # quantization made ties
+    if case == "one_depth":
+        assert np.array_equal(expect, idx[::-1])  # all tie: descending index
+
+
 # ---- preprocess vs projection.project; draw order vs sort_back_to_front --------------------------
 def random_scene_codes(rng, m, ranges: Ranges):
     """Quantized random Gaussians inside `ranges` (positions, log scales spread out)."""
@@ -469,7 +530,8 @@ def scene_canvases(rng, n, h, w, density, ranges, fold=True):
     return mask, msb, np.ascontiguousarray(np.moveaxis(lsb, -1, 0))
 
 
-def test_preprocess_matches_projection(gpu_page, static_server):
+@pytest.mark.parametrize("backend", ["gpu", "cpu"])  # the sort backends (sort_backend.js)
+def test_preprocess_matches_projection(gpu_page, static_server, backend):
     rng = np.random.default_rng(4)
     n, h, w = 2, 24, 24
     ranges = Ranges((-1.2, -0.2, -1.2), (1.2, 2.0, 1.2), -5.5, -2.0)
@@ -483,7 +545,8 @@ def test_preprocess_matches_projection(gpu_page, static_server):
         const A = (a) => Array.from(a);
         return {count: p.count, drawn: p.drawn, visible: A(p.visible), means: A(p.means), radii: A(p.radii),
                 depths: A(p.depths), conics: A(p.conics), order: A(p.order)};
-    """, planes_args(static_server, "pre", msb, planes, n, h, w, True, ranges=ranges, cam=cam.to_json()))
+    """, planes_args(static_server, "pre", msb, planes, n, h, w, True, ranges=ranges, cam=cam.to_json(),
+                   sortBackend=backend))
     proj = project(g, cam)
     keep = proj.valid & (g.opacities >= np.float32(1 / 255))
     vis = np.array(out["visible"], bool)
@@ -510,6 +573,53 @@ def test_preprocess_matches_projection(gpu_page, static_server):
     q = draw_keys(gpu_depths[idx])[np.searchsorted(idx, expect)].astype(np.int64)
     assert np.all(np.diff(q) >= 0)
     assert np.all(np.diff(expect)[np.diff(q) == 0] < 0)
+
+
+def test_sort_backends_draw_the_same_frame(gpu_page, static_server):
+    """Both sort backends in one page on the same frame and camera: the same drawn order
+    (readbackProjected), the same captured bytes, the same stereo picture on a canvas (two
+    views: the CPU sort waits between the views' preprocess and draw), and the same
+    pickDepth; 'auto' picks the CPU sort on this CPU adapter (SwiftShader); a bad name is
+    refused with a clear error."""
+    perf, mask, msb, planes, ranges = _performer_canvases()
+    n, h, w = mask.shape
+    cam = Camera.orbit(30, 10, 2.8, perf.center(), math.radians(40), 80, 64)
+    out = run_js(gpu_page, JS_GET + """
+        const {createSplatPipeline} = await import('/web/gpu/pipeline.js');
+        const msb = await get(arg.msb), lsb = await get(arg.lsb);
+        const P = lsb.length / 3;
+        const half = {...arg.cam, width: 40};
+        const res = {};
+        for (const backend of ['gpu', 'cpu', undefined]) {
+          const canvas = document.createElement('canvas');
+          canvas.width = 80; canvas.height = 64;
+          const r = await createSplatPipeline({canvas, views: arg.n, tileWidth: arg.w, tileHeight: arg.h, fold: true,
+                                               background: [0.2, 0.2, 0.2], sortBackend: backend});
+          await r.setPlanes(msb, [lsb.subarray(0, P), lsb.subarray(P, 2 * P), lsb.subarray(2 * P)],
+                            {frameIndex: 0, ranges: Float32Array.from(arg.ranges)});
+          const p = await r.readbackProjected(arg.cam);
+          const cap = await r.capturePixels(arg.cam);
+          r.render(arg.cam, {views: [{camera: half, x: 0, width: 40}, {camera: half, x: 40, width: 40}]});
+          await r.lastPresented;
+          const shown = canvas.getContext('2d').getImageData(0, 0, 80, 64).data;
+          const pick = await r.pickDepth(arg.cam, 40, 32);
+          res[backend ?? 'auto'] = {backend: r.stats.sortBackend, drawn: p.drawn, order: Array.from(p.order),
+                                    rgba: Array.from(cap.rgba), shown: Array.from(shown), pick};
+          r.destroy();
+        }
+        let bad = null;
+        try { await createSplatPipeline({views: 1, tileWidth: 4, tileHeight: 4, sortBackend: 'radix'}); }
+        catch (e) { bad = e.message; }
+        return {...res, bad};
+    """, planes_args(static_server, "backends", msb, planes, n, h, w, True, ranges=ranges, cam=cam.to_json()))
+    gpu, cpu, auto = out["gpu"], out["cpu"], out["auto"]
+    assert (gpu["backend"], cpu["backend"], auto["backend"]) == ("gpu", "cpu", "cpu")
+    assert gpu["drawn"] == cpu["drawn"] > 100
+    assert gpu["order"] == cpu["order"] == auto["order"]
+    assert gpu["rgba"] == cpu["rgba"]
+    assert gpu["shown"] == cpu["shown"] and len(set(gpu["shown"])) > 4  # the performer, both eyes
+    assert gpu["pick"] == cpu["pick"] and gpu["pick"] is not None
+    assert out["bad"] and "sortBackend" in out["bad"] and "radix" in out["bad"]
 
 
 # ---- the whole pipeline vs the Python moderngl renderer --------------------------------------
@@ -603,11 +713,13 @@ def test_decoded_path_renders_the_same_picture(gpu_page, static_server):
     assert out["a"] == out["b"]
 
 
-def test_render_to_canvas_and_time_stages(gpu_page, static_server):
+@pytest.mark.parametrize("backend", ["gpu", "cpu"])
+def test_render_to_canvas_and_time_stages(gpu_page, static_server, backend):
     """render() to a canvas: headless Chromium loses the device when a WebGPU canvas texture
     is drawn, so present 'auto' picks the 2D read-back path there; its pixels equal
     capture()'s within one level (GPU vs CPU float->8-bit rounding). timeStages() reports
-    every stage."""
+    every stage. Both sort backends: the CPU one makes render() finish asynchronously, and
+    a second render() while the first is in flight is dropped all the same."""
     perf, mask, msb, planes, ranges = _performer_canvases()
     n, h, w = mask.shape
     cam = Camera.orbit(0, 0, 2.8, perf.center(), math.radians(40), 64, 48)
@@ -617,21 +729,27 @@ def test_render_to_canvas_and_time_stages(gpu_page, static_server):
         document.body.appendChild(canvas);
         const {createSplatPipeline} = await import('/web/gpu/pipeline.js');
         const r = await createSplatPipeline({canvas, views: arg.n, tileWidth: arg.w, tileHeight: arg.h, fold: true,
-                                             background: [0.1, 0.2, 0.3]});
+                                             background: [0.1, 0.2, 0.3], sortBackend: arg.sortBackend});
         const msb = await get(arg.msb), lsb = await get(arg.lsb);
         const P = lsb.length / 3;
         await r.setPlanes(msb, [lsb.subarray(0, P), lsb.subarray(P, 2 * P), lsb.subarray(2 * P)],
                           {frameIndex: 0, ranges: Float32Array.from(arg.ranges)});
-        const drew = r.render(arg.cam);
+        let times = null;
+        const drew = r.render(arg.cam, {onTimes: (x) => { times = x; }});
         const dropped = r.render(arg.cam);  // still reading back the first: dropped
-        for (let i = 0; i < 100 && r.presentBusy; i++) await new Promise((res) => setTimeout(res, 20));
+        const presentedAt = await r.lastPresented;
+        for (let i = 0; i < 100 && !times; i++) await new Promise((res) => setTimeout(res, 20));
         const shown = Array.from(canvas.getContext('2d').getImageData(0, 0, 64, 48).data);
         const cap = await r.capturePixels(arg.cam);
         const t = await r.timeStages(2, arg.cam);
-        return {drew, dropped, present: r.stats.present, shown, cap: Array.from(cap.rgba), t,
-                drawn: r.stats.drawn, count: r.stats.count};
-    """, planes_args(static_server, "canvas", msb, planes, n, h, w, True, ranges=ranges, cam=cam.to_json()))
+        return {drew, dropped, present: r.stats.present, shown, cap: Array.from(cap.rgba), t, times, presentedAt,
+                busy: r.presentBusy, backend: r.stats.sortBackend, drawn: r.stats.drawn, count: r.stats.count};
+    """, planes_args(static_server, "canvas", msb, planes, n, h, w, True, ranges=ranges, cam=cam.to_json(),
+                     sortBackend=backend))
     assert out["present"] == "2d" and out["drew"] and not out["dropped"]
+    assert out["backend"] == backend and out["t"]["sortBackend"] == backend
+    assert out["presentedAt"] is not None and not out["busy"]
+    assert out["times"] and out["times"]["sort"] > 0 and out["times"]["draw"] > 0, out["times"]
     assert 0 < out["drawn"] <= out["count"]
     shown, cap = np.array(out["shown"]), np.array(out["cap"])
     assert np.abs(shown - cap).max() <= 1 and (cap != np.tile([26, 51, 77, 255], 64 * 48)).any()

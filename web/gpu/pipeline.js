@@ -1,6 +1,7 @@
 // The browser viewer's GPU pipeline, one facade over the passes (web/gpu/README.md):
 //   reassemble (planes or server-decoded record -> codes + float Gaussians)
-//   -> preprocess (project, cull, sort keys) -> radix sort (far to near) -> draw (one
+//   -> preprocess (project, cull, sort keys) -> sort (far to near: GPU radix sort, or a JS
+//   counting sort on CPU adapters, sort_backend.js) -> draw (one
 //   quad per splat, non-instanced drawIndirect, premultiplied blending into a float target) -> composite.
 // Mirrors the Python viewer (viewer_py/decode/reassemble.py, viewer_py/render/gl_renderer.py):
 // the same frame and camera give the same picture (tests/test_browser_gpu.py: PSNR >= 35 dB).
@@ -20,6 +21,7 @@ import { Preprocessor } from './preprocess.js';
 import { Reassembler } from './reassemble.js';
 import { SplatDrawer } from './render.js';
 import { RadixSort } from './sort.js';
+import { DrawSorter, resolveSortBackend, SORT_BACKENDS } from './sort_backend.js';
 import { GpuTimer } from './timing.js';
 import { readBuffer, roundUp } from './util.js';
 
@@ -35,11 +37,15 @@ export async function createSplatPipeline(options) {
 export class SplatPipeline {
   /** options: {device?, canvas?, views, tileWidth, tileHeight, fold = true,
    *  background = [0,0,0] (rgb in [0,1]), shaderBase?, maxGaussians?, memoryBudget? (bytes),
-   *  initialCapacity?, onMessage?(text), present = 'auto' | 'webgpu' | '2d' } */
+   *  initialCapacity?, onMessage?(text), present = 'auto' | 'webgpu' | '2d',
+   *  sortBackend = 'auto' | 'gpu' | 'cpu' (sort_backend.js; 'auto': 'cpu' on CPU adapters) } */
   constructor(options) {
     const { views, tileWidth, tileHeight } = options;
     if (!(views >= 1 && views <= 64 && tileWidth >= 1 && tileHeight >= 1)) {
       throw new Error(`createSplatPipeline: need views (1..64), tileWidth, tileHeight; got ${views}, ${tileWidth}, ${tileHeight}`);
+    }
+    if (options.sortBackend !== undefined && !SORT_BACKENDS.includes(options.sortBackend)) {
+      throw new Error(`createSplatPipeline: sortBackend 'auto', 'gpu' or 'cpu', not ${JSON.stringify(options.sortBackend)}`);
     }
     this.options = options;
     this.device = options.device ?? null;
@@ -67,6 +73,8 @@ export class SplatPipeline {
       this.stats.lost = true;
       this._message(`WebGPU device lost (${info.reason || 'unknown'}): ${info.message}; reload the page`);
     });
+    this.sortBackend = resolveSortBackend(device, o.sortBackend);
+    this.stats.sortBackend = this.sortBackend;
     this.plan = planCapacity(device, this, { memoryBudget: o.memoryBudget ?? Infinity });
     this.maxGaussians = Math.max(1, Math.min(this.plan.maxGaussians, o.maxGaussians ?? Infinity));
     if (!this.plan.canvasesFit) throw new Error(this.plan.message);
@@ -94,11 +102,13 @@ export class SplatPipeline {
       if (this.presentMode === 'webgpu') {
         this.context = this.canvas.getContext('webgpu');
         this.canvasFormat = navigator.gpu.getPreferredCanvasFormat();
-        this.context.configure({ device, format: this.canvasFormat, alphaMode: 'opaque' });
+        // COPY_DST: with the CPU sort the frame is composited offscreen and copied in (render)
+        this.context.configure({ device, format: this.canvasFormat, alphaMode: 'opaque',
+          usage: GPUTextureUsage.RENDER_ATTACHMENT | GPUTextureUsage.COPY_DST });
       } else {
         this.context = this.canvas.getContext('2d');
-        this.presentBusy = false;
       }
+      this.presentBusy = false;
       this.stats.present = this.presentMode;
     }
     Object.assign(this.stats, { maxGaussians: this.maxGaussians, plan: this.plan, accumFormat: drawer.accumFormat });
@@ -111,7 +121,7 @@ export class SplatPipeline {
     this.pre.setCapacity(capacity);
     this.drawer.ensureIndices(capacity);
     this.sorter?.destroy();
-    this.sorter = new RadixSort(this.device, this.sortModules, capacity, { depthRange: this.pre.depthRange });
+    this.sorter = new DrawSorter(this.device, this.sortModules, capacity, { depthRange: this.pre.depthRange, backend: this.sortBackend });
     this.pre.bind({ gauss: this.reasm.gauss, total: this.reasm.total, keys: this.sorter.keys, values: this.sorter.values, drawArgs: this.drawArgs });
     this.generation++;
     this.stats.capacity = capacity;
@@ -233,58 +243,118 @@ export class SplatPipeline {
 
   /** The frame graph, the one place that knows the sequence preprocess -> sort -> draw ->
    *  composite: {name: (encoder) => void} for `cam`, into accumulation target `t`, composited
-   *  into `out` ({view, format, x, load, outWidth, outHeight}; null: no composite). Callers
-   *  record the stages they need (encodeStages), in one submission or split. The preprocess
-   *  writes its camera with queue.writeBuffer: one camera per submission. */
+   *  into `out` ({view, format, x, load, outWidth, outHeight}; null: no composite), plus
+   *  `sorted()`: what must happen after the sort's submission before the draw is recorded
+   *  (the CPU backend's read-back, JS sort and upload: a promise; null for the GPU sort).
+   *  Callers run the stages they need with _runStages. The preprocess writes its camera with
+   *  queue.writeBuffer: one camera per submission. */
   _frameStages(cam, t, out = null) {
     const n = this.count;
     const ts = (name) => this.timer.passWrites(name);
     return {
       preprocess: (enc) => { enc.clearBuffer(this.drawArgs, 4, 4); this.pre.encode(enc, cam, n, ts('preprocess')); },
-      sort: (enc) => this.sorter.encode(enc, n, ts('sort')),
+      sort: (enc) => this.sorter.encode(enc, n, this.sorter.async ? undefined : ts('sort')),
       draw: (enc) => this.drawer.encodeSplats(enc, t, {
         order: this.sorter.values, splats: this.pre.splats, drawArgs: n ? this.drawArgs : null, generation: this.generation,
       }, this.background, ts('draw')),
       composite: out ? (enc) => this.drawer.encodeComposite(enc, t, out.view, out.format, this.background, out) : () => {},
+      sorted: () => this.sorter.finish(),
     };
   }
 
-  _encodeStages(enc, stages, names = FRAME_STAGES) {
-    for (const name of names) stages[name](enc);
+  /** Record and submit the stages `names` (in order) of `stages` (_frameStages). With the
+   *  CPU sort (or `split`) the submission ends after 'sort'; the rest is recorded once
+   *  stages.sorted() is done, then afterSort() runs (timing marks). last(enc): recorded into
+   *  the final encoder (copies, timer.resolve). Returns null when everything was submitted
+   *  before it returned (GPU sort: callers stay synchronous), else a promise of that. */
+  _runStages(stages, names, { label = 'frame', split = false, afterSort, last } = {}) {
+    const q = this.device.queue;
+    const cut = names.indexOf('sort') + 1;
+    const splits = cut > 0 && (split || this.sorter.async);
+    const record = (part, suffix) => {
+      const enc = this.device.createCommandEncoder({ label: label + suffix });
+      for (const name of part) stages[name](enc);
+      return enc;
+    };
+    if (!splits) {
+      const enc = record(names, '');
+      last?.(enc);
+      q.submit([enc.finish()]);
+      return null;
+    }
+    q.submit([record(names.slice(0, cut), ': to the sort').finish()]);
+    const rest = () => {
+      afterSort?.();
+      const enc = record(names.slice(cut), ': after the sort');
+      last?.(enc);
+      q.submit([enc.finish()]);
+    };
+    const done = stages.sorted();
+    if (!done) { rest(); return null; }
+    return done.then(rest);
   }
 
   /** One view's preprocess + sort + splat draw into the offscreen target `t`, for callers
-   *  that composite it themselves (web/xr.js eyes, benchmarks/bench_quilt.py). */
+   *  that composite it themselves (web/xr.js eyes, benchmarks/bench_quilt.py). They record
+   *  into their own encoder and cannot wait, so this always uses the GPU radix sort (the
+   *  CPU backend's keys and order are the same buffers; sort_backend.js encodeGpu). */
   encodeView(enc, cam, t) {
-    this._encodeStages(enc, this._frameStages(cam, t), ['preprocess', 'sort', 'draw']);
+    const stages = this._frameStages(cam, t);
+    stages.sort = (e) => this.sorter.encodeGpu(e, this.count, this.timer.passWrites('sort'));
+    for (const name of ['preprocess', 'sort', 'draw']) stages[name](enc);
   }
 
   /** Draw the current frame for `camera` (camera.js JSON) into the canvas (its size wins:
-   *  the camera is resized to it, fov_y kept). No canvas: does nothing, returns false.
+   *  the camera is resized to it, fov_y kept). No canvas, or a frame still in flight (2d
+   *  read-back or CPU sort): does nothing, returns false (stats.dropped counts those).
    *  opts.views: [{camera, x, width}] draws several cameras side by side instead (each
    *  resized to width x canvas height, at column x: the viewer's stereo mode; or
    *  [{camera, x, y, width, height}]: a light-field quilt's tiles, web/app/quilt.js).
    *  opts.onTimes(t): time the GPU work of this frame: the preprocess + sort and the draw
    *  (splats + composite, + the copy in 2d mode) go in separate submissions, each followed
    *  by queue.onSubmittedWorkDone(); t = {sort, draw, present (2d: map + putImageData),
-   *  total} in ms, wall clock from the first submission (call it with the queue idle). */
+   *  total} in ms, wall clock from the first submission (call it with the queue idle).
+   *  With the GPU sort everything is submitted before render returns; with the CPU sort the
+   *  frame waits for the sort (it runs in the internal chain, after pending setPlanes /
+   *  captures). Either way this.lastPresented resolves once the picture is on the canvas
+   *  (2d: to that time; null when it failed, or with a WebGPU canvas). */
   render(camera, opts = {}) {
     if (!this.context) return false;
+    if (this.presentBusy) { this.stats.dropped = (this.stats.dropped ?? 0) + 1; return false; }
+    const is2d = this.presentMode === '2d';
+    // composite offscreen where the frame is finished after an await (2d read-back; the
+    // CPU sort, whose canvas texture is taken and filled in the task of the last submission)
+    const offscreen = is2d || this.sorter.async;
+    if (offscreen) this.presentBusy = true;
+    if (!this.sorter.async) {
+      this.lastPresented = this._renderFrame(camera, opts, offscreen).presented;
+      return true;
+    }
+    const frame = this._enqueue(() => this._renderFrame(camera, opts, offscreen).submitted);
+    this.lastPresented = frame.then((f) => f.presented, (e) => {
+      this.presentBusy = false;
+      this._message(`render failed: ${e?.message ?? e}`);
+      return null;
+    });
+    return true;
+  }
+
+  /** render()'s work: {submitted: null | promise of {presented} (after the last submission),
+   *  presented: (GPU sort) promise of the present time}. */
+  _renderFrame(camera, opts, offscreen) {
     const w = this.canvas.width, h = this.canvas.height;
     const views = opts.views ?? [{ camera, x: 0, width: w }];
-    if (this.presentMode === '2d' && this.presentBusy) { this.stats.dropped = (this.stats.dropped ?? 0) + 1; return false; }
     const is2d = this.presentMode === '2d';
     let outView, format;
-    if (is2d) {
-      this.presentBusy = true;
-      if (!this.presentTex || this.presentTex.width !== w || this.presentTex.height !== h) {
+    if (offscreen) {
+      format = is2d ? 'rgba8unorm' : this.canvasFormat;
+      if (!this.presentTex || this.presentTex.width !== w || this.presentTex.height !== h || this.presentTex.format !== format) {
         this.presentTex?.destroy();
         this.presentTex = this.device.createTexture({
-          size: [w, h], format: 'rgba8unorm', usage: GPUTextureUsage.RENDER_ATTACHMENT | GPUTextureUsage.COPY_SRC,
+          size: [w, h], format, usage: GPUTextureUsage.RENDER_ATTACHMENT | GPUTextureUsage.COPY_SRC,
         });
       }
       outView = this.presentTex.createView();
-      format = 'rgba8unorm';
     } else {
       outView = this.context.getCurrentTexture().createView();
       format = this.canvasFormat;
@@ -293,74 +363,91 @@ export class SplatPipeline {
     const timed = typeof opts.onTimes === 'function';
     const t0 = performance.now();
     const marks = { sort: [], draw: [] };
-    let staging = null, bytesPerRow = 0;
-    views.forEach((v, i) => {
+    let staging = null, bytesPerRow = 0, track = false;
+    const last = (enc) => { // the last view's final encoder
+      if (is2d) {
+        bytesPerRow = roundUp(w * 4, 256);
+        staging = this.device.createBuffer({ size: bytesPerRow * h + 16, usage: GPUBufferUsage.COPY_DST | GPUBufferUsage.MAP_READ });
+        enc.copyTextureToBuffer({ texture: this.presentTex }, { buffer: staging, bytesPerRow, rowsPerImage: h }, [w, h]);
+        enc.copyBufferToBuffer(this.drawArgs, 0, staging, bytesPerRow * h, 16);
+      } else if (offscreen) {
+        enc.copyTextureToTexture({ texture: this.presentTex }, { texture: this.context.getCurrentTexture() }, [w, h]);
+      }
+      track = !is2d && !this.drawnBusy;
+      if (track) enc.copyBufferToBuffer(this.drawArgs, 0, this.drawnStaging, 0, 16);
+      this.timer.resolve(enc);
+    };
+    const view = (i) => {
       // one submission (at least) per view: the preprocess camera is a queue.writeBuffer
+      const v = views[i];
       const vh = v.height ?? h; // quilt tiles (web/app/quilt.js): their own height and y
       const cam = this._camera(v.camera, v.width, vh);
       // two targets alternate: submissions run in order, so view i+2 may reuse view i's
       const t = this.drawer.target(v.width, vh, views.length > 1 ? `screen${i % 2}` : 'screen');
       const stages = this._frameStages(cam, t, { view: outView, format, x: v.x ?? 0, y: v.y ?? 0, load: i > 0, outWidth: w, outHeight: h });
-      let enc = this.device.createCommandEncoder({ label: `frame view ${i}` });
-      this._encodeStages(enc, stages, ['preprocess', 'sort']);
-      if (timed) {
-        q.submit([enc.finish()]);
-        marks.sort.push(q.onSubmittedWorkDone().then(() => performance.now()));
-        enc = this.device.createCommandEncoder({ label: `draw view ${i}` });
-      }
-      this._encodeStages(enc, stages, ['draw', 'composite']);
-      const last = i === views.length - 1;
-      if (last && is2d) {
-        bytesPerRow = roundUp(w * 4, 256);
-        staging = this.device.createBuffer({ size: bytesPerRow * h + 16, usage: GPUBufferUsage.COPY_DST | GPUBufferUsage.MAP_READ });
-        enc.copyTextureToBuffer({ texture: this.presentTex }, { buffer: staging, bytesPerRow, rowsPerImage: h }, [w, h]);
-        enc.copyBufferToBuffer(this.drawArgs, 0, staging, bytesPerRow * h, 16);
-      }
-      const track = last && !is2d && !this.drawnBusy;
-      if (track) enc.copyBufferToBuffer(this.drawArgs, 0, this.drawnStaging, 0, 16);
-      if (last) this.timer.resolve(enc);
-      q.submit([enc.finish()]);
-      if (last) this.timer.collect(this.stats);
-      if (timed) marks.draw.push(q.onSubmittedWorkDone().then(() => performance.now()));
-      if (track) {
-        this.drawnBusy = true;
-        this.drawnStaging.mapAsync(GPUMapMode.READ).then(() => {
-          this.stats.drawn = new Uint32Array(this.drawnStaging.getMappedRange())[1];
-          this.drawnStaging.unmap();
-          this.drawnBusy = false;
-        }, () => { this.drawnBusy = false; });
-      }
-    });
-    let presented = Promise.resolve(null);
-    if (is2d) {
-      presented = staging.mapAsync(GPUMapMode.READ).then(() => {
-        const raw = new Uint8Array(staging.getMappedRange());
-        const img = new ImageData(w, h);
-        for (let y = 0; y < h; y++) img.data.set(raw.subarray(y * bytesPerRow, y * bytesPerRow + 4 * w), 4 * w * y);
-        this.stats.drawn = new Uint32Array(raw.buffer, bytesPerRow * h, 4)[1];
-        staging.unmap();
-        staging.destroy();
-        if (this.canvas.width === w && this.canvas.height === h) this.context.putImageData(img, 0, 0);
-        this.presentBusy = false;
-        return performance.now();
-      }, () => { staging.destroy(); this.presentBusy = false; return null; });
+      const isLast = i === views.length - 1;
+      const ran = this._runStages(stages, FRAME_STAGES, {
+        label: `frame view ${i}`, split: timed, last: isLast ? last : undefined,
+        afterSort: timed ? () => marks.sort.push(q.onSubmittedWorkDone().then(() => performance.now())) : undefined,
+      });
+      const next = () => {
+        if (timed) marks.draw.push(q.onSubmittedWorkDone().then(() => performance.now()));
+        return isLast ? { presented: this._present(w, h, staging, bytesPerRow, track) } : view(i + 1);
+      };
+      return ran ? ran.then(next) : next();
+    };
+    const finish = ({ presented }) => {
+      if (timed) this._reportTimes(opts.onTimes, t0, marks, presented, views.length);
+      return { presented };
+    };
+    const r = view(0); // {presented}, or (CPU sort) a promise of it
+    if (!(r instanceof Promise)) return { ...finish(r), submitted: null };
+    return { submitted: r.then(finish), presented: null };
+  }
+
+  /** After a frame's last submission: timestamps, the drawn count, and in 2d mode the
+   *  read-back into the canvas. Returns the promise of the present time (null: none). */
+  _present(w, h, staging, bytesPerRow, track) {
+    this.timer.collect(this.stats);
+    if (track) {
+      this.drawnBusy = true;
+      this.drawnStaging.mapAsync(GPUMapMode.READ).then(() => {
+        this.stats.drawn = new Uint32Array(this.drawnStaging.getMappedRange())[1];
+        this.drawnStaging.unmap();
+        this.drawnBusy = false;
+      }, () => { this.drawnBusy = false; });
     }
-    if (timed) {
-      Promise.all([Promise.all(marks.sort), Promise.all(marks.draw), presented]).then(([ts, td, tp]) => {
-        // per view: sort = its sort submission, draw = its draw submission
-        let sort = 0, draw = 0, prev = t0;
-        for (let i = 0; i < ts.length; i++) {
-          sort += ts[i] - prev;
-          draw += td[i] - ts[i];
-          prev = td[i];
-        }
-        const end = td[td.length - 1];
-        const present = tp ? tp - end : 0;
-        opts.onTimes({ sort, draw, present, total: (tp ?? end) - t0, views: views.length });
-      }, () => {});
+    if (!staging) {
+      this.presentBusy = false;
+      return Promise.resolve(null);
     }
-    this.lastPresented = presented;
-    return true;
+    return staging.mapAsync(GPUMapMode.READ).then(() => {
+      const raw = new Uint8Array(staging.getMappedRange());
+      const img = new ImageData(w, h);
+      for (let y = 0; y < h; y++) img.data.set(raw.subarray(y * bytesPerRow, y * bytesPerRow + 4 * w), 4 * w * y);
+      this.stats.drawn = new Uint32Array(raw.buffer, bytesPerRow * h, 4)[1];
+      staging.unmap();
+      staging.destroy();
+      if (this.canvas.width === w && this.canvas.height === h) this.context.putImageData(img, 0, 0);
+      this.presentBusy = false;
+      return performance.now();
+    }, () => { staging.destroy(); this.presentBusy = false; return null; });
+  }
+
+  /** render()'s onTimes: per view, sort = its submission up to the sorted order (preprocess +
+   *  sort; the CPU sort's read-back, JS sort and upload included), draw = its draw submission. */
+  _reportTimes(onTimes, t0, marks, presented, nViews) {
+    Promise.all([Promise.all(marks.sort), Promise.all(marks.draw), presented]).then(([ts, td, tp]) => {
+      let sort = 0, draw = 0, prev = t0;
+      for (let i = 0; i < ts.length; i++) {
+        sort += ts[i] - prev;
+        draw += td[i] - ts[i];
+        prev = td[i];
+      }
+      const end = td[td.length - 1];
+      const present = tp ? tp - end : 0;
+      onTimes({ sort, draw, present, total: (tp ?? end) - t0, views: nViews });
+    }, () => {});
   }
 
   /** Offscreen render at width x height (default: the camera's size; a different size keeps
@@ -373,15 +460,17 @@ export class SplatPipeline {
       const cam = this._camera(camera, width, height);
       const w = cam.width, h = cam.height;
       const t = this.drawer.target(w, h, 'capture');
-      const enc = this.device.createCommandEncoder({ label: 'capture' });
-      this.encodeView(enc, cam, t);
       const f32 = this.drawer.accumFormat === 'rgba32float';
       const bpp = f32 ? 16 : 8;
       const bytesPerRow = roundUp(w * bpp, 256);
       const staging = this.device.createBuffer({ size: bytesPerRow * h, usage: GPUBufferUsage.COPY_DST | GPUBufferUsage.MAP_READ });
-      enc.copyTextureToBuffer({ texture: t.texture }, { buffer: staging, bytesPerRow, rowsPerImage: h }, [w, h]);
-      this.timer.resolve(enc);
-      this.device.queue.submit([enc.finish()]);
+      await this._runStages(this._frameStages(cam, t), ['preprocess', 'sort', 'draw'], {
+        label: 'capture',
+        last: (enc) => {
+          enc.copyTextureToBuffer({ texture: t.texture }, { buffer: staging, bytesPerRow, rowsPerImage: h }, [w, h]);
+          this.timer.resolve(enc);
+        },
+      });
       this.timer.collect(this.stats);
       const [, args] = await Promise.all([staging.mapAsync(GPUMapMode.READ), readBuffer(this.device, this.drawArgs, 16)]);
       const raw = staging.getMappedRange();
@@ -429,10 +518,7 @@ export class SplatPipeline {
       const [sp, keys, args] = await Promise.all([
         readBuffer(this.device, this.pre.splats, n * SPLAT_VEC4 * 16), readBuffer(this.device, this.sorter.keys, n * 4),
         readBuffer(this.device, this.drawArgs, 16)]);
-      const enc2 = this.device.createCommandEncoder({ label: 'sort readback' });
-      stages.sort(enc2);
-      this.timer.resolve(enc2);
-      this.device.queue.submit([enc2.finish()]);
+      await this._runStages(stages, ['sort'], { label: 'sort readback', last: (e) => this.timer.resolve(e) });
       this.timer.collect(this.stats);
       const drawn = new Uint32Array(args)[1];
       const order = new Uint32Array(await readBuffer(this.device, this.sorter.values, drawn * 4));
@@ -481,11 +567,15 @@ export class SplatPipeline {
     return null;
   }
 
-  /** GPU time per frame of each stage, ms: each stage is recorded nFrames times into one
-   *  submission and timed with queue.onSubmittedWorkDone() (rAF is capped here). The camera
-   *  defaults to the last one rendered or captured. Stages:
+  /** Time per frame of each stage, ms: each stage is recorded nFrames times into one
+   *  submission and timed with queue.onSubmittedWorkDone() (rAF is capped here); with the
+   *  CPU sort, the stages that sort run frame by frame (the sort waits for its keys), and
+   *  'sort' is the wall clock of the key copy, mapAsync, the JS sort and the order's upload.
+   *  The camera defaults to the last one rendered or captured. Stages:
    *  reassemble (of the last uploaded frame), preprocess, sort, draw (splats + composite),
-   *  frame (preprocess + sort + draw). `only`: a list of these names to time (default all). */
+   *  frame (preprocess + sort + draw). `only`: a list of these names to time (default all).
+   *  result.gpu: per-pass timestamp ms of one more frame where offered (no 'sort' with the
+   *  CPU sort: result.sortCpu has its last {readback, sort, upload, total} instead). */
   timeStages(nFrames = 10, camera = null, width, height, only = null) {
     return this._enqueue(async () => {
       if (!this.reasm.mode) throw new Error('timeStages: no frame uploaded');
@@ -499,35 +589,38 @@ export class SplatPipeline {
         reassemble: (enc) => this.reasm.encode(enc, this.timer.passWrites('reassemble')),
         ...this._frameStages(cam, t, { view: outView, format: 'rgba8unorm' }),
       };
-      const draw = stages.draw, composite = stages.composite;
-      stages.draw = (enc) => { draw(enc); composite(enc); }; // timed as one stage: splats + composite
-      delete stages.composite;
-      stages.frame = (enc) => this._encodeStages(enc, stages, ['preprocess', 'sort', 'draw']);
-      const result = { nFrames, count: this.count, width: cam.width, height: cam.height, accumFormat: this.drawer.accumFormat };
+      const timed = {
+        reassemble: ['reassemble'], preprocess: ['preprocess'], sort: ['sort'],
+        draw: ['draw', 'composite'], // timed as one stage: splats + composite
+        frame: FRAME_STAGES,
+      };
+      const runFrames = async (names, count, label) => {
+        if (this.sorter.async && names.includes('sort')) {
+          for (let i = 0; i < count; i++) await this._runStages(stages, names, { label });
+        } else {
+          const enc = dev.createCommandEncoder({ label });
+          for (let i = 0; i < count; i++) for (const name of names) stages[name](enc);
+          dev.queue.submit([enc.finish()]);
+        }
+        await dev.queue.onSubmittedWorkDone();
+      };
+      const result = { nFrames, count: this.count, width: cam.width, height: cam.height, accumFormat: this.drawer.accumFormat,
+        sortBackend: this.sortBackend };
       this.timer.paused = true;
-      for (const [name, fn] of Object.entries(stages)) {
+      for (const [name, names] of Object.entries(timed)) {
         if (only && !only.includes(name)) continue;
-        const warm = dev.createCommandEncoder();
-        fn(warm);
-        dev.queue.submit([warm.finish()]);
-        await dev.queue.onSubmittedWorkDone();
+        await runFrames(names, 1, `warm ${name}`);
         const t0 = performance.now();
-        const enc = dev.createCommandEncoder({ label: `time ${name}` });
-        for (let i = 0; i < nFrames; i++) fn(enc);
-        dev.queue.submit([enc.finish()]);
-        await dev.queue.onSubmittedWorkDone();
+        await runFrames(names, nFrames, `time ${name}`);
         result[name] = (performance.now() - t0) / nFrames;
       }
       this.timer.paused = false;
       if (this.timer.enabled) {
-        // GPU timestamps of one more recorded frame: per-pass ms without the wall-clock overhead
-        const enc = dev.createCommandEncoder({ label: 'timestamps' });
-        stages.reassemble(enc);
-        stages.frame(enc);
-        this.timer.resolve(enc);
-        dev.queue.submit([enc.finish()]);
+        // GPU timestamps of one more frame: per-pass ms without the wall-clock overhead
+        await this._runStages(stages, ['reassemble', ...FRAME_STAGES], { label: 'timestamps', last: (e) => this.timer.resolve(e) });
         result.gpu = await this.timer.read();
       }
+      if (this.sorter.lastCpuMs) result.sortCpu = { ...this.sorter.lastCpuMs };
       result.drawn = new Uint32Array(await readBuffer(dev, this.drawArgs, 16))[1];
       out.destroy();
       return result;
