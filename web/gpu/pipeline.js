@@ -575,7 +575,7 @@ export class SplatPipeline {
    *  reassemble (of the last uploaded frame), preprocess, sort, draw (splats + composite),
    *  frame (preprocess + sort + draw). `only`: a list of these names to time (default all).
    *  result.gpu: per-pass timestamp ms of one more frame where offered (no 'sort' with the
-   *  CPU sort: result.sortCpu has its last {readback, sort, upload, total} instead). */
+   *  CPU sort: result.sortCpu has the last timed sort's {readback, sort, upload, total} ms). */
   timeStages(nFrames = 10, camera = null, width, height, only = null) {
     return this._enqueue(async () => {
       if (!this.reasm.mode) throw new Error('timeStages: no frame uploaded');
@@ -613,6 +613,8 @@ export class SplatPipeline {
         const t0 = performance.now();
         await runFrames(names, nFrames, `time ${name}`);
         result[name] = (performance.now() - t0) / nFrames;
+        // the parts of the last timed sort (in 'frame' the read-back also waits for the preprocess)
+        if (name === 'sort' && this.sorter.lastCpuMs) result.sortCpu = { ...this.sorter.lastCpuMs };
       }
       this.timer.paused = false;
       if (this.timer.enabled) {
@@ -620,7 +622,6 @@ export class SplatPipeline {
         await this._runStages(stages, ['reassemble', ...FRAME_STAGES], { label: 'timestamps', last: (e) => this.timer.resolve(e) });
         result.gpu = await this.timer.read();
       }
-      if (this.sorter.lastCpuMs) result.sortCpu = { ...this.sorter.lastCpuMs };
       result.drawn = new Uint32Array(await readBuffer(dev, this.drawArgs, 16))[1];
       out.destroy();
       return result;
