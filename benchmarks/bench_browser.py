@@ -14,8 +14,10 @@ Ours, per profile (benchmarks/bench_browser_page.js ``benchOurs``):
   record pushed -> both streams' planes back on the main thread (mean of the P-frames);
 * reassemble: ``pipeline.setPlanes`` wall time (upload of the planes, GPU reassembly, the
   Gaussian count read back; mean after the first frame), and its GPU part alone (timeStages);
-* sort (preprocess: projection, culling, keys; then the radix sort) and draw (splats +
-  composite) from ``pipeline.timeStages`` at each canvas size, on the exported frame's Gaussians.
+* sort (preprocess: projection, culling, keys; then the sort: on a CPU adapter the JS counting
+  sort, wall clock of key read-back + sort + upload, else the GPU radix sort; ``--sort-backend``
+  forces one) and draw (splats + composite) from ``pipeline.timeStages`` at each canvas size, on
+  the exported frame's Gaussians.
 
 Peer: PlayCanvas (npm ``playcanvas``, installed by this script into benchmarks/.node/,
 gitignored; nothing of it is committed), its WebGPU device and unified gsplat renderer (GPU
@@ -238,7 +240,7 @@ def run(args) -> dict:
     out = {"machine": {"platform": platform.platform(), "python": platform.python_version(),
                        "chromium": browser.browser.version, "cores": __import__("os").cpu_count(),
                        "gpu": gpu_name, "adapter": adapter},
-           "camera": CAMERA, "playcanvas": pc_version, "baseline": baseline[0] if baseline else None,
+           "camera": CAMERA, "sort_backend": args.sort_backend, "playcanvas": pc_version, "baseline": baseline[0] if baseline else None,
            "spark": spark_version, "profiles": {}}
     rel = lambda p: "/" + str(Path(p).resolve().relative_to(ROOT))  # noqa: E731
     try:
@@ -257,7 +259,8 @@ def run(args) -> dict:
                     const m = await import('/benchmarks/bench_browser_page.js');
                     return await m.benchOurs(arg);
                 """, {"recording": rel(rec), "sizes": [[s, s] for s in sizes], "nFrames": frames,
-                      "camera": camera_json(sizes[0]), "frame": EXPORT_FRAME, "stages": stages, "capture": rep == 0})
+                      "camera": camera_json(sizes[0]), "frame": EXPORT_FRAME, "stages": stages, "capture": rep == 0,
+                      "sortBackend": args.sort_backend})
                 if rep == 0:
                     ours_img = rgba_from_b64(ours.pop("capture"))
                     save_artifact(f"bench_browser_{prof}_ours_{sizes[0]}.png", ours_img)
@@ -478,6 +481,8 @@ def main(argv=None) -> int:
     ap.add_argument("--playcanvas-version", default=PLAYCANVAS_VERSION)
     ap.add_argument("--baseline", default=None, metavar="REF",
                     help="also time the GPU pipeline (web/, shaders/) of this commit in the same run (before / after)")
+    ap.add_argument("--sort-backend", default="auto", choices=["auto", "gpu", "cpu"],
+                    help="our pipeline's sort (web/gpu/sort_backend.js; default auto: the JS sort on a CPU adapter)")
     ap.add_argument("--skip-playcanvas", action="store_true", help="no PlayCanvas peer")
     ap.add_argument("--spark-version", default=SPARK_VERSION)
     ap.add_argument("--skip-spark", action="store_true", help="no Spark peer")

@@ -73,11 +73,12 @@ function toB64(u8) {
 
 /** The viewer's path on a recording. frame: the frame index whose Gaussians are timed (the
  * exported PLY's); stages: timeStages names; accumFormat: override (attribution runs);
- * capture: also return our picture at the first size (RGBA base64); webBase: where the
+ * capture: also return our picture at the first size (RGBA base64); sortBackend: the
+ * pipeline's ('auto' | 'gpu' | 'cpu', web/gpu/sort_backend.js); webBase: where the
  * GPU pipeline's web/ folder is (default this checkout's; bench_browser.py --baseline puts
  * an older commit's web/ + shaders/ under cache/ to time before and after in one run). */
 export async function benchOurs({ recording, sizes = [[1024, 1024]], nFrames = 3, camera, frame = 1, framesToUse = null,
-  stages = null, accumFormat = null, capture = false, webBase = "/web/" }) {
+  stages = null, accumFormat = null, capture = false, sortBackend = "auto", webBase = "/web/" }) {
   const t0 = performance.now();
   const { createSplatPipeline } = await import(`${webBase}gpu/pipeline.js`);
   const { createDevice } = await import(`${webBase}gpu/device.js`);
@@ -88,7 +89,7 @@ export async function benchOurs({ recording, sizes = [[1024, 1024]], nFrames = 3
   const decodeMs = frames.map((f) => f.decodeMs);
   const { device, info } = await createDevice();
   const p = await createSplatPipeline({ device, views: header.views, tileWidth: header.tile_width, tileHeight: header.tile_height,
-    fold: header.fold ?? true, accumFormat });
+    fold: header.fold ?? true, accumFormat, sortBackend });
   const setMs = [];
   for (const f of frames) {
     await p.setPlanes(f.msb, f.lsb, f.meta);
