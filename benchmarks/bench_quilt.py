@@ -44,7 +44,10 @@ const quiltViews = q.quiltCameras(arg.center, arg.focus, arg.cols, arg.rows, arg
 const single = [{ camera: arg.center, x: 0, y: 0, width: W, height: H }];
 const out = dev.createTexture({ size: [W, H], format: 'rgba8unorm', usage: GPUTextureUsage.RENDER_ATTACHMENT });
 const ov = out.createView();
-function record(views) {  // what the viewer does per view (pipeline.render, xr.js)
+// what the viewer does per view (pipeline.render, xr.js), with the GPU radix sort: encodeView
+// records synchronously (on a CPU adapter pipeline.render sorts in JS instead, web/gpu/README.md
+// "Sort backends", so the viewer's quilt there costs less than timed here)
+function record(views) {
   views.forEach((v, i) => {
     const cam = p._camera(v.camera, v.width, v.height);
     const t = p.drawer.target(v.width, v.height, `bench${i % 2}`);

@@ -112,6 +112,7 @@ export class XRPresenter {
       device, views: h.views, tileWidth: h.tile_width, tileHeight: h.tile_height, fold: h.fold,
       background: mode === 'immersive-ar' ? [0, 0, 0] : app.config.background,
       shaderBase: app.config.shaders ? new URL(app.config.shaders, location.href).href : undefined,
+      sortBackend: 'gpu', // only encodeView (synchronous, in the XR frame callback): the GPU sort
       onMessage: (text) => app.notice('xr', text),
     });
     const target = app.cam.frameOrDefault().target;
