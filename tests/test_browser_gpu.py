@@ -750,6 +750,12 @@ def test_render_to_canvas_and_time_stages(gpu_page, static_server, backend):
     assert out["backend"] == backend and out["t"]["sortBackend"] == backend
     assert out["presentedAt"] is not None and not out["busy"]
     assert out["times"] and out["times"]["sort"] > 0 and out["times"]["draw"] > 0, out["times"]
+    gpu = out["t"].get("gpu")  # per-pass timestamps (SwiftShader offers timestamp-query)
+    if gpu:
+        assert gpu["preprocess"] > 0 and gpu["draw"] > 0 and ("sort" in gpu) == (backend == "gpu"), gpu
+    if backend == "cpu":  # the JS sort's parts (wall clock ms; the stage's 'sort' holds them all)
+        parts = out["t"]["sortCpu"]
+        assert parts["drawn"] == out["drawn"] and all(parts[k] >= 0 for k in ("readback", "sort", "upload")), parts
     assert 0 < out["drawn"] <= out["count"]
     shown, cap = np.array(out["shown"]), np.array(out["cap"])
     assert np.abs(shown - cap).max() <= 1 and (cap != np.tile([26, 51, 77, 255], 64 * 48)).any()
