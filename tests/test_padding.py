@@ -43,10 +43,20 @@ def test_padding_changes_only_empty_pixels_and_fills_them_all(shape):
     assert np.array_equal(lsb, packed(maps)[1]), "the input is not modified"
 
 
-def test_padding_is_smooth_the_fill_stays_within_the_valid_range():
+def _edge_jumps(a, valid, same_block):
+    """Sum of |steps| between neighbours of which one is valid and one empty (silhouettes),
+    counting only neighbour pairs for which ``same_block`` (rows, cols of both) holds."""
+    a = a.astype(int)
+    ys, xs = np.mgrid[: a.shape[0], : a.shape[1]]
+    dx = np.abs(np.diff(a, axis=1))[(valid[:, :-1] != valid[:, 1:]) & same_block(ys[:, :-1], xs[:, :-1], ys[:, 1:], xs[:, 1:])]
+    dy = np.abs(np.diff(a, axis=0))[(valid[:-1] != valid[1:]) & same_block(ys[:-1], xs[:-1], ys[1:], xs[1:])]
+    return dx.sum() + dy.sum()
+
+
+def test_whole_tile_padding_is_smooth_the_fill_stays_within_the_valid_range():
     maps = smooth_maps(n=2, coverage=0.4)
     _, lsb = packed(maps)
-    out = pad_lsb(lsb, maps.mask).astype(int)
+    out = pad_lsb(lsb, maps.mask, block=0).astype(int)
     valid = canvas_mask(maps.mask, LSB_ROWS)
     for c in range(3):
         for r in range(LSB_ROWS):
@@ -55,12 +65,42 @@ def test_padding_is_smooth_the_fill_stays_within_the_valid_range():
             fill = out[tile, :, c][~valid[tile]]
             assert fill.min() >= v.min() and fill.max() <= v.max(), "averages of valid values, never beyond them"
     # the jumps across the silhouettes (neighbours of which one is valid, one empty) shrink
-    def edge_jumps(a):
-        a = a.astype(int)
-        dx = np.abs(np.diff(a, axis=1))[valid[:, :-1] != valid[:, 1:]]
-        dy = np.abs(np.diff(a, axis=0))[valid[:-1] != valid[1:]]
-        return dx.sum() + dy.sum()
-    assert edge_jumps(out) < 0.2 * edge_jumps(lsb)
+    anywhere = lambda *_: True  # noqa: E731
+    assert _edge_jumps(out, valid, anywhere) < 0.2 * _edge_jumps(lsb, valid, anywhere)
+
+
+@pytest.mark.parametrize("shape", [(2, 64, 64), (1, 30, 46)])
+def test_block_padding_fills_blocks_with_valid_pixels_from_themselves_and_leaves_empty_blocks_0(shape):
+    """The default: push-pull inside each 8x8 block that holds a valid pixel (from that
+    block's own values), every other block left 0 (a constant x265 skips at once)."""
+    n, h, w = shape
+    maps = smooth_maps(n=n, h=h, w=w, coverage=0.4)
+    _, lsb = packed(maps)
+    out = pad_lsb(lsb, maps.mask)
+    assert np.array_equal(out, pad_lsb(lsb, maps.mask, block=8)), "8x8 blocks are the default"
+    valid = canvas_mask(maps.mask, LSB_ROWS)
+    assert np.array_equal(out[valid], lsb[valid])
+    b = 8
+    for r in range(LSB_ROWS):
+        for y0 in range(r * h, (r + 1) * h, b):
+            for x0 in range(0, n * w, b):
+                # blocks of one tile: they stop at the tile's edges (h, w need not be multiples of 8)
+                y1, x1 = min(y0 + b, (r + 1) * h), min(x0 + b, (x0 // w + 1) * w)
+                blk, v = out[y0:y1, x0:x1].astype(int), valid[y0:y1, x0:x1]
+                if not v.any():
+                    assert (blk == 0).all(), "blocks without a valid pixel stay 0"
+                elif not v.all():
+                    src = lsb[y0:y1, x0:x1].astype(int)
+                    for c in range(3):
+                        vals = src[..., c][v]
+                        fill = blk[..., c][~v]
+                        assert fill.min() >= vals.min() and fill.max() <= vals.max(), "filled from the block itself"
+    # inside the blocks, the silhouettes' jumps shrink as with whole-tile padding
+    def same(y0, x0, y1, x1):
+        tile_y, tile_x = y0 % h, x0 % w
+        return ((tile_y // b) == ((y1 % h) // b)) & ((tile_x // b) == ((x1 % w) // b)) & (y0 // h == y1 // h) & (x0 // w == x1 // w)
+    assert _edge_jumps(out, valid, same) < 0.2 * _edge_jumps(lsb, valid, same)
+
 
 def test_views_without_gaussians_and_full_masks_are_left_alone():
     maps = smooth_maps(n=2)
@@ -81,7 +121,7 @@ def test_decoded_mask_and_msb_are_identical_with_and_without_padding(codec):
     for padding in (False, True):
         enc = StreamEncoder(2, 64, 64, codec=codec, qp=28, gop=30, padding=padding)
         dec = StreamDecoder(enc.header)
-        assert enc.header.extra["padding"] == ("push-pull" if padding else "none")
+        assert enc.header.extra["padding"] == ("push-pull-8x8" if padding else "none")
         out = []
         for m in frames:
             (b,) = enc.encode(m)
@@ -111,7 +151,7 @@ def test_browser_decodes_a_padded_stream_to_the_same_planes_as_pyav(page, static
     perf = SyntheticPerformer("tiny")
     rec = tmp_path / "padded.t360"
     header, _ = encode_sequence((perf.frame(i) for i in range(4)), rec, codec="vp9", qp=28, gop=2, progress=False)
-    assert header.extra["padding"] == "push-pull"
+    assert header.extra["padding"] == "push-pull-8x8"
     with RecordingReader(rec) as r:
         dec = StreamDecoder(r.header)
         planes = [p for record in r for p in dec.decode(record)] + dec.flush()

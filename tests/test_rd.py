@@ -39,7 +39,7 @@ def test_encode_rate_options(tmp_path):
     with RecordingReader(tmp_path / "a.t360") as rec:
         extra = rec.header.extra
         assert len(rec) == 4
-    assert extra == {"preset": "offline", "tuning": "data", "padding": "push-pull", "bitrate": 2_500_000}
+    assert extra == {"preset": "offline", "tuning": "data", "padding": "push-pull-8x8", "bitrate": 2_500_000}
     r = tele360("encode", "synth:tiny:2", "-o", "b.t360", "--no-padding", "--no-progress", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     with RecordingReader(tmp_path / "b.t360") as rec:

@@ -14,7 +14,7 @@ import av
 import numpy as np
 
 from ..format.canvas import canvas_shapes, pack
-from ..format.padding import pad_lsb
+from ..format.padding import PAD_BLOCK, pad_lsb
 from ..format.maps import GaussianMaps
 from ..format.quantize import DEFAULT_RANGE_MARGIN, Ranges, compute_ranges, quantize
 from ..format.records import FrameRecord, StreamHeader
@@ -62,6 +62,16 @@ class PlaneEncoder:
         return list(self.ctx.encode(None))
 
 
+def padding_name(padding: bool, block: int) -> str:
+    """The header's ``extra.padding``: "none", "push-pull" (whole tiles) or "push-pull-8x8"."""
+    return "none" if not padding else f"push-pull-{block}x{block}" if block else "push-pull"
+
+
+def _rows(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """``a[mask]`` for a per-pixel map ``a`` (N, H, W[, k]) and ``idx = np.flatnonzero(mask)``."""
+    return a.reshape(-1, *a.shape[3:]).take(idx, axis=0)
+
+
 class _Inline:
     """The executor interface, run at once in the caller's thread (``parallel=False``)."""
 
@@ -94,7 +104,8 @@ class StreamEncoder:
     every keyframe from the MSB stream's rate over the GOP before). ``preset`` "live" |
     "offline", ``tuning`` "data" | "legacy": see Backend.options. ``padding``: fill empty
     LSB pixels smoothly (format/padding.py) instead of leaving them 0; default per codec
-    (DEFAULT_PADDING). ``parallel``: encode the MSB stream in a second thread while this
+    (DEFAULT_PADDING); ``pad_block``: within blocks of that size (0: whole tiles, the first
+    padding, for measuring). ``parallel``: encode the MSB stream in a second thread while this
     one pads and encodes the LSB stream (False: one after the other, for measuring)."""
 
     def __init__(self, views: int, width: int, height: int, fps: float = 30.0, *, codec: str = "hevc",
@@ -102,7 +113,8 @@ class StreamEncoder:
                  hardware: str = "auto", profile: str = "", range_margin: float = DEFAULT_RANGE_MARGIN,
                  ranges: Ranges | None = None,
                  preset: str = "live", tuning: str = "data", padding: bool | None = None, bitrate: int = 0,
-                 lsb_overrides: dict | None = None, msb_overrides: dict | None = None, parallel: bool = True):
+                 lsb_overrides: dict | None = None, msb_overrides: dict | None = None, parallel: bool = True,
+                 pad_block: int = PAD_BLOCK):
         if not 0 <= qp <= MAX_QP:
             raise ValueError(f"LSB QP must be in 0..{MAX_QP} (0 = lossless), got {qp}")
         if gop < 1:
@@ -121,6 +133,9 @@ class StreamEncoder:
         self.range_margin = range_margin
         (mh, mw), (lh, lw, _) = canvas_shapes(views, height, width)
         self.padding = DEFAULT_PADDING[codec] if padding is None else padding
+        if pad_block < 0:
+            raise ValueError(f"pad_block must be >= 0 (0 = whole tiles), got {pad_block}")
+        self.pad_block = pad_block
         self.bitrate = bitrate
         self._lsb_shape = (lw, lh)
         self._settings = {"preset": preset, "tuning": tuning}
@@ -130,7 +145,7 @@ class StreamEncoder:
         self.lsb_encoder = None if bitrate else self._lsb_plane_encoder(0)
         self._msb_gop_bits: list[int] = []  # MSB bits of the current GOP (bitrate mode)
         self._msb_rate = 0.0  # MSB bit/s over the last GOP (bitrate mode)
-        extra = {"preset": preset, "tuning": tuning, "padding": "push-pull" if self.padding else "none"}
+        extra = {"preset": preset, "tuning": tuning, "padding": padding_name(self.padding, pad_block)}
         if bitrate:
             extra["bitrate"] = int(bitrate)
         self.header = StreamHeader(
@@ -153,10 +168,8 @@ class StreamEncoder:
         # frames still go through its own encoder in order, so the bytes are unchanged.
         self._msb_thread = ThreadPoolExecutor(1, thread_name_prefix="msb-encode") if parallel else None
 
-    def _choose_ranges(self, maps: GaussianMaps) -> tuple[Ranges, bool]:
-        m = maps.mask
-        pos = maps.positions[m]
-        logs = np.log(maps.scales[m].astype(np.float64))
+    def _choose_ranges(self, pos: np.ndarray, logs: np.ndarray) -> tuple[Ranges, bool]:
+        """``pos``, ``logs``: positions and natural-log scales of the frame's valid Gaussians."""
         key = self._ranges is None or self._since_key >= self.gop
         if self.fixed_ranges is not None:
             self._ranges = self.fixed_ranges
@@ -178,9 +191,15 @@ class StreamEncoder:
                 f"frame {maps.frame_index}: maps are {maps.n_views} x {maps.height}x{maps.width}, "
                 f"the stream is {self.views} x {self.height}x{self.width}"
             )
-        ranges, key = self._choose_ranges(maps)
         m = maps.mask
-        codes = quantize(maps.positions[m], maps.scales[m], maps.rotations[m], maps.colors[m], maps.opacities[m], ranges)
+        # the valid Gaussians' rows by flat index (as maps.x[m] orders them; a take is about
+        # 10x faster than a boolean gather of these (N, H, W, k) maps)
+        idx = np.flatnonzero(m)
+        pos, scales = _rows(maps.positions, idx), _rows(maps.scales, idx)
+        logs = np.log(scales.astype(np.float64))
+        ranges, key = self._choose_ranges(pos, logs)
+        codes = quantize(pos, scales, _rows(maps.rotations, idx), _rows(maps.colors, idx), _rows(maps.opacities, idx),
+                         ranges, log_scales=logs)
         self.last_codes = codes
         msb, lsb = pack(codes, m, self.fold)
         pts = self._count
@@ -217,7 +236,7 @@ class StreamEncoder:
 
     def _pad(self, lsb: np.ndarray, mask: np.ndarray, msb: np.ndarray) -> None:
         if self.padding:
-            pad_lsb(lsb, mask, inplace=True)  # pack's fresh canvas
+            pad_lsb(lsb, mask, inplace=True, block=self.pad_block)  # pack's fresh canvas
         self.last_canvases = (msb, lsb)
 
     def _lsb_plane_encoder(self, bitrate: int):

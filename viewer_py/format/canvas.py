@@ -35,7 +35,7 @@ def canvas_shapes(views: int, height: int, width: int) -> tuple[tuple[int, int],
 
 def fold_low_bytes(high: np.ndarray, low: np.ndarray) -> np.ndarray:
     """Fold (and, applied again, unfold) low bytes: invert where the high byte is odd."""
-    return np.where((high & 1) == 1, 255 - low, low).astype(np.uint8)
+    return low ^ ((high & 1) * np.uint8(255))  # 255 - low == low ^ 255 for bytes
 
 
 def _tiles_to_canvas(tiles: np.ndarray) -> np.ndarray:
@@ -59,22 +59,24 @@ def pack(codes: Codes, mask: np.ndarray, fold: bool) -> tuple[np.ndarray, np.nda
     v, y, x = np.nonzero(mask)
     if len(v) != codes.position.shape[0]:
         raise ValueError(f"{codes.position.shape[0]} codes for {len(v)} valid pixels")
-    col = v.astype(np.intp) * w + x
-    row = y.astype(np.intp)
+    # flat pixel index in tile row 0 (y * NW + v * W + x); tile row r is r * H * NW further
+    flat = y.astype(np.intp) * (n * w) + v.astype(np.intp) * w + x
+    tile = h * n * w
     msb = np.zeros((MSB_ROWS * h, n * w), np.uint8)
     lsb = np.zeros((LSB_ROWS * h, n * w, 3), np.uint8)
     high = (codes.position >> 8).astype(np.uint8)
     low = (codes.position & 0xFF).astype(np.uint8)
     if fold:
         low = fold_low_bytes(high, low)
+    msb_px, lsb_px = msb.reshape(-1), lsb.reshape(-1, 3)
     for axis in range(3):
-        msb[row + axis * h, col] = high[:, axis]
-    lsb[row, col] = low
-    lsb[row + h, col] = codes.scale
-    lsb[row + 2 * h, col] = codes.rotation[:, 1:4]
-    lsb[row + 3 * h, col] = codes.color
-    lsb[row + 4 * h, col, 0] = codes.rotation[:, 0]
-    lsb[row + 4 * h, col, 1] = codes.opacity
+        msb_px[flat + axis * tile] = high[:, axis]
+    lsb_px[flat] = low
+    lsb_px[flat + tile] = codes.scale
+    lsb_px[flat + 2 * tile] = codes.rotation[:, 1:4]
+    lsb_px[flat + 3 * tile] = codes.color
+    lsb_px[flat + 4 * tile, 0] = codes.rotation[:, 0]
+    lsb_px[flat + 4 * tile, 1] = codes.opacity
     return msb, lsb
 
 

@@ -9,6 +9,14 @@ pads its attribute images), they cost almost nothing and predict well across fra
 Push-pull: a pyramid of mask-weighted 2x2 averages (push), then every empty pixel takes the
 value of the first coarser level that has data, upsampled (pull). Valid pixels keep their
 exact values; each tile (one view, one canvas row, one channel) is filled from itself only.
+
+Blocks (the default): push-pull runs only inside the 8 x 8 blocks (x265's smallest coding
+unit here, aligned with its grid when the tile sides are multiples of 8) that hold a valid
+pixel, each block from its own pixels; blocks without one stay 0. About 89% of a canvas is
+such blocks: left at one constant that never changes, x265 codes them flat in keyframes
+and skips them at once in P-frames, where a fill that follows the silhouette from frame to
+frame keeps its motion search and transforms busy; and the fill touches a tenth of the
+canvas (docs/RATE_DISTORTION.md, "Padding in blocks").
 """
 from __future__ import annotations
 
@@ -94,9 +102,30 @@ def push_pull(planes: np.ndarray, mask: np.ndarray) -> None:
     planes ^= up
 
 
-def pad_lsb(lsb: np.ndarray, mask: np.ndarray, inplace: bool = False) -> np.ndarray:
+# x265's smallest coding unit in the data tuning (min-cu-size=8): the grid of the fill
+PAD_BLOCK = 8
+
+
+def _pad_blocks(planes: np.ndarray, mask: np.ndarray, b: int) -> None:
+    """Push-pull inside each b x b block of ``planes`` (R, H, N, W, C) that holds valid and
+    empty pixels (``mask`` (N, H, W); H and W multiples of b); empty blocks are left alone."""
+    r, h, n, w, c = planes.shape
+    blocks = planes.reshape(r, h // b, b, n, w // b, b, c)
+    bm = mask.reshape(n, h // b, b, w // b, b)
+    vi, yi, xi = np.nonzero(bm.any(axis=(2, 4)) & ~bm.all(axis=(2, 4)))
+    if not len(vi):
+        return
+    # the K mixed blocks side by side as K "views" of b x b tiles: (R, b, K, b, C)
+    sel = np.ascontiguousarray(blocks[:, yi, :, vi, xi].transpose(1, 2, 0, 3, 4))
+    push_pull(sel, np.ascontiguousarray(bm[vi, yi, :, xi].transpose(1, 0, 2))[None, :, :, :, None])
+    blocks[:, yi, :, vi, xi] = sel.transpose(2, 0, 1, 3, 4)
+
+
+def pad_lsb(lsb: np.ndarray, mask: np.ndarray, inplace: bool = False, block: int = PAD_BLOCK) -> np.ndarray:
     """A packed LSB canvas (canvas.pack) -> the same canvas with empty pixels filled smoothly
-    (``inplace``: in ``lsb`` itself, else in a copy).
+    (``inplace``: in ``lsb`` itself, else in a copy). ``block``: push-pull inside the blocks
+    of that size that hold a valid pixel, the others left 0 (0: over whole tiles, as the
+    first padding did; kept for measuring).
 
     Only bytes of pixels the mask marks empty change. The padding channel (row 4, channel 2)
     is 0 in every valid pixel, so its fill is 0 too. The MSB canvas is not padded: it is
@@ -107,6 +136,18 @@ def pad_lsb(lsb: np.ndarray, mask: np.ndarray, inplace: bool = False) -> np.ndar
     out = lsb if inplace else lsb.copy()
     if mask.all() or not mask.any():
         return out
-    m = np.ascontiguousarray(mask.transpose(1, 0, 2))[None, :, :, :, None]  # (1, H, N, W, 1)
-    push_pull(out.reshape(LSB_ROWS, h, n, w, 3), m)
+    planes = out.reshape(LSB_ROWS, h, n, w, 3)
+    if not block:
+        push_pull(planes, np.ascontiguousarray(mask.transpose(1, 0, 2))[None, :, :, :, None])
+    elif h % block or w % block:
+        # tiles that are not whole blocks: pad an extended copy (the extension empty)
+        hb, wb = -(-h // block) * block, -(-w // block) * block
+        big = np.zeros((LSB_ROWS, hb, n, wb, 3), np.uint8)
+        big[:, :h, :, :w] = planes
+        big_mask = np.zeros((n, hb, wb), bool)
+        big_mask[:, :h, :w] = mask
+        _pad_blocks(big, big_mask, block)
+        planes[...] = big[:, :h, :, :w]
+    else:
+        _pad_blocks(planes, mask, block)
     return out

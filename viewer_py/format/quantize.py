@@ -105,8 +105,9 @@ def _round_clip(v: np.ndarray, lo: int, hi: int, dtype) -> np.ndarray:
     return np.clip(np.floor(v + 0.5), lo, hi).astype(dtype)
 
 
-def quantize(positions, scales, rotations, colors, opacities, ranges: Ranges) -> Codes:
-    """Float attributes (rows = Gaussians) -> integer codes. Values outside the ranges clamp."""
+def quantize(positions, scales, rotations, colors, opacities, ranges: Ranges, log_scales=None) -> Codes:
+    """Float attributes (rows = Gaussians) -> integer codes. Values outside the ranges clamp.
+    ``log_scales``: ``np.log(scales.astype(np.float64))``, where the caller has it already."""
     lo = np.array(ranges.pos_min, np.float64)
     hi = np.array(ranges.pos_max, np.float64)
     t = (positions.astype(np.float64) - lo) / (hi - lo)
@@ -114,7 +115,7 @@ def quantize(positions, scales, rotations, colors, opacities, ranges: Ranges) ->
     pos[..., 0] = _round_clip(X_CODE_MIN + t[..., 0] * X_SPAN, X_CODE_MIN, CODE_MAX, np.uint16)
     pos[..., 1:] = _round_clip(t[..., 1:] * YZ_SPAN, 0, CODE_MAX, np.uint16)
 
-    ls = np.log(scales.astype(np.float64))
+    ls = np.log(scales.astype(np.float64)) if log_scales is None else log_scales
     st = (ls - ranges.log_scale_min) / (ranges.log_scale_max - ranges.log_scale_min)
     scale = _round_clip(st * 255, 0, 255, np.uint8)
 
