@@ -61,6 +61,9 @@ CURVES = [
     ("hevc after (offline)", "hevc", {**AFTER, "preset": "offline"}, [28, 32, 36, 40]),
     # not shipped: what would take live past -50% (docs/RATE_DISTORTION.md, "Levers")
     ("hevc after + rd 3 (live)", "hevc", {**AFTER, "lsb_overrides": {"rd": 3}}, [24, 28, 36, 44]),
+    # round 2's live settings (whole-tile padding, 32x32 transforms, 3 inter levels), to compare
+    ("hevc round 2 (live)", "hevc", {**AFTER, "pad_block": 0, "lsb_overrides": {"max-tu-size": 32, "tu-inter-depth": 3}},
+     [24, 28, 36, 44]),
     ("hevc after + rskip 2 (live)", "hevc", {**AFTER, "lsb_overrides": {"rskip": 2}}, [24, 28, 36, 44]),
     ("av1 before (live)", "av1", BEFORE, [20, 28, 36, 44]),
     ("av1 padded (live)", "av1", AFTER, [20, 28, 36, 44]),
@@ -82,6 +85,20 @@ LEVERS = [
     ("offline preset (x265 medium)", {"preset": "offline"}),
 ]
 LEVER_QPS = [32]
+# One thing at a time taken back from the current live default (H.265), at the QPs around the
+# default: what each of round 3's changes buys (docs/RATE_DISTORTION.md, "Round 3").
+AFTER_LEVERS = [
+    ("default (live)", {}),
+    ("whole-tile push-pull instead of 8x8 blocks", {"pad_block": 0}),
+    ("32x32 transforms, 3 inter levels (round 2)", {"lsb_overrides": {"max-tu-size": 32, "tu-inter-depth": 3}}),
+    ("16x16 transforms, 3 inter levels", {"lsb_overrides": {"max-tu-size": 16, "tu-inter-depth": 3}}),
+    ("8x8 transforms, 1 inter level", {"lsb_overrides": {"tu-inter-depth": 1}}),
+]
+AFTER_LEVER_QPS = [24, 28]
+# The encoder code before round 3 (the first release's settings ran through it as "before"
+# in the speed suite): the same settings through newer code are faster (round 3 also sped up
+# quantization and packing), so the speed claim is against this code, checked out by git.
+BASELINE_REV = "6dff8a9"
 
 
 def bd_rate(rate_a, psnr_a, rate_b, psnr_b) -> float:
@@ -204,43 +221,77 @@ def run_curves(clip: Clip, names: list[str] | None, save=lambda: None) -> dict:
     return out
 
 
-def run_levers(clip: Clip, names: list[str] | None = None) -> dict:
+def run_levers(clip: Clip, names: list[str] | None = None, levers=LEVERS, base=BEFORE, qps=LEVER_QPS) -> dict:
     out = {}
-    for name, kw in LEVERS:
+    for name, kw in levers:
         if names and name not in names:
             continue
         out[name] = []
-        for qp in LEVER_QPS:
-            out[name].append(measure(clip, "hevc", qp, **{**BEFORE, **kw}))
+        for qp in qps:
+            out[name].append(measure(clip, "hevc", qp, **{**base, **kw}))
             show(name, out[name][-1])
     return out
 
 
-def run_speed(clip: Clip, reps: int) -> dict:
+def baseline_encoder(rev: str):
+    """StreamEncoder of the package as it was at git revision ``rev`` (imported as
+    ``viewer_py_baseline`` from a temporary export), or None where git cannot give it."""
+    import importlib
+    import subprocess
+    import tempfile
+
+    root = Path(__file__).resolve().parents[1]
+    tmp = Path(tempfile.mkdtemp(prefix="t360-baseline-"))
+    try:
+        tar = subprocess.run(["git", "-C", str(root), "archive", rev, "viewer_py"], capture_output=True, check=True).stdout
+        subprocess.run(["tar", "-x", "-C", str(tmp)], input=tar, check=True)
+    except (OSError, subprocess.CalledProcessError) as e:
+        print(f"  no baseline {rev}: {e}", flush=True)
+        return None
+    (tmp / "viewer_py").rename(tmp / "viewer_py_baseline")  # the package imports itself relatively
+    sys.path.insert(0, str(tmp))
+    return importlib.import_module("viewer_py_baseline.codec.encoder").StreamEncoder
+
+
+def run_speed(clip: Clip, reps: int, baseline_rev: str = BASELINE_REV, qps=(28,)) -> dict:
     """Encode speed of "before" and "after" (live), alternated rep by rep on the same frames
-    (a shared machine's load changes by the second): wall fps and CPU seconds per frame of
-    this process (PyAV encoders run in process, x265's threads included), medians, and the
-    load average during the run (wall fps mean little on a loaded machine)."""
+    (a shared machine's load changes by the second): CPU seconds per P-frame of this process
+    (PyAV encoders run in process, x265's threads included), the keyframe's CPU seconds, the
+    GOP-30 mix of the two, wall fps, medians, and the load average before and after the run
+    (wall fps mean little on a loaded machine). "before" runs through the code of
+    ``baseline_rev`` (the encoder as it stood, streams one after the other) and through this
+    code; "after" at each QP of ``qps``."""
     p = clip.profile
+    base = baseline_encoder(baseline_rev) if baseline_rev else None
+    configs = []
+    if base is not None:
+        configs.append((f"hevc before, code of {baseline_rev}, serial (live)", base, "hevc", {**BEFORE, "parallel": False}, 28))
     # "serial": the two streams one after the other, as the encoder ran before it threaded them
-    configs = [("hevc before, serial (live)", "hevc", {**BEFORE, "parallel": False})]
-    configs += [(f"{codec} {name} (live)", codec, kw) for codec in ("hevc", "vp9") for name, kw in (("before", BEFORE), ("after", AFTER))]
-    samples = {name: [] for name, _, _ in configs}
+    configs.append(("hevc before, serial (live)", StreamEncoder, "hevc", {**BEFORE, "parallel": False}, 28))
+    configs.append(("hevc before (live)", StreamEncoder, "hevc", BEFORE, 28))
+    configs += [(f"hevc after (live), QP {qp}", StreamEncoder, "hevc", AFTER, qp) for qp in qps]
+    configs += [(f"vp9 {name} (live)", StreamEncoder, "vp9", kw, 28) for name, kw in (("before", BEFORE), ("after", AFTER))]
+    samples = {c[0]: [] for c in configs}
+    load_before = [round(v, 2) for v in os.getloadavg()]
     for _ in range(reps):
-        for name, codec, kw in configs:
-            enc = StreamEncoder(p.views, p.width, p.height, p.fps, codec=codec, qp=28, gop=GOP_MIX, hardware="never", **kw)
-            enc.encode(clip.maps[0])  # the keyframe: not what a live stream mostly encodes
+        for name, cls, codec, kw, qp in configs:
+            enc = cls(p.views, p.width, p.height, p.fps, codec=codec, qp=qp, gop=GOP_MIX, hardware="never", **kw)
+            c = time.process_time()
+            enc.encode(clip.maps[0])  # the keyframe: once per GOP, timed apart
+            key = time.process_time() - c
             c, t = time.process_time(), time.perf_counter()
             for m in clip.maps[1:]:
                 enc.encode(m)
-            samples[name].append(((time.process_time() - c), time.perf_counter() - t))
+            samples[name].append((time.process_time() - c, time.perf_counter() - t, key))
             enc.flush()
     n = len(clip.maps) - 1
-    out = {"load_average": [round(v, 2) for v in os.getloadavg()]}
+    out = {"load_average": [round(v, 2) for v in os.getloadavg()], "load_average_at_start": load_before}
     for name, s in samples.items():
-        cpu, wall = np.median([a for a, _ in s]), np.median([b for _, b in s])
-        out[name] = {"cpu_s_per_frame": float(cpu / n), "wall_fps": float(n / wall), "reps": reps, "p_frames": n}
-        print(f"  speed {name:20s} {out[name]['cpu_s_per_frame']:.3f} CPU-s/frame, {out[name]['wall_fps']:.2f} fps (median of {reps})",
+        cpu, wall, key = (float(np.median([x[i] for x in s])) for i in range(3))
+        out[name] = {"cpu_s_per_frame": cpu / n, "keyframe_cpu_s": key, "gop_cpu_s_per_frame": (key + (GOP_MIX - 1) * cpu / n) / GOP_MIX,
+                     "wall_fps": n / wall, "reps": reps, "p_frames": n, "cpu_s_per_frame_each_rep": [round(x[0] / n, 4) for x in s]}
+        print(f"  speed {name:44s} {out[name]['cpu_s_per_frame']:.3f} CPU-s/P-frame (reps {out[name]['cpu_s_per_frame_each_rep']}), "
+              f"keyframe {key:.2f} CPU-s, GOP-{GOP_MIX} mix {out[name]['gop_cpu_s_per_frame']:.3f}, {out[name]['wall_fps']:.2f} fps",
               flush=True)
     return out
 
@@ -322,21 +373,27 @@ def report(res: dict) -> str:
     if "bd_rate_percent" in res:
         lines += ["", "| BD-rate (bits at equal PSNR vs raw render) | % |", "|---|---|"]
         lines += [f"| {k} | {v:+.1f} |" for k, v in res["bd_rate_percent"].items()]
-    if "levers" in res:
-        lines += ["", "| lever (alone, on top of \"before\", H.265 live) | QP | bit/map px | MSB share | PSNR vs raw (dB) "
+    for key, title in (("levers", "lever (alone, on top of \"before\", H.265 live)"),
+                       ("after_levers", "taken back from the live default (H.265)")):
+        if key not in res:
+            continue
+        lines += ["", f"| {title} | QP | bit/map px | MSB share | PSNR vs raw (dB) "
                   "| keyframe / P (dB) | >32 (per 100k) | max error |", "|---|---|---|---|---|---|---|---|"]
-        for name, rows in res["levers"].items():
+        for name, rows in res[key].items():
             for r in rows:
                 s = r["specks"]
                 lines.append(f"| {name} | {r['qp']} | {r['bits_per_map_pixel']:.3f} | {100 * r['msb_share']:.0f}% "
                              f"| {r['psnr_vs_raw_db']:.2f} | {r['keyframe_psnr_vs_raw_db']:.2f} / {r['pframe_psnr_vs_raw_db']:.2f} "
                              f"| {s['per_100k_over_32']:.1f} | {max(s['max_colour'], s['max_opacity'])} |")
     if "speed" in res:
-        lines += ["", "| encoder (QP 28, P-frames) | CPU-s per frame | wall fps |", "|---|---|---|"]
-        lines += [f"| {k} | {v['cpu_s_per_frame']:.3f} | {v['wall_fps']:.2f} |" for k, v in res["speed"].items()
-                  if isinstance(v, dict)]
+        lines += ["", "| encoder (QP 28 unless named) | CPU-s per P-frame (each rep) | keyframe CPU-s | GOP-30 mix CPU-s per frame "
+                  "| wall fps |", "|---|---|---|---|---|"]
+        lines += [f"| {k} | {v['cpu_s_per_frame']:.3f} ({', '.join(f'{x:.3f}' for x in v.get('cpu_s_per_frame_each_rep', []))}) "
+                  f"| {v.get('keyframe_cpu_s', float('nan')):.2f} | {v.get('gop_cpu_s_per_frame', float('nan')):.3f} "
+                  f"| {v['wall_fps']:.2f} |" for k, v in res["speed"].items() if isinstance(v, dict)]
         if "load_average" in res["speed"]:
-            lines += ["", f"load average (1, 5, 15 min) at the end of the run: {res['speed']['load_average']}"]
+            lines += ["", f"load average (1, 5, 15 min) at the start / end of the run: "
+                          f"{res['speed'].get('load_average_at_start')} / {res['speed']['load_average']}"]
     return "\n".join(lines)
 
 
@@ -345,6 +402,9 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=6, help="clip length (one GOP: 1 keyframe + frames-1 P-frames)")
     ap.add_argument("--suite", default="all", choices=["all", "curves", "levers", "speed", "paper"])
     ap.add_argument("--reps", type=int, default=3, help="speed suite: alternated repetitions")
+    ap.add_argument("--baseline", default=BASELINE_REV,
+                    help="speed suite: git revision whose encoder runs the first release's settings ('' = none)")
+    ap.add_argument("--speed-qps", default="24,28", help="speed suite: the QPs of the \"after\" encoder (comma-separated)")
     ap.add_argument("--curves", default="", help="comma-separated curve names (default: all)")
     ap.add_argument("--levers", default="", help="comma-separated lever names (default: all)")
     ap.add_argument("--out", default="benchmarks/results/rd.json")
@@ -381,10 +441,13 @@ def main() -> None:
         plot({name: res["curves"][name] for name, *_ in CURVES if name in res["curves"]}, args.plot, res["raw_vs_gt_db"])
         Path(args.out).write_text(json.dumps(res, indent=1))
     if args.suite in ("all", "speed"):
-        res["speed"] = run_speed(clip, args.reps)
+        res["speed"] = run_speed(clip, args.reps, args.baseline, [int(q) for q in args.speed_qps.split(",")])
         Path(args.out).write_text(json.dumps(res, indent=1))
     if args.suite in ("all", "levers"):
-        res["levers"] = {**res.get("levers", {}), **run_levers(clip, [n for n in args.levers.split(",") if n] or None)}
+        names = [n for n in args.levers.split(",") if n] or None
+        res["levers"] = {**res.get("levers", {}), **run_levers(clip, names)}
+        res["after_levers"] = {**res.get("after_levers", {}),
+                               **run_levers(clip, names, AFTER_LEVERS, AFTER, AFTER_LEVER_QPS)}
     Path(args.out).write_text(json.dumps(res, indent=1))
     clip.renderer.release()
     print(f"wrote {args.out}")

@@ -28,12 +28,16 @@ VP9_CPU_USED = {"live": "8", "offline": "2"}
 AV1_CPU_USED = {"live": "6", "offline": "4"}  # 6: libaom's fastest speed in "good" usage
 # x265 for data, not eyes (docs/RATE_DISTORTION.md has the measurements): no psycho-visual
 # rate-distortion or adaptive quantization (they spend bits where eyes look, on canvases no
-# eye sees); transform trees 3 levels deep instead of ultrafast's 1 (sharp texture and
-# silhouettes code in small transforms: fewer bits and fewer specks); 8x8 smallest CUs
-# instead of ultrafast's 16x16 (-9% LSB bits, +0.4 dB, for about 5% more LSB encode time;
-# x265 medium has them already). The keyframe QP: see keyframe_qp_offset.
-X265_DATA_TUNING = ["psy-rd=0", "psy-rdoq=0", "aq-mode=0", "pbratio=1", "tu-intra-depth=3", "tu-inter-depth=3",
-                    "min-cu-size=8"]
+# eye sees); transform trees 3 levels deep for intra (ultrafast: 1): sharp texture and
+# silhouettes code in small transforms (fewer bits and specks); 8x8 smallest CUs instead of
+# ultrafast's 16x16 (-9% LSB bits, +0.4 dB; x265 medium has them already). The keyframe QP:
+# see keyframe_qp_offset.
+X265_DATA_TUNING = ["psy-rd=0", "psy-rdoq=0", "aq-mode=0", "pbratio=1", "tu-intra-depth=3", "min-cu-size=8"]
+# Inter transforms per preset. Live: 8x8 and 4x4 only (max-tu-size 8, two levels): x265
+# weighs every transform size of every skipped block of the empty canvas, so 32x32 with three
+# levels cost 0.04-0.07 CPU-s per P-frame for about 2 points of BD-rate; offline: 32x32 down to
+# 4x4 (three levels).
+X265_INTER_TRANSFORMS = {"live": ["tu-inter-depth=2", "max-tu-size=8"], "offline": ["tu-inter-depth=3"]}
 
 
 def keyframe_qp_offset(qp: int) -> float:
@@ -101,7 +105,7 @@ class Backend:
             else:
                 params.append(f"qp={qp}:cbqpoffs=0:crqpoffs=0")
             if tuning == "data":
-                params += X265_LOSSLESS_TUNING[preset] if lossless else X265_DATA_TUNING
+                params += X265_LOSSLESS_TUNING[preset] if lossless else X265_DATA_TUNING + X265_INTER_TRANSFORMS[preset]
                 if not lossless:
                     params.append(f"ipratio={2 ** (-keyframe_qp_offset(qp) / 6):.4f}")
             params += [f"{k}={v}" for k, v in overrides.items()]
