@@ -90,9 +90,9 @@ LEVER_QPS = [32]
 AFTER_LEVERS = [
     ("default (live)", {}),
     ("whole-tile push-pull instead of 8x8 blocks", {"pad_block": 0}),
-    ("32x32 transforms, 3 inter levels (round 2)", {"lsb_overrides": {"max-tu-size": 32, "tu-inter-depth": 3}}),
-    ("16x16 transforms, 3 inter levels", {"lsb_overrides": {"max-tu-size": 16, "tu-inter-depth": 3}}),
-    ("8x8 transforms, 1 inter level", {"lsb_overrides": {"tu-inter-depth": 1}}),
+    ("32x32 transforms and 3 inter levels (round 2)", {"lsb_overrides": {"max-tu-size": 32, "tu-inter-depth": 3}}),
+    ("16x16 transforms and 3 inter levels", {"lsb_overrides": {"max-tu-size": 16, "tu-inter-depth": 3}}),
+    ("8x8 transforms and 1 inter level", {"lsb_overrides": {"tu-inter-depth": 1}}),
 ]
 AFTER_LEVER_QPS = [24, 28]
 # The encoder code before round 3 (the first release's settings ran through it as "before"

@@ -125,7 +125,10 @@ def test_bitrate_mode_follows_the_target_and_decodes(codec, performer_frames):
         lsb_bits[target] = sum(8 * len(rec.lsb) for *_, rec, _, _ in out)
         total = sum(8 * (len(rec.msb) + len(rec.lsb)) for *_, rec, _, _ in out) * 30 / len(out)
         assert total < 3 * target, f"{total:.0f} bit/s for a {target} bit/s target"
-    assert lsb_bits[4_000_000] > 1.5 * lsb_bits[1_500_000]
+    # 1.3x, not in proportion: the padded 2 x 64^2 canvas is cheap enough that VP9's realtime
+    # mode at 4 Mbit/s nears its finest quantizer (1.37x measured with 8x8-block padding,
+    # 1.51x with whole-tile padding)
+    assert lsb_bits[4_000_000] > 1.3 * lsb_bits[1_500_000]
 
 
 def test_presets_tunings_and_bitrates_are_checked():

@@ -23,10 +23,10 @@ from .backends import Backend, select_backend
 log = logging.getLogger(__name__)
 
 MAX_QP = 51
-# Padding pays for H.265 and VP9 (fewer bits at every quality); libaom codes the zero
-# background about as well as the smooth fill (BD-rate +0.8%), so it stays off there
-# (docs/RATE_DISTORTION.md).
-DEFAULT_PADDING = {"hevc": True, "vp9": True, "av1": False}
+# Padding pays for every codec (fewer bits at every quality, docs/RATE_DISTORTION.md): in
+# 8x8 blocks BD-rate -26% for VP9 and -4.4% for AV1 (whole-tile padding was +0.8% for AV1,
+# which codes a zero background well, so it was off there before).
+DEFAULT_PADDING = {"hevc": True, "vp9": True, "av1": True}
 
 
 class PlaneEncoder:
