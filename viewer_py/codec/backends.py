@@ -42,13 +42,15 @@ X265_INTER_TRANSFORMS = {"live": ["tu-inter-depth=2", "max-tu-size=8"], "offline
 
 def keyframe_qp_offset(qp: int) -> float:
     """How many QP steps the keyframe is coded above the P-frames (x265 ``ipratio`` =
-    2^(-offset/6)). x265's default ipratio 1.4 puts it 3 below; P-frames also inherit their
-    reference's error, so the keyframe rendered up to 4 dB better and quality pulsed once
-    per GOP. With the keyframe 2 above, the gap measured 1.7 dB at QP 20 down to 0.1 dB at
-    QP 40 (larger at low QP, where the P-frames' inherited error weighs more); with 8x8 CUs
-    (which help the keyframe most) it was 1.4 dB at QP 28. This offset grows towards low
-    QPs to keep it under 1 dB everywhere."""
-    return 3.0 + max(0, 30 - qp) / 5.0
+    2^(-offset/6); x265 rounds the keyframe's QP to an integer). x265's default ipratio 1.4
+    puts it 3 below; P-frames also inherit their reference's error, so the keyframe rendered
+    up to 4 dB better and quality pulsed once per GOP. 3 above flattens it from QP 30 up; the
+    P-frames' inherited error weighs more at low QPs, so the offset grows to 4 below QP 26
+    (with 8x8 inter transforms, 5 at QP 20-22 over-corrected: the keyframe 1.1 dB below the
+    P-frames; 4 gives 0.1 dB)."""
+    return 3.0 + min(max(0, 30 - qp), 6) / 5.0
+
+
 # The lossless MSB stream: ultrafast's 16x16 smallest CU and rd level 2 cost 40% more bits
 # than 8x8 CUs with rd level 3, for 0.05 CPU-s per default-profile frame; offline adds
 # rectangular/asymmetric partitions and more references to x265's medium preset.
