@@ -35,7 +35,7 @@ def canvas_shapes(views: int, height: int, width: int) -> tuple[tuple[int, int],
 
 def fold_low_bytes(high: np.ndarray, low: np.ndarray) -> np.ndarray:
     """Fold (and, applied again, unfold) low bytes: invert where the high byte is odd."""
-    return low ^ ((high & 1) * np.uint8(255))  # 255 - low == low ^ 255 for bytes
+    return (low ^ ((high & 1) * np.uint8(255))).astype(np.uint8, copy=False)  # 255 - low == low ^ 255 for bytes
 
 
 def _tiles_to_canvas(tiles: np.ndarray) -> np.ndarray:

@@ -16,7 +16,7 @@ pixel, each block from its own pixels; blocks without one stay 0. About 89% of a
 such blocks: left at one constant that never changes, x265 codes them flat in keyframes
 and skips them at once in P-frames, where a fill that follows the silhouette from frame to
 frame keeps its motion search and transforms busy; and the fill touches a tenth of the
-canvas (docs/RATE_DISTORTION.md, "Padding in blocks").
+canvas (docs/RATE_DISTORTION.md, "Round 3").
 """
 from __future__ import annotations
 
