@@ -61,8 +61,10 @@ CURVES = [
     ("hevc after (offline)", "hevc", {**AFTER, "preset": "offline"}, [28, 32, 36, 40]),
     # not shipped: what would take live past -50% (docs/RATE_DISTORTION.md, "Levers")
     ("hevc after + rd 3 (live)", "hevc", {**AFTER, "lsb_overrides": {"rd": 3}}, [24, 28, 36, 44]),
-    # round 2's live settings (whole-tile padding, 32x32 transforms, 3 inter levels), to compare
-    ("hevc round 2 (live)", "hevc", {**AFTER, "pad_block": 0, "lsb_overrides": {"max-tu-size": 32, "tu-inter-depth": 3}},
+    # round 2's live settings (whole-tile padding, 32x32 transforms, 3 inter levels, no chroma
+    # QP offset), to compare
+    ("hevc round 2 (live)", "hevc", {**AFTER, "pad_block": 0, "lsb_overrides": {"max-tu-size": 32, "tu-inter-depth": 3,
+                                                                               "cbqpoffs": 0, "crqpoffs": 0}},
      [24, 28, 36, 44]),
     ("hevc after + rskip 2 (live)", "hevc", {**AFTER, "lsb_overrides": {"rskip": 2}}, [24, 28, 36, 44]),
     ("av1 before (live)", "av1", BEFORE, [20, 28, 36, 44]),
@@ -92,7 +94,8 @@ AFTER_LEVERS = [
     ("whole-tile push-pull instead of 8x8 blocks", {"pad_block": 0}),
     ("32x32 transforms and 3 inter levels (round 2)", {"lsb_overrides": {"max-tu-size": 32, "tu-inter-depth": 3}}),
     ("16x16 transforms and 3 inter levels", {"lsb_overrides": {"max-tu-size": 16, "tu-inter-depth": 3}}),
-    ("8x8 transforms and 1 inter level", {"lsb_overrides": {"tu-inter-depth": 1}}),
+    ("8x8 transforms and 2 inter levels", {"lsb_overrides": {"max-tu-size": 8}}),
+    ("no chroma QP offset", {"lsb_overrides": {"cbqpoffs": 0, "crqpoffs": 0}}),
 ]
 AFTER_LEVER_QPS = [24, 28]
 # The encoder code before round 3 (the first release's settings ran through it as "before"

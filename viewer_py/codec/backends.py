@@ -30,14 +30,15 @@ AV1_CPU_USED = {"live": "6", "offline": "4"}  # 6: libaom's fastest speed in "go
 # rate-distortion or adaptive quantization (they spend bits where eyes look, on canvases no
 # eye sees); transform trees 3 levels deep for intra (ultrafast: 1): sharp texture and
 # silhouettes code in small transforms (fewer bits and specks); 8x8 smallest CUs instead of
-# ultrafast's 16x16 (-9% LSB bits, +0.4 dB; x265 medium has them already). The keyframe QP:
-# see keyframe_qp_offset.
-X265_DATA_TUNING = ["psy-rd=0", "psy-rdoq=0", "aq-mode=0", "pbratio=1", "tu-intra-depth=3", "min-cu-size=8"]
-# Inter transforms per preset. Live: 8x8 and 4x4 only (max-tu-size 8, two levels): x265
+# ultrafast's 16x16 (-9% LSB bits, +0.4 dB; x265 medium has them already); the second and
+# third planes 2 QP finer than the first (cbqpoffs/crqpoffs -2: the render weighs them more;
+# +0.6 to +0.8 points of BD-rate). The keyframe QP: see keyframe_qp_offset.
+X265_DATA_TUNING = ["psy-rd=0", "psy-rdoq=0", "aq-mode=0", "pbratio=1", "tu-intra-depth=3", "min-cu-size=8",
+                    "cbqpoffs=-2", "crqpoffs=-2"]
+# Inter transforms per preset. Live: 16x16 down to 4x4 (max-tu-size 16, two levels): x265
 # weighs every transform size of every skipped block of the empty canvas, so 32x32 with three
-# levels cost 0.04-0.07 CPU-s per P-frame for about 2 points of BD-rate; offline: 32x32 down to
-# 4x4 (three levels).
-X265_INTER_TRANSFORMS = {"live": ["tu-inter-depth=2", "max-tu-size=8"], "offline": ["tu-inter-depth=3"]}
+# levels cost about 0.04 CPU-s more per P-frame; offline: 32x32 down to 4x4 (three levels).
+X265_INTER_TRANSFORMS = {"live": ["tu-inter-depth=2", "max-tu-size=16"], "offline": ["tu-inter-depth=3"]}
 
 
 def keyframe_qp_offset(qp: int) -> float:
