@@ -28,23 +28,30 @@ VP9_CPU_USED = {"live": "8", "offline": "2"}
 AV1_CPU_USED = {"live": "6", "offline": "4"}  # 6: libaom's fastest speed in "good" usage
 # x265 for data, not eyes (docs/RATE_DISTORTION.md has the measurements): no psycho-visual
 # rate-distortion or adaptive quantization (they spend bits where eyes look, on canvases no
-# eye sees); transform trees 3 levels deep instead of ultrafast's 1 (sharp texture and
-# silhouettes code in small transforms: fewer bits and fewer specks); 8x8 smallest CUs
-# instead of ultrafast's 16x16 (-9% LSB bits, +0.4 dB, for about 5% more LSB encode time;
-# x265 medium has them already). The keyframe QP: see keyframe_qp_offset.
-X265_DATA_TUNING = ["psy-rd=0", "psy-rdoq=0", "aq-mode=0", "pbratio=1", "tu-intra-depth=3", "tu-inter-depth=3",
-                    "min-cu-size=8"]
+# eye sees); transform trees 3 levels deep for intra (ultrafast: 1): sharp texture and
+# silhouettes code in small transforms (fewer bits and specks); 8x8 smallest CUs instead of
+# ultrafast's 16x16 (-9% LSB bits, +0.4 dB; x265 medium has them already); the second and
+# third planes 2 QP finer than the first (cbqpoffs/crqpoffs -2: the render weighs them more;
+# +0.6 to +0.8 points of BD-rate). The keyframe QP: see keyframe_qp_offset.
+X265_DATA_TUNING = ["psy-rd=0", "psy-rdoq=0", "aq-mode=0", "pbratio=1", "tu-intra-depth=3", "min-cu-size=8",
+                    "cbqpoffs=-2", "crqpoffs=-2"]
+# Inter transforms per preset. Live: 16x16 down to 4x4 (max-tu-size 16, two levels): x265
+# weighs every transform size of every skipped block of the empty canvas, so 32x32 with three
+# levels cost about 0.04 CPU-s more per P-frame; offline: 32x32 down to 4x4 (three levels).
+X265_INTER_TRANSFORMS = {"live": ["tu-inter-depth=2", "max-tu-size=16"], "offline": ["tu-inter-depth=3"]}
 
 
 def keyframe_qp_offset(qp: int) -> float:
     """How many QP steps the keyframe is coded above the P-frames (x265 ``ipratio`` =
-    2^(-offset/6)). x265's default ipratio 1.4 puts it 3 below; P-frames also inherit their
-    reference's error, so the keyframe rendered up to 4 dB better and quality pulsed once
-    per GOP. With the keyframe 2 above, the gap measured 1.7 dB at QP 20 down to 0.1 dB at
-    QP 40 (larger at low QP, where the P-frames' inherited error weighs more); with 8x8 CUs
-    (which help the keyframe most) it was 1.4 dB at QP 28. This offset grows towards low
-    QPs to keep it under 1 dB everywhere."""
-    return 3.0 + max(0, 30 - qp) / 5.0
+    2^(-offset/6); x265 rounds the keyframe's QP to an integer). x265's default ipratio 1.4
+    puts it 3 below; P-frames also inherit their reference's error, so the keyframe rendered
+    up to 4 dB better and quality pulsed once per GOP. 3 above flattens it from QP 30 up; the
+    P-frames' inherited error weighs more at low QPs, so the offset grows to 4 below QP 26
+    (with 8x8 inter transforms, 5 at QP 20-22 over-corrected: the keyframe 1.1 dB below the
+    P-frames; 4 gives 0.1 dB)."""
+    return 3.0 + min(max(0, 30 - qp), 6) / 5.0
+
+
 # The lossless MSB stream: ultrafast's 16x16 smallest CU and rd level 2 cost 40% more bits
 # than 8x8 CUs with rd level 3, for 0.05 CPU-s per default-profile frame; offline adds
 # rectangular/asymmetric partitions and more references to x265's medium preset.
@@ -101,7 +108,7 @@ class Backend:
             else:
                 params.append(f"qp={qp}:cbqpoffs=0:crqpoffs=0")
             if tuning == "data":
-                params += X265_LOSSLESS_TUNING[preset] if lossless else X265_DATA_TUNING
+                params += X265_LOSSLESS_TUNING[preset] if lossless else X265_DATA_TUNING + X265_INTER_TRANSFORMS[preset]
                 if not lossless:
                     params.append(f"ipratio={2 ** (-keyframe_qp_offset(qp) / 6):.4f}")
             params += [f"{k}={v}" for k, v in overrides.items()]
