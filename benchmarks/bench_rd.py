@@ -279,23 +279,26 @@ def run_speed(clip: Clip, reps: int, baseline_rev: str = BASELINE_REV, qps=(28,)
     for _ in range(reps):
         for name, cls, codec, kw, qp in configs:
             enc = cls(p.views, p.width, p.height, p.fps, codec=codec, qp=qp, gop=GOP_MIX, hardware="never", **kw)
-            c = time.process_time()
+            c, t = time.process_time(), time.perf_counter()
             enc.encode(clip.maps[0])  # the keyframe: once per GOP, timed apart
-            key = time.process_time() - c
+            key, key_wall = time.process_time() - c, time.perf_counter() - t
             c, t = time.process_time(), time.perf_counter()
             for m in clip.maps[1:]:
                 enc.encode(m)
-            samples[name].append((time.process_time() - c, time.perf_counter() - t, key))
+            samples[name].append((time.process_time() - c, time.perf_counter() - t, key, key_wall))
             enc.flush()
     n = len(clip.maps) - 1
     out = {"load_average": [round(v, 2) for v in os.getloadavg()], "load_average_at_start": load_before}
     for name, s in samples.items():
-        cpu, wall, key = (float(np.median([x[i] for x in s])) for i in range(3))
+        cpu, wall, key, key_wall = (float(np.median([x[i] for x in s])) for i in range(4))
+        # the GOP-30 mix in wall-clock too: what "encode speed" (frames per second) means here
+        gop_wall = (key_wall + (GOP_MIX - 1) * wall / n) / GOP_MIX
         out[name] = {"cpu_s_per_frame": cpu / n, "keyframe_cpu_s": key, "gop_cpu_s_per_frame": (key + (GOP_MIX - 1) * cpu / n) / GOP_MIX,
-                     "wall_fps": n / wall, "reps": reps, "p_frames": n, "cpu_s_per_frame_each_rep": [round(x[0] / n, 4) for x in s]}
+                     "wall_fps": n / wall, "keyframe_wall_s": key_wall, "gop_wall_fps": 1 / gop_wall,
+                     "reps": reps, "p_frames": n, "cpu_s_per_frame_each_rep": [round(x[0] / n, 4) for x in s]}
         print(f"  speed {name:44s} {out[name]['cpu_s_per_frame']:.3f} CPU-s/P-frame (reps {out[name]['cpu_s_per_frame_each_rep']}), "
-              f"keyframe {key:.2f} CPU-s, GOP-{GOP_MIX} mix {out[name]['gop_cpu_s_per_frame']:.3f}, {out[name]['wall_fps']:.2f} fps",
-              flush=True)
+              f"keyframe {key:.2f} CPU-s ({key_wall:.2f} s), GOP-{GOP_MIX} mix {out[name]['gop_cpu_s_per_frame']:.3f} CPU-s, "
+              f"P-frames {out[name]['wall_fps']:.2f} fps, GOP-{GOP_MIX} mix {out[name]['gop_wall_fps']:.2f} fps", flush=True)
     return out
 
 

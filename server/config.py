@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from viewer_py.format.records import DEFAULT_MAX_PAYLOAD, ENVELOPE_SIZE
+from viewer_py.codec.defaults import DEFAULT_QP
 
 from .hub import DEFAULT_GOP_CACHE_BYTES, DEFAULT_QUEUE_FRAMES  # noqa: F401  (DEFAULT_QUEUE_FRAMES re-exported)
 
@@ -102,7 +103,7 @@ class ServerConfig:
     demo_profile: str = "default"
     demo_frames: int = 90
     demo_codec: str = "hevc,vp9"  # renditions, primary first (docs/FORMAT.md 6.1)
-    demo_qp: int = 28
+    demo_qp: int = DEFAULT_QP
     demo_gop: int = 30
     recordings: list[Path] = field(default_factory=list)  # files served as streams
     loop_recordings: bool = True

@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 
 from tests.maps_factory import smooth_maps
+from viewer_py.codec.backends import X265_EXACT_SPEEDUPS
 from viewer_py.codec.decoder import DecodeError, StreamDecoder
 from viewer_py.codec.encoder import StreamEncoder
 from viewer_py.decode.reassemble import reassemble
@@ -161,3 +162,20 @@ def test_parallel_stream_encodes_give_the_serial_bytes_in_order(codec, performer
     assert [parse_record(r)[0].frame_index for r in records[True]] == [m.frame_index for m in performer_frames]
     assert [parse_record(r)[0].keyframe for r in records[True]] == [True, False, False, False, True, False]
     assert records[True] == records[False]
+
+
+@pytest.mark.parametrize("preset", ["live", "offline"])
+def test_x265_exact_speedups_change_no_byte(preset, performer_frames):
+    """backends.X265_EXACT_SPEEDUPS (splitrd-skip) only prune x265's search: switching them
+    off again (an override, applied after the tuning) gives the same records, both streams,
+    keyframe and P-frames, live and offline."""
+    assert "splitrd-skip=1" in X265_EXACT_SPEEDUPS
+    first = performer_frames[0]
+    off = {k.split("=")[0]: 0 for k in X265_EXACT_SPEEDUPS}
+    records = {}
+    for name, kw in (("on", {}), ("off", {"lsb_overrides": off, "msb_overrides": off})):
+        enc = StreamEncoder(first.n_views, first.width, first.height, codec="hevc", gop=3, hardware="never",
+                            preset=preset, **kw)
+        records[name] = [r for m in performer_frames[:4] for r in enc.encode(m)] + enc.flush()
+    assert len(records["on"]) == 4
+    assert records["on"] == records["off"]

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from viewer_py.codec.defaults import DEFAULT_QP
 from viewer_py.format.gaussians import Gaussians
 from viewer_py.format.layout import gaussians_to_maps
 from viewer_py.format.ply import PlyError, SH_C0, read_ply, write_ply
@@ -481,7 +482,7 @@ def test_import_ply_donut_matches_reference(donut, donut_rec, tmp_path, artifact
 
 
 def test_import_ply_lossy_and_options(test_assets, tmp_path, donut):
-    """Default QP 28: still close to the file; --views/--size lay out as asked."""
+    """Default QP: still close to the file; --views/--size lay out as asked."""
     from viewer_py.viewer import open_source, render, resolve_camera
 
     out = tmp_path / "lossy.t360"
@@ -489,7 +490,7 @@ def test_import_ply_lossy_and_options(test_assets, tmp_path, donut):
             "--up", "z", "--no-progress")
     assert "45624 Gaussians in 2 tiles of 152x152" in r.stdout
     with open_source(out) as src:
-        assert src.header.lsb_qp == 28 and src.header.views == 2
+        assert src.header.lsb_qp == DEFAULT_QP and src.header.views == 2
         fr = src.frame(0)
         cam = resolve_camera("orbit:30,40,0.45", fr, (80, 80))
         img = render(fr, cam, background=(1, 1, 1))

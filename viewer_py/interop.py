@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from .format.gaussians import Gaussians
+from .codec.defaults import DEFAULT_QP
 
 NATIVE = (".ply", ".glb", ".gltf")
 CONVERTED = (".compressed.ply", ".spz", ".sog", ".splat", ".ksplat", ".lcc")
@@ -134,7 +135,7 @@ def _read_frame(path: Path, i: int, n: int) -> Gaussians:
 
 def import_scenes(inputs, out_path: str | os.PathLike, *, formats=ALL_FORMATS, views: int = 4,
                   size: int | None = None, frames: int = 1, fps: float = 30.0, up: str = "y",
-                  codec: str = "hevc", qp: int = 28, gop: int = 30, layout: str = "auto",
+                  codec: str = "hevc", qp: int = DEFAULT_QP, gop: int = 30, layout: str = "auto",
                   progress: bool = False, source: str = "import", **encoder_kwargs) -> dict:
     """Scene files (see list_scenes) -> one recording; returns a summary dict. ``layout``
     (viewer_py/format/layout.py): "sequence" (one Morton order over one grid for all

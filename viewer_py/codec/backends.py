@@ -26,6 +26,11 @@ TUNINGS = ("data", "legacy")
 X265_PRESETS = {"live": "ultrafast", "offline": "medium"}
 VP9_CPU_USED = {"live": "8", "offline": "2"}
 AV1_CPU_USED = {"live": "6", "offline": "4"}  # 6: libaom's fastest speed in "good" usage
+# x265 speed-ups that change no decision (the same bytes, checked: tests/test_codec.py):
+# splitrd-skip stops the intra split analysis of a CU as soon as its sub-CUs' summed RD cost
+# passes the unsplit CU's. The keyframe's intra search at 8x8 over the whole (mostly empty)
+# canvas was 1.87 CPU-s per default-profile keyframe, 1.10 with it; P-frames unchanged.
+X265_EXACT_SPEEDUPS = ["splitrd-skip=1"]
 # x265 for data, not eyes (docs/RATE_DISTORTION.md has the measurements): no psycho-visual
 # rate-distortion or adaptive quantization (they spend bits where eyes look, on canvases no
 # eye sees); transform trees 3 levels deep for intra (ultrafast: 1): sharp texture and
@@ -34,7 +39,7 @@ AV1_CPU_USED = {"live": "6", "offline": "4"}  # 6: libaom's fastest speed in "go
 # third planes 2 QP finer than the first (cbqpoffs/crqpoffs -2: the render weighs them more;
 # +0.6 to +0.8 points of BD-rate). The keyframe QP: see keyframe_qp_offset.
 X265_DATA_TUNING = ["psy-rd=0", "psy-rdoq=0", "aq-mode=0", "pbratio=1", "tu-intra-depth=3", "min-cu-size=8",
-                    "cbqpoffs=-2", "crqpoffs=-2"]
+                    "cbqpoffs=-2", "crqpoffs=-2", *X265_EXACT_SPEEDUPS]
 # Inter transforms per preset. Live: 16x16 down to 4x4 (max-tu-size 16, two levels): x265
 # weighs every transform size of every skipped block of the empty canvas, so 32x32 with three
 # levels cost about 0.04 CPU-s more per P-frame; offline: 32x32 down to 4x4 (three levels).
@@ -55,7 +60,8 @@ def keyframe_qp_offset(qp: int) -> float:
 # The lossless MSB stream: ultrafast's 16x16 smallest CU and rd level 2 cost 40% more bits
 # than 8x8 CUs with rd level 3, for 0.05 CPU-s per default-profile frame; offline adds
 # rectangular/asymmetric partitions and more references to x265's medium preset.
-X265_LOSSLESS_TUNING = {"live": ["min-cu-size=8", "rd=3"], "offline": ["rect=1", "amp=1", "ref=4", "subme=3"]}
+X265_LOSSLESS_TUNING = {"live": ["min-cu-size=8", "rd=3", *X265_EXACT_SPEEDUPS],
+                       "offline": ["rect=1", "amp=1", "ref=4", "subme=3", *X265_EXACT_SPEEDUPS]}
 
 
 @dataclass(frozen=True)

@@ -19,6 +19,7 @@ from ..format.maps import GaussianMaps
 from ..format.quantize import DEFAULT_RANGE_MARGIN, Ranges, compute_ranges, quantize
 from ..format.records import FrameRecord, StreamHeader
 from .backends import Backend, select_backend
+from .defaults import DEFAULT_QP
 
 log = logging.getLogger(__name__)
 
@@ -109,7 +110,7 @@ class StreamEncoder:
     one pads and encodes the LSB stream (False: one after the other, for measuring)."""
 
     def __init__(self, views: int, width: int, height: int, fps: float = 30.0, *, codec: str = "hevc",
-                 qp: int = 28, gop: int = 30, fold: bool = True, range_mode: str = "keyframe",
+                 qp: int = DEFAULT_QP, gop: int = 30, fold: bool = True, range_mode: str = "keyframe",
                  hardware: str = "auto", profile: str = "", range_margin: float = DEFAULT_RANGE_MARGIN,
                  ranges: Ranges | None = None,
                  preset: str = "live", tuning: str = "data", padding: bool | None = None, bitrate: int = 0,

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ..cli import EXIT_FILE, CLIError, UsageError, input_file, output_path
+from ..codec.defaults import DEFAULT_QP
 
 
 def register(sub) -> None:
@@ -29,7 +30,8 @@ def register(sub) -> None:
                    help="video codec: hevc, vp9 or av1 (default hevc); several, comma-separated, write renditions "
                         "(the same frames in each codec: OUTPUT for the first, OUTPUT-stem.CODEC.t360 beside it "
                         "for the others, docs/FORMAT.md 6.1)")
-    p.add_argument("--qp", type=int, default=28, help="LSB quantizer 0..51, 0 = lossless (default 28); VP9 uses its 0..63 scale")
+    p.add_argument("--qp", type=int, default=DEFAULT_QP,
+                   help="LSB quantizer 0..51, 0 = lossless (default %(default)s, docs/RATE_DISTORTION.md); VP9 uses its 0..63 scale")
     p.add_argument("--gop", type=int, default=30, help="frames per GOP; keyframes at the same frames in both streams (default 30)")
     p.add_argument("--fps", type=float, default=None, help="frame rate (default: the profile's, or 30)")
     fold = p.add_mutually_exclusive_group()

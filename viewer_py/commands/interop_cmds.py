@@ -3,6 +3,7 @@ scenes and 4D sequences in, recording frames out (viewer_py/interop.py, docs/VIE
 from __future__ import annotations
 
 from ..cli import input_file, output_path
+from ..codec.defaults import DEFAULT_QP
 
 UP_CHOICES = ["x", "y", "z", "-x", "-y", "-z"]
 
@@ -19,7 +20,7 @@ def _import_args(p, what: str, up_help: str) -> None:
     p.add_argument("--fps", type=float, default=30.0, help="frame rate (default 30)")
     p.add_argument("--gop", type=int, default=30, help="frames per GOP (default 30)")
     p.add_argument("--codec", default="hevc", choices=["hevc", "vp9", "av1"], help="video codec (default hevc)")
-    p.add_argument("--qp", type=int, default=28, help="LSB quantizer 0..51, 0 = lossless (default 28, as tele360 encode)")
+    p.add_argument("--qp", type=int, default=DEFAULT_QP, help="LSB quantizer 0..51, 0 = lossless (default %(default)s, as tele360 encode)")
     p.add_argument("--up", default="y", choices=UP_CHOICES, help=up_help)
     p.add_argument("--layout", default="auto", choices=["auto", "sequence", "anchored", "frame"],
                    help="sequence: one Morton order over one grid for all frames; anchored: that grid with "

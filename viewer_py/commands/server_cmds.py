@@ -8,6 +8,8 @@ import sys
 import time
 from pathlib import Path
 
+from ..codec.defaults import DEFAULT_QP
+
 DEFAULT_PORT = 8360
 
 
@@ -33,7 +35,7 @@ def register(sub) -> None:
     p.add_argument("--demo-codec", default="hevc,vp9", metavar="CODEC[,CODEC]",
                    help="demo codec(s): hevc, vp9, or both as renditions, primary first (default: %(default)s; "
                         "browsers without HEVC decode the VP9 rendition, docs/FORMAT.md 6.1)")
-    p.add_argument("--demo-qp", type=int, default=28, help="demo LSB QP, 0 = lossless (default: %(default)s)")
+    p.add_argument("--demo-qp", type=int, default=DEFAULT_QP, help="demo LSB QP, 0 = lossless (default: %(default)s)")
     p.add_argument("--ingest-token", default=None,
                    help="bearer token producers must send (default $TELE360_INGEST_TOKEN); enables ingest")
     p.add_argument("--insecure-local-ingest", action="store_true",
