@@ -8,10 +8,10 @@
 //
 // Pixels are visited in linear order g = view * H * W + y * W + x (view-major, then
 // row-major): the compaction order. Thread i owns the REASM_PER_THREAD (16) consecutive
-// pixels from 16 i. count_*: its valid pixels -> thread_counts[i]. The caller scans
-// thread_counts (scan.wgsl, exclusive) -> offsets. scatter_*: recomputes the flags and
+// pixels from 16 i. count_pass: its valid pixels -> thread_counts[i]. The caller scans
+// thread_counts (scan.wgsl, exclusive) -> offsets. scatter_pass: recomputes the flags and
 // writes each valid pixel's g to its rank j (offset + the valid pixels before it in the
-// thread), in codes[6j + 5]. emit_args turns the count into an indirect dispatch of emit_*:
+// thread), in codes[6j + 5]. emit_args turns the count into an indirect dispatch of emit_pass:
 // one thread per Gaussian j reads its g and writes its codes and float Gaussian.
 // Deterministic (no atomics); ranks >= capacity are dropped (the count is still exact).
 // Why two passes and not emit inside the scatter loop: only ~10% of pixels are valid, so a
@@ -63,7 +63,7 @@ struct Params {
 // Correctly rounded float32 c / 255 (vec4 k: codes 4k..4k+3) and (c - 128) / 127 (k + 64),
 // computed on the CPU: WGSL's division may be off by 2.5 ulp, numpy's is exact.
 @group(0) @binding(7) var<uniform> T: array<vec4<f32>, 128>;
-// dispatchWorkgroupsIndirect arguments (x, y, z) of emit_*, written by emit_args. Its own
+// dispatchWorkgroupsIndirect arguments (x, y, z) of emit_pass, written by emit_args. Its own
 // group: the emit dispatch reads it as INDIRECT, which may not meet a writable binding of it.
 @group(1) @binding(0) var<storage, read_write> emit_dispatch: array<u32, 4>;
 
@@ -157,16 +157,19 @@ fn emit_mask(g: u32, j: u32) {
   emit(j, l.x, l.y * P.width + l.z, pos, sc, rot, col, op);
 }
 
-// The two inputs (decoded planes, or a server-decoded mask + planes) share the count and
-// scatter passes; `from_mask` is a constant per entry point, so the branches are uniform.
+// The two inputs (decoded planes, or a server-decoded mask + planes) share the count,
+// scatter and emit passes; FROM_MASK is a pipeline constant (reassemble.js makes one
+// pipeline per input), so the branches are uniform and compiled away.
+override FROM_MASK: bool = false;
+
 // Pixels base .. base + 15 of thread i = base / 16: (bit k set where pixel base + k is
 // valid, their count). Their mask bits are half a word, and with aligned rows their MSB X
 // bytes are four words of one row, read at once instead of byte by byte.
-fn thread_flags(i: u32, from_mask: bool) -> vec2<u32> {
+fn thread_flags(i: u32) -> vec2<u32> {
   let base = i * REASM_PER_THREAD;
   var flags = 0u;
   if (base >= P.pixels) { return vec2<u32>(0u); }
-  if (from_mask) {
+  if (FROM_MASK) {
     flags = (srcA[base >> 5u] >> (base & 31u)) & 0xffffu;
   } else if (P.aligned != 0u) {
     let l = locate(base);
@@ -189,13 +192,13 @@ fn thread_flags(i: u32, from_mask: bool) -> vec2<u32> {
 
 // No workgroup barriers anywhere here (SwiftShader pays dearly for each): every thread
 // writes its count, scan.wgsl turns the counts into offsets, every thread scatters its own.
-fn count_thread(i: u32, from_mask: bool) {
-  if (i < P.num_threads) { thread_counts[i] = thread_flags(i, from_mask).y; }
+fn count_thread(i: u32) {
+  if (i < P.num_threads) { thread_counts[i] = thread_flags(i).y; }
 }
 
-fn scatter_thread(i: u32, from_mask: bool) {
+fn scatter_thread(i: u32) {
   if (i >= P.num_threads) { return; }
-  let fc = thread_flags(i, from_mask);
+  let fc = thread_flags(i);
   let base = i * REASM_PER_THREAD;
   var j = thread_counts[i];
   for (var k = 0u; k < REASM_PER_THREAD; k++) {
@@ -208,46 +211,31 @@ fn scatter_thread(i: u32, from_mask: bool) {
 }
 
 // Gaussian j (< the count, < capacity): its pixel g from the scatter, then codes + floats.
-fn emit_thread(j: u32, from_mask: bool) {
+fn emit_thread(j: u32) {
   if (j >= min(total[0], P.capacity)) { return; }
   let g = codes[j * CODE_WORDS + 5u];
-  if (from_mask) { emit_mask(g, j); } else { emit_planes(g, j); }
+  if (FROM_MASK) { emit_mask(g, j); } else { emit_planes(g, j); }
 }
 
-@compute @workgroup_size(WG)
-fn count_planes(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
-                @builtin(num_workgroups) nwg: vec3<u32>) {
-  count_thread((wid.x + wid.y * nwg.x) * WG + t, false);
-}
+// Linear thread index of a (possibly 2D, util.js grid()) dispatch of WG-thread workgroups.
+fn thread_index(t: u32, wid: vec3<u32>, nwg: vec3<u32>) -> u32 { return (wid.x + wid.y * nwg.x) * WG + t; }
 
 @compute @workgroup_size(WG)
-fn count_mask(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
+fn count_pass(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
               @builtin(num_workgroups) nwg: vec3<u32>) {
-  count_thread((wid.x + wid.y * nwg.x) * WG + t, true);
+  count_thread(thread_index(t, wid, nwg));
 }
 
 @compute @workgroup_size(WG)
-fn scatter_planes(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
-                  @builtin(num_workgroups) nwg: vec3<u32>) {
-  scatter_thread((wid.x + wid.y * nwg.x) * WG + t, false);
-}
-
-@compute @workgroup_size(WG)
-fn scatter_mask(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
+fn scatter_pass(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
                 @builtin(num_workgroups) nwg: vec3<u32>) {
-  scatter_thread((wid.x + wid.y * nwg.x) * WG + t, true);
+  scatter_thread(thread_index(t, wid, nwg));
 }
 
 @compute @workgroup_size(WG)
-fn emit_planes_dense(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
-                     @builtin(num_workgroups) nwg: vec3<u32>) {
-  emit_thread((wid.x + wid.y * nwg.x) * WG + t, false);
-}
-
-@compute @workgroup_size(WG)
-fn emit_mask_dense(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
-                   @builtin(num_workgroups) nwg: vec3<u32>) {
-  emit_thread((wid.x + wid.y * nwg.x) * WG + t, true);
+fn emit_pass(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>,
+             @builtin(num_workgroups) nwg: vec3<u32>) {
+  emit_thread(thread_index(t, wid, nwg));
 }
 
 // The emit grid from the GPU's count (no read-back): ceil(n / WG) workgroups as (x, y)

@@ -45,12 +45,12 @@ export class Reassembler {
     for (let c = 0; c < 256; c++) { tab[c] = f32(c / 255); tab[256 + c] = f32((c - 128) / 127); }
     device.queue.writeBuffer(this.tables, 0, tab);
     const pl = device.createPipelineLayout({ bindGroupLayouts: [this.layout] });
-    const pipe = (entryPoint) => device.createComputePipeline({ layout: pl, compute: { module, entryPoint } });
-    // count -> (scan) -> scatter (ranks) -> emit (one thread per Gaussian, indirect grid)
-    this.pipes = {
-      planes: [pipe('count_planes'), pipe('scatter_planes'), pipe('emit_planes_dense')],
-      decoded: [pipe('count_mask'), pipe('scatter_mask'), pipe('emit_mask_dense')],
-    };
+    // count -> (scan) -> scatter (ranks) -> emit (one thread per Gaussian, indirect grid), one
+    // set per input: FROM_MASK (reassemble.wgsl) picks the planes or the server-decoded mask
+    const passes = (fromMask) => ['count_pass', 'scatter_pass', 'emit_pass'].map((entryPoint) => device.createComputePipeline({
+      layout: pl, compute: { module, entryPoint, constants: { FROM_MASK: fromMask ? 1 : 0 } },
+    }));
+    this.pipes = { planes: passes(false), decoded: passes(true) };
     this.emitDispatch = device.createBuffer({
       label: 'reassemble emit dispatch', size: 16, usage: GPUBufferUsage.STORAGE | GPUBufferUsage.INDIRECT,
     });
