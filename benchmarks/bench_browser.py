@@ -251,16 +251,20 @@ def run(args) -> dict:
             entry = out["profiles"][prof] = {"nFrames": frames, "reps": args.reps,
                                              "runs": {"ours": [], "playcanvas": [], "baseline": [], "spark": []}}
             ours_img = None
+
+            def bench_ours(**extra):
+                """benchOurs (bench_browser_page.js) on this profile's recording, sizes and camera."""
+                return run_js(page, """
+                    const m = await import('/benchmarks/bench_browser_page.js');
+                    return await m.benchOurs(arg);
+                """, {"recording": rel(rec), "sizes": [[s, s] for s in sizes], "nFrames": frames,
+                      "camera": camera_json(sizes[0]), "frame": EXPORT_FRAME, "stages": stages, **extra})
+
             for rep in range(args.reps):
                 # ours and PlayCanvas alternate, so a busy spell of the shared machine hits both
                 t = time.time()
                 log(f"{prof} [{rep + 1}/{args.reps}]: ours ({frames} frames per stage, sizes {sizes})")
-                ours = run_js(page, """
-                    const m = await import('/benchmarks/bench_browser_page.js');
-                    return await m.benchOurs(arg);
-                """, {"recording": rel(rec), "sizes": [[s, s] for s in sizes], "nFrames": frames,
-                      "camera": camera_json(sizes[0]), "frame": EXPORT_FRAME, "stages": stages, "capture": rep == 0,
-                      "sortBackend": args.sort_backend})
+                ours = bench_ours(capture=rep == 0, sortBackend=args.sort_backend)
                 if rep == 0:
                     ours_img = rgba_from_b64(ours.pop("capture"))
                     save_artifact(f"bench_browser_{prof}_ours_{sizes[0]}.png", ours_img)
@@ -269,12 +273,7 @@ def run(args) -> dict:
                 if baseline:
                     t = time.time()
                     log(f"{prof} [{rep + 1}/{args.reps}]: ours at {baseline[0]} (before)")
-                    base = run_js(page, """
-                        const m = await import('/benchmarks/bench_browser_page.js');
-                        return await m.benchOurs(arg);
-                    """, {"recording": rel(rec), "sizes": [[s, s] for s in sizes], "nFrames": frames,
-                          "camera": camera_json(sizes[0]), "frame": EXPORT_FRAME, "stages": stages, "capture": rep == 0,
-                          "webBase": baseline[1]})
+                    base = bench_ours(capture=rep == 0, webBase=baseline[1])
                     if rep == 0:
                         base_img = rgba_from_b64(base.pop("capture"))
                         save_artifact(f"bench_browser_{prof}_before_{sizes[0]}.png", base_img)
@@ -327,12 +326,7 @@ def run(args) -> dict:
             if args.attribution and prof == "default":
                 t = time.time()
                 log(f"{prof}: ours with rgba16float accumulation (attribution)")
-                a = run_js(page, """
-                    const m = await import('/benchmarks/bench_browser_page.js');
-                    return await m.benchOurs(arg);
-                """, {"recording": rel(rec), "sizes": [[s, s] for s in sizes], "nFrames": frames,
-                      "camera": camera_json(sizes[0]), "frame": EXPORT_FRAME, "stages": ["draw"],
-                      "accumFormat": "rgba16float", "framesToUse": 2})
+                a = bench_ours(stages=["draw"], accumFormat="rgba16float", framesToUse=2)
                 entry["ours_rgba16float"] = {"sizes": [{"width": s["width"], "draw": s["draw"]} for s in a["sizes"]]}
                 log(f"{prof}: attribution done in {time.time() - t:.0f} s")
     finally:
