@@ -55,6 +55,7 @@ import base64
 import json
 import math
 import platform
+import shutil
 import subprocess
 import sys
 import time
