@@ -28,10 +28,8 @@ Mutations come from ``random.Random(seed)``: the same seed gives the same inputs
 from __future__ import annotations
 
 import argparse
-import asyncio
 import json
 import logging
-import os
 import random
 import resource
 import shutil
@@ -40,7 +38,6 @@ import sys
 import tempfile
 import threading
 import time
-import zlib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -48,7 +45,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from viewer_py.format.records import (  # noqa: E402
-    ENVELOPE, ENVELOPE_SIZE, KIND_DECODED, KIND_FRAME, KIND_HEADER, RecordError, envelope, parse_record,
+    ENVELOPE_SIZE, KIND_DECODED, KIND_FRAME, KIND_HEADER, RecordError, envelope, parse_record,
 )
 
 TOKEN = "fuzz-token"

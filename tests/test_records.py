@@ -1,7 +1,6 @@
 """Records: round trip, and every kind of damage gives a clear typed error."""
 import json
 import struct
-import zlib
 
 import numpy as np
 import pytest

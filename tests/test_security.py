@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import time
 
 import numpy as np
@@ -490,7 +489,6 @@ def test_viewer_page_gets_its_own_playback_session(server, tmp_path):
 
 # ---- 11: server-decoded records with a mask longer than the stream's are refused -------------
 def test_decoded_record_with_bad_mask_is_refused_by_the_python_client(server):
-    import struct
     import zlib
 
     from viewer_py.format.records import (

@@ -6,7 +6,6 @@ import logging
 import math
 import time
 from fractions import Fraction
-from pathlib import Path
 
 import numpy as np
 

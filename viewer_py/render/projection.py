@@ -133,7 +133,6 @@ def project(gaussians, camera, dtype=np.float64) -> Projected:
     (viewer_py.render.camera.Camera). See the module docstring for every convention."""
     dt = np.dtype(dtype)
     pos = np.asarray(gaussians.positions, dtype=dt).reshape(-1, 3)
-    m_count = pos.shape[0]
     view = camera.world_to_cam.astype(dt)
     rot_w2c = view[:3, :3]
     p_view = pos @ rot_w2c.T + view[:3, 3]
