@@ -403,6 +403,28 @@ def test_radix_sort_is_stable_argsort(gpu_page, static_server, n, kind, kpt):
     assert np.array_equal(np.array(out["k"], np.uint32), keys[order])
 
 
+def preprocess_style_keys(static_server, name, d, drawn):
+    """Depth keys as the preprocess writes them (depth_keys where drawn, 0 where not) and its
+    depth-range buffer [max key, ~min key, 0, 0] as blobs: the {"keys", "range"} arguments of
+    JS_KEYS_AND_RANGE."""
+    keys = np.where(drawn, depth_keys(d), 0).astype(np.uint32)
+    k = keys[drawn]
+    rng_buf = np.array([k.max(), ~k.min(), 0, 0] if len(k) else [0, 0, 0, 0], np.uint32)
+    return {"keys": static_server.add_blob(f"keys_{name}.bin", keys), "range": static_server.add_blob(f"range_{name}.bin", rng_buf)}
+
+
+# page side of preprocess_style_keys: `keys` (Uint32Array) and the `range` buffer on `device`
+JS_KEYS_AND_RANGE = """
+        const {createDevice} = await import('/web/gpu/device.js');
+        const {RadixSort} = await import('/web/gpu/sort.js');
+        const {createBuffer, readBuffer, STORAGE} = await import('/web/gpu/util.js');
+        const {device} = await createDevice();
+        const keys = new Uint32Array(await (await fetch(arg.keys)).arrayBuffer());
+        const range = createBuffer(device, 16, STORAGE());
+        device.queue.writeBuffer(range, 0, new Uint32Array(await (await fetch(arg.range)).arrayBuffer()));
+"""
+
+
 @pytest.mark.parametrize("kpt", [8, 64])
 @pytest.mark.parametrize("spread", ["wide", "narrow"])
 def test_radix_sort_draw_keys_equal_python_order(gpu_page, static_server, spread, kpt):
@@ -418,17 +440,7 @@ def test_radix_sort_draw_keys_equal_python_order(gpu_page, static_server, spread
         d = (np.float32(2.0) + np.arange(n, dtype=np.float32) * np.float32(2.4e-7))[rng.permutation(n)]
         d[::7] = d[3]
     drawn = rng.random(n) < 0.8
-    keys = np.where(drawn, depth_keys(d), 0).astype(np.uint32)
-    k = keys[drawn]
-    rng_buf = np.array([k.max(), ~k.min(), 0, 0], np.uint32)
-    out = run_js(gpu_page, """
-        const {createDevice} = await import('/web/gpu/device.js');
-        const {RadixSort} = await import('/web/gpu/sort.js');
-        const {createBuffer, readBuffer, STORAGE} = await import('/web/gpu/util.js');
-        const {device} = await createDevice();
-        const keys = new Uint32Array(await (await fetch(arg.keys)).arrayBuffer());
-        const range = createBuffer(device, 16, STORAGE());
-        device.queue.writeBuffer(range, 0, new Uint32Array(await (await fetch(arg.range)).arrayBuffer()));
+    out = run_js(gpu_page, JS_KEYS_AND_RANGE + """
         const n = keys.length;
         const s = await RadixSort.create(device, n, {depthRange: range, keysPerThread: arg.kpt});
         // preprocess.wgsl's layout: Gaussian j at slot n - 1 - j
@@ -438,8 +450,7 @@ def test_radix_sort_draw_keys_equal_python_order(gpu_page, static_server, spread
         s.encode(enc, n);
         device.queue.submit([enc.finish()]);
         return {passes: s.numPasses, v: Array.from(new Uint32Array(await readBuffer(device, s.values, 4 * n)))};
-    """, {"keys": static_server.add_blob(f"dkeys_{spread}.bin", keys), "range": static_server.add_blob(f"drange_{spread}.bin", rng_buf),
-          "kpt": kpt})
+    """, {**preprocess_style_keys(static_server, f"d{spread}", d, drawn), "kpt": kpt})
     idx = np.nonzero(drawn)[0]
     expect = idx[sort_back_to_front(d[idx])]
     q = draw_keys(d[idx])
@@ -469,18 +480,8 @@ def test_cpu_sort_backend_equals_gpu_sort(gpu_page, static_server, case):
     else:
         d = np.full(n, 2.5, np.float32)
     drawn = rng.random(n) < (0 if case == "none_drawn" else 1 if n <= 2 else 0.7)
-    keys = np.where(drawn, depth_keys(d), 0).astype(np.uint32)
-    k = keys[drawn]
-    rng_buf = np.array([k.max(), ~k.min(), 0, 0] if len(k) else [0, 0, 0, 0], np.uint32)
-    out = run_js(gpu_page, """
-        const {createDevice} = await import('/web/gpu/device.js');
+    out = run_js(gpu_page, JS_KEYS_AND_RANGE + """
         const {DrawSorter} = await import('/web/gpu/sort_backend.js');
-        const {RadixSort} = await import('/web/gpu/sort.js');
-        const {createBuffer, readBuffer, STORAGE} = await import('/web/gpu/util.js');
-        const {device} = await createDevice();
-        const keys = new Uint32Array(await (await fetch(arg.keys)).arrayBuffer());
-        const range = createBuffer(device, 16, STORAGE());
-        device.queue.writeBuffer(range, 0, new Uint32Array(await (await fetch(arg.range)).arrayBuffer()));
         const modules = await RadixSort.loadModules(device);
         const n = keys.length, out = {};
         for (const backend of ['gpu', 'cpu']) {
@@ -496,7 +497,7 @@ def test_cpu_sort_backend_equals_gpu_sort(gpu_page, static_server, case):
           s.destroy();
         }
         return out;
-    """, {"keys": static_server.add_blob(f"bkeys_{case}.bin", keys), "range": static_server.add_blob(f"brange_{case}.bin", rng_buf)})
+    """, preprocess_style_keys(static_server, f"b{case}", d, drawn))
     idx = np.nonzero(drawn)[0]
     expect = idx[sort_back_to_front(d[idx])]
     gpu, cpu = out["gpu"], out["cpu"]
