@@ -77,7 +77,9 @@ def state(page) -> dict:
 
 
 def wait_shown(page, n=1, timeout_ms=60000):
-    page.wait_for_function(f"window.tele360 && window.tele360.state.framesShown >= {n}", timeout=timeout_ms)
+    # window.tele360 is the <div id="tele360"> (HTML named access) until web/main.js installs
+    # the page API: wait predicates read window.tele360?.state?. so they do not throw meanwhile
+    page.wait_for_function(f"window.tele360?.state?.framesShown >= {n}", timeout=timeout_ms)
 
 
 def message(page) -> dict:
@@ -210,7 +212,7 @@ def test_lost_gpu_device_is_replaced_once(new_page, rec_server):
     viewer makes a new one, draws through the read-back path and keeps showing frames."""
     page = new_page()
     page.goto(f"{rec_server.http}/view/tiny_vp9?present=canvas")
-    page.wait_for_function("window.tele360 && window.tele360.state.notices.some((n) => n.kind === 'gpu-recovered')",
+    page.wait_for_function("window.tele360?.state?.notices.some((n) => n.kind === 'gpu-recovered')",
                            timeout=60000)
     shown = state(page)["framesShown"]
     wait_shown(page, shown + 3)
@@ -246,7 +248,7 @@ def test_page_load_makes_no_failed_requests_and_has_a_favicon(new_page, rec_serv
 def test_webgpu_missing_message(new_page, rec_server):
     page = new_page(init_script="delete Navigator.prototype.gpu; delete navigator.gpu;")
     page.goto(f"{rec_server.http}/view/tiny_vp9")
-    page.wait_for_function("window.tele360 && window.tele360.state.message", timeout=30000)
+    page.wait_for_function("window.tele360?.state?.message", timeout=30000)
     m = message(page)
     assert not m["hidden"] and m["kind"] == "webgpu-missing", m
     assert "WebGPU" in m["title"]
@@ -291,7 +293,7 @@ def test_stream_missing_then_goes_live(new_page, rec_server):
     name = f"later{int(time.time() * 1000) % 100000}"
     page = new_page()
     page.goto(f"{rec_server.http}/view/{name}")
-    page.wait_for_function("window.tele360 && window.tele360.state.message && window.tele360.state.message.kind === 'stream-missing'",
+    page.wait_for_function("window.tele360?.state?.message && window.tele360.state.message.kind === 'stream-missing'",
                            timeout=60000)
     m = message(page)
     assert not m["hidden"] and name in m["title"] and "starts by itself" in m["text"], m

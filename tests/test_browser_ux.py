@@ -101,7 +101,7 @@ def new_page(browser):
 
 
 def wait_shown(page, n=1, timeout_ms=60000):
-    page.wait_for_function(f"window.tele360 && window.tele360.state.framesShown >= {n}", timeout=timeout_ms)
+    page.wait_for_function(f"window.tele360?.state?.framesShown >= {n}", timeout=timeout_ms)
 
 
 def open_viewer(page, srv, query="", stream=STREAM, shown=2):

@@ -31,7 +31,7 @@ def test_page_fails_over_to_the_next_edge(browser, tmp_path):  # noqa: F811
                  timeout=15, what="the page's edge list")
         page = browser.new_page(viewport=(240, 180))
         page.goto(f"{e1.http}/view/tiny_vp9")
-        page.wait_for_function("window.tele360 && window.tele360.state.framesShown >= 3", timeout=60000)
+        page.wait_for_function("window.tele360?.state?.framesShown >= 3", timeout=60000)
         assert page.evaluate("() => window.tele360.config.edges") == [e1.http, e2.http]
         e1.kill()
         t0 = time.monotonic()
