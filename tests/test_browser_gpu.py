@@ -623,6 +623,99 @@ def test_sort_backends_draw_the_same_frame(gpu_page, static_server):
     assert out["bad"] and "sortBackend" in out["bad"] and "radix" in out["bad"]
 
 
+def _old_test_pixels(u, v, r, conic, opacity, slack=1e-4):
+    """The pixel centres GL's splat.frag keeps (radius square, power <= 0, alpha >= 1/255), in
+    float32 with its operation order; alpha's threshold loosened by `slack` (numpy's exp is
+    not the adapter's)."""
+    f = np.float32
+    xs = np.arange(int(np.floor(u - r)) - 1, int(np.ceil(u + r)) + 2)
+    ys = np.arange(int(np.floor(v - r)) - 1, int(np.ceil(v + r)) + 2)
+    X, Y = np.meshgrid(xs, ys)
+    dx = (f(u) - (X.astype(f) + f(0.5))).astype(f)
+    dy = (f(v) - (Y.astype(f) + f(0.5))).astype(f)
+    a, b, c = (f(t) for t in conic)
+    power = (f(-0.5) * ((a * dx * dx) + (c * dy * dy)) - (b * dx) * dy).astype(f)
+    alpha = np.minimum(f(0.99), f(opacity) * np.exp(power))
+    keep = (np.abs(dx) <= f(r)) & (np.abs(dy) <= f(r)) & (power <= 0) & (alpha >= f(1 / 255) * f(1 - slack))
+    return X[keep], Y[keep]
+
+
+def test_quads_hold_exactly_the_radius_square_and_every_kept_pixel(gpu_page, static_server):
+    """render.wgsl has no radius test: preprocess.wgsl quad_edges' rectangle (pixel edges) must
+    lie inside the radius square (checked at its end pixels with the fragment shader's own
+    float32 |mean - centre|) and hold every pixel GL's shader keeps (brute force around each
+    splat, alpha threshold loosened), so both draw the same pixels. Anisotropic, rotated,
+    faint and partly off-screen splats."""
+    rng = np.random.default_rng(21)
+    n, h, w = 2, 24, 24
+    ranges = Ranges((-1.2, -0.2, -1.2), (1.2, 2.0, 1.2), -5.0, -1.5)
+    mask, msb, planes = scene_canvases(rng, n, h, w, 0.6, ranges)
+    cam = Camera.look_at((0.4, 1.1, 2.0), (0, 0.9, 0), fov_y=math.radians(55), width=96, height=72)
+    out = run_js(gpu_page, JS_PIPELINE_PLANES + """
+        const p = await r.readbackProjected(arg.cam);
+        const A = (a) => Array.from(a);
+        return {visible: A(p.visible), means: A(p.means), radii: A(p.radii), conics: A(p.conics),
+                opacities: A(p.opacities), rects: A(p.rects), rejected: r.stats.rejected};
+    """, planes_args(static_server, "quads", msb, planes, n, h, w, True, ranges=ranges, cam=cam.to_json()))
+    assert out["rejected"] == "zero"  # this CPU adapter: the shader returns zeros, no discard
+    f = np.float32
+    vis = np.array(out["visible"], bool)
+    means = np.array(out["means"], f).reshape(-1, 2)
+    radii = np.array(out["radii"], f)
+    conics = np.array(out["conics"], f).reshape(-1, 3)
+    ops = np.array(out["opacities"], f)
+    rects = np.array(out["rects"], f).reshape(-1, 4)
+    checked = ellipse_bound = 0
+    for j in np.nonzero(vis)[0]:
+        (u, v), r, (x0, y0, x1, y1) = means[j], radii[j], rects[j]
+        assert x0 == np.floor(x0) and y0 == np.floor(y0) and x1 == np.floor(x1) and y1 == np.floor(y1), rects[j]
+        assert x1 >= x0 and y1 >= y0, rects[j]
+        if r > 60:
+            continue  # brute force stays small
+        # inside the radius square: the end pixels, by the fragment shader's own expression
+        for c, lo, hi in ((u, x0, x1), (v, y0, y1)):
+            if hi > lo:
+                assert abs(f(c) - (f(lo) + f(0.5))) <= r and abs(f(c) - (f(hi - 1) + f(0.5))) <= r, (j, rects[j], r)
+        ellipse_bound += int(x1 - x0 < 2 * r - 1 or y1 - y0 < 2 * r - 1)
+        xs, ys = _old_test_pixels(u, v, r, conics[j], ops[j])
+        assert ((xs >= x0) & (xs < x1) & (ys >= y0) & (ys < y1)).all(), (j, rects[j], xs.min(), xs.max(), ys.min(), ys.max())
+        checked += 1
+    assert checked > 200 and ellipse_bound > 20, (checked, ellipse_bound)  # faint/thin splats clip the quad
+
+
+def test_rejected_pixel_modes_draw_the_same_bytes(gpu_page, static_server):
+    """'discard' (a GPU's default) and 'zero' (a CPU adapter's: the blend keeps the pixel as it
+    was) capture the same bytes, in a frame and on a stereo canvas; 'auto' is 'zero' here; a
+    bad name is refused."""
+    perf, mask, msb, planes, ranges = _performer_canvases()
+    n, h, w = mask.shape
+    cam = Camera.orbit(-60, 20, 2.6, perf.center(), math.radians(40), 80, 64)
+    out = run_js(gpu_page, JS_GET + """
+        const {createSplatPipeline} = await import('/web/gpu/pipeline.js');
+        const msb = await get(arg.msb), lsb = await get(arg.lsb);
+        const P = lsb.length / 3;
+        const res = {};
+        for (const rejected of ['discard', 'zero', undefined]) {
+          const r = await createSplatPipeline({views: arg.n, tileWidth: arg.w, tileHeight: arg.h, fold: true,
+                                               background: [0.3, 0.1, 0.2], rejected});
+          await r.setPlanes(msb, [lsb.subarray(0, P), lsb.subarray(P, 2 * P), lsb.subarray(2 * P)],
+                            {frameIndex: 0, ranges: Float32Array.from(arg.ranges)});
+          const cap = await r.capturePixels(arg.cam);
+          res[rejected ?? 'auto'] = {mode: r.stats.rejected, rgba: Array.from(cap.rgba), accum: Array.from(cap.accum ?? [])};
+          r.destroy();
+        }
+        let bad = null;
+        try { await createSplatPipeline({views: 1, tileWidth: 4, tileHeight: 4, rejected: 'skip'}); }
+        catch (e) { bad = e.message; }
+        return {...res, bad};
+    """, planes_args(static_server, "rejected", msb, planes, n, h, w, True, ranges=ranges, cam=cam.to_json()))
+    d, z, a = out["discard"], out["zero"], out["auto"]
+    assert (d["mode"], z["mode"], a["mode"]) == ("discard", "zero", "zero")
+    assert d["rgba"] == z["rgba"] == a["rgba"] and len(set(d["rgba"])) > 8
+    assert d["accum"] == z["accum"]
+    assert out["bad"] and "rejected" in out["bad"] and "skip" in out["bad"]
+
+
 # ---- the whole pipeline vs the Python moderngl renderer --------------------------------------
 def _python_render(msb, planes, n, fold, ranges, cam, bg):
     from viewer_py.render.gl_renderer import SplatRenderer

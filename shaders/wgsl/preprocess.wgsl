@@ -30,12 +30,16 @@
 // render.wgsl draws.
 //
 // Quad (not in Python: the pixels are the same): render.wgsl draws each splat as the
-// rectangle centre +- (hx, hy): the axis-aligned box of the ellipse where alpha can reach
-// 1/255 (d^T conic d <= 2 ln(255 opacity)) clipped to the |d| <= radius square, plus
-// QUAD_MARGIN px. Every pixel centre the fragment test keeps lies inside it, so only
-// fragments it would discard are saved (about 40% of them on the performer). A box along
-// the ellipse's own axes has fewer fragments still (about 44% fewer than the square) but
-// drew slower on SwiftShader (rotated quads), so it is not used.
+// rectangle splats[4j + 3] = (x0, y0, x1, y1) with edges on pixel boundaries, holding exactly
+// the pixel centres c with |c - mean| <= min(radius, e + QUAD_MARGIN) on each axis, e the
+// half-width of the ellipse where alpha can reach 1/255 (d^T conic d <= 2 ln(255 opacity)).
+// So the fragment shader needs no radius test: the rectangle is the |d| <= radius square
+// (the same float expression |mean - (i + 0.5)| decides each end pixel, quad_edges), and a
+// centre outside the ellipse box fails the alpha test anyway. Edges on pixel boundaries lie
+// 0.5 px from every centre, so no rasteriser snapping can add or drop one. Measured on
+// SwiftShader (docs/BROWSER.md "The draw"): with the radius test and its varying gone from
+// the fragment shader, the draw is 14-17% faster than with the older +-(box + 0.25 px) quad.
+// A box along the ellipse's own axes has fewer pixels but drew no faster (rotated edges).
 
 struct Params {
   view0: vec4<f32>,
@@ -72,7 +76,7 @@ const LOW_PASS: f32 = 0.3;
 const EXTENT_SIGMA: f32 = 3.0;
 const EIGEN_FLOOR: f32 = 0.1;
 const ALPHA_MIN: f32 = 1.0 / 255.0;
-const QUAD_MARGIN: f32 = 0.25;  // px: > the rasteriser's sub-pixel snapping and float error
+const QUAD_MARGIN: f32 = 0.25;  // px beyond the ellipse box: > its float error (conic inverse, exp, log)
 
 fn quat_to_matrix(q: vec4<f32>) -> mat3x3<f32> {
   // q = (w, x, y, z), normalised (zero -> identity, as projection.quats_to_matrices)
@@ -98,12 +102,27 @@ fn is_finite(v: f32) -> bool {
   return (bitcast<u32>(v) & 0x7f800000u) != 0x7f800000u;
 }
 
-// The splat's quad half-sizes (see the header): the axis-aligned box of the ellipse where
-// alpha can reach 1/255, d^T conic d <= thr = 2 ln(255 opacity) (half-widths sqrt(thr cov_xx),
-// sqrt(thr cov_yy)), clipped to the radius square, plus QUAD_MARGIN.
-fn quad_half(cxx: f32, cyy: f32, radius: f32, opacity: f32) -> vec2<f32> {
+// The first and one-past-last pixel (edges) on one axis whose centres i + 0.5 lie within h of
+// the mean c, decided at both ends with the fragment shader's own |c - (i + 0.5)| (the floor
+// and ceil of c -+ h can be one pixel off by rounding). Empty range: x1 == x0.
+fn axis_edges(c: f32, h: f32) -> vec2<f32> {
+  var lo = ceil(c - h - 0.5);
+  var hi = floor(c + h - 0.5);
+  if (abs(c - (lo - 0.5)) <= h) { lo -= 1.0; } else if (abs(c - (lo + 0.5)) > h) { lo += 1.0; }
+  if (abs(c - (hi + 1.5)) <= h) { hi += 1.0; } else if (abs(c - (hi + 0.5)) > h) { hi -= 1.0; }
+  return vec2<f32>(lo, max(hi + 1.0, lo));
+}
+
+// The splat's rectangle (x0, y0, x1, y1) in pixel edges (see the header): the pixel centres
+// within the radius square and within the axis-aligned box of the ellipse where alpha can reach
+// 1/255, d^T conic d <= thr = 2 ln(255 opacity) (half-widths sqrt(thr cov_xx), sqrt(thr cov_yy)),
+// that box widened by QUAD_MARGIN for float error in the conic and the alpha.
+fn quad_edges(u: f32, v: f32, cxx: f32, cyy: f32, radius: f32, opacity: f32) -> vec4<f32> {
   let thr = max(2.0 * log(255.0 * opacity), 0.0);
-  return min(vec2<f32>(radius), sqrt(thr * vec2<f32>(cxx, cyy))) + QUAD_MARGIN;
+  let h = min(vec2<f32>(radius), sqrt(thr * vec2<f32>(cxx, cyy)) + QUAD_MARGIN);
+  let x = axis_edges(u, h.x);
+  let y = axis_edges(v, h.y);
+  return vec4<f32>(x.x, y.x, x.y, y.y);
 }
 
 @compute @workgroup_size(WG)
@@ -164,7 +183,7 @@ fn preprocess(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wi
           splats[o] = vec4<f32>(u, v, radius, z);
           splats[o + 1u] = vec4<f32>(conic, opacity);
           splats[o + 2u] = vec4<f32>(g3.xyz, 0.0);
-          splats[o + 3u] = vec4<f32>(quad_half(cxx, cyy, radius, opacity), 0.0, 0.0);
+          splats[o + 3u] = quad_edges(u, v, cxx, cyy, radius, opacity);
           // global atomics per splat: a workgroup pre-reduction needs barriers, which cost
           // SwiftShader far more than the contention (one barrier: about 300 ms against 15 ms
           // for 100K splats, measured)

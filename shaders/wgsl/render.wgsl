@@ -1,18 +1,26 @@
 // Splat rendering: one quad per visible Gaussian, far to near, premultiplied.
 //
 // MIRRORS shaders/glsl/splat.vert + splat.frag (the Python viewer's moderngl renderer,
-// viewer_py/render/gl_renderer.py) and viewer_py/render/projection.py: the same per-pixel
-// test and alpha (the quad is tighter than GL's +-(radius + 0.5) px square: preprocess.wgsl
-// quad_axes, a rectangle holding every pixel centre the test below keeps):
+// viewer_py/render/gl_renderer.py) and viewer_py/render/projection.py: the same pixels and
+// alpha. GL's per-pixel test is
 //   d = mean - pixel_centre; |d.x| or |d.y| > radius -> discard;
 //   power = -0.5 (a dx^2 + c dy^2) - b dx dy; power > 0 -> discard;
 //   alpha = min(0.99, opacity exp(power)); alpha < 1/255 -> discard;
 //   out = (rgb alpha, alpha), blended ONE, ONE_MINUS_SRC_ALPHA into a float target cleared
 //   to (0, 0, 0, 0); composite once at the end: C + (1 - A) background.
+// Here the radius test is the quad itself: preprocess.wgsl quad_edges gives a rectangle with
+// edges on pixel boundaries holding exactly the centres within the radius square (and the
+// ellipse's box), so GL's square quad of +-(radius + 0.5) px and its radius test select the
+// same pixels. power is computed from (-a/2, -b, -c/2), which gives the same float bits as
+// GL's expression (scaling by a power of two commutes with rounding).
+// A rejected pixel: `discard` on a GPU (no blend work for it); on a CPU adapter the shader
+// returns (0, 0, 0, 0) instead (DISCARD_REJECTED = false), which the blend leaves exactly as
+// it was (dst * 1 + 0): SwiftShader runs a quad's shader with lane masks either way, and the
+// discard's mask handling cost it more than the blend (docs/BROWSER.md "The draw").
 // Pixel coordinates: x right, y down, pixel (i, j) centre at (i + 0.5, j + 0.5). WebGPU's
 // framebuffer is y-down with clip y up, so clip y = 1 - 2 v / H and @builtin(position).xy
 // is that image coordinate (GL: no flip, clip y = 2 v / H - 1; the same pixels).
-// Splat i (vertices 6i..6i+5) draws Gaussian order[i] (the sorted values of sort.wgsl, far to near).
+// Splat i (vertices 4i..4i+3) draws Gaussian order[i] (the sorted values of sort.wgsl, far to near).
 
 struct Uniforms {
   size: vec2<f32>,      // W, H
@@ -26,12 +34,13 @@ struct Uniforms {
 
 //!constants
 
+override DISCARD_REJECTED: bool = true;  // render.js: false on a CPU adapter (header)
+
 struct VOut {
   @builtin(position) pos: vec4<f32>,
   @location(0) @interpolate(flat) mean: vec2<f32>,
-  @location(1) @interpolate(flat) radius: f32,
-  @location(2) @interpolate(flat) conic: vec4<f32>,   // a, b, c, opacity
-  @location(3) @interpolate(flat) color: vec3<f32>,
+  @location(1) @interpolate(flat) conic: vec4<f32>,   // -a/2, -b, -c/2, opacity
+  @location(2) @interpolate(flat) color: vec3<f32>,
 }
 
 // Not instanced, indexed: four vertices per splat (splat = vertex_index / 4, corner
@@ -45,16 +54,14 @@ fn vs_splat(@builtin(vertex_index) vi: u32) -> VOut {
   let s0 = splats[SPLAT_VEC4 * g];
   let s1 = splats[SPLAT_VEC4 * g + 1u];
   let s2 = splats[SPLAT_VEC4 * g + 2u];
-  let half = splats[SPLAT_VEC4 * g + 3u].xy;
-  // corners (-1,-1), (1,-1), (-1,1), (1,1)
+  let rect = splats[SPLAT_VEC4 * g + 3u];  // x0, y0, x1, y1: pixel edges (preprocess quad_edges)
+  // corners (x0, y0), (x1, y0), (x0, y1), (x1, y1)
   let k = vi % 4u;
-  let corner = vec2<f32>(select(-1.0, 1.0, (k & 1u) != 0u), select(-1.0, 1.0, k >= 2u));
-  let p = s0.xy + corner * half;
+  let p = vec2<f32>(select(rect.x, rect.z, (k & 1u) != 0u), select(rect.y, rect.w, k >= 2u));
   var o: VOut;
   o.pos = vec4<f32>(p.x / U.size.x * 2.0 - 1.0, 1.0 - p.y / U.size.y * 2.0, 0.0, 1.0);
   o.mean = s0.xy;
-  o.radius = s0.z;
-  o.conic = s1;
+  o.conic = vec4<f32>(-0.5 * s1.x, -s1.y, -0.5 * s1.z, s1.w);
   o.color = s2.xyz;
   return o;
 }
@@ -76,12 +83,12 @@ fn expand_args() {
 @fragment
 fn fs_splat(in: VOut) -> @location(0) vec4<f32> {
   let d = in.mean - in.pos.xy;
-  if (abs(d.x) > in.radius || abs(d.y) > in.radius) { discard; }
-  let power = -0.5 * (in.conic.x * d.x * d.x + in.conic.z * d.y * d.y) - in.conic.y * d.x * d.y;
-  if (power > 0.0) { discard; }
+  // = -0.5 (a dx^2 + c dy^2) - b dx dy, bit for bit (header)
+  let power = (in.conic.x * d.x * d.x + in.conic.z * d.y * d.y) + in.conic.y * d.x * d.y;
   let alpha = min(0.99, in.conic.w * exp(power));
-  if (alpha < 1.0 / 255.0) { discard; }
-  return vec4<f32>(in.color * alpha, alpha);
+  let keep = (power <= 0.0) & (alpha >= 1.0 / 255.0);
+  if (DISCARD_REJECTED && !keep) { discard; }
+  return select(vec4<f32>(0.0), vec4<f32>(in.color * alpha, alpha), keep);
 }
 
 // ---- composite over the background (for the on-screen canvas; capture() composites the

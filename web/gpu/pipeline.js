@@ -38,7 +38,9 @@ export class SplatPipeline {
   /** options: {device?, canvas?, views, tileWidth, tileHeight, fold = true,
    *  background = [0,0,0] (rgb in [0,1]), shaderBase?, maxGaussians?, memoryBudget? (bytes),
    *  initialCapacity?, onMessage?(text), present = 'auto' | 'webgpu' | '2d',
-   *  sortBackend = 'auto' | 'gpu' | 'cpu' (sort_backend.js; 'auto': 'cpu' on CPU adapters) } */
+   *  sortBackend = 'auto' | 'gpu' | 'cpu' (sort_backend.js; 'auto': 'cpu' on CPU adapters),
+   *  rejected = 'auto' | 'discard' | 'zero' (how the splat shader drops a pixel, render.js;
+   *  the same pixels either way; 'auto': 'zero' on CPU adapters) } */
   constructor(options) {
     const { views, tileWidth, tileHeight } = options;
     if (!(views >= 1 && views <= 64 && tileWidth >= 1 && tileHeight >= 1)) {
@@ -82,7 +84,7 @@ export class SplatPipeline {
     const base = o.shaderBase;
     const [reasm, pre, sortModules, drawer] = await Promise.all([
       Reassembler.create(device, { views: this.views, tileWidth: this.tileWidth, tileHeight: this.tileHeight, fold: this.fold, capacity: cap, shaderBase: base }),
-      Preprocessor.create(device, base), RadixSort.loadModules(device, base), SplatDrawer.create(device, base, o.accumFormat)]);
+      Preprocessor.create(device, base), RadixSort.loadModules(device, base), SplatDrawer.create(device, base, o.accumFormat, o.rejected)]);
     this.reasm = reasm;
     this.pre = pre;
     this.sortModules = sortModules;
@@ -111,7 +113,7 @@ export class SplatPipeline {
       this.presentBusy = false;
       this.stats.present = this.presentMode;
     }
-    Object.assign(this.stats, { maxGaussians: this.maxGaussians, plan: this.plan, accumFormat: drawer.accumFormat });
+    Object.assign(this.stats, { maxGaussians: this.maxGaussians, plan: this.plan, accumFormat: drawer.accumFormat, rejected: drawer.rejected });
     if (this.plan.message) console.info(`tele360 GPU: ${this.plan.message}`);
   }
 
@@ -505,8 +507,9 @@ export class SplatPipeline {
 
   /** Run the preprocess for `camera` and read its outputs per Gaussian (projection.project's):
    *  {count, visible: Uint8Array, means: Float32Array(2n), radii, depths, conics (3n), drawn,
-   *  order: Uint32Array (after the sort: the drawn Gaussians far to near)}. Invisible rows
-   *  hold unspecified values. */
+   *  order: Uint32Array (after the sort: the drawn Gaussians far to near), rects (4n: the
+   *  quads' pixel edges x0, y0, x1, y1, preprocess.wgsl quad_edges)}. Invisible rows hold
+   *  unspecified values. */
   readbackProjected(camera, width, height) {
     return this._enqueue(async () => {
       const cam = this._camera(camera, width, height);
@@ -527,6 +530,7 @@ export class SplatPipeline {
       const out = {
         count: n, drawn, order, visible: new Uint8Array(n), means: new Float32Array(2 * n), radii: new Float32Array(n),
         depths: new Float32Array(n), conics: new Float32Array(3 * n), opacities: new Float32Array(n),
+        rects: new Float32Array(4 * n),
       };
       for (let j = 0; j < n; j++) {
         out.visible[j] = k[n - 1 - j] !== 0 ? 1 : 0; // preprocess.wgsl: key 0 = not drawn
@@ -535,6 +539,7 @@ export class SplatPipeline {
         out.radii[j] = s[o + 2]; out.depths[j] = s[o + 3];
         out.conics.set(s.subarray(o + 4, o + 7), 3 * j);
         out.opacities[j] = s[o + 7];
+        out.rects.set(s.subarray(o + 12, o + 16), 4 * j);
       }
       return out;
     });

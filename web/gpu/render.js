@@ -4,20 +4,27 @@
 // RGBA32F; else rgba16float), then a composite over the background into a canvas.
 // Mirrors viewer_py/render/gl_renderer.py + shaders/glsl/splat.*.
 import { GpuTimer } from './timing.js';
+import { isCpuAdapter } from './constants.js';
 import { createShaderModule, Uniforms } from './util.js';
 
 export class SplatDrawer {
   /** accumFormat: override the accumulation format (benchmarks only: 'rgba16float'; the
-   *  default, rgba32float where blendable, is what matches the Python renderer). */
-  static async create(device, shaderBase, accumFormat = null) {
+   *  default, rgba32float where blendable, is what matches the Python renderer).
+   *  rejected: how the fragment shader drops a pixel, 'discard' | 'zero' | 'auto' (default:
+   *  'zero' on a CPU adapter, else 'discard'; render.wgsl DISCARD_REJECTED; the same pixels). */
+  static async create(device, shaderBase, accumFormat = null, rejected = 'auto') {
     const module = await createShaderModule(device, 'render.wgsl', shaderBase);
-    return new SplatDrawer(device, module, accumFormat);
+    return new SplatDrawer(device, module, accumFormat, rejected);
   }
 
-  constructor(device, module, accumFormat = null) {
+  constructor(device, module, accumFormat = null, rejected = 'auto') {
     this.device = device;
     this.module = module;
     this.accumFormat = accumFormat || (device.features.has('float32-blendable') ? 'rgba32float' : 'rgba16float');
+    if (!['auto', 'discard', 'zero'].includes(rejected ?? 'auto')) {
+      throw new Error(`rejected: 'auto', 'discard' or 'zero', not ${rejected}`);
+    }
+    this.rejected = (rejected ?? 'auto') === 'auto' ? (isCpuAdapter(device.adapterInfo) ? 'zero' : 'discard') : rejected;
     const V = GPUShaderStage.VERTEX, F = GPUShaderStage.FRAGMENT;
     this.splatLayout = device.createBindGroupLayout({
       label: 'splat draw',
@@ -42,7 +49,9 @@ export class SplatDrawer {
       label: 'splats',
       layout: device.createPipelineLayout({ bindGroupLayouts: [this.splatLayout] }),
       vertex: { module, entryPoint: 'vs_splat' },
-      fragment: { module, entryPoint: 'fs_splat', targets: [{ format: this.accumFormat, blend }] },
+      // a rejected pixel: discarded, or a zero that the blend leaves as it was (render.wgsl header)
+      fragment: { module, entryPoint: 'fs_splat', targets: [{ format: this.accumFormat, blend }],
+        constants: { DISCARD_REJECTED: this.rejected === 'discard' ? 1 : 0 } },
       primitive: { topology: 'triangle-list', cullMode: 'none' },
     });
     // [6 x visible, 1, 0, 0] from the preprocess pass's instance count (render.wgsl expand_args)
