@@ -654,8 +654,10 @@ def test_quads_hold_exactly_the_radius_square_and_every_kept_pixel(gpu_page, sta
     out = run_js(gpu_page, JS_PIPELINE_PLANES + """
         const p = await r.readbackProjected(arg.cam);
         const A = (a) => Array.from(a);
+        const away = await r.readbackProjected({...arg.cam, rotation: [1, 0, 0, 0], center: [0, 1, 50]});  // looks along +z, the scene behind
         return {visible: A(p.visible), means: A(p.means), radii: A(p.radii), conics: A(p.conics),
-                opacities: A(p.opacities), rects: A(p.rects), rejected: r.stats.rejected};
+                opacities: A(p.opacities), rects: A(p.rects), bounds: p.bounds, rejected: r.stats.rejected,
+                away: {drawn: away.drawn, bounds: away.bounds}};
     """, planes_args(static_server, "quads", msb, planes, n, h, w, True, ranges=ranges, cam=cam.to_json()))
     assert out["rejected"] == "zero"  # this CPU adapter: the shader returns zeros, no discard
     f = np.float32
@@ -681,6 +683,12 @@ def test_quads_hold_exactly_the_radius_square_and_every_kept_pixel(gpu_page, sta
         assert ((xs >= x0) & (xs < x1) & (ys >= y0) & (ys < y1)).all(), (j, rects[j], xs.min(), xs.max(), ys.min(), ys.max())
         checked += 1
     assert checked > 200 and ellipse_bound > 20, (checked, ellipse_bound)  # faint/thin splats clip the quad
+    # bounds_pass: the drawn rectangles' bounds, clamped to the image (the composite's area)
+    r = np.clip(rects[vis], 0, [cam.width, cam.height, cam.width, cam.height]).astype(np.int64)
+    expect = [r[:, 0].min(), r[:, 1].min(), r[:, 2].max(), r[:, 3].max()]
+    assert out["bounds"] == expect, (out["bounds"], expect)
+    assert 0 < expect[2] - expect[0] <= cam.width and expect[0] == 0  # partly off-screen on the left
+    assert out["away"] == {"drawn": 0, "bounds": [0, 0, 0, 0]}, out["away"]
 
 
 def test_rejected_pixel_modes_draw_the_same_bytes(gpu_page, static_server):

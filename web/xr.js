@@ -144,6 +144,7 @@ export class XRPresenter {
       p.encodeView(enc, p._camera(cam), t); // one preprocess + sort + draw per eye (own camera)
       p.drawer.encodeComposite(enc, t, out, this.format, p.background, {
         x: vp.x, y: vp.y, load: i > 0, outWidth: sub.colorTexture.width, outHeight: sub.colorTexture.height,
+        bounds: p.pre.bounds, // this eye's drawn quads (its preprocess, just recorded)
       });
       q.submit([enc.finish()]); // one submission per view: the preprocess camera is a writeBuffer
     });

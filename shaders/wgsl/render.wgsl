@@ -92,13 +92,22 @@ fn fs_splat(in: VOut) -> @location(0) vec4<f32> {
 }
 
 // ---- composite over the background (for the on-screen canvas; capture() composites the
-// read-back float pixels on the CPU exactly as gl_renderer.py does). Uses U.background. ---
+// read-back float pixels on the CPU exactly as gl_renderer.py does). Uses U.background. The
+// output is cleared to the background (render.js), and only the drawn splats' bounds are
+// composited (preprocess.wgsl bounds_pass): outside them the accumulation is zero and the
+// composite would give the background exactly. On SwiftShader the full-screen composite cost
+// 38 ms at 2048^2; the performer covers about 18% of such a frame. ---
 @group(0) @binding(3) var accum: texture_2d<f32>;
+// [x0, y0, x1, y1] pixels of the target; render.js binds (0, 0, max, max) when it has none
+@group(0) @binding(7) var<storage, read> bounds: array<u32, 4>;
 
 @vertex
-fn vs_full(@builtin(vertex_index) vi: u32) -> @builtin(position) vec4<f32> {
-  let uv = vec2<f32>(f32((vi << 1u) & 2u), f32(vi & 2u));
-  return vec4<f32>(uv * 2.0 - 1.0, 0.0, 1.0);
+fn vs_composite(@builtin(vertex_index) vi: u32) -> @builtin(position) vec4<f32> {
+  // two triangles over the bounds, corners (x0, y0), (x1, y0), (x0, y1) / (x0, y1), (x1, y0), (x1, y1)
+  let k = (0xda4u >> (2u * vi)) & 3u;  // corner of vertex vi: 0, 1, 2, 2, 1, 3
+  let b = min(vec4<f32>(f32(bounds[0]), f32(bounds[1]), f32(bounds[2]), f32(bounds[3])), vec4<f32>(U.size, U.size));
+  let p = vec2<f32>(select(b.x, b.z, (k & 1u) != 0u), select(b.y, b.w, k >= 2u));
+  return vec4<f32>(p.x / U.size.x * 2.0 - 1.0, 1.0 - p.y / U.size.y * 2.0, 0.0, 1.0);
 }
 
 @fragment

@@ -259,7 +259,7 @@ export class SplatPipeline {
       draw: (enc) => this.drawer.encodeSplats(enc, t, {
         order: this.sorter.values, splats: this.pre.splats, drawArgs: n ? this.drawArgs : null, generation: this.generation,
       }, this.background, ts('draw')),
-      composite: out ? (enc) => this.drawer.encodeComposite(enc, t, out.view, out.format, this.background, out) : () => {},
+      composite: out ? (enc) => this.drawer.encodeComposite(enc, t, out.view, out.format, this.background, { ...out, bounds: this.pre.bounds }) : () => {},
       sorted: () => this.sorter.finish(),
     };
   }
@@ -508,8 +508,9 @@ export class SplatPipeline {
   /** Run the preprocess for `camera` and read its outputs per Gaussian (projection.project's):
    *  {count, visible: Uint8Array, means: Float32Array(2n), radii, depths, conics (3n), drawn,
    *  order: Uint32Array (after the sort: the drawn Gaussians far to near), rects (4n: the
-   *  quads' pixel edges x0, y0, x1, y1, preprocess.wgsl quad_edges)}. Invisible rows hold
-   *  unspecified values. */
+   *  quads' pixel edges x0, y0, x1, y1, preprocess.wgsl quad_edges), bounds ([x0, y0, x1, y1]:
+   *  the drawn quads' bounds within the image, bounds_pass; zeros when none)}. Invisible rows
+   *  hold unspecified values. */
   readbackProjected(camera, width, height) {
     return this._enqueue(async () => {
       const cam = this._camera(camera, width, height);
@@ -518,9 +519,9 @@ export class SplatPipeline {
       const enc = this.device.createCommandEncoder({ label: 'preprocess readback' });
       stages.preprocess(enc);
       this.device.queue.submit([enc.finish()]);
-      const [sp, keys, args] = await Promise.all([
+      const [sp, keys, args, bounds] = await Promise.all([
         readBuffer(this.device, this.pre.splats, n * SPLAT_VEC4 * 16), readBuffer(this.device, this.sorter.keys, n * 4),
-        readBuffer(this.device, this.drawArgs, 16)]);
+        readBuffer(this.device, this.drawArgs, 16), readBuffer(this.device, this.pre.bounds, 16)]);
       await this._runStages(stages, ['sort'], { label: 'sort readback', last: (e) => this.timer.resolve(e) });
       this.timer.collect(this.stats);
       const drawn = new Uint32Array(args)[1];
@@ -530,7 +531,7 @@ export class SplatPipeline {
       const out = {
         count: n, drawn, order, visible: new Uint8Array(n), means: new Float32Array(2 * n), radii: new Float32Array(n),
         depths: new Float32Array(n), conics: new Float32Array(3 * n), opacities: new Float32Array(n),
-        rects: new Float32Array(4 * n),
+        rects: new Float32Array(4 * n), bounds: Array.from(new Uint32Array(bounds)),
       };
       for (let j = 0; j < n; j++) {
         out.visible[j] = k[n - 1 - j] !== 0 ? 1 : 0; // preprocess.wgsl: key 0 = not drawn

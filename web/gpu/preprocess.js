@@ -1,6 +1,7 @@
 // Preprocess pass (shaders/wgsl/preprocess.wgsl): float Gaussians + camera -> splats
-// (mean, radius, depth, conic, opacity, colour, quad axes), depth keys/values for the sort,
-// the drawn count (draw args) and the drawn depth range (the sort's draw keys).
+// (mean, radius, depth, conic, opacity, colour, quad rectangle), depth keys/values for the
+// sort, the drawn count (draw args), the drawn depth range (the sort's draw keys) and the
+// drawn quads' pixel bounds (the composite's rectangle: bounds_pass).
 // Mirrors viewer_py/render/projection.py.
 import { focal, principalOffset, worldToCam } from '../camera.js';
 import { SPLAT_VEC4, WG } from './constants.js';
@@ -18,16 +19,17 @@ export class Preprocessor {
 
   constructor(device, module) {
     this.device = device;
-    this.layout = layout(device, 'urrwwwww', GPUShaderStage.COMPUTE, 'preprocess');
-    this.pipe = device.createComputePipeline({
-      layout: device.createPipelineLayout({ bindGroupLayouts: [this.layout] }),
-      compute: { module, entryPoint: 'preprocess' },
-    });
+    this.layout = layout(device, 'urrwwwwww', GPUShaderStage.COMPUTE, 'preprocess');
+    const pipeLayout = device.createPipelineLayout({ bindGroupLayouts: [this.layout] });
+    this.pipe = device.createComputePipeline({ layout: pipeLayout, compute: { module, entryPoint: 'preprocess' } });
+    this.boundsPipe = device.createComputePipeline({ layout: pipeLayout, compute: { module, entryPoint: 'bounds_pass' } });
     this.params = new Uniforms(device, 'preprocess params', [
       ['view0', 'vec4f'], ['view1', 'vec4f'], ['view2', 'vec4f'], ['focal', 'vec2f'], ['lim', 'vec2f'], ['size', 'vec2f'],
       ['n', 'u32'], ['near', 'f32'], ['offset', 'vec2f']]); // offset: off-axis quilt views
     // [max depth key, ~min depth key] of the drawn splats (sort.wgsl's draw keys); zeroed per frame
     this.depthRange = createBuffer(device, 16, STORAGE(), 'depth range');
+    // [x0, y0, x1, y1] pixels: the drawn quads' bounds in the image (zeros: none); zeroed per frame
+    this.bounds = createBuffer(device, 16, STORAGE(), 'drawn bounds');
     this.capacity = 0;
     this.splats = null;
     this.bg = null;
@@ -43,7 +45,7 @@ export class Preprocessor {
 
   /** Buffers: gauss (reassemble), total (GPU count), keys/values (sorter input), draw args. */
   bind({ gauss, total, keys, values, drawArgs }) {
-    this.bg = bindGroup(this.device, this.layout, [this.params.buffer, gauss, total, this.splats, keys, values, drawArgs, this.depthRange]);
+    this.bg = bindGroup(this.device, this.layout, [this.params.buffer, gauss, total, this.splats, keys, values, drawArgs, this.depthRange, this.bounds]);
   }
 
   writeCamera(cam, n) {
@@ -62,17 +64,21 @@ export class Preprocessor {
   encode(encoder, cam, n, timestampWrites) {
     this.writeCamera(cam, n);
     encoder.clearBuffer(this.depthRange);
+    encoder.clearBuffer(this.bounds);
     if (n === 0) return;
     const pass = encoder.beginComputePass({ label: 'preprocess', timestampWrites });
     pass.setPipeline(this.pipe);
     pass.setBindGroup(0, this.bg);
     dispatch(pass, this.device, Math.ceil(n / WG));
+    pass.setPipeline(this.boundsPipe); // one workgroup, after every splat is written
+    pass.dispatchWorkgroups(1);
     pass.end();
   }
 
   destroy() {
     this.splats?.destroy();
     this.depthRange.destroy();
+    this.bounds.destroy();
     this.params.destroy();
   }
 }

@@ -37,10 +37,14 @@ export class SplatDrawer {
     this.compLayout = device.createBindGroupLayout({
       label: 'composite',
       entries: [
-        { binding: 0, visibility: F, buffer: { type: 'uniform' } },
+        { binding: 0, visibility: V | F, buffer: { type: 'uniform' } },
         { binding: 3, visibility: F, texture: { sampleType: 'unfilterable-float' } },
+        { binding: 7, visibility: V, buffer: { type: 'read-only-storage' } },
       ],
     });
+    // the composite's rectangle when a caller has no drawn bounds: the whole target
+    this.wholeTarget = device.createBuffer({ label: 'composite bounds: whole target', size: 16, usage: GPUBufferUsage.STORAGE | GPUBufferUsage.COPY_DST });
+    device.queue.writeBuffer(this.wholeTarget, 0, new Uint32Array([0, 0, 0xffffffff, 0xffffffff]));
     const blend = {
       color: { srcFactor: 'one', dstFactor: 'one-minus-src-alpha', operation: 'add' },
       alpha: { srcFactor: 'one', dstFactor: 'one-minus-src-alpha', operation: 'add' },
@@ -164,9 +168,12 @@ export class SplatDrawer {
   }
 
   /** Record the composite of target `t` over the background into `outView` (format).
-   *  opts {x, y, load, outWidth, outHeight}: draw into the viewport at (x, y) of an output
-   *  of outWidth x outHeight (stereo: two half-width views), keeping what is there
-   *  (load: true) instead of clearing it. */
+   *  opts {x, y, load, outWidth, outHeight, bounds}: draw into the viewport at (x, y) of an
+   *  output of outWidth x outHeight (stereo: two half-width views), keeping what is there
+   *  (load: true) instead of clearing it to the background; bounds: a buffer of [x0, y0, x1,
+   *  y1] target pixels outside which `t` is zero (Preprocessor.bounds: the drawn quads'):
+   *  only that rectangle is composited, the rest stays the cleared background (default: the
+   *  whole target). */
   encodeComposite(encoder, t, outView, format, background, opts = {}) {
     const x = opts.x ?? 0, y = opts.y ?? 0;
     let pipe = this.compPipes.get(format);
@@ -174,20 +181,22 @@ export class SplatDrawer {
       pipe = this.device.createRenderPipeline({
         label: `composite ${format}`,
         layout: this.device.createPipelineLayout({ bindGroupLayouts: [this.compLayout] }),
-        vertex: { module: this.module, entryPoint: 'vs_full' },
+        vertex: { module: this.module, entryPoint: 'vs_composite' },
         fragment: { module: this.module, entryPoint: 'fs_composite', targets: [{ format }] },
         primitive: { topology: 'triangle-list' },
       });
       this.compPipes.set(format, pipe);
     }
     const u = this._uniform(t.width, t.height, background, x, y);
-    const bg = this.device.createBindGroup({
+    const group = this.device.createBindGroup({
       layout: this.compLayout,
-      entries: [{ binding: 0, resource: { buffer: u } }, { binding: 3, resource: t.view }],
+      entries: [{ binding: 0, resource: { buffer: u } }, { binding: 3, resource: t.view },
+        { binding: 7, resource: { buffer: opts.bounds ?? this.wholeTarget } }],
     });
+    const bg = background ?? [0, 0, 0];
     const pass = encoder.beginRenderPass({
       label: 'composite',
-      colorAttachments: [{ view: outView, clearValue: [0, 0, 0, 1], loadOp: opts.load ? 'load' : 'clear', storeOp: 'store' }],
+      colorAttachments: [{ view: outView, clearValue: [bg[0], bg[1], bg[2], 1], loadOp: opts.load ? 'load' : 'clear', storeOp: 'store' }],
     });
     if (x || y || opts.outWidth) {
       const ow = opts.outWidth ?? t.width + x, oh = opts.outHeight ?? t.height + y;
@@ -195,14 +204,15 @@ export class SplatDrawer {
       pass.setScissorRect(x, y, Math.min(t.width, ow - x), Math.min(t.height, oh - y));
     }
     pass.setPipeline(pipe);
-    pass.setBindGroup(0, bg);
-    pass.draw(3);
+    pass.setBindGroup(0, group);
+    pass.draw(6);
     pass.end();
   }
 
   destroy() {
     this.flatArgs?.destroy();
     this.indices?.destroy();
+    this.wholeTarget.destroy();
     for (const t of this.targets.values()) t.texture.destroy();
     for (const u of this.uniforms.values()) u.destroy();
   }
