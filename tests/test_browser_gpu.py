@@ -724,6 +724,46 @@ def test_rejected_pixel_modes_draw_the_same_bytes(gpu_page, static_server):
     assert out["bad"] and "rejected" in out["bad"] and "skip" in out["bad"]
 
 
+def test_accumulation_clears_what_the_last_frame_drew(gpu_page, static_server):
+    """The splat draw clears only its target's dirty rectangle and the new bounds (render.js
+    encodeSplats): captures in a row on one pipeline, near (large bounds), far (small), nothing
+    in view, then near again, equal those of a fresh pipeline per camera, float for float."""
+    perf, mask, msb, planes, ranges = _performer_canvases()
+    n, h, w = mask.shape
+    near = Camera.orbit(20, 10, 1.6, perf.center(), math.radians(40), 72, 56)
+    far = Camera.orbit(-70, 5, 5.0, perf.center(), math.radians(40), 72, 56)
+    away = Camera.look_at((0, 1, 40), (0, 1, 80), fov_y=math.radians(40), width=72, height=56)
+    cams = [near.to_json(), far.to_json(), away.to_json(), near.to_json()]
+    out = run_js(gpu_page, JS_GET + """
+        const {createSplatPipeline} = await import('/web/gpu/pipeline.js');
+        const msb = await get(arg.msb), lsb = await get(arg.lsb);
+        const P = lsb.length / 3;
+        const make = async () => {
+          const r = await createSplatPipeline({views: arg.n, tileWidth: arg.w, tileHeight: arg.h, fold: true,
+                                               background: [0.9, 0.8, 0.7]});
+          await r.setPlanes(msb, [lsb.subarray(0, P), lsb.subarray(P, 2 * P), lsb.subarray(2 * P)],
+                            {frameIndex: 0, ranges: Float32Array.from(arg.ranges)});
+          return r;
+        };
+        const shot = async (r, cam) => {
+          const c = await r.capturePixels(cam);
+          return {rgba: Array.from(c.rgba), accum: Array.from(c.accum), drawn: c.drawn};
+        };
+        const one = await make();
+        const seq = [];
+        for (const cam of arg.cams) seq.push(await shot(one, cam));
+        one.destroy();
+        const fresh = [];
+        for (const cam of arg.cams) { const r = await make(); fresh.push(await shot(r, cam)); r.destroy(); }
+        return {seq, fresh};
+    """, planes_args(static_server, "dirty", msb, planes, n, h, w, True, ranges=ranges, cams=cams))
+    seq, fresh = out["seq"], out["fresh"]
+    assert [s["drawn"] > 0 for s in seq] == [True, True, False, True]
+    for i, (a, b) in enumerate(zip(seq, fresh)):
+        assert a["accum"] == b["accum"] and a["rgba"] == b["rgba"], f"capture {i} differs from a fresh pipeline's"
+    assert seq[0]["rgba"] != seq[1]["rgba"]
+
+
 # ---- the whole pipeline vs the Python moderngl renderer --------------------------------------
 def _python_render(msb, planes, n, fold, ranges, cam, bg):
     from viewer_py.render.gl_renderer import SplatRenderer

@@ -100,18 +100,46 @@ fn fs_splat(in: VOut) -> @location(0) vec4<f32> {
 @group(0) @binding(3) var accum: texture_2d<f32>;
 // [x0, y0, x1, y1] pixels of the target; render.js binds (0, 0, max, max) when it has none
 @group(0) @binding(7) var<storage, read> bounds: array<u32, 4>;
+// vs_clear: the target's dirty rectangle, what the last draw into it covered (render.js)
+@group(0) @binding(8) var<storage, read> dirty: array<u32, 4>;
+
+fn pixel_rect(b: array<u32, 4>) -> vec4<f32> {
+  return min(vec4<f32>(f32(b[0]), f32(b[1]), f32(b[2]), f32(b[3])), vec4<f32>(U.size, U.size));
+}
+
+// Vertex vi of two triangles over rectangle r (x0, y0, x1, y1 pixels; empty: degenerate),
+// corners (x0, y0), (x1, y0), (x0, y1) / (x0, y1), (x1, y0), (x1, y1)
+fn rect_vertex(r: vec4<f32>, vi: u32) -> vec4<f32> {
+  let k = (0xda4u >> (2u * vi)) & 3u;  // corner of vertex vi: 0, 1, 2, 2, 1, 3
+  let p = vec2<f32>(select(r.x, r.z, (k & 1u) != 0u), select(r.y, r.w, k >= 2u));
+  return vec4<f32>(p.x / U.size.x * 2.0 - 1.0, 1.0 - p.y / U.size.y * 2.0, 0.0, 1.0);
+}
 
 @vertex
 fn vs_composite(@builtin(vertex_index) vi: u32) -> @builtin(position) vec4<f32> {
-  // two triangles over the bounds, corners (x0, y0), (x1, y0), (x0, y1) / (x0, y1), (x1, y0), (x1, y1)
-  let k = (0xda4u >> (2u * vi)) & 3u;  // corner of vertex vi: 0, 1, 2, 2, 1, 3
-  let b = min(vec4<f32>(f32(bounds[0]), f32(bounds[1]), f32(bounds[2]), f32(bounds[3])), vec4<f32>(U.size, U.size));
-  let p = vec2<f32>(select(b.x, b.z, (k & 1u) != 0u), select(b.y, b.w, k >= 2u));
-  return vec4<f32>(p.x / U.size.x * 2.0 - 1.0, 1.0 - p.y / U.size.y * 2.0, 0.0, 1.0);
+  return rect_vertex(pixel_rect(bounds), vi);
 }
 
 @fragment
 fn fs_composite(@builtin(position) pos: vec4<f32>) -> @location(0) vec4<f32> {
   let c = textureLoad(accum, vec2<i32>(pos.xy - U.origin), 0);
   return vec4<f32>(c.rgb + (1.0 - c.a) * U.background.rgb, 1.0);
+}
+
+// ---- clear of the accumulation target before a splat draw: only where the last draw into it
+// wrote (dirty) or this one will (bounds); everywhere else it is still zero. SwiftShader's
+// full clear of an rgba32float target cost 11 ms at 2048^2. Written with blending off. ---
+@vertex
+fn vs_clear(@builtin(vertex_index) vi: u32) -> @builtin(position) vec4<f32> {
+  let a = pixel_rect(bounds);
+  let d = pixel_rect(dirty);
+  var r = vec4<f32>(min(a.xy, d.xy), max(a.zw, d.zw));
+  if (a.x >= a.z || a.y >= a.w) { r = d; }
+  if (d.x >= d.z || d.y >= d.w) { r = a; }
+  return rect_vertex(r, vi);
+}
+
+@fragment
+fn fs_clear() -> @location(0) vec4<f32> {
+  return vec4<f32>(0.0);
 }

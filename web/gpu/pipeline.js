@@ -258,6 +258,7 @@ export class SplatPipeline {
       sort: (enc) => this.sorter.encode(enc, n, this.sorter.async ? undefined : ts('sort')),
       draw: (enc) => this.drawer.encodeSplats(enc, t, {
         order: this.sorter.values, splats: this.pre.splats, drawArgs: n ? this.drawArgs : null, generation: this.generation,
+        bounds: this.pre.bounds,
       }, this.background, ts('draw')),
       composite: out ? (enc) => this.drawer.encodeComposite(enc, t, out.view, out.format, this.background, { ...out, bounds: this.pre.bounds }) : () => {},
       sorted: () => this.sorter.finish(),

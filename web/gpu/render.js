@@ -42,8 +42,26 @@ export class SplatDrawer {
         { binding: 7, visibility: V, buffer: { type: 'read-only-storage' } },
       ],
     });
+    // the clear before a splat draw: zeros, blending off, over the target's dirty rectangle
+    // and the new bounds (render.wgsl vs_clear)
+    this.clearLayout = device.createBindGroupLayout({
+      label: 'accumulation clear',
+      entries: [
+        { binding: 0, visibility: V, buffer: { type: 'uniform' } },
+        { binding: 7, visibility: V, buffer: { type: 'read-only-storage' } },
+        { binding: 8, visibility: V, buffer: { type: 'read-only-storage' } },
+      ],
+    });
+    this.clearPipe = device.createRenderPipeline({
+      label: 'accumulation clear',
+      layout: device.createPipelineLayout({ bindGroupLayouts: [this.clearLayout] }),
+      vertex: { module, entryPoint: 'vs_clear' },
+      fragment: { module, entryPoint: 'fs_clear', targets: [{ format: this.accumFormat }] },
+      primitive: { topology: 'triangle-list' },
+    });
     // the composite's rectangle when a caller has no drawn bounds: the whole target
-    this.wholeTarget = device.createBuffer({ label: 'composite bounds: whole target', size: 16, usage: GPUBufferUsage.STORAGE | GPUBufferUsage.COPY_DST });
+    this.wholeTarget = device.createBuffer({ label: 'bounds: the whole target', size: 16,
+      usage: GPUBufferUsage.STORAGE | GPUBufferUsage.COPY_DST | GPUBufferUsage.COPY_SRC });
     device.queue.writeBuffer(this.wholeTarget, 0, new Uint32Array([0, 0, 0xffffffff, 0xffffffff]));
     const blend = {
       color: { srcFactor: 'one', dstFactor: 'one-minus-src-alpha', operation: 'add' },
@@ -108,22 +126,30 @@ export class SplatDrawer {
     this.indexCapacity = splats;
   }
 
-  /** The float accumulation texture for a size (cached; 'screen' and 'capture' slots). */
+  /** The float accumulation texture for a size (cached; 'screen' and 'capture' slots), with
+   *  its dirty rectangle (a buffer of [x0, y0, x1, y1]: where the last draw into it wrote;
+   *  zeros, a new texture being all zero). */
   target(width, height, slot = 'screen') {
     let t = this.targets.get(slot);
     if (!t || t.width !== width || t.height !== height) {
       t?.texture.destroy();
+      t?.dirty.destroy();
       const texture = this.device.createTexture({
         label: `accum ${slot}`, size: [width, height], format: this.accumFormat,
         usage: GPUTextureUsage.RENDER_ATTACHMENT | GPUTextureUsage.COPY_SRC | GPUTextureUsage.TEXTURE_BINDING,
       });
-      t = { texture, view: texture.createView(), width, height, bgs: new Map() };
+      const dirty = this.device.createBuffer({ label: `accum ${slot} dirty rectangle`, size: 16,
+        usage: GPUBufferUsage.STORAGE | GPUBufferUsage.COPY_DST });
+      t = { texture, view: texture.createView(), width, height, dirty, bgs: new Map(), clearGroups: new Map() };
       this.targets.set(slot, t);
     }
     return t;
   }
 
-  /** Record the splat draw into target `t` (cleared to 0). `bufs`: {order, splats, drawArgs};
+  /** Record the splat draw into target `t`, which it first clears to zero. `bufs`: {order,
+   *  splats, drawArgs, bounds}; bounds (Preprocessor.bounds, the drawn quads' rectangle):
+   *  only it and the target's dirty rectangle are cleared (elsewhere the target is still
+   *  zero), and it becomes the dirty rectangle; without it the whole target is cleared.
    *  timestampWrites: timing.js GpuTimer.passWrites (optional). */
   encodeSplats(encoder, t, bufs, background, timestampWrites) {
     const [tsFirst, tsLast] = bufs.drawArgs ? GpuTimer.split(timestampWrites) : [undefined, timestampWrites];
@@ -156,8 +182,22 @@ export class SplatDrawer {
     }
     const pass = encoder.beginRenderPass({
       label: 'splats', timestampWrites: tsLast,
-      colorAttachments: [{ view: t.view, clearValue: [0, 0, 0, 0], loadOp: 'clear', storeOp: 'store' }],
+      colorAttachments: [{ view: t.view, clearValue: [0, 0, 0, 0], loadOp: bufs.bounds ? 'load' : 'clear', storeOp: 'store' }],
     });
+    if (bufs.bounds) {
+      let cg = t.clearGroups.get(bufs.bounds);
+      if (!cg) {
+        cg = this.device.createBindGroup({
+          layout: this.clearLayout,
+          entries: [{ binding: 0, resource: { buffer: u } }, { binding: 7, resource: { buffer: bufs.bounds } },
+            { binding: 8, resource: { buffer: t.dirty } }],
+        });
+        t.clearGroups.set(bufs.bounds, cg);
+      }
+      pass.setPipeline(this.clearPipe);
+      pass.setBindGroup(0, cg);
+      pass.draw(6);
+    }
     if (bufs.drawArgs) {
       pass.setPipeline(this.splatPipe);
       pass.setBindGroup(0, bg);
@@ -165,6 +205,9 @@ export class SplatDrawer {
       pass.drawIndexedIndirect(this.flatArgs, 0);
     }
     pass.end();
+    // what this draw wrote: the next one clears it (no bounds: the whole target was cleared,
+    // and the dirty rectangle is whatever it draws; unknown, so the whole target)
+    encoder.copyBufferToBuffer(bufs.bounds ?? this.wholeTarget, 0, t.dirty, 0, 16);
   }
 
   /** Record the composite of target `t` over the background into `outView` (format).
@@ -213,7 +256,7 @@ export class SplatDrawer {
     this.flatArgs?.destroy();
     this.indices?.destroy();
     this.wholeTarget.destroy();
-    for (const t of this.targets.values()) t.texture.destroy();
+    for (const t of this.targets.values()) { t.texture.destroy(); t.dirty.destroy(); }
     for (const u of this.uniforms.values()) u.destroy();
   }
 }
