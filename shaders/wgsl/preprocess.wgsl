@@ -69,9 +69,9 @@ struct DrawArgs {
 @group(0) @binding(6) var<storage, read_write> draw: DrawArgs;
 // [0] = max depth key, [1] = ~(min depth key) of the drawn splats; cleared to 0 per frame
 @group(0) @binding(7) var<storage, read_write> depth_range: array<atomic<u32>, 4>;
-// bounds_pass: the drawn quads' pixel bounds (x0, y0, x1, y1) within the image, zeros when
-// nothing is drawn; the composite draws only there (render.wgsl vs_composite)
-@group(0) @binding(8) var<storage, read_write> bounds: array<u32, 4>;
+// bounds_pass: the drawn quads' pixel bounds within the image as (~x0, ~y0, x1, y1), zeros
+// when nothing is drawn; the composite draws only there (render.wgsl vs_composite)
+@group(0) @binding(8) var<storage, read_write> bounds: array<atomic<u32>, 4>;
 
 //!constants
 
@@ -203,37 +203,28 @@ fn preprocess(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wi
   }
 }
 
-// The drawn splats' bounds (after preprocess, before the sort moves the keys): one workgroup,
-// each thread folds a stride of the splats' rectangles, workgroup atomics fold the threads
-// (min as the max of the complement: workgroup memory starts at zero), one barrier. Not done
-// with global atomics in preprocess: four more per splat cost SwiftShader about 20 ms at 100K
-// splats, this pass well under 1 ms.
-var<workgroup> fold: array<atomic<u32>, 4>;  // ~x0, ~y0, x1, y1
-
+// The drawn splats' bounds (after preprocess, before the sort moves the keys): BOUNDS_WG
+// workgroups, each thread folds a stride of the splats' rectangles into registers, then four
+// global atomics; minima as maxima of the complement, so the zeroed buffer means "nothing
+// drawn" (x0 = ~0 >= x1 = 0). No barrier, and only 4 x BOUNDS_WG x WG atomics: four more
+// atomics per splat in the preprocess cost SwiftShader about 20 ms at 100K splats.
 @compute @workgroup_size(WG)
-fn bounds_pass(@builtin(local_invocation_index) t: u32) {
+fn bounds_pass(@builtin(global_invocation_id) gid: vec3<u32>) {
   let n = min(P.n, total[0]);
   let size = vec4<f32>(P.size, P.size);
   var lo = vec2<u32>(0xffffffffu);
   var hi = vec2<u32>(0u);
-  for (var j = t; j < n; j += WG) {
+  for (var j = gid.x; j < n; j += BOUNDS_WG * WG) {
     if (keys[P.n - 1u - j] != 0u) {  // drawn (the preprocess's key slot of Gaussian j)
       let r = vec4<u32>(clamp(splats[SPLAT_VEC4 * j + 3u], vec4<f32>(0.0), size));
       lo = min(lo, r.xy);
       hi = max(hi, r.zw);
     }
   }
-  atomicMax(&fold[0], ~lo.x);
-  atomicMax(&fold[1], ~lo.y);
-  atomicMax(&fold[2], hi.x);
-  atomicMax(&fold[3], hi.y);
-  workgroupBarrier();
-  if (t == 0u) {
-    let b = vec4<u32>(~atomicLoad(&fold[0]), ~atomicLoad(&fold[1]), atomicLoad(&fold[2]), atomicLoad(&fold[3]));
-    let empty = b.x >= b.z || b.y >= b.w;
-    bounds[0] = select(b.x, 0u, empty);
-    bounds[1] = select(b.y, 0u, empty);
-    bounds[2] = select(b.z, 0u, empty);
-    bounds[3] = select(b.w, 0u, empty);
+  if (hi.x > 0u) {  // this thread saw a drawn splat
+    atomicMax(&bounds[0], ~lo.x);
+    atomicMax(&bounds[1], ~lo.y);
+    atomicMax(&bounds[2], hi.x);
+    atomicMax(&bounds[3], hi.y);
   }
 }

@@ -15,11 +15,12 @@ export const WGSL_CONSTANTS = Object.freeze({
   SPLAT_VEC4: 4,        // vec4<f32> per projected splat (preprocess.wgsl layout)
   GAUSS_VEC4: 4,        // vec4<f32> per float Gaussian (reassemble.wgsl layout)
   CODE_WORDS: 6,        // u32 per Gaussian in the codes buffer
+  BOUNDS_WG: 4,         // preprocess.wgsl bounds_pass: workgroups folding the drawn bounds
 });
 
 export const {
   WG, SCAN_PER_WG, SORT_PER_WG, SORT_DIGIT_BITS, DEPTH_KEY_BITS, DEPTH_KEY_MAX, REASM_PER_THREAD, SPLAT_VEC4, GAUSS_VEC4,
-  CODE_WORDS,
+  CODE_WORDS, BOUNDS_WG,
 } = WGSL_CONSTANTS;
 
 // Block sizes on a CPU adapter (SwiftShader): it runs a workgroup's threads as coroutines on

@@ -532,7 +532,7 @@ export class SplatPipeline {
       const out = {
         count: n, drawn, order, visible: new Uint8Array(n), means: new Float32Array(2 * n), radii: new Float32Array(n),
         depths: new Float32Array(n), conics: new Float32Array(3 * n), opacities: new Float32Array(n),
-        rects: new Float32Array(4 * n), bounds: Array.from(new Uint32Array(bounds)),
+        rects: new Float32Array(4 * n), bounds: decodeBounds(new Uint32Array(bounds)),
       };
       for (let j = 0; j < n; j++) {
         out.visible[j] = k[n - 1 - j] !== 0 ? 1 : 0; // preprocess.wgsl: key 0 = not drawn
@@ -660,6 +660,12 @@ export function resolvePresentMode(mode = 'auto') {
 
 // ---- CPU helpers ----------------------------------------------------------------------
 const fr = Math.fround;
+
+/** preprocess.wgsl bounds_pass's [~x0, ~y0, x1, y1] -> [x0, y0, x1, y1]; [0, 0, 0, 0] when empty. */
+function decodeBounds(b) {
+  const r = [~b[0] >>> 0, ~b[1] >>> 0, b[2], b[3]];
+  return r[0] < r[2] && r[1] < r[3] ? r : [0, 0, 0, 0];
+}
 
 /** gl_renderer.py's composite + quantisation, float32 order: v = C + (1 - A) bg (float32),
  *  q = clip(floor(v * 255 + 0.5), 0, 255) (float64); alpha 255. */

@@ -4,7 +4,7 @@
 // drawn quads' pixel bounds (the composite's rectangle: bounds_pass).
 // Mirrors viewer_py/render/projection.py.
 import { focal, principalOffset, worldToCam } from '../camera.js';
-import { SPLAT_VEC4, WG } from './constants.js';
+import { BOUNDS_WG, SPLAT_VEC4, WG } from './constants.js';
 import { bindGroup, createBuffer, createShaderModule, dispatch, layout, STORAGE, Uniforms } from './util.js';
 
 export const NEAR_PLANE = 0.2; // projection.NEAR_PLANE
@@ -28,7 +28,7 @@ export class Preprocessor {
       ['n', 'u32'], ['near', 'f32'], ['offset', 'vec2f']]); // offset: off-axis quilt views
     // [max depth key, ~min depth key] of the drawn splats (sort.wgsl's draw keys); zeroed per frame
     this.depthRange = createBuffer(device, 16, STORAGE(), 'depth range');
-    // [x0, y0, x1, y1] pixels: the drawn quads' bounds in the image (zeros: none); zeroed per frame
+    // [~x0, ~y0, x1, y1] pixels: the drawn quads' bounds in the image (zeros: none); zeroed per frame
     this.bounds = createBuffer(device, 16, STORAGE(), 'drawn bounds');
     this.capacity = 0;
     this.splats = null;
@@ -70,8 +70,8 @@ export class Preprocessor {
     pass.setPipeline(this.pipe);
     pass.setBindGroup(0, this.bg);
     dispatch(pass, this.device, Math.ceil(n / WG));
-    pass.setPipeline(this.boundsPipe); // one workgroup, after every splat is written
-    pass.dispatchWorkgroups(1);
+    pass.setPipeline(this.boundsPipe); // after every splat is written
+    pass.dispatchWorkgroups(BOUNDS_WG);
     pass.end();
   }
 

@@ -62,7 +62,7 @@ export class SplatDrawer {
     // the composite's rectangle when a caller has no drawn bounds: the whole target
     this.wholeTarget = device.createBuffer({ label: 'bounds: the whole target', size: 16,
       usage: GPUBufferUsage.STORAGE | GPUBufferUsage.COPY_DST | GPUBufferUsage.COPY_SRC });
-    device.queue.writeBuffer(this.wholeTarget, 0, new Uint32Array([0, 0, 0xffffffff, 0xffffffff]));
+    device.queue.writeBuffer(this.wholeTarget, 0, new Uint32Array([~0 >>> 0, ~0 >>> 0, 0xffffffff, 0xffffffff])); // x0 = y0 = 0 (stored complemented), x1 = y1 = max
     const blend = {
       color: { srcFactor: 'one', dstFactor: 'one-minus-src-alpha', operation: 'add' },
       alpha: { srcFactor: 'one', dstFactor: 'one-minus-src-alpha', operation: 'add' },
@@ -127,8 +127,8 @@ export class SplatDrawer {
   }
 
   /** The float accumulation texture for a size (cached; 'screen' and 'capture' slots), with
-   *  its dirty rectangle (a buffer of [x0, y0, x1, y1]: where the last draw into it wrote;
-   *  zeros, a new texture being all zero). */
+   *  its dirty rectangle (a buffer of [~x0, ~y0, x1, y1], as Preprocessor.bounds: where the
+   *  last draw into it wrote; zeros: nothing, a new texture being all zero). */
   target(width, height, slot = 'screen') {
     let t = this.targets.get(slot);
     if (!t || t.width !== width || t.height !== height) {
@@ -213,8 +213,8 @@ export class SplatDrawer {
   /** Record the composite of target `t` over the background into `outView` (format).
    *  opts {x, y, load, outWidth, outHeight, bounds}: draw into the viewport at (x, y) of an
    *  output of outWidth x outHeight (stereo: two half-width views), keeping what is there
-   *  (load: true) instead of clearing it to the background; bounds: a buffer of [x0, y0, x1,
-   *  y1] target pixels outside which `t` is zero (Preprocessor.bounds: the drawn quads'):
+   *  (load: true) instead of clearing it to the background; bounds: a buffer of [~x0, ~y0,
+   *  x1, y1] target pixels outside which `t` is zero (Preprocessor.bounds: the drawn quads'):
    *  only that rectangle is composited, the rest stays the cleared background (default: the
    *  whole target). */
   encodeComposite(encoder, t, outView, format, background, opts = {}) {
