@@ -53,7 +53,8 @@ function record(views) {
     const t = p.drawer.target(v.width, v.height, `bench${i % 2}`);
     const enc = dev.createCommandEncoder();
     p.encodeView(enc, cam, t);
-    p.drawer.encodeComposite(enc, t, ov, 'rgba8unorm', p.background, { x: v.x, y: v.y, load: i > 0, outWidth: W, outHeight: H });
+    p.drawer.encodeComposite(enc, t, ov, 'rgba8unorm', p.background, { x: v.x, y: v.y, load: i > 0, outWidth: W, outHeight: H,
+      bounds: p.pre.bounds }); // this view's drawn quads, as the viewer
     dev.queue.submit([enc.finish()]);
   });
 }
