@@ -98,8 +98,7 @@ fn fs_splat(in: VOut) -> @location(0) vec4<f32> {
 // composite would give the background exactly. On SwiftShader the full-screen composite cost
 // 38 ms at 2048^2; the performer covers about 18% of such a frame. ---
 @group(0) @binding(3) var accum: texture_2d<f32>;
-// (~x0, ~y0, x1, y1) pixels of the target (preprocess.wgsl bounds_pass; zeros: empty);
-// render.js binds the whole target when it has none
+// (~x0, ~y0, x1, y1) pixels of the target (preprocess.wgsl bounds_pass; zeros: empty)
 @group(0) @binding(7) var<storage, read> bounds: array<u32, 4>;
 // vs_clear: the target's dirty rectangle, what the last draw into it covered (render.js), the same layout
 @group(0) @binding(8) var<storage, read> dirty: array<u32, 4>;

@@ -21,10 +21,9 @@ export class SplatDrawer {
     this.device = device;
     this.module = module;
     this.accumFormat = accumFormat || (device.features.has('float32-blendable') ? 'rgba32float' : 'rgba16float');
-    if (!['auto', 'discard', 'zero'].includes(rejected ?? 'auto')) {
-      throw new Error(`rejected: 'auto', 'discard' or 'zero', not ${rejected}`);
-    }
-    this.rejected = (rejected ?? 'auto') === 'auto' ? (isCpuAdapter(device.adapterInfo) ? 'zero' : 'discard') : rejected;
+    const mode = rejected ?? 'auto';
+    if (!['auto', 'discard', 'zero'].includes(mode)) throw new Error(`rejected: 'auto', 'discard' or 'zero', not ${mode}`);
+    this.rejected = mode === 'auto' ? (isCpuAdapter(device.adapterInfo) ? 'zero' : 'discard') : mode;
     const V = GPUShaderStage.VERTEX, F = GPUShaderStage.FRAGMENT;
     this.splatLayout = device.createBindGroupLayout({
       label: 'splat draw',
@@ -59,10 +58,6 @@ export class SplatDrawer {
       fragment: { module, entryPoint: 'fs_clear', targets: [{ format: this.accumFormat }] },
       primitive: { topology: 'triangle-list' },
     });
-    // the composite's rectangle when a caller has no drawn bounds: the whole target
-    this.wholeTarget = device.createBuffer({ label: 'bounds: the whole target', size: 16,
-      usage: GPUBufferUsage.STORAGE | GPUBufferUsage.COPY_DST | GPUBufferUsage.COPY_SRC });
-    device.queue.writeBuffer(this.wholeTarget, 0, new Uint32Array([~0 >>> 0, ~0 >>> 0, 0xffffffff, 0xffffffff])); // x0 = y0 = 0 (stored complemented), x1 = y1 = max
     const blend = {
       color: { srcFactor: 'one', dstFactor: 'one-minus-src-alpha', operation: 'add' },
       alpha: { srcFactor: 'one', dstFactor: 'one-minus-src-alpha', operation: 'add' },
@@ -149,9 +144,10 @@ export class SplatDrawer {
   /** Record the splat draw into target `t`, which it first clears to zero. `bufs`: {order,
    *  splats, drawArgs, bounds}; bounds (Preprocessor.bounds, the drawn quads' rectangle):
    *  only it and the target's dirty rectangle are cleared (elsewhere the target is still
-   *  zero), and it becomes the dirty rectangle; without it the whole target is cleared.
-   *  timestampWrites: timing.js GpuTimer.passWrites (optional). */
+   *  zero), and it becomes the dirty rectangle. timestampWrites: timing.js
+   *  GpuTimer.passWrites (optional). */
   encodeSplats(encoder, t, bufs, background, timestampWrites) {
+    if (!bufs.bounds) throw new Error('encodeSplats: bufs.bounds (Preprocessor.bounds) is required');
     const [tsFirst, tsLast] = bufs.drawArgs ? GpuTimer.split(timestampWrites) : [undefined, timestampWrites];
     const u = this._uniform(t.width, t.height, background);
     const key = bufs.generation;
@@ -182,22 +178,20 @@ export class SplatDrawer {
     }
     const pass = encoder.beginRenderPass({
       label: 'splats', timestampWrites: tsLast,
-      colorAttachments: [{ view: t.view, clearValue: [0, 0, 0, 0], loadOp: bufs.bounds ? 'load' : 'clear', storeOp: 'store' }],
+      colorAttachments: [{ view: t.view, loadOp: 'load', storeOp: 'store' }],
     });
-    if (bufs.bounds) {
-      let cg = t.clearGroups.get(bufs.bounds);
-      if (!cg) {
-        cg = this.device.createBindGroup({
-          layout: this.clearLayout,
-          entries: [{ binding: 0, resource: { buffer: u } }, { binding: 7, resource: { buffer: bufs.bounds } },
-            { binding: 8, resource: { buffer: t.dirty } }],
-        });
-        t.clearGroups.set(bufs.bounds, cg);
-      }
-      pass.setPipeline(this.clearPipe);
-      pass.setBindGroup(0, cg);
-      pass.draw(6);
+    let cg = t.clearGroups.get(bufs.bounds);
+    if (!cg) {
+      cg = this.device.createBindGroup({
+        layout: this.clearLayout,
+        entries: [{ binding: 0, resource: { buffer: u } }, { binding: 7, resource: { buffer: bufs.bounds } },
+          { binding: 8, resource: { buffer: t.dirty } }],
+      });
+      t.clearGroups.set(bufs.bounds, cg);
     }
+    pass.setPipeline(this.clearPipe);
+    pass.setBindGroup(0, cg);
+    pass.draw(6);
     if (bufs.drawArgs) {
       pass.setPipeline(this.splatPipe);
       pass.setBindGroup(0, bg);
@@ -205,19 +199,17 @@ export class SplatDrawer {
       pass.drawIndexedIndirect(this.flatArgs, 0);
     }
     pass.end();
-    // what this draw wrote: the next one clears it (no bounds: the whole target was cleared,
-    // and the dirty rectangle is whatever it draws; unknown, so the whole target)
-    encoder.copyBufferToBuffer(bufs.bounds ?? this.wholeTarget, 0, t.dirty, 0, 16);
+    encoder.copyBufferToBuffer(bufs.bounds, 0, t.dirty, 0, 16); // what this draw wrote: the next one clears it
   }
 
   /** Record the composite of target `t` over the background into `outView` (format).
    *  opts {x, y, load, outWidth, outHeight, bounds}: draw into the viewport at (x, y) of an
    *  output of outWidth x outHeight (stereo: two half-width views), keeping what is there
-   *  (load: true) instead of clearing it to the background; bounds: a buffer of [~x0, ~y0,
-   *  x1, y1] target pixels outside which `t` is zero (Preprocessor.bounds: the drawn quads'):
-   *  only that rectangle is composited, the rest stays the cleared background (default: the
-   *  whole target). */
-  encodeComposite(encoder, t, outView, format, background, opts = {}) {
+   *  (load: true) instead of clearing it to the background; bounds (required): a buffer of
+   *  [~x0, ~y0, x1, y1] target pixels outside which `t` is zero (Preprocessor.bounds: the
+   *  drawn quads'): only that rectangle is composited, the rest stays the cleared background. */
+  encodeComposite(encoder, t, outView, format, background, opts) {
+    if (!opts?.bounds) throw new Error('encodeComposite: opts.bounds (Preprocessor.bounds) is required');
     const x = opts.x ?? 0, y = opts.y ?? 0;
     let pipe = this.compPipes.get(format);
     if (!pipe) {
@@ -234,7 +226,7 @@ export class SplatDrawer {
     const group = this.device.createBindGroup({
       layout: this.compLayout,
       entries: [{ binding: 0, resource: { buffer: u } }, { binding: 3, resource: t.view },
-        { binding: 7, resource: { buffer: opts.bounds ?? this.wholeTarget } }],
+        { binding: 7, resource: { buffer: opts.bounds } }],
     });
     const bg = background ?? [0, 0, 0];
     const pass = encoder.beginRenderPass({
@@ -255,7 +247,6 @@ export class SplatDrawer {
   destroy() {
     this.flatArgs?.destroy();
     this.indices?.destroy();
-    this.wholeTarget.destroy();
     for (const t of this.targets.values()) { t.texture.destroy(); t.dirty.destroy(); }
     for (const u of this.uniforms.values()) u.destroy();
   }
