@@ -81,6 +81,25 @@ const stats = await r.setPlanes(msb, [lsb.subarray(0, P), lsb.subarray(P, 2 * P)
      msbStride: arg.msbStride, lsbStride: arg.lsbStride});
 """
 
+# defines make(opts): a pipeline (createSplatPipeline options `opts`) holding the frame of the
+# blobs arg.msb / arg.lsb (planes_args, unpadded rows), frame index 0; and refusal(opts): the
+# message createSplatPipeline refuses a 1-view pipeline with `opts` with (null: accepted)
+JS_MAKE_PIPELINE = JS_GET + """
+const {createSplatPipeline} = await import('/web/gpu/pipeline.js');
+const msb = await get(arg.msb), lsb = await get(arg.lsb);
+const P = lsb.length / 3;
+const make = async (opts = {}) => {
+  const r = await createSplatPipeline({views: arg.n, tileWidth: arg.w, tileHeight: arg.h, fold: true, ...opts});
+  await r.setPlanes(msb, [lsb.subarray(0, P), lsb.subarray(P, 2 * P), lsb.subarray(2 * P)],
+                    {frameIndex: 0, ranges: Float32Array.from(arg.ranges)});
+  return r;
+};
+const refusal = async (opts) => {
+  try { (await createSplatPipeline({views: 1, tileWidth: 4, tileHeight: 4, ...opts})).destroy(); return null; }
+  catch (e) { return e.message; }
+};
+"""
+
 JS_CODES_OUT = """
 const c = await r.readbackCodes();
 const A = (a) => Array.from(a);
@@ -585,19 +604,13 @@ def test_sort_backends_draw_the_same_frame(gpu_page, static_server):
     perf, mask, msb, planes, ranges = _performer_canvases()
     n, h, w = mask.shape
     cam = Camera.orbit(30, 10, 2.8, perf.center(), math.radians(40), 80, 64)
-    out = run_js(gpu_page, JS_GET + """
-        const {createSplatPipeline} = await import('/web/gpu/pipeline.js');
-        const msb = await get(arg.msb), lsb = await get(arg.lsb);
-        const P = lsb.length / 3;
+    out = run_js(gpu_page, JS_MAKE_PIPELINE + """
         const half = {...arg.cam, width: 40};
         const res = {};
         for (const backend of ['gpu', 'cpu', undefined]) {
           const canvas = document.createElement('canvas');
           canvas.width = 80; canvas.height = 64;
-          const r = await createSplatPipeline({canvas, views: arg.n, tileWidth: arg.w, tileHeight: arg.h, fold: true,
-                                               background: [0.2, 0.2, 0.2], sortBackend: backend});
-          await r.setPlanes(msb, [lsb.subarray(0, P), lsb.subarray(P, 2 * P), lsb.subarray(2 * P)],
-                            {frameIndex: 0, ranges: Float32Array.from(arg.ranges)});
+          const r = await make({canvas, background: [0.2, 0.2, 0.2], sortBackend: backend});
           const p = await r.readbackProjected(arg.cam);
           const cap = await r.capturePixels(arg.cam);
           r.render(arg.cam, {views: [{camera: half, x: 0, width: 40}, {camera: half, x: 40, width: 40}]});
@@ -608,10 +621,7 @@ def test_sort_backends_draw_the_same_frame(gpu_page, static_server):
                                     rgba: Array.from(cap.rgba), shown: Array.from(shown), pick};
           r.destroy();
         }
-        let bad = null;
-        try { await createSplatPipeline({views: 1, tileWidth: 4, tileHeight: 4, sortBackend: 'radix'}); }
-        catch (e) { bad = e.message; }
-        return {...res, bad};
+        return {...res, bad: await refusal({sortBackend: 'radix'})};
     """, planes_args(static_server, "backends", msb, planes, n, h, w, True, ranges=ranges, cam=cam.to_json()))
     gpu, cpu, auto = out["gpu"], out["cpu"], out["auto"]
     assert (gpu["backend"], cpu["backend"], auto["backend"]) == ("gpu", "cpu", "cpu")
@@ -698,24 +708,15 @@ def test_rejected_pixel_modes_draw_the_same_bytes(gpu_page, static_server):
     perf, mask, msb, planes, ranges = _performer_canvases()
     n, h, w = mask.shape
     cam = Camera.orbit(-60, 20, 2.6, perf.center(), math.radians(40), 80, 64)
-    out = run_js(gpu_page, JS_GET + """
-        const {createSplatPipeline} = await import('/web/gpu/pipeline.js');
-        const msb = await get(arg.msb), lsb = await get(arg.lsb);
-        const P = lsb.length / 3;
+    out = run_js(gpu_page, JS_MAKE_PIPELINE + """
         const res = {};
         for (const rejected of ['discard', 'zero', undefined]) {
-          const r = await createSplatPipeline({views: arg.n, tileWidth: arg.w, tileHeight: arg.h, fold: true,
-                                               background: [0.3, 0.1, 0.2], rejected});
-          await r.setPlanes(msb, [lsb.subarray(0, P), lsb.subarray(P, 2 * P), lsb.subarray(2 * P)],
-                            {frameIndex: 0, ranges: Float32Array.from(arg.ranges)});
+          const r = await make({background: [0.3, 0.1, 0.2], rejected});
           const cap = await r.capturePixels(arg.cam);
           res[rejected ?? 'auto'] = {mode: r.stats.rejected, rgba: Array.from(cap.rgba), accum: Array.from(cap.accum ?? [])};
           r.destroy();
         }
-        let bad = null;
-        try { await createSplatPipeline({views: 1, tileWidth: 4, tileHeight: 4, rejected: 'skip'}); }
-        catch (e) { bad = e.message; }
-        return {...res, bad};
+        return {...res, bad: await refusal({rejected: 'skip'})};
     """, planes_args(static_server, "rejected", msb, planes, n, h, w, True, ranges=ranges, cam=cam.to_json()))
     d, z, a = out["discard"], out["zero"], out["auto"]
     assert (d["mode"], z["mode"], a["mode"]) == ("discard", "zero", "zero")
@@ -734,27 +735,18 @@ def test_accumulation_clears_what_the_last_frame_drew(gpu_page, static_server):
     far = Camera.orbit(-70, 5, 5.0, perf.center(), math.radians(40), 72, 56)
     away = Camera.look_at((0, 1, 40), (0, 1, 80), fov_y=math.radians(40), width=72, height=56)
     cams = [near.to_json(), far.to_json(), away.to_json(), near.to_json()]
-    out = run_js(gpu_page, JS_GET + """
-        const {createSplatPipeline} = await import('/web/gpu/pipeline.js');
-        const msb = await get(arg.msb), lsb = await get(arg.lsb);
-        const P = lsb.length / 3;
-        const make = async () => {
-          const r = await createSplatPipeline({views: arg.n, tileWidth: arg.w, tileHeight: arg.h, fold: true,
-                                               background: [0.9, 0.8, 0.7]});
-          await r.setPlanes(msb, [lsb.subarray(0, P), lsb.subarray(P, 2 * P), lsb.subarray(2 * P)],
-                            {frameIndex: 0, ranges: Float32Array.from(arg.ranges)});
-          return r;
-        };
+    out = run_js(gpu_page, JS_MAKE_PIPELINE + """
+        const bg = {background: [0.9, 0.8, 0.7]};
         const shot = async (r, cam) => {
           const c = await r.capturePixels(cam);
           return {rgba: Array.from(c.rgba), accum: Array.from(c.accum), drawn: c.drawn};
         };
-        const one = await make();
+        const one = await make(bg);
         const seq = [];
         for (const cam of arg.cams) seq.push(await shot(one, cam));
         one.destroy();
         const fresh = [];
-        for (const cam of arg.cams) { const r = await make(); fresh.push(await shot(r, cam)); r.destroy(); }
+        for (const cam of arg.cams) { const r = await make(bg); fresh.push(await shot(r, cam)); r.destroy(); }
         return {seq, fresh};
     """, planes_args(static_server, "dirty", msb, planes, n, h, w, True, ranges=ranges, cams=cams))
     seq, fresh = out["seq"], out["fresh"]
@@ -865,17 +857,11 @@ def test_render_to_canvas_and_time_stages(gpu_page, static_server, backend):
     perf, mask, msb, planes, ranges = _performer_canvases()
     n, h, w = mask.shape
     cam = Camera.orbit(0, 0, 2.8, perf.center(), math.radians(40), 64, 48)
-    out = run_js(gpu_page, JS_GET + """
+    out = run_js(gpu_page, JS_MAKE_PIPELINE + """
         const canvas = document.createElement('canvas');
         canvas.width = 64; canvas.height = 48;
         document.body.appendChild(canvas);
-        const {createSplatPipeline} = await import('/web/gpu/pipeline.js');
-        const r = await createSplatPipeline({canvas, views: arg.n, tileWidth: arg.w, tileHeight: arg.h, fold: true,
-                                             background: [0.1, 0.2, 0.3], sortBackend: arg.sortBackend});
-        const msb = await get(arg.msb), lsb = await get(arg.lsb);
-        const P = lsb.length / 3;
-        await r.setPlanes(msb, [lsb.subarray(0, P), lsb.subarray(P, 2 * P), lsb.subarray(2 * P)],
-                          {frameIndex: 0, ranges: Float32Array.from(arg.ranges)});
+        const r = await make({canvas, background: [0.1, 0.2, 0.3], sortBackend: arg.sortBackend});
         let times = null;
         const drew = r.render(arg.cam, {onTimes: (x) => { times = x; }});
         const dropped = r.render(arg.cam);  // still reading back the first: dropped
