@@ -27,18 +27,18 @@ from tests.support.browser import png_from_data_url, run_js, save_artifact
 from tests.support.viewer_page import FRAMES_TIMEOUT_MS, hud_fps, message, no_page_errors, notices, state, wait_shown
 from viewer_py.render.reference import psnr
 
-pytestmark = [pytest.mark.browser, pytest.mark.timeout(300)]
+pytestmark = [pytest.mark.serial, pytest.mark.browser, pytest.mark.timeout(300)]  # serial: network namespaces (the WebRTC cases)
 
 GOLDEN = Path(__file__).resolve().parent / "golden"
 
 VIEWPORT = (240, 180)
 
 
-def _server(**kw):
+def _server(port: int = 0, **kw):
     from server.config import ServerConfig
     from tests.support.servers import ServerThread
 
-    return ServerThread(ServerConfig(progress=False, **kw)).start()
+    return ServerThread(ServerConfig(progress=False, **kw), port=port).start()
 
 
 @pytest.fixture(scope="module")
@@ -262,9 +262,7 @@ def test_codec_without_rendition_is_final_not_retried(new_page, rec_server):
     assert page.evaluate("window.tele360.state.framesShown") == 0
 
 
-def test_server_gone_then_back(new_page, tmp_path, monkeypatch):
-    from tests.support import servers
-
+def test_server_gone_then_back(new_page, tmp_path):
     srv = _server(demo=False, recordings=[GOLDEN / "tiny_vp9.t360"], data_dir=tmp_path)
     port = srv.port
     page = new_page()
@@ -280,8 +278,7 @@ def test_server_gone_then_back(new_page, tmp_path, monkeypatch):
     failed = page.evaluate("window.tele360.state.reconnects")
     page.wait_for_function(f"() => window.tele360.state.reconnects >= {failed + 2}", timeout=30000)  # a few failed reconnects (backoff)
     shown = state(page)["framesShown"]
-    monkeypatch.setattr(servers, "free_port", lambda: port)
-    srv2 = _server(demo=False, recordings=[GOLDEN / "tiny_vp9.t360"], data_dir=tmp_path)
+    srv2 = _server(port=port, demo=False, recordings=[GOLDEN / "tiny_vp9.t360"], data_dir=tmp_path)
     try:
         wait_shown(page, shown + 3)
         assert message(page)["hidden"], message(page)

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from tests.support.servers import free_port
 from viewer_py.cli import EXIT_FILE, EXIT_NETWORK, EXIT_USAGE, EXIT_ERROR
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -29,12 +30,6 @@ def fails(r, code: int, *words: str) -> str:
     for w in words:
         assert w in lines[0], (w, lines[0])
     return lines[0]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")

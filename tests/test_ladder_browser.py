@@ -30,7 +30,7 @@ from viewer_py.format.ladder import rung_header
 from viewer_py.format.recording import RecordingReader
 from viewer_py.format.records import parse_record, split_ladder
 
-pytestmark = [pytest.mark.browser, pytest.mark.timeout(420)]
+pytestmark = [pytest.mark.serial, pytest.mark.browser, pytest.mark.timeout(420)]  # serial: rung climbs that follow the measured rate
 
 # 4 s at 5 fps (the recording: 40 frames, keyframes at 0 and 20): the controller climbs one
 # rung per keyframe, so a viewer gets frames 0-19 at rung 1 and 20-39 at rung 0; a headless

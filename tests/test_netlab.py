@@ -24,6 +24,7 @@ from tests.support.netlab import (PROFILES, LinkProfile, NetlabUnavailable, Shap
 
 ROOT = Path(__file__).resolve().parents[1]
 GOLDEN = ROOT / "tests" / "golden"
+pytestmark = pytest.mark.serial  # network namespaces; rates
 TCP_PAYLOAD_PER_PACKET = 1448 / 1500  # rates count IP packets; TCP's payload (timestamps on) is 1448 of 1500
 
 

@@ -21,7 +21,7 @@ from tests.support.waiting import wait_for
 from tests.support.netlab import NetlabUnavailable, ShapedLink, check_available, profile_of
 from tests.support.netviewer import StatsPoller, collect, figures, start_viewer
 
-pytestmark = pytest.mark.timeout(240)
+pytestmark = [pytest.mark.serial, pytest.mark.timeout(240)]  # serial: network namespaces; rates and latencies
 
 SCALE = 5.0  # link rates divided by this, for a stream about 5 x smaller than the default profile's
 RUNGS = (24, 30, 51)  # ~7.9 / 5.7 / 1.9 Mbit/s at this size (the default profile: 40 / 28.5 / 17.5 / 9)

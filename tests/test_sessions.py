@@ -33,7 +33,7 @@ from tests.support.servers import (
 )
 from tests.support.waiting import wait_for
 
-pytestmark = pytest.mark.timeout(240)
+pytestmark = [pytest.mark.serial, pytest.mark.timeout(240)]  # serial: the shared viewer's rate beside a burst of sessions
 
 
 def sid(n: int, tag: str = "s") -> str:
@@ -218,9 +218,10 @@ def test_a_burst_of_idle_sessions_costs_nothing_and_the_shared_viewer_keeps_its_
     assert outcomes.count("ok") == 48, sorted(set(outcomes))
     reg = player.sessions
     wait_for(lambda: len(reg.sessions) == 48 and reg.viewer_count() == 0, timeout=20, what="48 idle sessions")
-    # (a read already under way when the viewer left completes; none starts after it)
-    wait_for(lambda: not any(s.player._lock.locked() for s in reg.sessions.values()), timeout=10,
-             what="the reads under way done")
+    # (a read already under way when the viewer left completes, and a read that was waiting for
+    # the lock then; after that each cursor's task parks, waiting for a viewer)
+    wait_for(lambda: all(s.player.parked for s in reg.sessions.values()), timeout=10,
+             what="every idle cursor parked")
     # lingering cursors read nothing: their position stands still and their streams hold no records
     before = {s.id: (s.player.published, s.player.pos) for s in reg.sessions.values()}
     time.sleep(1.5)  # (a window to watch them in: nothing is awaited)

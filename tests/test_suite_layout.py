@@ -58,3 +58,41 @@ def test_the_check_sees_every_import_form(tmp_path):
                    "from tests.support.servers import ServerThread\nimport pytest\n")
     assert imported_test_modules(src) == ["tests.test_a", "tests.test_b", ".test_c", "tests.test_d", ".test_e",
                                         "test_f", "tests.test_g"]
+
+
+NETNS_HELPERS = ("tests.support.netlab", "tests.support.webrtc_netns")
+NETNS_FIXTURES = ("netns_webrtc",)
+
+
+def uses_network_namespaces(path: Path) -> bool:
+    """Does the module import a helper that creates network namespaces?"""
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        names = ([a.name for a in node.names] if isinstance(node, ast.Import) else
+                 [node.module or ""] + [f"{node.module}.{a.name}" for a in node.names] if isinstance(node, ast.ImportFrom)
+                 else [])
+        if any(n in NETNS_HELPERS for n in names):
+            return True
+    return False
+
+
+def test_every_case_that_makes_network_namespaces_runs_in_the_serial_stage(request):
+    # Creating a veth makes every Chromium on the machine fail its loads (ERR_NETWORK_CHANGED),
+    # so such cases must not run beside the parallel stage's browser cases (scripts/test.sh).
+    # (The parallel stage deselects serial cases; an unmarked case that makes namespaces is
+    # still collected there, and that is what this looks for.)
+    items = request.session.items
+    assert len(items) > 1, items
+    offenders = sorted({
+        item.nodeid for item in items
+        if item.get_closest_marker("serial") is None
+        and (any(f in item.fixturenames for f in NETNS_FIXTURES) or uses_network_namespaces(Path(item.fspath)))})
+    assert not offenders, f"mark these pytest.mark.serial (they create network namespaces): {offenders}"
+
+
+def test_the_namespace_check_sees_the_helpers(tmp_path):
+    uses, plain = tmp_path / "test_a.py", tmp_path / "test_b.py"
+    uses.write_text("from tests.support.netlab import ShapedLink\n")
+    plain.write_text("from tests.support.servers import ServerThread\n")
+    assert uses_network_namespaces(uses) and not uses_network_namespaces(plain)
+    (tmp_path / "test_c.py").write_text("from tests.support import netlab\n")
+    assert uses_network_namespaces(tmp_path / "test_c.py")

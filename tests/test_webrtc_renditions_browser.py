@@ -9,7 +9,7 @@ import pytest
 
 from tests.support.viewer_page import message, no_page_errors, state, wait_shown
 
-pytestmark = [pytest.mark.browser, pytest.mark.timeout(300)]
+pytestmark = [pytest.mark.serial, pytest.mark.browser, pytest.mark.timeout(300)]  # serial: a network namespace
 VIEWPORT = (240, 180)
 
 

@@ -121,6 +121,9 @@ class RecordingPlayer:
         self.sessions = SessionRegistry(self, max_sessions, session_rate, sessions_per_client,
                                         session_linger_s) if max_sessions > 0 else None
         self.watched = True  # has viewers (cursors: viewer_joined / viewers_gone); shared players always are
+        # the task waits for a viewer or a control action, reading nothing (a cursor without
+        # viewers): what an observer (the stats, a test) can rely on, unlike the lock's state
+        self.parked = False
         self._stale = False  # a cursor's new viewer needs the GOP up to the shown frame published again
         self._forks = 0
         self._wake = asyncio.Event()
@@ -356,7 +359,11 @@ class RecordingPlayer:
         next_t = time.monotonic()
         while True:
             if not self.watched:  # a cursor without viewers: nothing to read
-                await self._sleep()
+                self.parked = True
+                try:
+                    await self._sleep()
+                finally:
+                    self.parked = False
                 next_t = time.monotonic()
                 continue
             if self._stale:  # a viewer joined the cursor: show it the frame the cursor is at

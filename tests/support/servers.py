@@ -109,22 +109,28 @@ def free_port() -> int:
 
 class ServerThread:
     """``create_app(config)`` under a real uvicorn on 127.0.0.1:<free port> (or ``host``, e.g.
-    a ShapedLink's server_addr, tests/support/netlab.py), in a thread."""
+    a ShapedLink's server_addr, tests/support/netlab.py), in a thread. ``port``: a given port
+    (a server restarted where its viewers expect it); else the kernel picks one."""
 
-    def __init__(self, config, host: str = "127.0.0.1"):
+    def __init__(self, config, host: str = "127.0.0.1", port: int = 0):
         from server.app import create_app
 
         self.config = config
         self.host = host
-        self.app = create_app(config)
-        self.port = free_port()
+        # bound here and handed to uvicorn, so no other test process (pytest-xdist runs two) can
+        # take the port between choosing it and listening on it
+        self.socket = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET)
+        self.socket.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.socket.bind((host, port))
+        self.port = self.socket.getsockname()[1]
         config.port = self.port
+        self.app = create_app(config)
         from server.serving import uvicorn_config
 
         ucfg = uvicorn_config(self.app, config, host=host, port=self.port, log_level="warning",
                               timeout_graceful_shutdown=2)
         self.server = uvicorn.Server(ucfg)
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
+        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.socket]}, daemon=True)
 
     @property
     def http(self) -> str:
@@ -144,6 +150,7 @@ class ServerThread:
     def stop(self) -> None:
         self.server.should_exit = True
         self.thread.join(10)
+        self.socket.close()
 
     def get(self, path: str, headers: dict | None = None):
         return http_json(self.http + path, headers=headers)
