@@ -16,13 +16,16 @@ if [ $# -gt 0 ]; then
   exec "$PY" -m pytest "${common[@]}" "$@"
 fi
 workers="${TELE360_TEST_WORKERS:-2}"
+# TELE360_TEST_LOCK=FILE: a machine several suites share; stage 1 holds FILE shared, stage 2
+# (which makes network namespaces) exclusive, so neither breaks the other's browser cases
+lock() { if [ -n "${TELE360_TEST_LOCK:-}" ]; then flock "$1" "$TELE360_TEST_LOCK" "${@:2}"; else "${@:2}"; fi; }
 start=$(date +%s)
 echo "test: stage 1 of 2, the parallel cases on $workers workers"
 stage1=0
-"$PY" -m pytest "${common[@]}" -n "$workers" --dist loadfile -m "not serial" || stage1=$?
+lock -s "$PY" -m pytest "${common[@]}" -n "$workers" --dist loadfile -m "not serial" || stage1=$?
 echo "test: stage 1 ended with exit code $stage1 after $(( $(date +%s) - start )) s"
 echo "test: stage 2 of 2, the serial cases (network namespaces, rates)"
 stage2=0
-"$PY" -m pytest "${common[@]}" -m serial || stage2=$?
+lock -x "$PY" -m pytest "${common[@]}" -m serial || stage2=$?
 echo "test: stage 2 ended with exit code $stage2; the suite took $(( $(date +%s) - start )) s"
 [ "$stage1" = 0 ] && [ "$stage2" = 0 ]

@@ -27,7 +27,7 @@ from tests.support.browser import png_from_data_url, run_js, save_artifact
 from tests.support.viewer_page import FRAMES_TIMEOUT_MS, hud_fps, message, no_page_errors, notices, state, wait_shown
 from viewer_py.render.reference import psnr
 
-pytestmark = [pytest.mark.serial, pytest.mark.browser, pytest.mark.timeout(300)]  # serial: network namespaces (the WebRTC cases)
+pytestmark = [pytest.mark.browser, pytest.mark.timeout(300)]
 
 GOLDEN = Path(__file__).resolve().parent / "golden"
 
@@ -289,6 +289,7 @@ def test_server_gone_then_back(new_page, tmp_path):
 
 
 # ---- WebRTC data channel (?transport=webrtc) ---------------------------------------------------
+@pytest.mark.serial  # a network namespace (scripts/test.sh)
 @pytest.mark.parametrize("codec,mode", [("vp9", "webcodecs"), ("hevc", "server-decoded")])
 def test_webrtc_transport_shows_the_same_gaussians(netns_webrtc, codec, mode):
     b, origin = netns_webrtc

@@ -33,7 +33,7 @@ from tests.support.servers import (
 )
 from tests.support.waiting import wait_for
 
-pytestmark = [pytest.mark.serial, pytest.mark.timeout(240)]  # serial: the shared viewer's rate beside a burst of sessions
+pytestmark = pytest.mark.timeout(240)
 
 
 def sid(n: int, tag: str = "s") -> str:
@@ -206,6 +206,7 @@ def burst(ws_base: str, n: int, per_address: int = 8, stream: str = "clip", hold
     return asyncio.run(all_of())
 
 
+@pytest.mark.serial  # the shared viewer's rate, which a second test worker would slow (scripts/test.sh)
 def test_a_burst_of_idle_sessions_costs_nothing_and_the_shared_viewer_keeps_its_rate(server, tmp_path):
     rec = write_fake_recording(tmp_path / "clip.t360", frames=60, gop=30, au_bytes=40_000)
     srv = server(recordings=[rec], session_linger_s=120.0)  # they linger all through the test

@@ -6,6 +6,7 @@ twice, and ties the two files together)."""
 from __future__ import annotations
 
 import ast
+import functools
 from pathlib import Path
 
 TESTS = Path(__file__).resolve().parent
@@ -64,6 +65,7 @@ NETNS_HELPERS = ("tests.support.netlab", "tests.support.webrtc_netns")
 NETNS_FIXTURES = ("netns_webrtc",)
 
 
+@functools.lru_cache(maxsize=None)  # asked once per collected case: parse each module once
 def uses_network_namespaces(path: Path) -> bool:
     """Does the module import a helper that creates network namespaces?"""
     for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
