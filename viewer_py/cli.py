@@ -22,7 +22,7 @@ from typing import Callable, Iterable, Optional
 
 # The SDK's command groups, in the order of ``tele360 --help``.
 COMMAND_MODULES = tuple(f"viewer_py.commands.{m}" for m in ("format_cmds", "render_cmds", "interop_cmds", "live_cmds",
-                                                            "push_cmds"))
+                                                            "push_cmds", "publish_cmds"))
 
 # An explainer turns an exception it knows into (exit code, one-line message), else None.
 Explainer = Callable[[BaseException], Optional[tuple[int, str]]]

@@ -21,7 +21,7 @@ import { FrameStats } from "./stats.js";
 import { Reporter, viewerReport } from "./report.js";
 import { Quality } from "./quality.js";
 import { UrlSync, cameraParam, parseCameraParam, withParam } from "./url_state.js";
-import { PlaybackClient, fetchStreams } from "./playback.js";
+import { PlaybackClient, StaticPlaybackControl, fetchStreams } from "./playback.js";
 import { QuiltDisplay } from "./quilt.js"; // ?display=quilt
 import { XRPresenter, addXRButtons } from "../xr.js"; // WebXR
 
@@ -106,6 +106,7 @@ export class ViewerApp {
     addXRButtons(this, this.xr).catch(() => {});
     this.autoOrbit = new AutoOrbit({ speed: config.orbitSpeed, turn: (deg) => this.moveCamera((c) => c.orbitBy(deg, 0), false) });
     this.urlSync = new UrlSync(() => (this.cameraTouched ? cameraParam(this.cam, this.cameraJson()) : null));
+    if (config.embedded) this.urlSync.enabled = false; // the page's URL belongs to the page that embeds the player
     this.decoderStats = null;
     this.playback = null;
     this.seekDragging = false;
@@ -127,12 +128,17 @@ export class ViewerApp {
       onRecord: (buf) => this.frameStats.onRecord(buf), // before the buffer moves to the worker
       onDecoderMessage: (m) => this.onDecoderMessage(m),
       onConnection: () => queueMicrotask(() => this.refreshStatus()),
+      onPlayback: (st) => {
+        this.state.playback = st;
+        this.ui.setPlayback(st, this.state.frameIndex, this.seekDragging);
+      },
     });
   }
 
   // ---- start-up ------------------------------------------------------------------------
   async start() {
-    await chooseRendition(this.config, this.state); // sets config.ws (or server-decoded mode)
+    // sets config.ws (or server-decoded mode); a published recording chooses among its manifest's (session.js)
+    if (!this.config.manifest) await chooseRendition(this.config, this.state);
     this.ui.setMode(this.state.mode, this.state.modeReason);
     this.ui.setStatus("checking WebGPU…");
     if (!(await this.gpu.open())) return false;
@@ -145,9 +151,11 @@ export class ViewerApp {
     if (this.config.autoOrbit) this.setAutoOrbit(true);
     this.cameraChanged(false);
     this.setupPlayback();
-    this.refreshStreams();
-    this.streamsTimer = setInterval(() => this.refreshStreams(), STREAMS_MS);
-    this.session.start();
+    if (!this.config.manifest) { // a static host has no stream list
+      this.refreshStreams();
+      this.streamsTimer = setInterval(() => this.refreshStreams(), STREAMS_MS);
+    }
+    this.session.start().catch((e) => this.fatal("error", "The recording could not be opened", errText(e)));
     this.statusTimer = setInterval(() => this.refreshStatus(), STATUS_MS);
     const totals = { dropped: 0, late: 0 };
     this.reporter = new Reporter({
@@ -276,6 +284,7 @@ export class ViewerApp {
 
   /** A new frame was drawn (render_loop.js). */
   onFrameShown(meta) {
+    this.session.frameShown(meta);
     const rung = meta.rung ?? null;
     if (rung !== this.state.rung) {
       this.state.rung = rung;
@@ -532,6 +541,11 @@ export class ViewerApp {
   // ---- playback and streams ------------------------------------------------------------
   setupPlayback() {
     const c = this.config;
+    if (c.manifest) {
+      // a published recording: the static transport plays it (web/transport/static_recording.js)
+      this.playback = new StaticPlaybackControl(() => this.session.transport);
+      return;
+    }
     if (!c.control || c.controls === false) return;
     this.playback = new PlaybackClient(c.control, {
       initial: c.playback || null,
@@ -548,7 +562,8 @@ export class ViewerApp {
     // polling starts with the stream's header (onDecoderMessage)
   }
 
-  /** "play" | "pause" | "toggle" | "step" | "seek" (frame): the server's playback control. */
+  /** "play" | "pause" | "toggle" | "step" | "seek" (frame): the server's playback control;
+   * a published recording's also "rate" (frame: the rate) and "loop" (frame: on). */
   async playbackAction(action, frame) {
     if (!this.playback) throw new Error("this stream has no playback controls (it is live)");
     this.notice("playback", null);

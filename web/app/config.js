@@ -46,9 +46,11 @@ export function sameOriginUrl(value, base = location.href) {
   return { url: u.pathname + u.search, error: null };
 }
 
-export function readConfig() {
+/** The page's settings; `element`: the settings of one <tele360-player> (web/player.js)
+ * instead, which reads neither the page's config nor its URL (they belong to the page). */
+export function readConfig(element = null) {
   let cfg = {};
-  const node = document.getElementById("tele360-config");
+  const node = element ? null : document.getElementById("tele360-config");
   if (node) {
     try {
       cfg = JSON.parse(node.textContent || "{}") || {};
@@ -56,9 +58,10 @@ export function readConfig() {
       console.warn("tele360: #tele360-config is not JSON:", e);
     }
   }
-  if (typeof window.TELE360_CONFIG === "object" && window.TELE360_CONFIG) cfg = { ...cfg, ...window.TELE360_CONFIG };
-  const p = new URLSearchParams(location.search);
-  const root = document.getElementById("tele360");
+  if (element) cfg = { ...element, embedded: true };
+  else if (typeof window.TELE360_CONFIG === "object" && window.TELE360_CONFIG) cfg = { ...cfg, ...window.TELE360_CONFIG };
+  const p = new URLSearchParams(element ? "" : location.search);
+  const root = element ? null : document.getElementById("tele360");
   let stream = p.get("stream") || cfg.stream || (root && root.dataset.stream) || "";
   if (!stream) {
     const m = /\/view\/([^/?#]+)/.exec(location.pathname);
@@ -98,5 +101,13 @@ export function readConfig() {
     autoOrbit: truthy(p.get("autoorbit")),
     orbitSpeed: num(p.get("orbit_speed")) ?? 20,
     frameBudgetMs: num(p.get("budget_ms")),
+    // a published recording (docs/PUBLISH.md): its manifest.json, from the page's config or
+    // the <tele360-player> element only (never from the URL: a link must not point a page at
+    // another site's data); playback settings the element's attributes also set
+    manifest: cfg.manifest || null,
+    autoplay: cfg.autoplay !== false,
+    loop: cfg.loop !== false,
+    rate: num(p.get("rate")) ?? num(cfg.rate) ?? 1,
+    codec: p.get("codec") || cfg.codec || null,
   };
 }

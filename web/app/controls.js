@@ -28,7 +28,10 @@ export function setupControls(app) {
     app.seekDragging = false;
     app.playbackAction("seek", Number(ui.seek.value));
   });
-  window.addEventListener("keydown", (e) => onKey(app, e, toggleStereo));
+  // an embedded player (<tele360-player>, several on a page) takes keys only while it has the focus
+  const keys = app.config.embedded ? ui.root : window;
+  if (app.config.embedded && !ui.root.hasAttribute("tabindex")) ui.root.tabIndex = 0;
+  keys.addEventListener("keydown", (e) => onKey(app, e, toggleStereo));
 }
 
 export function toggleFullscreen(root) {

@@ -10,7 +10,7 @@
 // touch GPU globals), so a browser without it gets the webgpu-missing message
 // (tests/test_browser_e2e.py test_webgpu_missing_message).
 
-import { createDevice } from "../gpu/device.js";
+import { createDevice, sharedDevice } from "../gpu/device.js";
 import { createSplatPipeline } from "../gpu/pipeline.js";
 import { MESSAGES, errText } from "./messages.js";
 
@@ -59,7 +59,9 @@ export class GpuSession {
   }
 
   async createDevice() {
-    const made = await createDevice({ onError: (msg) => { this.state.lastError = msg; } });
+    // embedded players (web/player.js) share the page's one device
+    const make = this.config.embedded ? sharedDevice : createDevice;
+    const made = await make({ onError: (msg) => { this.state.lastError = msg; } });
     const device = made.device;
     this.device = device;
     this.gpuInfo = made.info || null;

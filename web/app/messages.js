@@ -17,6 +17,18 @@ export const MESSAGES = {
   },
 };
 
+// A published recording's failures (web/transport/static_recording.js StaticError.why); the
+// text is the error's, which names the URL and the problem.
+export const STATIC_TITLES = {
+  "no-range": "The host does not support Range requests",
+  network: "The recording could not be fetched",
+  http: "The host refused a request",
+  truncated: "The recording file is cut short",
+  damaged: "The recording file is damaged",
+  mismatch: "The manifest does not match the recording",
+  "no-rendition": "This recording cannot be shown in this browser",
+};
+
 export function errText(e) {
   return e && e.message ? e.message : String(e);
 }
@@ -68,7 +80,9 @@ export class Messages {
           "The viewer resumes by itself when the server is back; the last picture stays on screen.");
       }
     } else if (s === "failed") {
-      if (info.why === "no-server-decoder") {
+      if (STATIC_TITLES[info.why]) {
+        this.show("failed", STATIC_TITLES[info.why], info.reason || info.why);
+      } else if (info.why === "no-server-decoder") {
         this.show("failed", "This stream cannot be shown in this browser",
           `Your browser cannot decode ${codecName} and this server has no server-side decoder (${info.reason}). ` +
           "Use a browser with a decoder for this codec, or ask for a VP9/AV1 stream.");

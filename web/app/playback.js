@@ -70,6 +70,43 @@ export class PlaybackClient {
   }
 }
 
+/** The playback control of a published recording (the same calls as PlaybackClient's,
+ * answered by the static transport itself: web/transport/static_recording.js), plus
+ * send("rate", r) and send("loop", on). getTransport(): the transport, once there is one. */
+export class StaticPlaybackControl {
+  constructor(getTransport) {
+    this.getTransport = getTransport;
+  }
+
+  get state() {
+    const t = this.getTransport();
+    return t ? t.playbackState() : null;
+  }
+
+  async send(action, value) {
+    const t = this.getTransport();
+    if (!t) throw new Error("the recording is not open yet");
+    switch (action) {
+      case "play": return t.play();
+      case "pause": return t.pause();
+      case "toggle": return t.toggle();
+      case "step": return t.step();
+      case "seek": return t.seek(value);
+      case "rate": return t.setRate(value);
+      case "loop": return t.setLoop(value);
+      default: throw new Error(`unknown playback action ${action}: play, pause, toggle, step, seek, rate or loop`);
+    }
+  }
+
+  play() { return this.send("play"); }
+  pause() { return this.send("pause"); }
+  step() { return this.send("step"); }
+  seek(frame) { return this.send("seek", frame); }
+  toggle() { return this.send("toggle"); }
+  start() { /* nothing to poll: the transport reports every change */ }
+  stop() {}
+}
+
 /** The server's stream list (GET /api/streams): [{id, source, state?, ...}], [] on failure. */
 export async function fetchStreams(url = "/api/streams") {
   try {

@@ -1,11 +1,20 @@
 // The stream session: the transport (WebSocket, or WebRTC with ?transport=webrtc) feeding
 // the decoder (web/decode, in a worker by default), and the choice of who decodes: the
 // browser's WebCodecs, or the server ("server-decoded" records) when asked for or when the
-// browser cannot decode the codec (the decoder's "fallback" message).
+// browser cannot decode the codec (the decoder's "fallback" message). A published recording
+// (config.manifest, docs/PUBLISH.md) plays from a static host instead: the manifest, the
+// rendition this browser decodes (the live page's rule), records by HTTP Range
+// (web/transport/static_recording.js); there is no server to decode for it.
 
 import { WsTransport, wsUrl } from "../transport/ws.js";
 import { WebRTCTransport } from "../transport/webrtc.js";
 import { createDecoder } from "../decode/decoder.js";
+import { firstDecodable } from "../decode/renditions.js";
+import { StaticRecording, loadManifest, streamsOfRung } from "../transport/static_recording.js";
+
+// A recording is not live: frames may queue in the decoder (a seek hands out a whole GOP at
+// once) without being dropped as late.
+const STATIC_DECODER_OPTIONS = { maxLagMs: 60000 };
 
 /** Who decodes at start: {mode: "webcodecs" | "server-decoded", reason}. The decoder
  * switches to server-decoded later by itself when WebCodecs cannot decode the stream. */
@@ -18,7 +27,7 @@ export function chooseDecoding(config) {
 export class StreamSession {
   /** onRecord(buf): each record as it arrives (before it moves to the worker);
    * onDecoderMessage(m): web/decode's messages; onConnection(): the connection changed. */
-  constructor({ config, state, ui, messages, onRecord, onDecoderMessage, onConnection }) {
+  constructor({ config, state, ui, messages, onRecord, onDecoderMessage, onConnection, onPlayback = () => {} }) {
     this.config = config;
     this.state = state;
     this.ui = ui;
@@ -26,17 +35,67 @@ export class StreamSession {
     this.onRecord = onRecord;
     this.onDecoderMessage = onDecoderMessage;
     this.onConnection = onConnection;
+    this.onPlayback = onPlayback;
     this.decoder = null;
     this.transport = null;
   }
 
   start() {
+    if (this.config.manifest) return this.startStatic();
     this.decoder = createDecoder({
       useWorker: this.config.worker,
       onMessage: (m) => (m.type === "fallback" ? this.switchToServerDecoded(m.reason, m.detail) : this.onDecoderMessage(m)),
     });
     this.state.decodeIn = this.decoder.where;
     this.transport = this.makeTransport();
+    this.transport.start();
+    return Promise.resolve();
+  }
+
+  /** A published recording: the manifest, a rendition this browser decodes, then its GOPs. */
+  async startStatic() {
+    const cfg = this.config;
+    const url = new URL(cfg.manifest, location.href).href;
+    this.state.transport = "static";
+    this.state.connection = "connecting";
+    let manifest;
+    try {
+      manifest = await loadManifest(url);
+    } catch (e) {
+      this.onTransportState("failed", { why: e.why || "error", url, reason: e.message, code: 0 });
+      console.error(`tele360: ${url}: ${e.why || "error"}: ${e.message}`);
+      return;
+    }
+    this.state.manifest = { url, frames: manifest.frames, fps: manifest.fps, codecs: manifest.codecs, layout: manifest.layout };
+    const streams = streamsOfRung(manifest, cfg.rung ?? 0);
+    const forced = cfg.codec ? streams.filter((s) => s.codec === cfg.codec) : [];
+    const { rendition, refused } = forced.length ? { rendition: forced[0], refused: [] }
+      : await firstDecodable(streams.map((s) => ({ ...s, views: manifest.views, tile_width: manifest.tile_width, tile_height: manifest.tile_height })));
+    if (!rendition) {
+      const text = `This browser decodes none of the recording's renditions (${refused.join("; ")}), and a static host has no ` +
+        "server to decode for it. Publish a VP9 rendition too (tele360 encode --codec hevc,vp9), or use a browser with a decoder.";
+      this.onTransportState("failed", { why: "no-rendition", url, reason: text, code: 0 });
+      console.error(`tele360: ${url}: no-rendition: ${text}`);
+      return;
+    }
+    this.state.rendition = rendition.codec;
+    const stream = manifest.streams.find((s) => s.url === rendition.url);
+    this.decoder = createDecoder({
+      useWorker: cfg.worker, options: STATIC_DECODER_OPTIONS,
+      onMessage: (m) => (m.type === "fallback"
+        ? this.messages.show("failed", "This recording cannot be decoded here", `${m.detail} (${stream.url}); a static host has no server to decode for it.`)
+        : this.onDecoderMessage(m)),
+    });
+    this.state.decodeIn = this.decoder.where;
+    this.transport = new StaticRecording({
+      manifestUrl: url, manifest, stream,
+      onRecord: (buf) => { this.onRecord(buf); this.decoder.push(buf); },
+      onState: (s, info) => this.onTransportState(s, info),
+      onPlayback: (st) => this.onPlayback(st),
+      autoplay: cfg.autoplay !== false, loop: cfg.loop !== false, rate: cfg.rate ?? 1,
+    });
+    this.transport.onGap = (reason) => this.decoder.gap(reason);
+    this.onPlayback(this.transport.playbackState());
     this.transport.start();
   }
 
@@ -58,6 +117,12 @@ export class StreamSession {
     }
     // on an edge server the page lists the other edges: the transport fails over along them
     return new WsTransport({ url: wsUrl(decoded ? cfg.ws_decoded : cfg.ws), onRecord, onState, alternates: cfg.edges || [] });
+  }
+
+  /** A frame went on screen (the static transport's clock starts with the first). */
+  frameShown() {
+    const t = this.transport;
+    if (t && t.kind === "static") t.firstShown();
   }
 
   onTransportState(s, info) {

@@ -48,7 +48,7 @@ export class ViewerUI {
     }
     this.root = root;
     root.classList.add("tele360-root");
-    this.canvas = document.getElementById("tele360-canvas") || el("canvas", { id: "tele360-canvas", "aria-label": "Tele360 live view" }, root);
+    this.canvas = root.querySelector("#tele360-canvas") || el("canvas", { id: "tele360-canvas", "aria-label": "Tele360 live view" }, root);
     this.hud = el("div", { id: "tele360-hud", class: "tele360-hud" }, root);
     this.status = el("span", { id: "tele360-status", class: "tele360-status", role: "status", text: "starting…" }, this.hud);
     this.frame = el("span", { id: "tele360-frame", class: "tele360-frame", text: "frame – · shown 0" }, this.hud);

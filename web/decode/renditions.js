@@ -6,7 +6,8 @@
 // (VideoDecoder.isConfigSupported for both streams) and connects to its ws_url
 // (/ws/NAME?codec=CODEC); only when it can decode none does it ask for server-side decoding.
 // A stream with one rendition is left to the decoder core's own probe and fallback.
-// ?codec=CODEC in the page URL forces a rendition (no probe).
+// ?codec=CODEC in the page URL forces a rendition (no probe). A published recording
+// (web/transport/static_recording.js) is chosen among by the same rule (firstDecodable).
 
 import { configSupported } from "./core.js";
 import { withQueryParam } from "../transport/ws.js";
@@ -38,6 +39,19 @@ export function withCodec(ws, codec) {
   return withQueryParam(ws, "codec", codec);
 }
 
+/** The first of `renditions` (primary first: codec, codec_strings, views, tile_width,
+ * tile_height) this browser's WebCodecs decodes: {rendition (null: none), refused: ["CODEC:
+ * why", ...]}. The live page's choice and a published recording's (web/app/session.js). */
+export async function firstDecodable(renditions) {
+  const refused = [];
+  for (const r of renditions) {
+    const res = await configSupported(r);
+    if (res.ok) return { rendition: r, refused };
+    refused.push(`${r.codec.toUpperCase()}: ${res.detail}`);
+  }
+  return { rendition: null, refused };
+}
+
 /** Choose the stream's rendition for this browser; updates ``config.ws`` (and, when no
  * rendition decodes here, ``state.mode``/``state.modeReason`` to server-decoded). Returns
  * {codec, how} or null when there was nothing to choose. Never throws. */
@@ -52,15 +66,11 @@ export async function chooseRendition(config, state, { fetchFn = fetch, search =
   const entry = await streamEntry(config.streams || "/api/streams", config.stream, fetchFn);
   const renditions = (entry && entry.renditions) || [];
   if (renditions.length < 2) return null;
-  const refused = [];
-  for (const r of renditions) {
-    const res = await configSupported(r);
-    if (res.ok) {
-      config.ws = withCodec(config.ws, r.codec);
-      state.rendition = r.codec;
-      return { codec: r.codec, how: "the first rendition WebCodecs decodes", refused };
-    }
-    refused.push(`${r.codec.toUpperCase()}: ${res.detail}`);
+  const { rendition: r, refused } = await firstDecodable(renditions);
+  if (r) {
+    config.ws = withCodec(config.ws, r.codec);
+    state.rendition = r.codec;
+    return { codec: r.codec, how: "the first rendition WebCodecs decodes", refused };
   }
   state.mode = "server-decoded";
   state.modeReason = `this browser decodes none of the stream's renditions (${refused.join("; ")})`;

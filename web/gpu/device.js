@@ -46,6 +46,24 @@ export async function createDevice({ powerPreference = 'high-performance', onErr
   return { adapter, device, info: { vendor: info.vendor, architecture: info.architecture, description: info.description } };
 }
 
+let shared = null; // {promise, device}: the page's one device for every embedded player
+
+/** One device for the whole page (several <tele360-player> elements share it: one GPU
+ *  process context, one set of limits): the first call creates it, later calls get the same
+ *  one until it is lost, then the next call creates another. onError: this caller's
+ *  uncaptured-error callback. */
+export async function sharedDevice({ onError } = {}) {
+  if (!shared) {
+    const entry = { promise: createDevice() };
+    shared = entry;
+    entry.promise.then((made) => made.device.lost?.then(() => { if (shared === entry) shared = null; }),
+      () => { if (shared === entry) shared = null; });
+  }
+  const made = await shared.promise;
+  if (onError) made.device.addEventListener?.('uncapturederror', (e) => onError(`WebGPU error: ${e.error?.message ?? e}`));
+  return made;
+}
+
 /** Capacity plan for a stream layout on `device`:
  *  {pixels, maxGaussians, fitsWorstCase, fitsTypical, bytesWorstCase, message}.
  *  maxGaussians = what the binding/buffer limits (and an optional memory budget in bytes)
