@@ -66,6 +66,8 @@ TABLE = [
     ("viewer_py.format.records:HEADER_REQUIRED", "web/transport/records.js:HEADER_REQUIRED"),
     ("viewer_py.format.records:header_defaults(StreamHeader)", "web/transport/records.js:HEADER_DEFAULTS"),
     # data-channel chunks (docs/FORMAT.md section 5.2)
+    ("viewer_py.format.manifest:MANIFEST_FORMAT", "web/transport/static_recording.js:MANIFEST_FORMAT"),
+    ("viewer_py.format.manifest:MANIFEST_VERSION", "web/transport/static_recording.js:MANIFEST_VERSION"),
     ("viewer_py.format.chunks:CHUNK_HEADER_SIZE", "web/transport/webrtc.js:CHUNK_HEADER_SIZE"),
     ("viewer_py.format.chunks:ChunkAssembler().max_record_bytes", "web/transport/webrtc.js:MAX_RECORD_BYTES"),
     # light-field quilts (docs/VIEWER.md "Light-field quilts")

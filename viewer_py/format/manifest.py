@@ -1,5 +1,6 @@
-"""The manifest of a published recording (``manifest.json``, docs/FORMAT.md section 10):
-what a player needs to play a recording from a static file host without a server of ours.
+"""The manifest of a published recording (``manifest.json``, docs/FORMAT.md section 10).
+Mirrors: web/transport/static_recording.js (MANIFEST_FORMAT, MANIFEST_VERSION, checkManifest).
+What a player needs to play a recording from a static file host without a server of ours.
 
 It names, per playable stream (one per codec rendition and ladder rung), the recording file,
 the byte range of its stream header record and a keyframe table: for every GOP its first

@@ -1,5 +1,6 @@
-// Playback of a published recording from a static file host (docs/PUBLISH.md): the
-// manifest (viewer_py/format/manifest.py, docs/FORMAT.md 10), then the records of one GOP at
+// Playback of a published recording from a static file host (docs/PUBLISH.md).
+// Mirrors viewer_py/format/manifest.py (MANIFEST_FORMAT, MANIFEST_VERSION, check_manifest).
+// The manifest (docs/FORMAT.md 10), then the records of one GOP at
 // a time, by HTTP Range from the one recording file (layout "ranges") or as the GOP's own
 // file (layout "segments"). The records go to the same decoder as the WebSocket's.
 //
