@@ -21,6 +21,9 @@ if [ "$WITH_TESTS" = "--tests" ]; then
   command -v npm >/dev/null || need_apt+=(nodejs npm)
   # the NATS cluster tests (tests/test_nats.py) start nats-server processes (Debian 2.9, JetStream)
   command -v nats-server >/dev/null || need_apt+=(nats-server)
+  # the static-host tests (tests/test_publish_browser.py) serve a published folder from nginx
+  # (a subprocess with its own config; the package's own service is never started)
+  { command -v nginx >/dev/null || [ -x /usr/sbin/nginx ]; } || need_apt+=(nginx)
 fi
 if [ ${#need_apt[@]} -gt 0 ]; then
   SUDO=""; [ "$(id -u)" = 0 ] || SUDO="sudo"

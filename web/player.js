@@ -15,7 +15,8 @@
 //   rate         playback rate (1 = the recording's fps)
 //   poster       an image shown until the first frame is drawn
 //
-// Several players on one page share one GPU device (web/gpu/device.js sharedDevice). Each
+// By default the element fills its container (web/style.css, at zero specificity: any rule of
+// the page wins). Several players on one page share one GPU device (web/gpu/device.js sharedDevice). Each
 // sizes to its container (the canvas follows the element's box: ResizeObserver), pauses while
 // it is off screen (IntersectionObserver) and plays on when it is back, and takes keys only
 // while it has the focus. `.state` is the same object as a viewer page's
@@ -81,8 +82,6 @@ export class Tele360Player extends HTMLElement {
 
   open() {
     loadStyle();
-    this.style.display = this.style.display || "block";
-    this.style.position = this.style.position || "relative";
     const root = document.createElement("div");
     root.className = "tele360-embedded";
     if (!this.hasAttribute("controls")) root.classList.add("tele360-no-controls");

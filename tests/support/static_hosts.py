@@ -4,11 +4,13 @@ and ``python -m http.server`` (no Range support: it answers 200 with the whole f
 subprocess on a free loopback port, stopped by ``close()``."""
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import sys
 import tempfile
 import time
+import urllib.error
 import urllib.request
 from pathlib import Path
 
@@ -17,6 +19,7 @@ from .waiting import wait_for
 
 NGINX_CONF = """
 daemon off;
+{user}
 worker_processes 1;
 pid {tmp}/nginx.pid;
 error_log {tmp}/error.log warn;
@@ -25,7 +28,7 @@ http {{
   types {{ text/html html; application/json json; text/javascript js; text/css css; image/png png;
           image/svg+xml svg; text/plain wgsl; application/octet-stream t360 idx; }}
   default_type application/octet-stream;
-  log_format bytes '$request_uri $status $http_range $body_bytes_sent';
+  log_format bytes '$msec $request_uri $status $http_range $body_bytes_sent $bytes_sent';
   access_log {tmp}/access.log bytes;
   client_body_temp_path {tmp}/body; proxy_temp_path {tmp}/proxy; fastcgi_temp_path {tmp}/fastcgi;
   uwsgi_temp_path {tmp}/uwsgi; scgi_temp_path {tmp}/scgi;
@@ -60,8 +63,10 @@ class _Host:
             if self.proc.poll() is not None:
                 raise AssertionError(f"{what} exited with {self.proc.returncode}: {self._log()}")
             try:
-                urllib.request.urlopen(self.url + "/manifest.json", timeout=2).read()
+                urllib.request.urlopen(self.url + "/", timeout=2).read()
                 return True
+            except urllib.error.HTTPError:
+                return True  # it answers (a folder listing may be off)
             except OSError:
                 return False
         wait_for(up, timeout=20, what=f"{what} answering on {self.url}", interval=0.05)
@@ -89,7 +94,9 @@ class Nginx(_Host):
         self.tmp = Path(tempfile.mkdtemp(prefix="t360-nginx-"))
         self.port = free_port()
         conf = self.tmp / "nginx.conf"
-        conf.write_text(NGINX_CONF.format(tmp=self.tmp, port=self.port, root=Path(root).resolve(), cors=CORS if cors else ""))
+        # started as root, nginx's workers drop to nobody, who cannot read pytest's private tmp dirs
+        user = "user root;" if os.geteuid() == 0 else ""
+        conf.write_text(NGINX_CONF.format(user=user, tmp=self.tmp, port=self.port, root=Path(root).resolve(), cors=CORS if cors else ""))
         self.proc = subprocess.Popen([exe, "-c", str(conf), "-p", str(self.tmp), "-e", str(self.tmp / "error.log")],
                                      stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         self._wait_up("nginx")
@@ -99,12 +106,14 @@ class Nginx(_Host):
         return p.read_text()[-2000:] if p.exists() else ""
 
     def access(self) -> list[dict]:
-        """Every answer so far: {uri, status, range, bytes} (bytes: the body nginx sent)."""
+        """Every answer so far: {at (s, epoch), uri, status, range, bytes (the body), sent (with
+        the status line and headers)}."""
         rows = []
         p = self.tmp / "access.log"
         for line in (p.read_text().splitlines() if p.exists() else []):
-            uri, status, rng, sent = line.rsplit(" ", 3)
-            rows.append({"uri": uri, "status": int(status), "range": None if rng == "-" else rng, "bytes": int(sent)})
+            at, uri, status, rng, body, sent = line.split(" ")
+            rows.append({"at": float(at), "uri": uri, "status": int(status), "range": None if rng == "-" else rng,
+                         "bytes": int(body), "sent": int(sent)})
         return rows
 
     def wait_logged(self, n: int, timeout: float = 10.0) -> list[dict]:
