@@ -61,8 +61,13 @@ def run_layout(browser, host: Nginx, layout: str, manifest: dict, seeks: int, pl
         run_js(page, "await window.tele360.playback('pause');")
         rows = host.access()[n0:]
         data_rows = [r for r in rows if r["at"] <= t_first and (r["uri"].endswith(".t360") or r["uri"].endswith("manifest.json"))]
+        # what the first frame waits for: the manifest, then the header and the first GOP (one
+        # Range request; two parallel ones in the segments layout); the rest is prefetch
+        crit = [r for r in data_rows if r["uri"].endswith("manifest.json")][:1] + \
+            [r for r in data_rows if r["uri"].endswith(".t360")][:1 if layout == "ranges" else 2]
         first = {"ms": round((t_first - t_nav) * 1000), "data_requests": len(data_rows),
-                 "data_bytes": sum(r["sent"] for r in data_rows),
+                 "data_bytes": sum(r["sent"] for r in data_rows), "critical_round_trips": 2,
+                 "critical_requests": len(crit), "critical_bytes": sum(r["sent"] for r in crit),
                  "first_gop_bytes": vp9["keyframes"][0]["length"], "all_requests": len([r for r in rows if r["at"] <= t_first])}
         # seeks (paused: nothing is fetched ahead), to random frames
         rng = random.Random(1)
@@ -109,7 +114,7 @@ def over_links(result: dict, manifest: dict) -> list[dict]:
         for layout, r in result.items():
             ff = r["first_frame"]
             # the page and its modules come first (cached by a CDN and the browser after the first visit)
-            first = 2 * rtt + ff["data_bytes"] * 8 / rate  # the manifest, then the header + GOP 0 (one request)
+            first = ff["critical_round_trips"] * rtt + ff["critical_bytes"] * 8 / rate  # manifest, then header + GOP 0
             seek = [s["requests"] * rtt + s["bytes"] * 8 / rate for s in r["seeks"]]
             out.append({"link": name, "layout": layout, "first_frame_data_ms": round(first * 1000),
                         "seek_ms_p50": pct([1000 * x for x in seek], 50)})
