@@ -140,3 +140,77 @@ def test_watch_and_snapshot_print_the_live_figures(ladder_server, tmp_path, caps
     assert main(["snapshot", f"{srv.ws}/ws/lad", "--rung", "0", "-o", str(out)]) == 0
     text = capsys.readouterr().out
     assert out.is_file() and "rung 0 of 3 (best)" in text and "latency" in text and "behind" in text, text
+
+
+def _frame(i: int, key: bool, ts: float) -> bytes:
+    from viewer_py.format.quantize import Ranges
+    from viewer_py.format.records import FrameRecord
+
+    ranges = Ranges((-1.0, 0.0, -1.0), (1.0, 2.0, 1.0), -7.0, -2.0)
+    return FrameRecord(i, ts, key, ranges, np.zeros((1, 9), np.float32), b"msb", b"lsb").to_bytes()
+
+
+def test_the_client_queue_holds_at_most_the_latency_budget_of_media_keeping_headers():
+    """30 frames/s, keyframes every 10 frames, nothing taken out: past 300 ms of queued media
+    the queue skips to the newest keyframe it holds (its header kept), or, holding none but
+    the oldest frame, drops the frames and waits for the next keyframe."""
+    from viewer_py.format.records import StreamHeader, peek
+    from viewer_py.transport.ws_client import RecordQueue
+
+    header = StreamHeader(codec="vp9", views=1, tile_width=8, tile_height=8, fps=30.0, gop=10).to_bytes()
+    q = RecordQueue(maxsize=90, budget_s=0.3)
+    q.put(header)
+    for i in range(25):
+        if i == 20:
+            q.put(header)  # a rung switch: the new rung's header, then its keyframe
+        q.put(_frame(i, i % 10 == 0, 100 + i / 30))
+        assert q.media_time_s() <= 0.3 + 1e-9
+    kept = [peek(d) for d in q.q]
+    # at frame 10 (past 300 ms since frame 0) it skipped to keyframe 10; at frame 19 it held no
+    # newer keyframe: frames dropped, waiting; keyframe 20 (after its header) and on
+    assert [m.frame_index for m in kept if not m.is_header] == [20, 21, 22, 23, 24]
+    assert sum(m.is_header for m in kept) == 2, "a stream header was dropped"
+    assert (q.stats.skips, q.stats.late_skips, q.stats.dropped) == (2, 2, 20)
+    # 0 (or None): the memory bound alone
+    q = RecordQueue(maxsize=90, budget_s=0)
+    for i in range(25):
+        q.put(_frame(i, i % 10 == 0, 100 + i / 30))
+    assert len(q.q) == 25 and q.stats.skips == 0
+
+
+@pytest.fixture(scope="module")
+def fast_server(tmp_path_factory):
+    """A 30 frames/s ladder (GOP 10): faster than the slow consumer below takes frames."""
+    d = tmp_path_factory.mktemp("live_fast")
+    path = write_ladder_recording(d / "fast.t360", frames=60, gop=10, fps=30.0)
+    srv = ServerThread(make_config(d, recordings=[path])).start()
+    yield srv
+    srv.stop()
+
+
+def watch_slowly(url: str, seconds: float, **kwargs) -> tuple[list[float], object]:
+    """Take frames at 10 a second from a 30 frames/s stream for ``seconds``: their latencies
+    (capture -> decoded, ms) and the client's stats."""
+    import time
+
+    latencies = []
+    with open_live(url, rung=2, timeout=20, **kwargs) as live:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            latencies.append(live.next_frame(20).live.latency_ms)
+            time.sleep(0.1)  # the deliberately slow consumer: 100 ms of "work" per frame
+        assert live.dec.errors == 0, "a frame was decoded without its reference or header"
+        return latencies, live.stats
+
+
+def test_a_slow_consumer_stays_within_the_latency_budget(fast_server):
+    """A real server, a consumer at a third of the frame rate: with the default budget (300
+    ms) its frames stay near live, skipping to keyframes (counted); without a time budget
+    (0) it falls behind by the second, as the 90-frame queue fills."""
+    url = f"{fast_server.ws}/ws/fast"
+    bounded, stats = watch_slowly(url, 4.0)
+    assert stats.skips >= 2 and stats.late_skips == stats.skips and stats.dropped > stats.skips, stats
+    late = bounded[len(bounded) // 2:]  # (past the joiner's replayed GOP)
+    assert max(late) < 300 + 400, f"latency over the budget: {[round(x) for x in late]}"
+    unbounded, stats = watch_slowly(url, 4.0, latency_budget_ms=0)
+    assert stats.skips == 0 and max(unbounded[-5:]) > 1500, [round(x) for x in unbounded]

@@ -87,11 +87,11 @@ def test_client_queue_skips_to_the_next_keyframe_by_peeking():
     """ws_client's queue (the hub's overflow rule) reads kinds and keyframe flags with peek;
     bytes that are no record pass through for the consumer's parser to report."""
     h = StreamHeader(codec="vp9", views=2, tile_width=8, tile_height=8, fps=30.0).to_bytes()
-    q = RecordQueue(maxsize=2)
+    q = RecordQueue(maxsize=2)  # (every frame has the same capture time: no time budget acts)
     for rec in [h, frame(0, True).to_bytes(), frame(1, False).to_bytes(), frame(2, False).to_bytes(),
                 frame(3, False).to_bytes(), frame(4, True).to_bytes(), b"garbage"]:
         q.put(rec)
     got = list(q.q)
     assert got[0] == h
-    assert [peek(d).frame_index for d in got[1:-1]] == [4]  # 0, 1 dropped on overflow, 2, 3 until the keyframe
+    assert [peek(d).frame_index for d in got[1:-1]] == [4]  # 0, 1, 2 dropped on overflow, 3 until the keyframe
     assert got[-1] == b"garbage" and q.stats.dropped == 4

@@ -27,6 +27,9 @@ def register(sub) -> None:
     p.add_argument("--decoded", action="store_true", help="let the server decode (?decoded=1)")
     p.add_argument("--json", action="store_true", help="one JSON object a line instead of text")
     p.add_argument("--timeout", type=float, default=30.0, help="give up when no frame arrives for this many seconds (default 30)")
+    p.add_argument("--latency-budget-ms", type=float, default=300.0, metavar="MS",
+                   help="at most this much media time waits for the decoder; past it the viewer skips to the "
+                        "newest keyframe, as the server does (default 300, the server's; 0: no time budget)")
     add_rung_argument(p)
     p.set_defaults(handler=cmd_watch)
 
@@ -59,8 +62,10 @@ def cmd_watch(args) -> int:
         raise UsageError(f"{args.source}: watch takes a live stream URL (ws://HOST:PORT/ws/STREAM)")
     if args.seconds < 0 or (args.frames is not None and args.frames < 1) or args.timeout <= 0:
         raise UsageError("--seconds must be >= 0, --frames >= 1 and --timeout > 0")
+    if not 0 <= args.latency_budget_ms <= 60000:
+        raise UsageError(f"--latency-budget-ms {args.latency_budget_ms:g}: must be 0..60000 (0: no time budget)")
     with open_live(args.source, rung=args.rung, decoded=True if args.decoded else None,
-                   timeout=min(args.timeout, 15.0)) as live:
+                   timeout=min(args.timeout, 15.0), latency_budget_ms=args.latency_budget_ms) as live:
         t0 = time.monotonic()
         end = t0 + args.seconds if args.seconds else None
         next_print = t0 + PRINT_INTERVAL_S
@@ -91,7 +96,8 @@ def cmd_watch(args) -> int:
 def _print(live, args, elapsed: float) -> None:
     s = live.live_stats.snapshot(dropped=live.stats.dropped)
     if args.json:
-        print(json.dumps({"t": round(elapsed, 2), **s, "reports_sent": live.stats.reports}), flush=True)
+        print(json.dumps({"t": round(elapsed, 2), **s, "skips": live.stats.skips, "reports_sent": live.stats.reports}),
+              flush=True)
     else:
         print(stats_line(s, elapsed), flush=True)
     sys.stdout.flush()

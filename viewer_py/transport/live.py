@@ -49,7 +49,7 @@ from ..decode.reassemble import DecodedFrame, reassemble, reassemble_decoded
 from ..format.records import DecodedRecord, FrameRecord, RecordError, StreamHeader, parse_record
 from .live_stats import REPORT_INTERVAL_S, LiveStats, LiveTiming
 from .reconnect import BACKOFF, OFFER_STATUS_CODES, RAISE_AT_ONCE, close_action, retry_delay
-from .ws_client import ClientStats, _ThreadedIterator, ws_records
+from .ws_client import DEFAULT_LATENCY_BUDGET_S, DEFAULT_MAX_QUEUE, ClientStats, _ThreadedIterator, ws_records
 
 log = logging.getLogger(__name__)
 
@@ -179,12 +179,16 @@ class LiveStream:
 
     def __init__(self, url: str, *, decoded: bool | None = None, rung: int | None = None, retries: int | None = 10,
                  max_backoff: float = BACKOFF.maximum, timeout: float = 15.0, max_frames: int | None = None,
-                 max_queue: int = 90, report_interval: float = REPORT_INTERVAL_S):
+                 max_queue: int = DEFAULT_MAX_QUEUE, latency_budget_ms: float | None = DEFAULT_LATENCY_BUDGET_S * 1000,
+                 report_interval: float = REPORT_INTERVAL_S):
+        if latency_budget_ms is not None and not 0 <= latency_budget_ms <= 60000:
+            raise ValueError(f"latency_budget_ms={latency_budget_ms}: must be 0..60000 (0: no time budget)")
         self.target = parse_live_url(url, decoded, rung)
         self.retries = retries
         self.max_backoff = max_backoff
         self.timeout = timeout
         self.max_queue = max_queue
+        self.latency_budget_s = latency_budget_ms / 1000 if latency_budget_ms else None
         self.report_interval = report_interval
         self.stats = ClientStats()
         self.live_stats = LiveStats()
@@ -193,7 +197,9 @@ class LiveStream:
         self._max_frames = max_frames
         self._count = 0
         self._pending: collections.deque[tuple[DecodedFrame, float]] = collections.deque()  # (frame, decoded at)
-        self._it = _ThreadedIterator(self._records, None)  # (last: it starts the connection)
+        # One record handed over at a time: records waiting for a slow decoder wait in the
+        # client's queue, where the latency budget sees them (last: it starts the connection).
+        self._it = _ThreadedIterator(self._records, None, buffer=1)
 
     def report(self) -> dict:
         """The viewer report sent to the server every ``report_interval`` s (live_stats.py)."""
@@ -202,12 +208,13 @@ class LiveStream:
     def _connect(self) -> AsyncIterator[bytes]:
         t = self.target
         if t.transport == "ws":
-            return ws_records(t.url, max_queue=self.max_queue, open_timeout=self.timeout, stats=self.stats,
+            return ws_records(t.url, max_queue=self.max_queue, latency_budget_s=self.latency_budget_s, open_timeout=self.timeout, stats=self.stats,
                               report=self.report, report_interval=self.report_interval)
         from .webrtc_client import webrtc_records
 
         return webrtc_records(t.url, t.stream, decoded=t.decoded, timeout=self.timeout,
-                              max_queue=self.max_queue, stats=self.stats, codec=t.codec, rung=t.rung)
+                              max_queue=self.max_queue, latency_budget_s=self.latency_budget_s,
+                              stats=self.stats, codec=t.codec, rung=t.rung)
 
     async def _records(self) -> AsyncIterator[bytes]:
         failures = 0
@@ -292,7 +299,7 @@ class LiveStream:
 def open_live(url: str, **kwargs) -> LiveStream:
     """Decoded frames of the live stream at ``url`` (see the module doc); ``close()`` it or use
     ``with``. Keyword arguments: decoded, rung, retries, max_backoff, timeout, max_frames,
-    max_queue, report_interval."""
+    max_queue, latency_budget_ms, report_interval."""
     return LiveStream(url, **kwargs)
 
 

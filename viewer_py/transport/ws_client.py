@@ -12,9 +12,15 @@ reads to choose its rung (server/routers/ws.py).
     for data in iter_ws_records(url, max_records=100):   # the same, synchronous
         ...
 
-A consumer slower than the stream does not grow memory without bound: at most
-``max_queue`` records wait; on overflow the client drops frames until the next keyframe
-(like the server's hub does), counting them in ``ClientStats.dropped``.
+A consumer slower than the stream (a decoder that cannot keep up) neither grows memory nor
+falls behind without bound: the queue is bounded, as the server's hub bounds each viewer's
+(docs/NETWORK.md "Bounded latency"), by **time**: ``latency_budget_s`` (default 0.3 s) of
+queued media (the capture-time span from the oldest queued frame to the newest), and by
+``max_queue`` frames as a memory bound. Past either, the client skips to the newest keyframe
+it holds (or, holding none, drops the queued frames and waits for the next one: a P-frame
+without its reference is garbage); stream headers are never dropped. ``ClientStats.dropped``
+counts the frames skipped, ``skips`` the times it skipped (``late_skips`` of them for the
+budget).
 """
 from __future__ import annotations
 
@@ -29,9 +35,10 @@ from dataclasses import dataclass, field
 from typing import AsyncIterator, Callable, Iterator
 from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
 
-from ..format.records import DEFAULT_MAX_PAYLOAD, ENVELOPE_SIZE, KIND_HEADER, RecordError, RecordMeta, peek
+from ..format.records import DEFAULT_MAX_PAYLOAD, ENVELOPE_SIZE, RecordError, RecordMeta, peek
 
-DEFAULT_MAX_QUEUE = 90
+DEFAULT_MAX_QUEUE = 90  # frames: a memory bound (the time budget below is the latency bound)
+DEFAULT_LATENCY_BUDGET_S = 0.3  # the hub's default (server/config.py latency_budget_ms)
 
 log = logging.getLogger(__name__)
 
@@ -40,7 +47,9 @@ log = logging.getLogger(__name__)
 class ClientStats:
     records: int = 0
     bytes: int = 0
-    dropped: int = 0
+    dropped: int = 0  # frames skipped by the queue (budget or memory bound), never headers
+    skips: int = 0  # times the queue skipped to a keyframe
+    late_skips: int = 0  # ... of them because the queued media time passed the latency budget
     connects: int = 0
     reports: int = 0  # viewer reports sent (WebSocket only)
     errors: list = field(default_factory=list)
@@ -55,56 +64,77 @@ def _peek(data: bytes) -> RecordMeta | None:
         return None
 
 
-def record_kind(data: bytes) -> int:
-    meta = _peek(data)
-    return meta.kind if meta is not None else -1
-
-
-def is_keyframe_record(data: bytes) -> bool:
-    """A frame/decoded record with its keyframe flag set."""
-    meta = _peek(data)
-    return meta is not None and meta.keyframe
-
-
 class RecordQueue:
-    """A bounded record queue with the hub's overflow rule: skip to the next keyframe."""
+    """A record queue bounded like the hub's viewer queues (module doc): by ``budget_s`` of
+    queued media time (None or 0: no time bound) and by ``maxsize`` frames; past either, skip
+    to the newest queued keyframe, or wait for the next one."""
 
-    def __init__(self, maxsize: int = DEFAULT_MAX_QUEUE, stats: ClientStats | None = None):
+    def __init__(self, maxsize: int = DEFAULT_MAX_QUEUE, stats: ClientStats | None = None,
+                 budget_s: float | None = DEFAULT_LATENCY_BUDGET_S):
         self.maxsize = maxsize
+        self.budget_s = budget_s or None
         self.q: collections.deque[bytes] = collections.deque()
+        self._meta: collections.deque[RecordMeta | None] = collections.deque()  # peek() of each queued record
         self.stats = stats or ClientStats()
         self.waiting_for_keyframe = False
         self._event = asyncio.Event()
 
     def put(self, data: bytes) -> None:
-        kind = record_kind(data)
+        meta = _peek(data)
         self.stats.records += 1
         self.stats.bytes += len(data)
-        if kind == KIND_HEADER:
-            self.q.append(data)
-        elif self.waiting_for_keyframe and not is_keyframe_record(data):
+        if meta is None or meta.is_header:
+            self._append(data, meta)  # headers (and non-records, for the parser to report) always pass
+        elif self.waiting_for_keyframe and not meta.keyframe:
             self.stats.dropped += 1
-        elif sum(1 for d in self.q if record_kind(d) != KIND_HEADER) >= self.maxsize:
-            headers = [d for d in self.q if record_kind(d) == KIND_HEADER]
-            self.stats.dropped += len(self.q) - len(headers)
-            self.q.clear()
-            self.q.extend(headers)
-            key = is_keyframe_record(data)
-            self.waiting_for_keyframe = not key
-            if key:
-                self.q.append(data)
-            else:
-                self.stats.dropped += 1
         else:
             self.waiting_for_keyframe = False
-            self.q.append(data)
+            self._append(data, meta)
+            late = self._late()
+            if late or self._frames() > self.maxsize:
+                self._skip(late)
         self._event.set()
+
+    def popleft(self) -> bytes:
+        self._meta.popleft()
+        return self.q.popleft()
 
     async def get(self) -> bytes:
         while not self.q:
             self._event.clear()
             await self._event.wait()
-        return self.q.popleft()
+        return self.popleft()
+
+    def _append(self, data: bytes, meta: RecordMeta | None) -> None:
+        self.q.append(data)
+        self._meta.append(meta)
+
+    def _frames(self) -> int:
+        return sum(1 for m in self._meta if m is not None and not m.is_header)
+
+    def media_time_s(self) -> float:
+        """Capture time of the newest queued frame minus the oldest's (0 for one frame or none;
+        a producer's restarted clock, going back, counts as nothing)."""
+        ts = [m.timestamp for m in self._meta if m is not None and not m.is_header]
+        return max(0.0, ts[-1] - ts[0]) if len(ts) > 1 else 0.0
+
+    def _late(self) -> bool:
+        return self.budget_s is not None and self.media_time_s() > self.budget_s
+
+    def _skip(self, late: bool) -> None:
+        """Drop every frame before the newest queued keyframe (all of them if no keyframe but
+        the oldest frame is queued: then wait for the next); headers stay, in order."""
+        frames = [i for i, m in enumerate(self._meta) if m is not None and not m.is_header]
+        keys = [i for i in frames[1:] if self._meta[i].keyframe]
+        cut = keys[-1] if keys else len(self.q)
+        kept = [(d, m) for i, (d, m) in enumerate(zip(self.q, self._meta))
+                if i >= cut or m is None or m.is_header]
+        self.stats.dropped += len(self.q) - len(kept)
+        self.stats.skips += 1
+        self.stats.late_skips += int(late)
+        self.q = collections.deque(d for d, _ in kept)
+        self._meta = collections.deque(m for _, m in kept)
+        self.waiting_for_keyframe = not keys
 
 
 def ws_url(url: str, decoded: bool | None = None) -> str:
@@ -140,17 +170,18 @@ async def _send_reports(ws, report: Callable[[], dict | None], interval: float, 
 
 
 async def ws_records(url: str, *, decoded: bool | None = None, max_queue: int = DEFAULT_MAX_QUEUE,
-                     open_timeout: float = 10.0, stats: ClientStats | None = None,
+                     latency_budget_s: float | None = DEFAULT_LATENCY_BUDGET_S, open_timeout: float = 10.0, stats: ClientStats | None = None,
                      max_message: int = DEFAULT_MAX_PAYLOAD + ENVELOPE_SIZE,
                      report: Callable[[], dict | None] | None = None, report_interval: float = 1.0,
                      **connect_kwargs) -> AsyncIterator[bytes]:
     """Records of one WebSocket connection, until the server closes it (no reconnecting
-    here: see viewer_py/transport/live.py); ``report``: see the module doc. Raises OSError /
+    here: see viewer_py/transport/live.py); ``max_queue``, ``latency_budget_s`` (None or 0:
+    no time bound) and ``report``: see the module doc. Raises OSError /
     websockets errors on failure."""
     import websockets
 
     stats = stats or ClientStats()
-    rq = RecordQueue(max_queue, stats)
+    rq = RecordQueue(max_queue, stats, latency_budget_s)
     url = ws_url(url, decoded)
     async with websockets.connect(url, max_size=max_message, open_timeout=open_timeout,
                                   compression=None, **connect_kwargs) as ws:
@@ -176,7 +207,7 @@ async def ws_records(url: str, *, decoded: bool | None = None, max_queue: int = 
                     rq._event.clear()
                     await rq._event.wait()
                     continue
-                yield rq.q.popleft()
+                yield rq.popleft()
             if task.done() and not task.cancelled() and task.exception() is not None:
                 raise task.exception()
         finally:
@@ -215,15 +246,18 @@ class _ThreadedIterator:
             n = 0
             agen = self._factory()
             try:
-                async for item in agen:
-                    while not self._stop.is_set():  # hand over without ever blocking the loop
-                        try:
-                            self._q.put_nowait(item)
-                            break
-                        except _queue.Full:
-                            await asyncio.sleep(0.005)
+                while True:
+                    # Take the next item only once the consumer has room for it: what waits for
+                    # the consumer waits in the generator's queue, where its bounds see it.
+                    while self._q.full() and not self._stop.is_set():
+                        await asyncio.sleep(0.005)  # (polling: never block the loop)
                     if self._stop.is_set():
                         return
+                    try:
+                        item = await agen.__anext__()
+                    except StopAsyncIteration:
+                        break
+                    self._q.put_nowait(item)  # (only this thread puts)
                     n += 1
                     if self._max is not None and n >= self._max:
                         return
