@@ -35,7 +35,7 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from viewer_py.format.ladder import LadderError, rung_header, rungs_of
+from viewer_py.format.ladder import LadderError, half_rungs, rung_header, rungs_of
 from viewer_py.format.records import KIND_LADDER, FrameRecord, RecordError, StreamHeader, peek, split_ladder
 
 from .adaptation import RungController
@@ -354,8 +354,8 @@ class Stream:
         if "ladder" not in (self.header.extra or {}):
             raise ValueError(f"frame {item.frame_index} is a ladder record but the stream header has no "
                              "extra.ladder: declare the rungs in the header")
-        try:
-            rungs = split_ladder(data)
+        try:  # (a half-resolution rung may differ in size, as the header declares: its own MSB)
+            rungs = split_ladder(data, n_half=half_rungs(self.header))
         except RecordError as e:
             raise ValueError(f"frame {item.frame_index}: {e}") from None
         if len(rungs) != self.n_rungs:

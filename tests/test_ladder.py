@@ -1,6 +1,7 @@
 """Bitrate ladders (docs/FORMAT.md 5.3): the ladder record format, the LadderEncoder (each
-rung byte for byte a one-rung encoder's stream), ladder recordings (the MSB once), the
-commands' --rungs / --rung, and a ladder recording served by a real server."""
+rung byte for byte a one-rung encoder's stream), half-resolution rungs (revision 1.3: their
+own MSB, the downsampled maps), ladder recordings (the MSB once), the commands' --rungs /
+--rung, and a ladder recording served by a real server."""
 import json
 import struct
 
@@ -13,7 +14,8 @@ from viewer_py.codec.sequence import encode_sequence
 from viewer_py.codec.ladder import LadderEncoder
 from viewer_py.codec.renditions import RenditionEncoder
 from viewer_py.decode.frames import iter_recording
-from viewer_py.format.ladder import parse_rung_qps, rung_header, rungs_of, single_rung_header
+from viewer_py.format.downsample import downsample_maps
+from viewer_py.format.ladder import LadderError, parse_rung_qps, parse_rungs, rung_header, rungs_of, single_rung_header
 from viewer_py.format.quantize import Ranges
 from viewer_py.format.recording import RecordingError, RecordingReader, RecordingWriter
 from viewer_py.format.records import (
@@ -114,6 +116,84 @@ def test_rung_qps_parse_and_refuse():
         with pytest.raises(ValueError) as e:
             parse_rung_qps(text)
         assert why in str(e.value), (text, str(e.value))
+
+
+def test_half_resolution_rungs_carry_their_own_msb():
+    """Revision 1.3: the last n_half rungs use the half MSB; a record of revision 1.2 (n_half
+    0) is byte for byte what it was; the counts are checked."""
+    lad = LadderRecord(7, 12.5, True, _ranges(), _cams(), b"full-msb", [b"l0", b"l1", b"h2"], b"half-msb", 1)
+    data = lad.to_bytes()
+    back, _ = parse_record(data)
+    assert (back.msb, back.half_msb, back.n_half, back.lsbs) == (b"full-msb", b"half-msb", 1, [b"l0", b"l1", b"h2"])
+    rungs = [parse_record(r)[0] for r in split_ladder(data, n_half=1)]
+    assert [(r.msb, r.lsb) for r in rungs] == [(b"full-msb", b"l0"), (b"full-msb", b"l1"), (b"half-msb", b"h2")]
+    assert _ladder().to_bytes() == _raw_ladder(10, [8, 9, 1], b"the-msb-au" + b"lsb-zero" + b"lsb-one!!" + b"2")
+    with pytest.raises(MalformedRecord, match="carries 1 half-resolution rungs, the stream header's ladder declares 0"):
+        split_ladder(data, n_half=0)
+    with pytest.raises(ValueError, match="rung 0 is full resolution"):
+        LadderRecord(7, 12.5, True, _ranges(), _cams(), b"m", [b"l0"], b"half", 1).to_bytes()
+    bad = bytearray(data)  # n_half = 3 of 3 rungs
+    struct.pack_into("<H", bad, ENVELOPE_SIZE + FRAME_FIXED_SIZE + 36 * 2 + 2, 3)
+    with pytest.raises(MalformedRecord, match="3 half-resolution rungs of 3"):
+        parse_record(envelope(KIND_LADDER, bytes(bad[ENVELOPE_SIZE:])))
+
+
+def test_rungs_parse_half_resolution_rungs_last():
+    assert parse_rungs("24,38, h30,h44") == [(24, 1), (38, 1), (30, 2), (44, 2)]
+    for text, why in [("h30,24", "rung 0 is at full resolution"), ("24,h30,38", "after a half-resolution one"),
+                      ("24,h30,h30", "h30 after 30"), ("24,hx", "'hx' is not an LSB QP")]:
+        with pytest.raises(ValueError, match=why):
+            parse_rungs(text)
+    with pytest.raises(ValueError, match="half-resolution rungs"):
+        parse_rung_qps("24,h30")
+    h = rung_header(LadderEncoder(2, 64, 64, rungs=[24, (30, 2)]).header, 1)
+    assert (h.tile_width, h.tile_height, h.extra["rung"]) == (32, 32, 1)
+    from viewer_py.format.records import StreamHeader
+    for ladder, why in [([{"lsb_qp": 24, "downsample": 2}], "rung 0 is at full resolution"),
+                        ([{"lsb_qp": 24}, {"lsb_qp": 30, "downsample": 2}, {"lsb_qp": 44}], "after a half-resolution"),
+                        ([{"lsb_qp": 24}, {"lsb_qp": 30, "downsample": 3}], "downsample must be 1 or 2")]:
+        with pytest.raises(LadderError, match=why):
+            rungs_of(StreamHeader(codec="hevc", views=1, tile_width=64, tile_height=64, fps=30.0,
+                                  extra={"ladder": ladder}))
+
+
+@pytest.mark.parametrize("codec", ["hevc", "vp9"])
+def test_a_half_resolution_rung_decodes_the_downsampled_gaussians(codec, performer_frames, tmp_path):
+    """The half rung's own stream: the maps downsampled (a quarter of the pixels, one
+    Gaussian per 2x2 block holding any), quantized with the full rungs' ranges, keyframes at
+    the same frames; its MSB (the mask and position high bytes) lossless; the full rungs stay
+    byte for byte a one-rung encoder's."""
+    p, frames = performer_frames
+    path = tmp_path / "half.t360"
+    header, _ = encode_sequence(iter(frames), path, rungs=[24, (38, 2)], codec=codec, gop=GOP, profile="tiny",
+                                progress=False)
+    single = StreamEncoder(p.views, p.width, p.height, p.fps, codec=codec, qp=24, gop=GOP, profile="tiny")
+    assert [split_ladder(r.to_bytes(), n_half=1)[0] for r in RecordingReader(path)] == _encode(single, frames)
+    got = list(iter_recording(path, rung=1))
+    assert len(got) == FRAMES and got[0].header.tile_width == p.width // 2
+    for f, maps, rec in zip(got, frames, RecordingReader(path)):
+        half = downsample_maps(maps)
+        want_view, want_y, want_x = np.nonzero(half.mask)
+        np.testing.assert_array_equal(f.view, want_view)
+        np.testing.assert_array_equal(f.pixel, want_y * half.width + want_x)
+        assert f.record.keyframe == rec.keyframe and f.ranges.as_array().tolist() == rec.ranges.as_array().tolist()
+        assert 0.15 * maps.n_valid < len(f.view) < 0.4 * maps.n_valid
+    s = json.loads(json.dumps(__import__("viewer_py.commands.format_cmds", fromlist=["x"]).recording_summary(path)))
+    assert s["ladder"][1]["downsample"] == 2 and s["ladder"][1]["mbit_per_s"] < s["ladder"][0]["mbit_per_s"]
+
+
+def test_downsampling_keeps_the_most_opaque_gaussian_of_each_block_grown_to_cover_it(performer_frames):
+    _, frames = performer_frames
+    maps = frames[0]
+    half = downsample_maps(maps)
+    assert half.mask.shape == (maps.n_views, maps.height // 2, maps.width // 2)
+    v, y, x = np.argwhere(half.mask)[0]
+    block = (v, slice(2 * y, 2 * y + 2), slice(2 * x, 2 * x + 2))
+    opac = np.where(maps.mask[block], maps.opacities[block], -1)
+    by, bx = np.unravel_index(np.argmax(opac), (2, 2))
+    np.testing.assert_array_equal(half.positions[v, y, x], maps.positions[v, 2 * y + by, 2 * x + bx])
+    np.testing.assert_allclose(half.scales[v, y, x], 2 * maps.scales[v, 2 * y + by, 2 * x + bx], rtol=1e-6)
+    assert half.mask.sum() == maps.mask.reshape(maps.n_views, maps.height // 2, 2, maps.width // 2, 2).any((2, 4)).sum()
 
 
 # ---- encoder ----------------------------------------------------------------------------

@@ -4,7 +4,8 @@ controller starts it at the lowest rung and climbs to rung 0 on this unshaped li
 each switch the decoded Gaussians equal decoding that rung's own stream from the switch's
 keyframe; ``rung=`` pins a rung over the WebSocket and WebRTC; the viewer's reports reach the
 server; ``tele360 watch`` and ``tele360 snapshot`` print the figures. A real server playing a
-real VP9 ladder recording (tiny profile)."""
+real VP9 ladder recording (tiny profile) whose lowest rung is at half resolution; and the
+client's latency budget against a deliberately slow consumer."""
 from __future__ import annotations
 
 import json
@@ -21,12 +22,13 @@ pytestmark = pytest.mark.timeout(240)
 
 GOP = 5
 RUNGS = 3
+QPS = (24, 32, (44, 2))  # the lowest rung at half resolution (docs/FORMAT.md 5.3, revision 1.3)
 
 
 @pytest.fixture(scope="module")
 def ladder_server(tmp_path_factory):
     d = tmp_path_factory.mktemp("live_ladder")
-    path = write_ladder_recording(d / "lad.t360", gop=GOP)
+    path = write_ladder_recording(d / "lad.t360", gop=GOP, qps=QPS)
     srv = ServerThread(make_config(d, recordings=[path])).start()
     yield srv, path
     srv.stop()
@@ -102,9 +104,10 @@ def test_unpinned_viewer_climbs_to_rung_0_and_each_rung_decodes_as_its_own_strea
     # `tele360 decode --rung` plays it)
     for rung, seg in segs:
         check_decodes_as_the_rungs_own_stream(path, rung, seg)
-    # (and the rungs really differ: rung 0 is not rung 2's picture)
+    # (and the rungs really differ: rung 2, at half resolution, has about a quarter of rung 0's Gaussians)
     low = next(iter_recording(path, start_frame=segs[-1][1][0].frame_index, rung=RUNGS - 1))
-    assert not segs[-1][1][0].codes.equals(low.codes)
+    assert 0.15 < len(low.view) / len(segs[-1][1][0].view) < 0.4
+    assert segs[0][1][0].header.tile_width == low.header.tile_width == segs[-1][1][0].header.tile_width // 2
 
 
 @pytest.mark.parametrize("transport", ["ws", "webrtc"])

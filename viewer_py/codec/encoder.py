@@ -100,6 +100,7 @@ class Rung:
 
     qp: int = DEFAULT_QP
     bitrate: int = 0
+    downsample: int = 1  # 2: a half-resolution rung of a ladder (codec/ladder.py)
 
 
 @dataclass
@@ -228,9 +229,12 @@ class BaseStreamEncoder:
             self._ranges = compute_ranges(pos, logs, margin=self.range_margin)
         return self._ranges, key
 
-    def encode(self, maps: GaussianMaps, timestamp: float | None = None) -> list[bytes]:
+    def encode(self, maps: GaussianMaps, timestamp: float | None = None, *,
+               forced: tuple[Ranges, bool] | None = None) -> list[bytes]:
         """Encode one frame; return the records completed so far (normally exactly this
-        frame's, since every backend runs with zero latency)."""
+        frame's, since every backend runs with zero latency). ``forced``: this frame's
+        ranges and keyframe decision, taken from another encoder (a ladder's half-resolution
+        rungs follow its full-resolution ones)."""
         if (maps.n_views, maps.height, maps.width) != (self.views, self.height, self.width):
             raise ValueError(
                 f"frame {maps.frame_index}: maps are {maps.n_views} x {maps.height}x{maps.width}, "
@@ -242,7 +246,7 @@ class BaseStreamEncoder:
         idx = np.flatnonzero(m)
         pos, scales = _rows(maps.positions, idx), _rows(maps.scales, idx)
         logs = np.log(scales.astype(np.float64))
-        ranges, key = self._choose_ranges(pos, logs)
+        ranges, key = self._choose_ranges(pos, logs) if forced is None else forced
         codes = quantize(pos, scales, _rows(maps.rotations, idx), _rows(maps.colors, idx), _rows(maps.opacities, idx),
                          ranges, log_scales=logs)
         self.last_codes = codes
@@ -284,7 +288,11 @@ class BaseStreamEncoder:
         self._collect_lsb(0, rung0)
         for r, job in enumerate(jobs[1:], 1):
             self._collect_lsb(r, job.result())
+        self._encode_more(maps, self._pending[pts], timestamp)
         return self._drain()
+
+    def _encode_more(self, maps: GaussianMaps, meta: dict, timestamp: float | None) -> None:
+        """Streams beyond the MSB and LSB ones, for the frame of ``meta`` (none here)."""
 
     def _pad(self, lsb: np.ndarray, mask: np.ndarray, msb: np.ndarray) -> None:
         if self.padding:

@@ -34,8 +34,9 @@ def register(sub) -> None:
                    help=f"LSB quantizer 0..51, 0 = lossless (default {DEFAULT_QP}, docs/RATE_DISTORTION.md); VP9 uses its 0..63 scale")
     p.add_argument("--rungs", type=_rungs, default=None, metavar="QP,QP,...",
                    help="write a bitrate ladder instead: one LSB stream per rung at these QPs, best first "
-                        "(e.g. 24,32,44), the lossless MSB stream once; viewers get the rung their link "
-                        "carries (docs/FORMAT.md 5.3)")
+                        "(e.g. 24,32,44), the lossless MSB stream once; hQP (last): a half-resolution rung, "
+                        "a quarter of the Gaussians with their own MSB (e.g. 24,32,44,h38); viewers get the "
+                        "rung their link carries (docs/FORMAT.md 5.3)")
     p.add_argument("--gop", type=int, default=30, help="frames per GOP; keyframes at the same frames in both streams (default 30)")
     p.add_argument("--fps", type=float, default=None, help="frame rate (default: the profile's, or 30)")
     fold = p.add_mutually_exclusive_group()
@@ -100,11 +101,11 @@ def _bitrate(text: str) -> int:
     return int(value)
 
 
-def _rungs(text: str) -> list[int]:
-    from ..format.ladder import parse_rung_qps
+def _rungs(text: str) -> list[tuple[int, int]]:
+    from ..format.ladder import parse_rungs
 
     try:
-        return parse_rung_qps(text)
+        return parse_rungs(text)
     except ValueError as e:
         raise argparse.ArgumentTypeError(str(e)) from None
 
@@ -230,7 +231,8 @@ def cmd_encode(args) -> int:
     for f, header in zip(files, headers.values()):
         size = f.stat().st_size
         secs = stats["frames"] / header.fps
-        ladder = (f", ladder of {len(args.rungs)} rungs at LSB QP {','.join(map(str, args.rungs))}"
+        ladder = (f", ladder of {len(args.rungs)} rungs at LSB QP "
+                  f"{','.join(('h' if d != 1 else '') + str(q) for q, d in args.rungs)}"
                   if args.rungs is not None else "")
         print(f"{f}: {stats['frames']} frames, {header.codec} via {header.encoder}{ladder}, {size / 1e6:.2f} MB, "
               f"{8 * size / secs / 1e6:.2f} Mbit/s at {header.fps:g} fps, encoded at {stats['fps']:.1f} fps"
@@ -271,6 +273,7 @@ def recording_summary(path) -> dict:
         except LadderError as e:
             raise RecordError(f"{path}: {e}") from None
         sizes, frames = [], []  # sizes: (MSB, LSB of rung 0, LSB of rung 1, ...) per frame
+        half_msb = []  # the half-resolution rungs' MSB per frame (docs/FORMAT.md 5.3, revision 1.3)
         # The scan (no index, or a stale one) reports damage it skipped; with a sound index
         # every record is read here, and one that does not verify is listed, not fatal.
         damaged = [{"offset": off, "error": err} for off, err in r.report.damaged]
@@ -289,6 +292,7 @@ def recording_summary(path) -> dict:
                 frames.append(f)
                 continue
             sizes.append((len(rec.msb), *map(len, lsbs)))
+            half_msb.append(len(rec.half_msb) if isinstance(rec, LadderRecord) else 0)
             frames.append(f)
         lens = np.array(sizes, dtype=np.int64).reshape(-1, 1 + len(rungs))
         report = r.report
@@ -311,9 +315,11 @@ def recording_summary(path) -> dict:
     }
     if "ladder" in (h.extra or {}):
         # "bytes"/"mbit_per_s" above are rung 0's; a viewer of rung r gets the MSB and LSB r
+        # (a half-resolution rung's viewer gets the half MSB instead)
+        msb_of = lambda entry: sum(half_msb) if entry.get("downsample", 1) != 1 else int(lens[:, 0].sum())  # noqa: E731
         out["ladder"] = [{**entry, "rung": i, "lsb_bytes": int(lens[:, 1 + i].sum()),
                           "lsb_mbit_per_s": rate(lens[:, 1 + i].sum()),
-                          "mbit_per_s": rate(lens[:, 0].sum() + lens[:, 1 + i].sum())}
+                          "mbit_per_s": rate(msb_of(entry) + lens[:, 1 + i].sum())}
                          for i, entry in enumerate(rungs)]
     return out
 

@@ -10,6 +10,10 @@ gets :func:`rung_header` (the same header with ``extra["rung"] = r``) and the fr
 that rung (``records.split_ladder``): exactly what a single-rung encoder at that rung's
 settings would have sent, so every existing decoder plays it. A stream without a ladder is a
 ladder of one rung.
+
+Half-resolution rungs (revision 1.3): an entry with ``"downsample": 2`` is a rung of the
+Gaussian maps downsampled 2x per axis (format/downsample.py), with its own MSB; such rungs
+come last, and their viewers' header has half the tile size (:func:`rung_header`).
 """
 from __future__ import annotations
 
@@ -18,6 +22,8 @@ import dataclasses
 from .records import HEADER_FIELDS, MAX_RUNGS, FrameRecord, LadderRecord, MalformedRecord, StreamHeader, check_field
 
 MAX_LSB_QP = 51  # what the encoders take (codec/encoder.py MAX_QP)
+HALF = 2  # the one downsampling a rung may declare: 2x per axis
+HALF_PREFIX = "h"  # "h38" in a rung list: a half-resolution rung at LSB QP 38
 
 
 class LadderError(ValueError):
@@ -43,35 +49,65 @@ def rungs_of(header: StreamHeader) -> list[dict]:
         b = r.get("bitrate")
         if b is not None and (isinstance(b, bool) or not isinstance(b, (int, float)) or not b >= 0):
             raise LadderError(f"extra.ladder[{i}].bitrate must be a number of bit/s >= 0, got {b!r}")
+        d = r.get("downsample", 1)
+        if d not in (1, HALF) or isinstance(d, bool):
+            raise LadderError(f"extra.ladder[{i}].downsample must be 1 or {HALF}, got {d!r}")
+        if d == HALF and i == 0:
+            raise LadderError("extra.ladder[0]: rung 0 is at full resolution (half-resolution rungs come last)")
+        if d == 1 and i and ladder[i - 1].get("downsample", 1) == HALF:
+            raise LadderError(f"extra.ladder[{i}]: a full-resolution rung after a half-resolution one "
+                              "(half-resolution rungs come last)")
     return [dict(r) for r in ladder]
 
 
-def ladder_entries(rungs: list[tuple[int, int]]) -> list[dict]:
-    """``extra.ladder`` for rungs of (LSB QP, bitrate or 0), best first."""
-    return [{"lsb_qp": int(qp), **({"bitrate": int(b)} if b else {})} for qp, b in rungs]
+def half_rungs(header: StreamHeader) -> int:
+    """How many rungs (the last ones) are at half resolution."""
+    return sum(1 for r in rungs_of(header) if r.get("downsample", 1) == HALF)
+
+
+def ladder_entries(rungs: list[tuple]) -> list[dict]:
+    """``extra.ladder`` for rungs of (LSB QP, bitrate or 0[, downsample]), best first."""
+    return [{"lsb_qp": int(r[0]), **({"bitrate": int(r[1])} if r[1] else {}),
+             **({"downsample": int(r[2])} if len(r) > 2 and r[2] != 1 else {})} for r in rungs]
+
+
+def parse_rungs(text: str) -> list[tuple[int, int]]:
+    """``"24,32,44,h38"`` -> [(24, 1), (32, 1), (44, 1), (38, 2)]: (LSB QP, downsample) of
+    each rung, best first; ``hQP`` is a half-resolution rung (they come last). ValueError
+    naming the problem (not a number, out of range, not increasing, too many, out of order)."""
+    parts = [t.strip() for t in str(text).split(",")]
+    if not any(parts):
+        raise ValueError("no rungs given: list LSB QPs best first, e.g. 24,32,44 (h38: a half-resolution rung)")
+    out: list[tuple[int, int]] = []
+    for t in parts:
+        half = t.lower().startswith(HALF_PREFIX)
+        try:
+            q = int(t[1:] if half else t)
+        except ValueError:
+            raise ValueError(f"rung {t!r} is not an LSB QP (an integer 0..{MAX_LSB_QP}, or h and one for a "
+                             "half-resolution rung); list QPs best first, e.g. 24,32,44,h38") from None
+        if not 0 <= q <= MAX_LSB_QP:
+            raise ValueError(f"rung QP {q} is outside 0..{MAX_LSB_QP}")
+        d = HALF if half else 1
+        if half and not out:
+            raise ValueError(f"rung {t!r}: rung 0 is at full resolution (a half-resolution rung comes last)")
+        if out and d < out[-1][1]:
+            raise ValueError(f"rung {t!r}: a full-resolution rung after a half-resolution one (those come last)")
+        if out and d == out[-1][1] and q <= out[-1][0]:
+            raise ValueError(f"rungs go best first, so their QPs must increase: {t} after {out[-1][0]}")
+        out.append((q, d))
+    if len(out) > MAX_RUNGS:
+        raise ValueError(f"{len(out)} rungs: a ladder has at most {MAX_RUNGS}")
+    return out
 
 
 def parse_rung_qps(text: str) -> list[int]:
-    """``"24,32,44"`` -> [24, 32, 44]: the LSB QPs of a ladder, best first. ValueError
-    naming the problem (not a number, out of range, not increasing, too many)."""
-    parts = [t.strip() for t in str(text).split(",")]
-    if not any(parts):
-        raise ValueError("no rungs given: list LSB QPs best first, e.g. 24,32,44")
-    qps = []
-    for t in parts:
-        try:
-            q = int(t)
-        except ValueError:
-            raise ValueError(f"rung {t!r} is not an LSB QP (an integer 0..{MAX_LSB_QP}); "
-                             "list QPs best first, e.g. 24,32,44") from None
-        if not 0 <= q <= MAX_LSB_QP:
-            raise ValueError(f"rung QP {q} is outside 0..{MAX_LSB_QP}")
-        if qps and q <= qps[-1]:
-            raise ValueError(f"rungs go best first, so their QPs must increase: {q} after {qps[-1]}")
-        qps.append(q)
-    if len(qps) > MAX_RUNGS:
-        raise ValueError(f"{len(qps)} rungs: a ladder has at most {MAX_RUNGS}")
-    return qps
+    """``"24,32,44"`` -> [24, 32, 44]: the LSB QPs of a ladder of full-resolution rungs (the
+    demo's), best first. ValueError as :func:`parse_rungs`, and for a half-resolution rung."""
+    rungs = parse_rungs(text)
+    if any(d != 1 for _, d in rungs):
+        raise ValueError(f"{text}: half-resolution rungs (h...) are for tele360 encode --rungs, not here")
+    return [q for q, _ in rungs]
 
 
 def rung_frame(record: FrameRecord | LadderRecord, rung: int) -> FrameRecord:
@@ -92,7 +128,19 @@ def rung_header(header: StreamHeader, rung: int) -> StreamHeader:
     if len(rungs) == 1 and "ladder" not in (header.extra or {}):
         return header
     qp = rungs[rung].get("lsb_qp", header.lsb_qp)
-    return dataclasses.replace(header, lsb_qp=int(qp), extra={**(header.extra or {}), "rung": rung})
+    return dataclasses.replace(header, lsb_qp=int(qp), extra={**(header.extra or {}), "rung": rung},
+                               **_rung_size(header, rungs[rung]))
+
+
+def _rung_size(header: StreamHeader, rung: dict) -> dict:
+    """The tile size of a rung's own stream (half the header's for a half-resolution rung)
+    and its codec strings (a half-resolution rung's entry declares those of its canvases)."""
+    d = int(rung.get("downsample", 1))
+    if d == 1:
+        return {}
+    cs = rung.get("codec_strings")
+    return {"tile_width": header.tile_width // d, "tile_height": header.tile_height // d,
+            **({"codec_strings": dict(cs)} if isinstance(cs, dict) else {})}
 
 
 def single_rung_header(header: StreamHeader, rung: int) -> StreamHeader:
@@ -107,4 +155,5 @@ def single_rung_header(header: StreamHeader, rung: int) -> StreamHeader:
         extra["bitrate"] = int(rungs[rung]["bitrate"])
     elif "ladder" not in (header.extra or {}) and "bitrate" in (header.extra or {}):
         extra["bitrate"] = header.extra["bitrate"]
-    return dataclasses.replace(header, lsb_qp=int(rungs[rung].get("lsb_qp", header.lsb_qp)), extra=extra)
+    return dataclasses.replace(header, lsb_qp=int(rungs[rung].get("lsb_qp", header.lsb_qp)), extra=extra,
+                               **_rung_size(header, rungs[rung]))

@@ -27,7 +27,7 @@ from typing import Iterator
 
 import numpy as np
 
-from .ladder import LadderError, rungs_of
+from .ladder import LadderError, half_rungs, rungs_of
 from .records import (
     DEFAULT_MAX_PAYLOAD, ENVELOPE_SIZE, FORMAT_VERSION, FRAME_FIXED_SIZE, KIND_FRAME, KIND_HEADER, KIND_LADDER, MAGIC,
     FrameRecord, LadderRecord, RecordError, StreamHeader, TruncatedRecord, parse_envelope_header, parse_record,
@@ -556,6 +556,9 @@ class RecordingWriter:
             got = f"{rec.n_rungs} rungs" if isinstance(rec, LadderRecord) else "a frame record"
             raise RecordingError(f"{self.path}: frame {rec.frame_index} carries {got}, the stream header's "
                                  f"ladder has {n} rungs")
+        if rec.n_half != half_rungs(self.header):
+            raise RecordingError(f"{self.path}: frame {rec.frame_index} carries {rec.n_half} half-resolution rungs, "
+                                 f"the stream header's ladder declares {half_rungs(self.header)}")
 
     def __len__(self) -> int:
         return len(self._rows)

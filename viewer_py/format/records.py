@@ -442,8 +442,10 @@ def parse_frame_payload(payload: bytes) -> FrameRecord:
 class LadderRecord:
     """One frame of every rung of a bitrate ladder (docs/FORMAT.md 5.3): the frame record's
     fixed part and cameras once, the lossless MSB access unit once, and one LSB access unit
-    per rung (rung 0 is the best). What producers send and recordings store; viewers get
-    the frame record of their rung (:meth:`rung_record`, :func:`split_ladder`)."""
+    per rung (rung 0 is the best). The last ``n_half`` rungs (revision 1.3) are at half
+    resolution: they share their own MSB access unit, ``half_msb``. What producers send and
+    recordings store; viewers get the frame record of their rung (:meth:`rung_record`,
+    :func:`split_ladder`)."""
 
     frame_index: int
     timestamp: float
@@ -452,6 +454,8 @@ class LadderRecord:
     cameras: np.ndarray
     msb: bytes
     lsbs: list[bytes]
+    half_msb: bytes = b""  # the half-resolution rungs' MSB access unit (n_half > 0)
+    n_half: int = 0  # the last n_half rungs are at half resolution
 
     @property
     def n_views(self) -> int:
@@ -461,56 +465,92 @@ class LadderRecord:
     def n_rungs(self) -> int:
         return len(self.lsbs)
 
+    def msb_of(self, rung: int) -> bytes:
+        return self.half_msb if rung >= self.n_rungs - self.n_half else self.msb
+
     def rung_record(self, rung: int) -> FrameRecord:
         return FrameRecord(self.frame_index, self.timestamp, self.keyframe, self.ranges, self.cameras,
-                           self.msb, self.lsbs[rung])
+                           self.msb_of(rung), self.lsbs[rung])
 
     def to_bytes(self) -> bytes:
         if not 1 <= len(self.lsbs) <= MAX_RUNGS:
             raise ValueError(f"a ladder has 1..{MAX_RUNGS} rungs, got {len(self.lsbs)}")
+        if not 0 <= self.n_half < len(self.lsbs) or bool(self.n_half) != bool(self.half_msb):
+            raise ValueError(f"{self.n_half} half-resolution rungs of {len(self.lsbs)} (rung 0 is full resolution; "
+                             f"half rungs need their MSB access unit, {len(self.half_msb)} bytes given)")
         cams = np.ascontiguousarray(self.cameras, dtype="<f4")
         fixed = FRAME_FIXED.pack(self.frame_index, FLAG_KEYFRAME if self.keyframe else 0, float(self.timestamp),
                                  cams.shape[0], 0, *self.ranges.as_array().tolist())
-        lengths = struct.pack(f"<HHI{len(self.lsbs)}I", len(self.lsbs), 0, len(self.msb), *map(len, self.lsbs))
-        return envelope(KIND_LADDER, b"".join([fixed, cams.tobytes(), lengths, self.msb, *self.lsbs]))
+        lengths = struct.pack(f"<HHI{len(self.lsbs)}I", len(self.lsbs), self.n_half, len(self.msb), *map(len, self.lsbs))
+        half = [struct.pack("<I", len(self.half_msb))] if self.n_half else []
+        return envelope(KIND_LADDER, b"".join([fixed, cams.tobytes(), lengths, *half, self.msb, *self.lsbs,
+                                               self.half_msb if self.n_half else b""]))
 
 
-def _ladder_layout(payload: bytes) -> tuple[int, int, int, list[int], int]:
-    """(frame index, offset after the cameras, MSB length, LSB lengths, offset of the MSB AU)
-    of a ladder payload, checked against its size."""
+@dataclass(frozen=True)
+class _LadderLayout:
+    """Where the parts of a ladder payload are (checked against its size)."""
+
+    index: int
+    head: int  # the fixed part and cameras end here (what every rung's frame record starts with)
+    msb_len: int
+    lsb_lens: list[int]
+    au: int  # the MSB access unit starts here; the LSB access units follow it, then the half MSB
+    n_half: int = 0
+    half_msb_len: int = 0
+
+    def lsb_offsets(self) -> list[int]:
+        out, p = [], self.au + self.msb_len
+        for n in self.lsb_lens:
+            out.append(p)
+            p += n
+        return out
+
+    @property
+    def half_msb_at(self) -> int:
+        return self.au + self.msb_len + sum(self.lsb_lens)
+
+
+def _ladder_layout(payload: bytes) -> _LadderLayout:
     index, flags, ts, ranges, cams, off = _parse_frame_prefix(payload)
     if len(payload) < off + 8:
         raise MalformedRecord(f"ladder frame {index}: payload too short for its rung count")
-    k, reserved, msb_len = struct.unpack_from("<HHI", payload, off)
-    if not 1 <= k <= MAX_RUNGS or reserved != 0:
-        raise MalformedRecord(f"ladder frame {index}: {k} rungs (1..{MAX_RUNGS}), reserved {reserved}")
-    if len(payload) < off + 8 + 4 * k:
+    k, n_half, msb_len = struct.unpack_from("<HHI", payload, off)
+    if not 1 <= k <= MAX_RUNGS:
+        raise MalformedRecord(f"ladder frame {index}: {k} rungs (1..{MAX_RUNGS})")
+    if n_half >= k:
+        raise MalformedRecord(f"ladder frame {index}: {n_half} half-resolution rungs of {k} "
+                              "(rung 0 is at full resolution)")
+    extra = 4 if n_half else 0  # the half MSB's length (revision 1.3)
+    if len(payload) < off + 8 + 4 * k + extra:
         raise MalformedRecord(f"ladder frame {index}: payload too short for {k} rung lengths")
     lsb_lens = list(struct.unpack_from(f"<{k}I", payload, off + 8))
-    au = off + 8 + 4 * k
-    if au + msb_len + sum(lsb_lens) != len(payload):
-        raise MalformedRecord(f"ladder frame {index}: access-unit lengths {msb_len} + {lsb_lens} do not match "
-                              f"the payload ({len(payload) - au} bytes left)")
-    if any(n == 0 for n in lsb_lens) or msb_len == 0:
-        raise MalformedRecord(f"ladder frame {index}: an empty access unit (MSB {msb_len}, LSB {lsb_lens})")
-    return index, off, msb_len, lsb_lens, au
+    half_len = struct.unpack_from("<I", payload, off + 8 + 4 * k)[0] if n_half else 0
+    au = off + 8 + 4 * k + extra
+    if au + msb_len + sum(lsb_lens) + half_len != len(payload):
+        raise MalformedRecord(f"ladder frame {index}: access-unit lengths {msb_len} + {lsb_lens}"
+                              + (f" + half MSB {half_len}" if n_half else "")
+                              + f" do not match the payload ({len(payload) - au} bytes left)")
+    if any(n == 0 for n in lsb_lens) or msb_len == 0 or (n_half and half_len == 0):
+        raise MalformedRecord(f"ladder frame {index}: an empty access unit (MSB {msb_len}, LSB {lsb_lens}"
+                              + (f", half MSB {half_len})" if n_half else ")"))
+    return _LadderLayout(index, off, msb_len, lsb_lens, au, n_half, half_len)
 
 
 def parse_ladder_payload(payload: bytes) -> LadderRecord:
     index, flags, ts, ranges, cams, off = _parse_frame_prefix(payload)
-    _, _, msb_len, lsb_lens, au = _ladder_layout(payload)
-    msb = payload[au:au + msb_len]
-    lsbs, p = [], au + msb_len
-    for n in lsb_lens:
-        lsbs.append(payload[p:p + n])
-        p += n
-    return LadderRecord(index, ts, bool(flags & FLAG_KEYFRAME), ranges, cams, msb, lsbs)
+    lay = _ladder_layout(payload)
+    msb = payload[lay.au:lay.au + lay.msb_len]
+    lsbs = [payload[p:p + n] for p, n in zip(lay.lsb_offsets(), lay.lsb_lens)]
+    half = payload[lay.half_msb_at:lay.half_msb_at + lay.half_msb_len]
+    return LadderRecord(index, ts, bool(flags & FLAG_KEYFRAME), ranges, cams, msb, lsbs, half, lay.n_half)
 
 
-def split_ladder(data: bytes) -> tuple[bytes, ...]:
+def split_ladder(data: bytes, n_half: int | None = None) -> tuple[bytes, ...]:
     """The frame record of every rung of one ladder record (rung 0 first), each exactly the
-    bytes a single-rung encoder of that rung would have written; a frame record is its own
-    only rung. Raises RecordError."""
+    bytes a single-rung encoder of that rung would have written (a half-resolution rung's
+    with the half MSB); a frame record is its own only rung. ``n_half``: the half-resolution
+    rungs the stream header declares (the record must carry as many). Raises RecordError."""
     kind, length, crc = parse_envelope_header(data, 1 << 62)
     if kind == KIND_FRAME:
         return (data,)
@@ -522,14 +562,18 @@ def split_ladder(data: bytes) -> tuple[bytes, ...]:
     if zlib.crc32(payload) != crc:
         raise CorruptRecord("ladder record checksum mismatch: the payload was damaged")
     payload = bytes(payload)
-    _, off, msb_len, lsb_lens, au = _ladder_layout(payload)
-    head = payload[:off]  # fixed part + cameras, shared by every rung
-    msb = payload[au:au + msb_len]
-    out, p = [], au + msb_len
-    for n in lsb_lens:
-        body = b"".join([head, struct.pack("<II", msb_len, n), msb, payload[p:p + n]])
-        out.append(envelope(KIND_FRAME, body))
-        p += n
+    lay = _ladder_layout(payload)
+    if n_half is not None and lay.n_half != n_half:
+        raise MalformedRecord(f"ladder frame {lay.index} carries {lay.n_half} half-resolution rungs, the stream "
+                              f"header's ladder declares {n_half}")
+    head = payload[:lay.head]  # fixed part + cameras, shared by every rung
+    msb = payload[lay.au:lay.au + lay.msb_len]
+    half = payload[lay.half_msb_at:lay.half_msb_at + lay.half_msb_len]
+    k = len(lay.lsb_lens)
+    out = []
+    for r, (p, n) in enumerate(zip(lay.lsb_offsets(), lay.lsb_lens)):
+        m = half if r >= k - lay.n_half else msb
+        out.append(envelope(KIND_FRAME, b"".join([head, struct.pack("<II", len(m), n), m, payload[p:p + n]])))
     return tuple(out)
 
 
