@@ -31,6 +31,12 @@ What was taken from where:
   layer under the estimate; several rungs at once where the link carries them), or, with no
   bottleneck seen for ``PROBE_STALE_S`` (the link is faster than anything sent), a probe of
   the next rung;
+- **down to what the socket drains**: once the link is overused (the delay, or an overflow)
+  the rung to step down to is sized by the lowest of the two estimates and ``drain_bps``,
+  the bytes the viewer's socket passed on over the last ``DRAIN_WINDOW_S`` (with a standing
+  queue that is the link's rate): after a sudden drop the EWMA still reads the old rate
+  (a stalled sender feeds it few samples) and stepped down one rung per keyframe; the drain
+  rate goes to the rung that fits in one step;
 - **delay-based overuse** as WebRTC's GCC: a queue delay above half the budget is overuse,
   whatever the estimate says. The delay is the lowest of the last ``DELAY_WINDOW_S`` (CoDel's
   standing queue): a keyframe's burst or a moment the server was busy passes, a queue that
@@ -56,6 +62,7 @@ UP_MARGIN = 1.15  # go up only when the estimate is this much above the next run
 EWMA = 0.25  # weight of a new bottleneck sample
 CAPACITY_WINDOW_S = 2.0  # capacity_bps: the best delivery rate of this long (BBR's max filter)
 DELAY_WINDOW_S = 0.2  # the queue delay decided on: the lowest of this long (a standing queue)
+DRAIN_WINDOW_S = 0.5  # drain_bps: bytes the socket passed on over this long
 DELAY_OVERUSE = 0.5  # queue delay above this share of the budget: step down
 DELAY_LOW = 0.2  # ... below this share: a step up may be tried
 # time at a rung (and since the last down) before stepping up; under a second so that with
@@ -106,6 +113,7 @@ class RungController:
     _last_up: tuple[float, int] | None = field(init=False, default=None)
     _rates: collections.deque = field(init=False, default_factory=collections.deque)  # (t, bps) for capacity_bps
     _delays: collections.deque = field(init=False, default_factory=collections.deque)  # (t, s) for delay_s
+    _drained: collections.deque = field(init=False, default_factory=collections.deque)  # (t, bytes) for drain_bps
 
     def __post_init__(self):
         if self.pinned is not None:
@@ -124,11 +132,16 @@ class RungController:
 
     # ---- inputs -----------------------------------------------------------------------------
     def on_sample(self, now: float, *, delivery_bps: float | None, app_limited: bool, queue_delay_s: float,
-                  rtt_s: float | None = None) -> None:
+                  rtt_s: float | None = None, drained_bytes: int | None = None) -> None:
         """After a send: the link meter's delivery-rate sample (None: no new one since the
-        last send), whether it was app-limited, the queue delay, the round trip."""
+        last send), whether it was app-limited, the queue delay, the round trip, and how many
+        bytes the viewer's socket has passed on in all (sent less what still waits unsent)."""
         if self.first_at is None:
             self.first_at = now
+        if drained_bytes is not None:
+            self._drained.append((now, drained_bytes))
+            while len(self._drained) > 2 and now - self._drained[1][0] >= DRAIN_WINDOW_S:
+                self._drained.popleft()
         self._delays.append((now, queue_delay_s))
         while self._delays and now - self._delays[0][0] > DELAY_WINDOW_S:
             self._delays.popleft()
@@ -153,6 +166,15 @@ class RungController:
         """The best delivery rate of the last CAPACITY_WINDOW_S (None: none); what the path
         carries when the sender keeps it busy."""
         return max((b for _, b in self._rates), default=None)
+
+    @property
+    def drain_bps(self) -> float | None:
+        """What the socket passed on over about the last DRAIN_WINDOW_S (None: under half of
+        that measured)."""
+        if len(self._drained) < 2:
+            return None
+        (t0, b0), (t1, b1) = self._drained[0], self._drained[-1]
+        return 8 * (b1 - b0) / (t1 - t0) if t1 - t0 >= DRAIN_WINDOW_S / 2 else None
 
     def on_overflow(self, now: float) -> None:
         """The queue delay passed the budget (the hub skipped to the next keyframe)."""
@@ -188,10 +210,11 @@ class RungController:
         return self.estimate_bps is not None and now - self.estimate_at <= PROBE_STALE_S
 
     def _fitting(self, bps: float | None = None) -> int:
-        """The best rung under SAFETY x ``bps`` (default: the lower of the two estimates, what
-        the link carries now when it is overused); the lowest when nothing fits."""
+        """The best rung under SAFETY x ``bps`` (default: the lowest of the two estimates and
+        the drain rate, what the link carries now when it is overused); the lowest when
+        nothing fits."""
         if bps is None:
-            known = [b for b in (self.estimate_bps, self.capacity_bps) if b is not None]
+            known = [b for b in (self.estimate_bps, self.capacity_bps, self.drain_bps) if b is not None]
             if not known:
                 return self.rung
             bps = min(known)
@@ -249,6 +272,7 @@ class RungController:
             "rung": self.rung, "pinned": self.pinned, "rungs": self.n_rungs,
             "estimate_bps": None if self.estimate_bps is None else round(self.estimate_bps),
             "capacity_bps": None if self.capacity_bps is None else round(self.capacity_bps),
+            "drain_bps": None if self.drain_bps is None else round(self.drain_bps),
             "queue_delay_ms": round(self.delay_s * 1e3, 1), "rtt_ms": None if self.rtt_s is None else round(self.rtt_s * 1e3, 1),
             "switches": self.switch_count, "overflows": self.overflows,
             "recent_switches": [vars(s) for s in list(self.switches)[-10:]], "report": self.report,

@@ -100,7 +100,8 @@ class Viewing:
             if link.backlog_bytes and path_bps:
                 delay += 8 * link.backlog_bytes / path_bps  # what waits below us, at the path's rate
             c.on_sample(now, delivery_bps=link.delivery_bps, app_limited=link.app_limited,
-                        queue_delay_s=delay, rtt_s=link.rtt_s)
+                        queue_delay_s=delay, rtt_s=link.rtt_s,
+                        drained_bytes=self.viewer.bytes_sent - (link.backlog_bytes or 0))
 
     def report_text(self, text: str) -> None:
         """A text message from the viewer: a JSON report goes to :meth:`report`; anything

@@ -239,3 +239,44 @@ def test_a_ladder_pushed_to_the_server_reaches_each_viewer_at_its_rung(tmp_path)
             c.close()
     finally:
         srv.stop()
+
+
+def test_after_a_sudden_drop_the_drain_rate_picks_the_rung_that_fits_in_one_step():
+    """100 Mbit/s, then 8: the EWMA still reads tens of Mbit/s (a stalled sender feeds it few
+    samples), while the socket drains at the link's rate: the step down goes straight to the
+    rung that fits (rung 4, 5 Mbit/s), not one rung per keyframe."""
+    rates = RATES + [5e6]
+    c = RungController(len(rates), lambda: rates, budget_s=0.3, fps=FPS, start_rung=0)
+    sent = 0.0
+    t = 0.0
+    for _ in range(60):  # 2 s at the top rung on a fast link: the estimate reads 100 Mbit/s
+        t += 1 / FPS
+        sent += rates[0] / 8 / FPS
+        c.on_sample(t, delivery_bps=100e6, app_limited=False, queue_delay_s=0.0, drained_bytes=int(sent))
+    for _ in range(18):  # 0.6 s at 8 Mbit/s, the queue standing; no new delivery-rate sample
+        t += 1 / FPS
+        sent += 8e6 / 8 / FPS
+        c.on_sample(t, delivery_bps=None, app_limited=False, queue_delay_s=0.2, drained_bytes=int(sent))
+    assert c.estimate_bps > 50e6 and 7e6 < c.drain_bps < 9e6, (c.estimate_bps, c.drain_bps)
+    assert c.decide(t) == 4, c.stats()["recent_switches"]
+    assert c.stats()["drain_bps"] == round(c.drain_bps)
+
+
+def test_a_half_resolution_rung_differs_from_the_others_only_as_its_header_declares():
+    """The hub splits a revision-1.3 ladder record (the last rung with the half MSB), gives
+    that rung's viewers a header of half the tile size, and refuses, naming the counts, a
+    record whose half-resolution rungs are not the ones the header declares."""
+    h = StreamHeader(codec="hevc", views=2, tile_width=64, tile_height=64, fps=30, gop=4,
+                     extra={"ladder": [{"lsb_qp": 24}, {"lsb_qp": 38, "downsample": 2}]})
+    s = Stream("half", h, "ingest")
+    cams = np.zeros((2, 9), np.float32)
+    cams[:, 0] = 1
+    rng = Ranges(np.zeros(3, np.float32), np.ones(3, np.float32), -5.0, 0.0)
+    good = LadderRecord(0, 1000.0, True, rng, cams, b"FULL", [b"L0", b"L1"], b"HALF", 1).to_bytes()
+    item = publish(s, good)
+    assert [parse_record(r)[0].msb for r in item.rungs] == [b"FULL", b"HALF"]
+    half_header, _ = parse_record(s.header_for(1).data)
+    assert (half_header.tile_width, half_header.tile_height, half_header.extra["rung"]) == (32, 32, 1)
+    bad = LadderRecord(1, 1000.1, False, rng, cams, b"FULL", [b"L0", b"L1"]).to_bytes()
+    with pytest.raises(ValueError, match="frame 1 carries 0 half-resolution rungs, the stream header's ladder declares 1"):
+        publish(s, bad)
