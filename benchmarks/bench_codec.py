@@ -19,6 +19,12 @@ StreamEncoder at the top rung's QP and a LadderEncoder of ``--rungs`` (one MSB e
 LSB encode per rung), alternated frame by frame in one process: CPU seconds (the process's,
 all threads) and wall seconds per frame, and the bit rate of the MSB stream and of each
 rung's LSB stream. ``--ladder-only`` runs just this part.
+
+Part 4, specks on a real capture (tests/support/real_capture.py): tests/assets/donut_3dgs.ply
+turned and shifted a little per frame, imported as a sequence with a ladder whose top rung is
+QP 24 (and, for the scale, with QP 28 on top), against a lossless import of the same files:
+colour and opacity codes off by more than 8, 16, 32. ``--specks-only`` runs just this part
+(results/codec_specks.json).
 """
 from __future__ import annotations
 
@@ -128,6 +134,31 @@ def print_ladder(s: dict) -> None:
           + f" Mbit/s; uplink {m['uplink']:.2f} Mbit/s", flush=True)
 
 
+def real_capture_specks(frames: int, tops: list[int]) -> list[dict]:
+    """Part 4: the speck count of a ladder's top rung on the real capture, per top QP."""
+    import tempfile
+
+    from tests.support.real_capture import import_ladder, top_rung_specks, write_donut_sequence
+    from viewer_py.interop import import_scenes
+
+    out = []
+    with tempfile.TemporaryDirectory(prefix="t360specks") as tmp:
+        d = Path(tmp)
+        files = write_donut_sequence(d / "frames", frames)
+        import_scenes(files, d / "lossless.t360", qp=0)
+        for top in tops:
+            rungs = [top, 38, 51]
+            t = time.perf_counter()
+            s = import_ladder(files, d / f"lad{top}.t360", rungs)
+            sp = top_rung_specks(d / f"lad{top}.t360", d / "lossless.t360")
+            out.append({"rungs": rungs, "tile": s["tile"], "views": s["views"], "gaussians_per_frame": s["gaussians"],
+                        "import_s": round(time.perf_counter() - t, 1), **sp})
+            print(f"  top rung QP {top}: {sp['gaussians']} Gaussians ({frames} frames), over 32: {sp['over_32']} "
+                  f"({sp['per_100k_over_32']:.2f} per 100k), over 16: {sp['over_16']}, over 8: {sp['over_8']}, "
+                  f"max {sp['max']}", flush=True)
+    return out
+
+
 def rd_table(frames: int, qps: list[int], eval_every: int, size: int) -> list[dict]:
     from viewer_py.render.gl_renderer import SplatRenderer
 
@@ -184,10 +215,21 @@ def main() -> None:
     ap.add_argument("--skip-paper", action="store_true")
     ap.add_argument("--rungs", default="24,32,44", help="the ladder of part 3: LSB QPs, best first (default 24,32,44)")
     ap.add_argument("--ladder-only", action="store_true", help="only part 3 (the ladder against one rung)")
+    ap.add_argument("--specks-only", action="store_true", help="only part 4 (specks on a real capture)")
     args = ap.parse_args()
-    args.out = args.out or f"benchmarks/results/codec{'_ladder' if args.ladder_only else ''}.json"
-    res = {"machine": describe(), "date": time.strftime("%Y-%m-%d"), "speed": [], "rd": None, "ladder": []}
+    suffix = "_ladder" if args.ladder_only else "_specks" if args.specks_only else ""
+    args.out = args.out or f"benchmarks/results/codec{suffix}.json"
+    res = {"machine": describe(), "date": time.strftime("%Y-%m-%d"), "speed": [], "rd": None, "ladder": [],
+           "real_capture_specks": []}
     n_default, n_paper, n_rd = (6, 3, 10) if args.quick else (30, 8, 30)
+    n_specks = 6 if args.quick else 30
+    if args.specks_only:
+        print(f"specks: the real capture, {n_specks} frames", flush=True)
+        res["real_capture_specks"] = real_capture_specks(n_specks, [24, 28])
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(res, indent=2))
+        print(f"wrote {args.out}")
+        return
     rungs = [int(q) for q in args.rungs.split(",")]
     for codec in ("hevc", "vp9"):
         print(f"ladder: default {codec}, {n_default} frames, rungs {rungs} against one rung", flush=True)
@@ -208,6 +250,8 @@ def main() -> None:
             print(f"  encode {s['encode_fps']:.2f} fps, decode {s['decode_only_fps']:.2f} fps, decode+reassembly "
                   f"{s['decode_reassemble_fps']:.2f} fps, reassembly {s['reassembly_ms']:.1f} ms "
                   f"(+{100 * s['reassembly_overhead']:.1f}%), {s['mbit_s_at_fps']['total']:.2f} Mbit/s", flush=True)
+    print(f"specks: the real capture, {n_specks} frames", flush=True)
+    res["real_capture_specks"] = real_capture_specks(n_specks, [24, 28])
     print(f"rate-distortion: default profile, {n_rd} frames, H.265", flush=True)
     res["rd"] = rd_table(n_rd, [24, 28, 32, 36, 40], eval_every=5, size=512)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

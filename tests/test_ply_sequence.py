@@ -192,3 +192,24 @@ def test_import_glb_sequence(seq_dir, tmp_path):
         assert src.header.extra["source"] == "import-glb" and src.header.extra["file"] == "frame_8.glb"
         for k, fr in enumerate(src):
             _check_frame(want[k], fr.gaussians(), sv.hi - sv.lo, f"glb frame {k}")
+
+
+def test_the_top_rung_keeps_the_speck_goal_on_a_real_capture(tmp_path):
+    """A real 3DGS capture (tests/assets/donut_3dgs.ply) moved a little per frame, imported as
+    a sequence with a ladder: rung 0 (LSB QP 24) keeps fewer than 1 in 100,000 colour or
+    opacity codes off by more than 32 (docs/RATE_DISTORTION.md "Specks"; the benchmark's
+    longer run: benchmarks/bench_codec.py --specks-only)."""
+    from tests.support.real_capture import import_ladder, top_rung_specks, write_donut_sequence
+    from viewer_py.format.recording import RecordingReader
+    from viewer_py.interop import import_scenes
+
+    files = write_donut_sequence(tmp_path / "frames", 4)
+    s = import_ladder(files, tmp_path / "lad.t360", [24, 38])
+    assert s["rungs"] == 2 and s["frames"] == 4
+    with RecordingReader(tmp_path / "lad.t360") as r:
+        assert [e["lsb_qp"] for e in r.header.extra["ladder"]] == [24, 38] and len(r) == 4
+    import_scenes(files, tmp_path / "lossless.t360", qp=0)
+    sp = top_rung_specks(tmp_path / "lad.t360", tmp_path / "lossless.t360")
+    assert sp["gaussians"] > 150_000, sp  # (4 frames of the capture's ~46,000)
+    assert sp["over_8"] > 0, f"no coding error at all: not a lossy rung? {sp}"
+    assert sp["per_100k_over_32"] < 1.0, sp

@@ -148,17 +148,19 @@ def _read_frame(path: Path, i: int, n: int, original: Path | None = None) -> Gau
 def import_scenes(inputs, out_path: str | os.PathLike, *, formats=ALL_FORMATS, views: int = 4,
                   size: int | None = None, frames: int = 1, fps: float = 30.0, up: str = "y",
                   codec: str = "hevc", qp: int = DEFAULT_QP, gop: int = 30, layout: str = "auto",
-                  progress: bool = False, source: str = "import", **encoder_kwargs) -> dict:
+                  progress: bool = False, source: str = "import", rungs=None, **encoder_kwargs) -> dict:
     """Scene files (see list_scenes) -> one recording; returns a summary dict. ``layout``
     (viewer_py/format/layout.py): "sequence" (one Morton order over one grid for all
     frames), "anchored" (that grid with regions anchored to slots), "frame" (each frame laid
     out on its own), "auto" (one file: frame; several: sequence). ``frames`` repeats a
     single scene. ``qp=0`` is lossless (the Gaussians then differ from the files only by the
-    16/8-bit quantization). The header's ``extra`` records the source, the count, the scene
-    centre (``target``, the orbit target), ``up`` and the layout."""
+    16/8-bit quantization); ``rungs`` (LSB QPs or (QP, downsample) pairs, best first,
+    instead of ``qp``): a bitrate ladder (docs/FORMAT.md 5.3). The header's ``extra``
+    records the source, the count, the scene centre (``target``, the orbit target), ``up``
+    and the layout (and ``ladder``)."""
     from tqdm import tqdm
 
-    from .codec.encoder import StreamEncoder
+    from .codec.ladder import make_encoder
     from .format.layout import SequenceLayout, SequenceSurvey, gaussians_to_maps, up_frame
     from .format.recording import RecordingWriter
     from .format.scene_input import open_regular_file
@@ -220,9 +222,11 @@ def import_scenes(inputs, out_path: str | os.PathLike, *, formats=ALL_FORMATS, v
             encoder_kwargs.setdefault("ranges", survey.ranges())  # one set of ranges: stable codes
         else:
             encoder_kwargs.setdefault("range_margin", 0.0)  # a static scene never leaves its box
-        enc = StreamEncoder(views, s, s, fps=fps, codec=codec, qp=qp, gop=gop, profile="ply", **encoder_kwargs)
+        rate = dict(qp=qp) if rungs is None else dict(rungs=rungs)
+        enc = make_encoder(views, s, s, fps=fps, codec=codec, gop=gop, profile="ply", **rate, **encoder_kwargs)
         centre, radius = survey.centre_radius()
-        enc.header.extra = {
+        ladder = {"ladder": enc.header.extra["ladder"]} if rungs is not None else {}
+        enc.header.extra = {**ladder,
             "source": source, "file": names[0], "files": n, "gaussians": survey.max_count,
             "target": [float(v) for v in centre], "radius": radius, "up": up,
             "layout": {"sequence": "morton-sequence", "anchored": "morton-sequence-anchored"}.get(
@@ -247,7 +251,8 @@ def import_scenes(inputs, out_path: str | os.PathLike, *, formats=ALL_FORMATS, v
     return {"gaussians": survey.max_count, "files": n, "views": views, "tile": s, "frames": total,
             "bytes": size_b, "seconds": secs, "frames_per_s": total / secs if secs else 0.0,
             "mbit_per_s": 8 * size_b / (total / fps) / 1e6, "codec": enc.header.codec,
-            "encoder": enc.header.encoder, "qp": qp, "target": [float(v) for v in centre], "layout": layout,
+            "encoder": enc.header.encoder, "qp": qp if rungs is None else enc.header.lsb_qp,
+            "rungs": None if rungs is None else len(enc.header.extra["ladder"]), "target": [float(v) for v in centre], "layout": layout,
             "fill": survey.max_count / (views * s * s)}
 
 

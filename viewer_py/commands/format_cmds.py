@@ -32,7 +32,7 @@ def register(sub) -> None:
                         "for the others, docs/FORMAT.md 6.1)")
     p.add_argument("--qp", type=int, default=None,
                    help=f"LSB quantizer 0..51, 0 = lossless (default {DEFAULT_QP}, docs/RATE_DISTORTION.md); VP9 uses its 0..63 scale")
-    p.add_argument("--rungs", type=_rungs, default=None, metavar="QP,QP,...",
+    p.add_argument("--rungs", type=rungs_type, default=None, metavar="QP,QP,...",
                    help="write a bitrate ladder instead: one LSB stream per rung at these QPs, best first "
                         "(e.g. 24,32,44), the lossless MSB stream once; hQP (last): a half-resolution rung, "
                         "a quarter of the Gaussians with their own MSB (e.g. 24,32,44,h38); viewers get the "
@@ -101,7 +101,7 @@ def _bitrate(text: str) -> int:
     return int(value)
 
 
-def _rungs(text: str) -> list[tuple[int, int]]:
+def rungs_type(text: str) -> list[tuple[int, int]]:
     from ..format.ladder import parse_rungs
 
     try:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from ..cli import input_file, output_path
 from ..codec.defaults import DEFAULT_QP
+from .format_cmds import rungs_type
 
 UP_CHOICES = ["x", "y", "z", "-x", "-y", "-z"]
 
@@ -21,6 +22,8 @@ def _import_args(p, what: str, up_help: str) -> None:
     p.add_argument("--gop", type=int, default=30, help="frames per GOP (default 30)")
     p.add_argument("--codec", default="hevc", choices=["hevc", "vp9", "av1"], help="video codec (default hevc)")
     p.add_argument("--qp", type=int, default=DEFAULT_QP, help="LSB quantizer 0..51, 0 = lossless (default %(default)s, as tele360 encode)")
+    p.add_argument("--rungs", type=rungs_type, default=None, metavar="QP,QP,...",
+                   help="write a bitrate ladder instead of --qp, as tele360 encode --rungs (docs/FORMAT.md 5.3)")
     p.add_argument("--up", default="y", choices=UP_CHOICES, help=up_help)
     p.add_argument("--layout", default="auto", choices=["auto", "sequence", "anchored", "frame"],
                    help="sequence: one Morton order over one grid for all frames; anchored: that grid with "
@@ -83,11 +86,12 @@ def cmd_import(args) -> int:
     s = import_scenes(args.inputs, args.output, formats=args.formats or ALL_FORMATS, views=args.views,
                       size=args.size, frames=args.frames, fps=args.fps, up=args.up, codec=args.codec,
                       qp=args.qp, gop=args.gop, layout=args.layout, progress=not args.no_progress,
-                      source=args.source)
+                      source=args.source, rungs=args.rungs)
     what = f"{s['files']} files as {s['frames']} frames" if s["files"] > 1 else f"{s['frames']} frame(s)"
     print(f"{args.output}: {s['gaussians']} Gaussians{' (largest frame)' if s['files'] > 1 else ''} in "
           f"{s['views']} tiles of {s['tile']}x{s['tile']}, {what}, {s['layout']} layout, "
-          f"{s['codec']} via {s['encoder']} QP {s['qp']}{' (lossless)' if s['qp'] == 0 else ''}, "
+          f"{s['codec']} via {s['encoder']} QP {s['qp']}{' (lossless)' if s['qp'] == 0 else ''}"
+          f"{f' (rung 0 of a ladder of {n} rungs)' if (n := s['rungs']) else ''}, "
           f"{s['bytes'] / 1e6:.2f} MB, {s['mbit_per_s']:.2f} Mbit/s at {args.fps:g} fps, "
           f"orbit target ({', '.join(f'{v:.4g}' for v in s['target'])})")
     return 0
