@@ -7,7 +7,8 @@ how fast its socket drains. Each viewer's :class:`RungController` is fed
 - **link samples** after every send (:meth:`RungController.on_sample`): the delivery rate
   and whether it was app-limited (TCP_INFO on WebSocket viewers; bytes drained from the data
   channel on WebRTC viewers), the round-trip time, and the queue delay (how long the oldest
-  record still waiting for this viewer has waited, server queue plus what the kernel holds);
+  record still waiting for this viewer has waited, server queue plus what the kernel holds,
+  plus the round trip above the lowest seen: the queue standing in the network);
 - **overflows** (:meth:`RungController.on_overflow`): the queue delay passed the latency
   budget, the hub skipped the viewer to the next keyframe;
 - **the viewer's own reports** (:meth:`RungController.on_report`): its glass-to-glass
@@ -62,7 +63,7 @@ UP_MARGIN = 1.15  # go up only when the estimate is this much above the next run
 EWMA = 0.25  # weight of a new bottleneck sample
 CAPACITY_WINDOW_S = 2.0  # capacity_bps: the best delivery rate of this long (BBR's max filter)
 DELAY_WINDOW_S = 0.2  # the queue delay decided on: the lowest of this long (a standing queue)
-DRAIN_WINDOW_S = 0.5  # drain_bps: bytes the socket passed on over this long
+DRAIN_WINDOW_S = 0.3  # drain_bps: bytes the socket passed on over this long
 DELAY_OVERUSE = 0.5  # queue delay above this share of the budget: step down
 DELAY_LOW = 0.2  # ... below this share: a step up may be tried
 # time at a rung (and since the last down) before stepping up; under a second so that with
@@ -169,17 +170,30 @@ class RungController:
 
     @property
     def drain_bps(self) -> float | None:
-        """What the socket passed on over about the last DRAIN_WINDOW_S (None: under half of
-        that measured)."""
-        if len(self._drained) < 2:
+        """What the socket passed on over about the last DRAIN_WINDOW_S up to the last sample
+        (None: under half of that measured)."""
+        return self.drain_bps_at(None)
+
+    def drain_bps_at(self, now: float | None) -> float | None:
+        """As drain_bps, over the DRAIN_WINDOW_S before ``now``: bytes not reported since the
+        last sample were not passed on (a send stuck behind a slow link reports nothing, and
+        that is what the link carried), so a stall reads as the low rate it is."""
+        if len(self._drained) < 2 and now is None:
             return None
-        (t0, b0), (t1, b1) = self._drained[0], self._drained[-1]
-        return 8 * (b1 - b0) / (t1 - t0) if t1 - t0 >= DRAIN_WINDOW_S / 2 else None
+        if not self._drained:
+            return None
+        t1, b1 = self._drained[-1]
+        end = t1 if now is None else max(now, t1)
+        start = end - DRAIN_WINDOW_S
+        t0, b0 = next(((t, b) for t, b in reversed(self._drained) if t <= start), self._drained[0])
+        if end - t0 < DRAIN_WINDOW_S / 2:
+            return None
+        return 8 * (b1 - b0) / (end - t0)
 
     def on_overflow(self, now: float) -> None:
         """The queue delay passed the budget (the hub skipped to the next keyframe)."""
         self.overflows += 1
-        self._down(now, max(self.rung + 1, self._fitting()), "over the latency budget")
+        self._down(now, max(self.rung + 1, self._fitting(now=now)), "over the latency budget")
 
     def on_report(self, now: float, report: dict) -> None:
         """The viewer's own figures: {"fps": decoded or shown per second, "latency_ms": ...}."""
@@ -189,16 +203,20 @@ class RungController:
             self._down(now, self.rung + 1, f"the viewer decodes {fps:.0f} fps")
 
     # ---- the decision -----------------------------------------------------------------------
-    def decide(self, now: float) -> int:
-        """The rung this viewer should get from its next keyframe on."""
+    def decide(self, now: float, queue_delay_s: float | None = None) -> int:
+        """The rung this viewer should get from its next keyframe on. ``queue_delay_s``: how
+        long the oldest record queued for the viewer has waited now (a standing queue by
+        definition: it has not been empty for that long), which counts even when no link
+        sample came lately (a send stuck behind a slow link reports nothing)."""
         if self.first_at is None:
             self.first_at = now
         if self.pinned is not None or self.n_rungs == 1:
             return self.rung
         rates = self.rates_bps()
         capacity = self.capacity_bps
-        if self.delay_s > DELAY_OVERUSE * self.budget_s:
-            self._down(now, max(self.rung + 1, self._fitting()), f"queue delay {self.delay_s * 1e3:.0f} ms")
+        delay = max(self.delay_s, queue_delay_s or 0.0)
+        if delay > DELAY_OVERUSE * self.budget_s:
+            self._down(now, max(self.rung + 1, self._fitting(now=now)), f"queue delay {delay * 1e3:.0f} ms")
         elif self._estimate_known(now) and capacity is not None and capacity < rates[self.rung] \
                 and self._fitting(capacity) > self.rung:
             self._down(now, self._fitting(capacity), f"capacity {capacity / 1e6:.1f} Mbit/s")
@@ -209,12 +227,12 @@ class RungController:
     def _estimate_known(self, now: float) -> bool:
         return self.estimate_bps is not None and now - self.estimate_at <= PROBE_STALE_S
 
-    def _fitting(self, bps: float | None = None) -> int:
+    def _fitting(self, bps: float | None = None, now: float | None = None) -> int:
         """The best rung under SAFETY x ``bps`` (default: the lowest of the two estimates and
         the drain rate, what the link carries now when it is overused); the lowest when
         nothing fits."""
         if bps is None:
-            known = [b for b in (self.estimate_bps, self.capacity_bps, self.drain_bps) if b is not None]
+            known = [b for b in (self.estimate_bps, self.capacity_bps, self.drain_bps_at(now)) if b is not None]
             if not known:
                 return self.rung
             bps = min(known)

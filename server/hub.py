@@ -153,11 +153,22 @@ class Viewer:
         self._event.set()
 
     def _switch_rung(self, now: float) -> None:
-        """At a keyframe: move to the rung the controller wants, after that rung's header."""
+        """At a keyframe: move to the rung the controller wants, after that rung's header. The
+        controller also sees this queue's delay now (its link samples stop while a send is
+        stuck behind a slow link). A step down with more than half the latency budget queued
+        skips the old rung's frames still queued: they are what the link could not carry, and
+        behind them the new rung's keyframe would wait (or overflow the budget and wait for
+        the next one)."""
         if self.controller is None:
             return
-        want = min(self.controller.decide(now), self.stream.n_rungs - 1)
+        delay_ns = self.queue_delay_ns()
+        want = min(self.controller.decide(now, queue_delay_s=delay_ns / 1e9), self.stream.n_rungs - 1)
         if want != self.rung:
+            if want > self.rung and self.budget_ns is not None and delay_ns > self.budget_ns // 2:
+                headers = [i for i in self.queue if i.kind == "header"]
+                self.dropped += len(self.queue) - len(headers)
+                self.queue.clear()
+                self.queue.extend(headers)
             self.rung = want
             self.rung_switches += 1
             self.queue.append(self.stream.header_for(want))

@@ -2,7 +2,8 @@
 connection: what the last send says about the path to the viewer.
 
 - :class:`TcpMeter` reads TCP_INFO (server/tcp_link.py): the kernel's delivery-rate sample,
-  whether it was app-limited, the round trip, and the bytes still unsent in the socket.
+  whether it was app-limited, the round trip (and the lowest seen: their difference is the
+  queue standing in the network), and the bytes still unsent in the socket.
 - :class:`SendTimingMeter`, where the kernel's view is not available (WebRTC data channels,
   or a server run without our uvicorn protocol): a send that had to wait for room (the
   transport's flow control, the channel's buffered amount) measured the path, at
@@ -24,6 +25,15 @@ class LinkSample:
     app_limited: bool
     rtt_s: float | None
     backlog_bytes: int  # sent by us, not yet on the wire (kernel or channel buffer)
+    min_rtt_s: float | None = None  # the lowest round trip seen (None: unknown)
+
+    @property
+    def network_queue_s(self) -> float:
+        """How long the path's own queue (the bottleneck's buffer) holds a packet now: the
+        round trip above the lowest seen (0 where unknown)."""
+        if self.rtt_s is None or not self.min_rtt_s:
+            return 0.0
+        return max(0.0, self.rtt_s - self.min_rtt_s)
 
 
 class SendTimingMeter:
@@ -51,7 +61,7 @@ class TcpMeter:
         fresh = info.bytes_acked != self._acked
         self._acked = info.bytes_acked
         return LinkSample((info.delivery_bps or None) if fresh else None, info.app_limited, info.rtt_s or None,
-                          backlog_bytes + info.notsent_bytes)
+                          backlog_bytes + info.notsent_bytes, info.min_rtt_s or None)
 
 
 def meter_for(sock: socket.socket | None) -> TcpMeter | SendTimingMeter:

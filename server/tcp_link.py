@@ -38,6 +38,7 @@ class TcpInfo:
     bytes_acked: int
     cwnd: int
     retrans_total: int
+    min_rtt_s: float = 0.0  # the lowest round trip seen (0: unknown)
 
 
 def _available_congestion() -> set[str]:
@@ -82,7 +83,8 @@ def read_tcp_info(sock: socket.socket | None) -> TcpInfo | None:
     # snd_ssthresh snd_cwnd advmss reordering rcv_rtt rcv_space total_retrans
     rtt_us, cwnd, total_retrans = u32[15], u32[18], u32[23]
     _pacing, _max_pacing, bytes_acked, _bytes_received = f[32:36]
-    _segs_out, _segs_in, notsent, _min_rtt, _dsi, _dso = f[36:42]
+    _segs_out, _segs_in, notsent, min_rtt_us, _dsi, _dso = f[36:42]
     delivery_rate = f[42]
     return TcpInfo(rtt_s=rtt_us / 1e6, delivery_bps=8.0 * delivery_rate, app_limited=bool(f[_APP_LIMITED_BYTE] & 1),
-                   notsent_bytes=notsent, bytes_acked=bytes_acked, cwnd=cwnd, retrans_total=total_retrans)
+                   notsent_bytes=notsent, bytes_acked=bytes_acked, cwnd=cwnd, retrans_total=total_retrans,
+                   min_rtt_s=min_rtt_us / 1e6)

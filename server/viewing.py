@@ -99,6 +99,9 @@ class Viewing:
             path_bps = c.capacity_bps or c.estimate_bps
             if link.backlog_bytes and path_bps:
                 delay += 8 * link.backlog_bytes / path_bps  # what waits below us, at the path's rate
+            # ... and in the network: after a sudden drop the bottleneck's buffer and the
+            # congestion window hold most of a second while our own queue is still short
+            delay += link.network_queue_s
             c.on_sample(now, delivery_bps=link.delivery_bps, app_limited=link.app_limited,
                         queue_delay_s=delay, rtt_s=link.rtt_s,
                         drained_bytes=self.viewer.bytes_sent - (link.backlog_bytes or 0))

@@ -145,7 +145,7 @@ class ScriptedController(RungController):
         super().__init__(n, lambda: [0.0] * n, start_rung=0)
         self.wish = 0
 
-    def decide(self, now):
+    def decide(self, now, queue_delay_s=None):
         self.rung = self.wish
         return self.wish
 
@@ -253,7 +253,7 @@ def test_after_a_sudden_drop_the_drain_rate_picks_the_rung_that_fits_in_one_step
         t += 1 / FPS
         sent += rates[0] / 8 / FPS
         c.on_sample(t, delivery_bps=100e6, app_limited=False, queue_delay_s=0.0, drained_bytes=int(sent))
-    for _ in range(18):  # 0.6 s at 8 Mbit/s, the queue standing; no new delivery-rate sample
+    for _ in range(12):  # 0.4 s at 8 Mbit/s, the queue standing; no new delivery-rate sample
         t += 1 / FPS
         sent += 8e6 / 8 / FPS
         c.on_sample(t, delivery_bps=None, app_limited=False, queue_delay_s=0.2, drained_bytes=int(sent))
@@ -280,3 +280,41 @@ def test_a_half_resolution_rung_differs_from_the_others_only_as_its_header_decla
     bad = LadderRecord(1, 1000.1, False, rng, cams, b"FULL", [b"L0", b"L1"]).to_bytes()
     with pytest.raises(ValueError, match="frame 1 carries 0 half-resolution rungs, the stream header's ladder declares 1"):
         publish(s, bad)
+
+
+def test_a_step_down_on_a_standing_queue_skips_the_old_rungs_frames_to_the_new_keyframe():
+    """The viewer's queue has held frames for longer than half the budget (its link stalled,
+    no link sample came): at the next keyframe the controller steps down on that delay alone,
+    and the hub skips the old rung's queued frames, so the new rung's header and keyframe go
+    next instead of waiting behind them."""
+    async def main():
+        s = Stream("lad", ladder_header(), "ingest", queue_frames=90)
+        ctl = RungController(3, lambda: [30e6, 20e6, 5e6], budget_s=1.0, fps=30, start_rung=0)
+        v = s.subscribe(budget_s=1.0, controller=ctl)
+        drain(v)
+        for i in range(4):
+            publish(s, ladder_record(i))  # a GOP at rung 0, none of it sent yet
+        for it in v.queue:
+            it.ingest_ns -= 600_000_000  # as if they had waited 600 ms: over half the budget
+        v.joined_ns -= 600_000_000
+        publish(s, ladder_record(4))  # keyframe
+        got = [(i.kind, parse_record(i.data)[0]) for i in drain(v)]
+        assert [k for k, _ in got] == ["header", "frame"], got
+        assert got[0][1].extra["rung"] > 0 and got[1][1].frame_index == 4 and v.dropped == 4
+        assert "queue delay" in ctl.switches[-1].why
+    asyncio.run(main())
+
+
+def test_an_overflow_after_the_sends_stalled_goes_to_the_rung_the_stall_fits():
+    """The top rung on a fast link, then no link sample for 0.4 s (every send stuck behind a
+    link that just dropped) and the budget overflows: nothing passed in that time, so the
+    step goes to the lowest rung at once, not to the next one down."""
+    rates = RATES + [5e6]
+    c = RungController(len(rates), lambda: rates, budget_s=0.3, fps=FPS, start_rung=0)
+    t, sent = 0.0, 0.0
+    for _ in range(60):
+        t += 1 / FPS
+        sent += rates[0] / 8 / FPS
+        c.on_sample(t, delivery_bps=100e6, app_limited=False, queue_delay_s=0.0, drained_bytes=int(sent))
+    c.on_overflow(t + 0.4)
+    assert c.rung == len(rates) - 1, c.stats()["recent_switches"]
