@@ -53,7 +53,9 @@ from tests.support.netviewer import StatsPoller, collect, figures, start_viewer 
 
 CACHE = ROOT / "cache" / "network"
 RESULTS = ROOT / "benchmarks" / "results" / "network.json"
-RUNGS = (24, 30, 38, 51)  # LSB QPs, best first: see docs/NETWORK.md "Measured" for their rates
+# LSB QPs, best first (hQP: a half-resolution rung): see docs/NETWORK.md "Measured" for their rates
+RUNGS = ("24", "30", "38", "51", "h44")
+GOP = 30
 FIXED_QP = 24  # the fixed-rate system: the ladder's top quality, the demo's default
 FRAMES = 90  # 3 s, looped (as the demo)
 PAPER_FRAMES = 30
@@ -97,15 +99,16 @@ def encode(out: Path, maps: str, *args: str) -> None:
 
 
 def recording_rates(path: Path) -> dict:
-    """Mean Mbit/s of the recording: the MSB once, each rung (MSB + its LSB), what a viewer of
-    each rung gets; and of its keyframes (a keyframe burst is what a link sees first)."""
+    """Mean Mbit/s of the recording: the MSB once (and the half-resolution rungs' MSB), each
+    rung (its MSB + its LSB), what a viewer of each rung gets; and of its keyframes (a
+    keyframe burst is what a link sees first)."""
     from viewer_py.format.recording import RecordingReader
     from viewer_py.format.records import LadderRecord
 
     with RecordingReader(path) as r:
         fps = float(r.header.fps)
         n = len(r)
-        msb = 0
+        msb = half_msb = n_half = 0
         lsb: list[int] = []
         key_sizes: list[int] = []
         for i in range(n):
@@ -114,20 +117,29 @@ def recording_rates(path: Path) -> dict:
             if not lsb:
                 lsb = [0] * len(lsbs)
             msb += len(rec.msb)
+            if isinstance(rec, LadderRecord):
+                half_msb += len(rec.half_msb)
+                n_half = rec.n_half
             for k, x in enumerate(lsbs):
                 lsb[k] += len(x)
             if rec.keyframe:
                 key_sizes.append(len(rec.msb) + len(lsbs[0]))
     mbit = lambda b: round(8 * b * fps / n / 1e6, 2)  # noqa: E731
-    return {"frames": n, "fps": fps, "msb_mbit": mbit(msb), "rung_mbit": [mbit(msb + x) for x in lsb],
+    k = len(lsb)
+    return {"frames": n, "fps": fps, "msb_mbit": mbit(msb), "half_msb_mbit": mbit(half_msb), "half_rungs": n_half,
+            "rung_mbit": [mbit((half_msb if i >= k - n_half else msb) + x) for i, x in enumerate(lsb)],
             "lsb_mbit": [mbit(x) for x in lsb],
             "top_keyframe_kbytes": round(sum(key_sizes) / max(1, len(key_sizes)) / 1e3, 1)}
 
 
-def prepare(paper: bool) -> dict:
-    lad, fixed = CACHE / "lad.t360", CACHE / "fixed.t360"
-    encode(lad, f"synth:default:{FRAMES}", "--codec", "hevc,vp9", "--rungs", ",".join(map(str, RUNGS)))
-    encode(fixed, f"synth:default:{FRAMES}", "--codec", "hevc,vp9", "--qp", str(FIXED_QP))
+def prepare(paper: bool, browser: bool = True) -> dict:
+    """The recordings (cached under names that say their settings; the VP9 rendition only
+    where the browser needs it)."""
+    codecs = "hevc,vp9" if browser else "hevc"
+    tag = f"{'-'.join(RUNGS)}-g{GOP}-{codecs.replace(',', '+')}"
+    lad, fixed = CACHE / f"lad-{tag}.t360", CACHE / f"fixed-g{GOP}-{codecs.replace(',', '+')}.t360"
+    encode(lad, f"synth:default:{FRAMES}", "--codec", codecs, "--rungs", ",".join(RUNGS), "--gop", str(GOP))
+    encode(fixed, f"synth:default:{FRAMES}", "--codec", codecs, "--qp", str(FIXED_QP), "--gop", str(GOP))
     out = {"ladder": lad, "fixed": fixed}
     if paper:
         paper = CACHE / "paper.t360"
@@ -196,11 +208,13 @@ def wait_top(poller: StatsPoller, n: int, timeout: float) -> float | None:
     return None
 
 
-def step_figures(run: dict, drop_at: float, recover_at: float, top: int = 0) -> dict:
+def step_figures(run: dict, drop_at: float, recover_at: float, top: int = 0, lowest: int | None = None) -> dict:
     """The step's goals, from a viewer's frames: seconds from the drop to its first frame below
-    ``top``, and from the recovery to its first frame at ``top`` again (None: never)."""
+    ``top`` and to its first at ``lowest`` (the rung that fits the drop), and from the
+    recovery to its first frame at ``top`` again (None: never)."""
     frames = run.get("frames") or []
     down = next((f[0] for f in frames if f[0] >= drop_at and f[3] != top), None)
+    low = next((f[0] for f in frames if f[0] >= drop_at and f[3] == lowest), None) if lowest is not None else None
     up = next((f[0] for f in frames if f[0] >= recover_at and f[3] == top), None)
     during = [(f[0] - f[1]) * 1e3 for f in frames if drop_at + 1 <= f[0] < recover_at]
     after = [(f[0] - f[1]) * 1e3 for f in frames if recover_at + 5 <= f[0]]
@@ -209,6 +223,8 @@ def step_figures(run: dict, drop_at: float, recover_at: float, top: int = 0) -> 
     def r(v):
         return None if v is None else round(v, 1)
     return {"down_after_s": None if down is None else round(down - drop_at, 3),
+            "lowest_after_s": None if low is None else round(low - drop_at, 3),
+            "rungs_during_drop": sorted({f[3] for f in frames if drop_at + 2 <= f[0] < recover_at}),
             "top_again_after_s": None if up is None else round(up - recover_at, 3),
             "latency_p95_ms_during_drop": r(percentile(during, 95)),
             "latency_p95_ms_after_recovery": r(percentile(after, 95)),
@@ -263,7 +279,8 @@ def python_run(profile: str, recording: Path, system: str, *, viewers: int, seco
             top = 0 if system == "ladder" else None  # (the fixed system's frames have no rung)
             c.update(figures(run, top_rung=top))
             if step:
-                c["step"] = step_figures(run, res["schedule"][1][0], res["schedule"][2][0], top=top)
+                c["step"] = step_figures(run, res["schedule"][1][0], res["schedule"][2][0], top=top,
+                                         lowest=len(RUNGS) - 1 if system == "ladder" else None)
             if run.get("mode") == "decode":
                 c["reports_sent"] = run.get("reports_sent")
                 c["client_dropped"] = run.get("client_dropped")
@@ -381,6 +398,7 @@ def browser_figures(shown: list, timeline: list) -> dict:
 
 # ---- the whole benchmark ----------------------------------------------------------------------------
 def main(argv=None) -> int:
+    global SERVER_PATH, RUNGS, GOP
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--profiles", default="wifi,lte,step,loopback")
     ap.add_argument("--viewers", type=int, default=4, help="Python viewers at once (one decodes)")
@@ -399,12 +417,15 @@ def main(argv=None) -> int:
                     help="a folder holding another version of server/ (e.g. `git archive REV server | tar -x -C DIR`): "
                          "the servers run it, to compare a change's before and after")
     ap.add_argument("--tables", type=Path, metavar="JSON", help="print the markdown tables of a results file and exit")
+    ap.add_argument("--rungs", default=",".join(RUNGS),
+                    help=f"the ladder's rungs, as tele360 encode --rungs (default {','.join(RUNGS)})")
+    ap.add_argument("--gop", type=int, default=GOP, help=f"frames per GOP of the recordings (default {GOP})")
     a = ap.parse_args(argv)
     if a.tables:
         print(tables(json.loads(a.tables.read_text())))
         return 0
     check_available()
-    global SERVER_PATH
+    RUNGS, GOP = tuple(x.strip() for x in a.rungs.split(",")), a.gop
     if a.server_path is not None:
         if not (a.server_path / "server" / "adaptation.py").is_file():
             ap.error(f"--server-path {a.server_path}: no server/adaptation.py there")
@@ -419,9 +440,9 @@ def main(argv=None) -> int:
         if p not in PROFILES:
             ap.error(f"unknown profile {p!r} (known: {', '.join(PROFILES)})")
     t_start = time.time()
-    recs = prepare(paper=not a.no_paper)
+    recs = prepare(paper=not a.no_paper, browser=not a.no_browser)
     out: dict = {"machine": describe(), "server_path": SERVER_PATH, "started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime(t_start)),
-                 "load_start": round(load(), 2), "rungs_qp": list(RUNGS), "fixed_qp": FIXED_QP,
+                 "load_start": round(load(), 2), "rungs_qp": list(RUNGS), "gop": GOP, "fixed_qp": FIXED_QP,
                  "recordings": {k: {"file": str(v.relative_to(ROOT)), "hevc": recording_rates(v)} for k, v in recs.items()},
                  "python": [], "browser": [], "paper": []}
     for k in ("ladder", "fixed"):

@@ -9,7 +9,9 @@ with WebCodecs; tiny profile; a real VP9 ladder recording, tests/support/servers
   back from the GPU, has the integer codes, views and pixels of viewer_py's decoding of rung
   0's own stream from that keyframe; the HUD and window.tele360.state show the rung, live and
   the glass-to-glass latency, and the page's reports reach the server;
-- ?rung=N pins a rung; a rung the stream lacks is final (4406) with the server's reason.
+- ?rung=N pins a rung; a rung the stream lacks is final (4406) with the server's reason;
+- a switch from a half-resolution rung (docs/FORMAT.md 5.3: a header of half the tile size)
+  to a full one: new decoders, and from the new rung's keyframe its own stream, exactly.
 """
 from __future__ import annotations
 
@@ -79,7 +81,7 @@ const dec = createDecoder({useWorker: true, options: {maxLagMs: 60000}, onMessag
     out.planes.push({i: m.meta.frameIndex, key: m.meta.keyframe, rung: m.meta.rung, msb: R.crc32(m.msb),
                      lsb: m.lsb.map((p) => R.crc32(p))});
     first();
-    if (out.planes.length === arg.frames) done();
+    if (m.meta.frameIndex === arg.last) done();  // (the last frame pushed: every frame before it is out)
   } else if (m.type === 'header') {
     out.headers.push({rung: m.header.extra.rung, rungSwitch: m.rungSwitch, lsbQp: m.header.lsb_qp});
   } else {
@@ -123,7 +125,7 @@ def test_a_rung_switch_in_the_decoder_loses_no_frame_and_decodes_the_new_rung(pa
         want += [(p.record.frame_index, *_crcs(p)) for p in planes]
     assert len(want) == 2 * GOP
 
-    out = run_js(page, JS_SWITCH, {"records": [b64(x) for x in records], "frames": 2 * GOP})
+    out = run_js(page, JS_SWITCH, {"records": [b64(x) for x in records], "last": 2 * GOP - 1})
     assert not [o for o in out["other"] if o["type"] in ("fallback", "gap", "record-error")], out["other"]
     got = [(p["i"], p["msb"], p["lsb"]) for p in out["planes"]]
     assert [g[0] for g in got] == list(range(2 * GOP)), "a frame was lost at the rung switch"
@@ -132,6 +134,36 @@ def test_a_rung_switch_in_the_decoder_loses_no_frame_and_decodes_the_new_rung(pa
         assert g == (w[0], w[1], w[2]), f"frame {g[0]}: planes differ from PyAV's decoding of the rung's own stream"
     assert out["headers"] == [{"rung": 1, "rungSwitch": False, "lsbQp": h1.lsb_qp},
                               {"rung": 0, "rungSwitch": True, "lsbQp": h0.lsb_qp}], out["headers"]
+
+
+@pytest.fixture(scope="module")
+def half_ladder(tmp_path_factory):
+    return write_ladder_recording(tmp_path_factory.mktemp("half_ladder") / "half.t360", gop=GOP, frames=2 * GOP,
+                                  qps=(24, 32, (44, 2)))
+
+
+def test_a_switch_from_a_half_resolution_rung_decodes_the_new_rungs_own_stream(page, half_ladder):  # noqa: F811
+    """Rung 2 (half resolution: 32 x 32 tiles) for a GOP, then rung 1 (64 x 64): the header of
+    another size gets new decoders (what was still in the old ones may be lost), and from rung
+    1's keyframe on every frame's planes are PyAV's decoding of rung 1's own stream."""
+    with RecordingReader(half_ladder) as r:
+        header = r.header
+        raws = [r.raw_at(i) for i in range(2 * GOP)]
+    h2, h1 = rung_header(header, 2), rung_header(header, 1)
+    assert (h2.tile_width, h1.tile_width) == (header.tile_width // 2, header.tile_width)
+    part2 = [split_ladder(x, n_half=1)[2] for x in raws[:GOP]]
+    part1 = [split_ladder(x, n_half=1)[1] for x in raws[GOP:]]
+    dec = StreamDecoder(h1)
+    want = [(p.record.frame_index, *_crcs(p))
+            for p in [p for rec in part1 for p in dec.decode(parse_record(rec)[0])] + dec.flush()]
+    records = [h2.to_bytes(), *part2, h1.to_bytes(), *part1]
+    out = run_js(page, JS_SWITCH, {"records": [b64(x) for x in records], "last": 2 * GOP - 1})
+    assert not [o for o in out["other"] if o["type"] in ("fallback", "record-error")], out["other"]
+    got = [(p["i"], p["msb"], p["lsb"]) for p in out["planes"] if p["rung"] == 1]
+    assert [g[0] for g in got] == list(range(GOP, 2 * GOP)), "a frame of the new rung was lost"
+    for g, w in zip(got, want):
+        assert g == (w[0], w[1], w[2]), f"frame {g[0]}: planes differ from PyAV's decoding of rung 1's own stream"
+    assert [p["rung"] for p in out["planes"]][0] == 2 and out["headers"][-1]["rung"] == 1, out["headers"]
 
 
 # ---- the viewer page of a real server ---------------------------------------------------------
@@ -156,6 +188,24 @@ return {seen, frameIndex: s.frameIndex, rung: s.rung, rungs: s.rungs, rungSwitch
         rotations: enc(c.rotations), colors: enc(c.colors), opacities: enc(c.opacities), views: enc(c.views),
         pixels: enc(c.pixels)};
 """
+
+
+def _which_picture(ladder, out, k: int, f: int) -> str:
+    """For a failure's message: which decoded pictures the browser's colour and opacity codes
+    equal (every rung, the frames around the held one, each decoded from its keyframe)."""
+    colors, opacities = _arr(out["colors"], np.uint8, 3), _arr(out["opacities"], np.uint8)
+    hits = []
+    for rung in range(RUNGS):
+        for w in iter_recording(ladder, start_frame=max(0, k - GOP), stop_frame=min(f + 3, 2 * GOP - 1), rung=rung):
+            if len(w) == out["count"]:
+                same = [n for n, a, b in (("colour", colors, w.codes.color), ("opacity", opacities, w.codes.opacity))
+                        if np.array_equal(a, b)]
+                if same:
+                    hits.append(f"rung {rung} frame {w.frame_index}: {' and '.join(same)}")
+    want = next(x for x in iter_recording(ladder, start_frame=k, stop_frame=f, rung=0) if x.frame_index == f)
+    diff = np.flatnonzero((colors != want.codes.color).any(axis=1))
+    return (f"they equal: {hits or 'no decoded picture'}; {len(diff)} of {len(colors)} Gaussians differ "
+            f"(first {diff[:5].tolist()}, pixels {want.pixel[diff[:5]].tolist()})")
 
 
 def _arr(s: str, dtype, cols=None):
@@ -190,7 +240,10 @@ def test_viewer_climbs_to_rung_0_and_shows_rung_0s_own_stream(browser, ladder_se
         np.testing.assert_array_equal(_arr(out["positions"], np.uint16, 3), w.codes.position)
         np.testing.assert_array_equal(_arr(out["scales"], np.uint8, 3), w.codes.scale)
         np.testing.assert_array_equal(_arr(out["rotations"], np.uint8, 4), w.codes.rotation)
-        np.testing.assert_array_equal(_arr(out["colors"], np.uint8, 3), w.codes.color)
+        colors = _arr(out["colors"], np.uint8, 3)
+        if not np.array_equal(colors, w.codes.color):
+            raise AssertionError(f"frame {f}: colour codes differ from rung 0's own stream; "
+                                 f"{_which_picture(ladder, out, k, f)}; seen {out['seen']}")
         np.testing.assert_array_equal(_arr(out["opacities"], np.uint8), w.codes.opacity)
         low = next(iter_recording(ladder, start_frame=k, stop_frame=f, rung=1))
         assert not low.codes.equals(w.codes)  # (rung 1's picture would not have passed)

@@ -24,7 +24,9 @@ from tests.support.netviewer import StatsPoller, collect, figures, start_viewer
 pytestmark = pytest.mark.timeout(240)
 
 SCALE = 5.0  # link rates divided by this, for a stream about 5 x smaller than the default profile's
-RUNGS = (24, 30, 51)  # ~7.9 / 5.7 / 1.9 Mbit/s at this size (the default profile: 40 / 28.5 / 17.5 / 9)
+# ~7.9 / 5.7 / 1.9 Mbit/s at this size, and a half-resolution rung (docs/FORMAT.md 5.3) below
+# the MSB's rate (the default profile: 40 / 28.5 / 17.5 / 9, half-resolution 5.3)
+RUNGS = (24, 30, 51, (44, 2))
 GOP = 15
 LOWEST = len(RUNGS) - 1
 
@@ -140,8 +142,9 @@ def test_lte_stays_below_the_top_rung_and_bounded_where_the_fixed_rate_falls_beh
 
 
 def test_step_down_after_the_drop_and_back_to_the_top_after_the_recovery(ladder, lab):
-    """step at a fifth: 20 Mbit/s, then 1.6 (below even the lowest rung: the viewer gets the
-    lowest, behind skips), then 20 again."""
+    """step at a fifth: 20 Mbit/s, then 1.6 (below every full-resolution rung, which share the
+    lossless MSB: only the half-resolution rung fits), then 20 again. The viewer plays the
+    half-resolution rung during the drop."""
     link, served = lab("step", ladder)
     proc = start_viewer(link, served.url, 30)
     wait_for(lambda: served.rungs() == [0], timeout=12, interval=0.1, what="the viewer at the top rung")
@@ -150,9 +153,15 @@ def test_step_down_after_the_drop_and_back_to_the_top_after_the_recovery(ladder,
     wait_for(lambda: served.rungs() and served.rungs()[0] > 0, timeout=4, interval=0.05,
              what="the viewer stepped down after the drop")
     wait_for(lambda: served.rungs() == [LOWEST], timeout=8, interval=0.1, what="the viewer at the lowest rung")
+    at_lowest = time.time()
+    wait_for(lambda: time.time() - at_lowest > 3 and served.rungs() == [LOWEST], timeout=6, interval=0.1,
+             what="the viewer 3 s at the half-resolution rung")
     recover = time.time()
     link.set_rate(20)
-    wait_for(lambda: served.rungs() == [0], timeout=10, interval=0.1, what="the viewer back at the top rung")
+    try:  # (one probe per rung from the half-resolution one: up to 4 steps)
+        wait_for(lambda: served.rungs() == [0], timeout=15, interval=0.1, what="the viewer back at the top rung")
+    except AssertionError as e:
+        raise AssertionError(f"{e}; the server's side: {served.why()}") from None
     run = collect(proc, 20, stop=True)
     assert "frames" in run, run
     frames = run["frames"]
@@ -160,4 +169,7 @@ def test_step_down_after_the_drop_and_back_to_the_top_after_the_recovery(ladder,
     down = next((x[0] for x in frames if x[0] >= drop and x[3] != 0), None)
     up = next((x[0] for x in frames if x[0] >= recover and x[3] == 0), None)
     assert down is not None and down - drop < 2.5, down and down - drop
-    assert up is not None and up - recover < 8, up and up - recover
+    assert up is not None and up - recover < 15, up and up - recover
+    # the half-resolution rung carried the drop: its frames came at most of the frame rate
+    low = [x for x in frames if at_lowest + 1 <= x[0] < recover and x[3] == LOWEST]
+    assert len(low) >= 15 * (recover - at_lowest - 1), (len(low), recover - at_lowest, served.why())

@@ -35,6 +35,7 @@ export class GpuSession {
     this.gpuInfo = null;
     this.pipeline = null;
     this.pipelineKey = "";
+    this.ladderKey = null; // the ladder (and views) of the pipeline's stream: its rungs keep the camera
     this.pipelinePromise = null;
     this.chain = Promise.resolve();
     this.recoveries = 0;
@@ -115,14 +116,19 @@ export class GpuSession {
     return p;
   }
 
-  /** The pipeline for a stream header's layout (a new one when the layout changes). */
+  /** The pipeline for a stream header's layout (a new one when the layout changes). A
+   * switch to a rung of the same ladder with another tile size (a half-resolution rung,
+   * docs/FORMAT.md 5.3) needs a new pipeline but is the same scene: the camera stays. */
   ensurePipeline(h) {
     const key = JSON.stringify([h.views, h.tile_width, h.tile_height, h.fold]);
     if (key === this.pipelineKey && this.pipelinePromise) return this.pipelinePromise;
     this.pipelineKey = key;
+    const ladder = h.extra && Array.isArray(h.extra.ladder) ? JSON.stringify([h.views, h.extra.ladder]) : null;
+    const sameScene = ladder !== null && ladder === this.ladderKey;
+    this.ladderKey = ladder;
     const old = this.pipeline;
     this.pipeline = null;
-    this.onLayout();
+    if (!sameScene) this.onLayout();
     this.pipelinePromise = this.enqueue(async () => {
       if (old) {
         try { old.destroy(); } catch (_) { /* already gone */ }
