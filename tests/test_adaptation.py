@@ -145,7 +145,7 @@ class ScriptedController(RungController):
         super().__init__(n, lambda: [0.0] * n, start_rung=0)
         self.wish = 0
 
-    def decide(self, now):
+    def decide(self, now, queue_delay_s=None):
         self.rung = self.wish
         return self.wish
 
@@ -239,3 +239,82 @@ def test_a_ladder_pushed_to_the_server_reaches_each_viewer_at_its_rung(tmp_path)
             c.close()
     finally:
         srv.stop()
+
+
+def test_after_a_sudden_drop_the_drain_rate_picks_the_rung_that_fits_in_one_step():
+    """100 Mbit/s, then 8: the EWMA still reads tens of Mbit/s (a stalled sender feeds it few
+    samples), while the socket drains at the link's rate: the step down goes straight to the
+    rung that fits (rung 4, 5 Mbit/s), not one rung per keyframe."""
+    rates = RATES + [5e6]
+    c = RungController(len(rates), lambda: rates, budget_s=0.3, fps=FPS, start_rung=0)
+    sent = 0.0
+    t = 0.0
+    for _ in range(60):  # 2 s at the top rung on a fast link: the estimate reads 100 Mbit/s
+        t += 1 / FPS
+        sent += rates[0] / 8 / FPS
+        c.on_sample(t, delivery_bps=100e6, app_limited=False, queue_delay_s=0.0, drained_bytes=int(sent))
+    for _ in range(12):  # 0.4 s at 8 Mbit/s, the queue standing; no new delivery-rate sample
+        t += 1 / FPS
+        sent += 8e6 / 8 / FPS
+        c.on_sample(t, delivery_bps=None, app_limited=False, queue_delay_s=0.2, drained_bytes=int(sent))
+    assert c.estimate_bps > 50e6 and 7e6 < c.drain_bps < 9e6, (c.estimate_bps, c.drain_bps)
+    assert c.decide(t) == 4, c.stats()["recent_switches"]
+    assert c.stats()["drain_bps"] == round(c.drain_bps)
+
+
+def test_a_half_resolution_rung_differs_from_the_others_only_as_its_header_declares():
+    """The hub splits a revision-1.3 ladder record (the last rung with the half MSB), gives
+    that rung's viewers a header of half the tile size, and refuses, naming the counts, a
+    record whose half-resolution rungs are not the ones the header declares."""
+    h = StreamHeader(codec="hevc", views=2, tile_width=64, tile_height=64, fps=30, gop=4,
+                     extra={"ladder": [{"lsb_qp": 24}, {"lsb_qp": 38, "downsample": 2}]})
+    s = Stream("half", h, "ingest")
+    cams = np.zeros((2, 9), np.float32)
+    cams[:, 0] = 1
+    rng = Ranges(np.zeros(3, np.float32), np.ones(3, np.float32), -5.0, 0.0)
+    good = LadderRecord(0, 1000.0, True, rng, cams, b"FULL", [b"L0", b"L1"], b"HALF", 1).to_bytes()
+    item = publish(s, good)
+    assert [parse_record(r)[0].msb for r in item.rungs] == [b"FULL", b"HALF"]
+    half_header, _ = parse_record(s.header_for(1).data)
+    assert (half_header.tile_width, half_header.tile_height, half_header.extra["rung"]) == (32, 32, 1)
+    bad = LadderRecord(1, 1000.1, False, rng, cams, b"FULL", [b"L0", b"L1"]).to_bytes()
+    with pytest.raises(ValueError, match="frame 1 carries 0 half-resolution rungs, the stream header's ladder declares 1"):
+        publish(s, bad)
+
+
+def test_a_step_down_on_a_standing_queue_skips_the_old_rungs_frames_to_the_new_keyframe():
+    """The viewer's queue has held frames for longer than half the budget (its link stalled,
+    no link sample came): at the next keyframe the controller steps down on that delay alone,
+    and the hub skips the old rung's queued frames, so the new rung's header and keyframe go
+    next instead of waiting behind them."""
+    async def main():
+        s = Stream("lad", ladder_header(), "ingest", queue_frames=90)
+        ctl = RungController(3, lambda: [30e6, 20e6, 5e6], budget_s=1.0, fps=30, start_rung=0)
+        v = s.subscribe(budget_s=1.0, controller=ctl)
+        drain(v)
+        for i in range(4):
+            publish(s, ladder_record(i))  # a GOP at rung 0, none of it sent yet
+        for it in v.queue:
+            it.ingest_ns -= 600_000_000  # as if they had waited 600 ms: over half the budget
+        v.joined_ns -= 600_000_000
+        publish(s, ladder_record(4))  # keyframe
+        got = [(i.kind, parse_record(i.data)[0]) for i in drain(v)]
+        assert [k for k, _ in got] == ["header", "frame"], got
+        assert got[0][1].extra["rung"] > 0 and got[1][1].frame_index == 4 and v.dropped == 4
+        assert "queue delay" in ctl.switches[-1].why
+    asyncio.run(main())
+
+
+def test_an_overflow_after_the_sends_stalled_goes_to_the_rung_the_stall_fits():
+    """The top rung on a fast link, then no link sample for 0.4 s (every send stuck behind a
+    link that just dropped) and the budget overflows: nothing passed in that time, so the
+    step goes to the lowest rung at once, not to the next one down."""
+    rates = RATES + [5e6]
+    c = RungController(len(rates), lambda: rates, budget_s=0.3, fps=FPS, start_rung=0)
+    t, sent = 0.0, 0.0
+    for _ in range(60):
+        t += 1 / FPS
+        sent += rates[0] / 8 / FPS
+        c.on_sample(t, delivery_bps=100e6, app_limited=False, queue_delay_s=0.0, drained_bytes=int(sent))
+    c.on_overflow(t + 0.4)
+    assert c.rung == len(rates) - 1, c.stats()["recent_switches"]
