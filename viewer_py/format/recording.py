@@ -8,6 +8,10 @@ rung's LSB (docs/FORMAT.md 5.3).
   file truncates just that partial record, so at most the record being written is lost.
 - A damaged record in the middle is skipped by scanning for the next magic; everything
   before (and after) it still reads.
+- Audio records (docs/FORMAT.md 5.4) sit between frame records, where they arrived: the
+  index lists frame records only, and the audio of frame row ``p`` is the audio records in
+  the bytes between row ``p - 1`` and row ``p`` (:meth:`RecordingReader.audio_before`), so
+  seeking to a frame finds its sound with no index of its own.
 - Seekable by frame index through a sidecar index ``NAME.t360.idx`` that is rebuilt when
   missing, unreadable or out of date (it records the file size it describes), and when it
   lies: every row is checked against the record it points to (envelope, length, frame
@@ -29,8 +33,9 @@ import numpy as np
 
 from .ladder import LadderError, rungs_of
 from .records import (
-    DEFAULT_MAX_PAYLOAD, ENVELOPE_SIZE, FORMAT_VERSION, FRAME_FIXED_SIZE, KIND_FRAME, KIND_HEADER, KIND_LADDER, MAGIC,
-    FrameRecord, LadderRecord, RecordError, StreamHeader, TruncatedRecord, parse_envelope_header, parse_record,
+    DEFAULT_MAX_PAYLOAD, ENVELOPE_SIZE, FORMAT_VERSION, FRAME_FIXED_SIZE, KIND_AUDIO, KIND_FRAME, KIND_HEADER,
+    KIND_LADDER, MAGIC, AudioRecord, FrameRecord, LadderRecord, RecordError, StreamHeader, TruncatedRecord,
+    parse_envelope_header, parse_record,
 )
 
 log = logging.getLogger(__name__)
@@ -111,7 +116,8 @@ def _scan(fd: int, start: int, size: int, max_payload: int, report: ScanReport):
                 return
             off = nxt
             continue
-        kind = KIND_HEADER if isinstance(rec, StreamHeader) else (KIND_LADDER if isinstance(rec, LadderRecord) else KIND_FRAME)
+        kind = (KIND_HEADER if isinstance(rec, StreamHeader) else KIND_LADDER if isinstance(rec, LadderRecord)
+                else KIND_AUDIO if isinstance(rec, AudioRecord) else KIND_FRAME)
         yield off, n, kind, rec
         off += n
         report.end_of_good_data = off
@@ -303,11 +309,12 @@ class RecordingReader:
         report = ScanReport()
         for a, b in gaps:
             found = ScanReport()
-            records = [o for o, _, _, _ in _scan(fd, a, b, self.max_payload, found)]
+            scanned = [(o, kind) for o, _, kind, _ in _scan(fd, a, b, self.max_payload, found)]
+            records = [o for o, kind in scanned if kind != KIND_AUDIO]  # (audio belongs between rows)
             if records:
                 return (f"the index omits {len(records)} record(s) between bytes {a} and {b} "
                         f"(the first at offset {records[0]})"), [], ScanReport()
-            report.damaged += found.damaged or [(a, f"{b - a} unreadable bytes")]
+            report.damaged += found.damaged or ([] if scanned else [(a, f"{b - a} unreadable bytes")])
             if b == size:
                 report.torn_tail_bytes = found.torn_tail_bytes
         return None, damaged_rows, report
@@ -420,15 +427,49 @@ class RecordingReader:
     def keyframe_positions(self) -> np.ndarray:
         return np.nonzero(self.index["flags"] & 1)[0]
 
+    def _gap_before(self, position: int) -> tuple[int, int]:
+        """The bytes between frame row ``position - 1`` (or the header) and row ``position``
+        (``len(self)``: the bytes after the last row)."""
+        idx = self.index
+        a = self._header_end if position == 0 else int(idx[position - 1]["offset"]) + int(idx[position - 1]["length"])
+        b = int(idx[position]["offset"]) if position < len(idx) else self._stat()[0]
+        return a, max(a, b)
+
     @property
     def positions_after_gaps(self) -> np.ndarray:
-        """Positions whose record does not follow the previous one directly: damaged bytes
-        were skipped before it (a P-frame there lacks its reference: resume at a keyframe)."""
+        """Positions whose record follows damaged bytes that were skipped (a P-frame there
+        lacks its reference: resume at a keyframe). Audio records between rows are no gap."""
         idx = self.index
         if len(idx) == 0:
             return np.zeros(0, np.int64)
         ends = np.concatenate([[self._header_end], idx["offset"][:-1].astype(np.int64) + idx["length"][:-1]])
-        return np.nonzero(idx["offset"].astype(np.int64) != ends)[0]
+        damaged = np.array(sorted(o for o, _ in self.report.damaged), np.int64)
+        p = np.searchsorted(idx["offset"].astype(np.int64), damaged, side="right")  # the row after each
+        inside = p < len(idx)
+        p, damaged = p[inside], damaged[inside]
+        p = p[ends[p] <= damaged]  # (in the gap before that row, not inside the row before it)
+        return np.unique(p)
+
+    def audio_before(self, position: int) -> list[bytes]:
+        """The audio records (exact bytes, in file order) between frame row ``position - 1``
+        and row ``position``: the sound a player sends with frame ``position``
+        (``len(self)``: the audio after the last frame). Damaged bytes there are skipped
+        (counted in the reader's report only by a scan). Empty for a recording without audio."""
+        a, b = self._gap_before(position)
+        if b - a < ENVELOPE_SIZE:
+            return []
+        out = []
+        for off, n, kind, _ in _scan(self._fd, a, b, self.max_payload, ScanReport()):
+            if kind == KIND_AUDIO:
+                out.append(os.pread(self._fd, n, off))
+        return out
+
+    def iter_audio(self) -> Iterator[AudioRecord]:
+        """Every audio record of the recording, in file order."""
+        for p in range(len(self) + 1):
+            for data in self.audio_before(p):
+                rec, _ = parse_record(data, self.max_payload)
+                yield rec
 
     def position_of(self, frame_index: int) -> int:
         hits = np.nonzero(self.index["frame_index"] == frame_index)[0]
@@ -521,16 +562,21 @@ class RecordingWriter:
             self._f.flush()
             os.fsync(self._f.fileno())
 
-    def append(self, record: FrameRecord | LadderRecord | bytes) -> None:
-        """Append one frame record, or a ladder record to a ladder stream's recording (object
-        or its exact bytes)."""
-        if isinstance(record, (FrameRecord, LadderRecord)):
+    def append(self, record: FrameRecord | LadderRecord | AudioRecord | bytes) -> None:
+        """Append one frame record, or a ladder record to a ladder stream's recording, or an
+        audio record (object or its exact bytes). Audio goes where it comes: a player sends
+        the audio written before frame ``p`` with frame ``p`` (:meth:`RecordingReader.audio_before`)."""
+        if isinstance(record, (FrameRecord, LadderRecord, AudioRecord)):
             rec, data = record, record.to_bytes()
         else:
             data = bytes(record)
             rec, _ = parse_record(data)
-            if not isinstance(rec, (FrameRecord, LadderRecord)):
-                raise RecordingError("only frame records can be appended (the header is written once)")
+            if not isinstance(rec, (FrameRecord, LadderRecord, AudioRecord)):
+                raise RecordingError("only frame and audio records can be appended (the header is written once)")
+        if isinstance(rec, AudioRecord):
+            self._f.write(data)  # no index row: audio lies between the frame rows
+            self._f.flush()
+            return
         self._check_rungs(rec)
         fi, key = rec.frame_index, rec.keyframe
         off = self._f.tell()

@@ -7,7 +7,8 @@ Every record is an envelope (little-endian)::
 
     offset size
     0      4    magic b"T360"
-    4      1    kind: 0x48 'H' stream header, 0x46 'F' frame
+    4      1    kind: 0x48 'H' stream header, 0x46 'F' frame, 0x44 'D' decoded frame,
+                0x4C 'L' ladder frame, 0x41 'A' audio packet (docs/FORMAT.md 5.4)
     5      1    format version (1)
     6      2    reserved, 0
     8      4    payload length in bytes
@@ -44,6 +45,9 @@ KIND_HEADER = 0x48
 KIND_FRAME = 0x46
 KIND_DECODED = 0x44  # server-side decoded frame (docs/FORMAT.md section 5.1)
 KIND_LADDER = 0x4C  # one frame of every rung of a bitrate ladder: MSB once (docs/FORMAT.md section 5.3)
+KIND_AUDIO = 0x41  # one Opus packet on the frames' capture clock (docs/FORMAT.md section 5.4)
+FRAME_KINDS = (KIND_FRAME, KIND_DECODED, KIND_LADDER)
+RECORD_KINDS = (KIND_HEADER, *FRAME_KINDS, KIND_AUDIO)
 MAX_RUNGS = 8
 ENVELOPE = struct.Struct("<4sBBHII")
 ENVELOPE_SIZE = ENVELOPE.size  # 16
@@ -370,7 +374,7 @@ def _envelope_fields(buf: bytes | memoryview) -> tuple[int, int, int, int]:
 def parse_envelope_header(buf: bytes | memoryview, max_payload: int = DEFAULT_MAX_PAYLOAD) -> tuple[int, int, int]:
     """Check the first 16 bytes; return (kind, payload_length, crc). Raises RecordError."""
     kind, reserved, length, crc = _envelope_fields(buf)
-    if kind not in (KIND_HEADER, KIND_FRAME, KIND_DECODED, KIND_LADDER):
+    if kind not in RECORD_KINDS:
         raise MalformedRecord(f"unknown record kind 0x{kind:02x}")
     if reserved != 0:
         raise MalformedRecord(f"reserved envelope field is {reserved}, expected 0")
@@ -379,7 +383,8 @@ def parse_envelope_header(buf: bytes | memoryview, max_payload: int = DEFAULT_MA
     return kind, length, crc
 
 
-def parse_record(buf: bytes | memoryview, max_payload: int = DEFAULT_MAX_PAYLOAD) -> tuple[StreamHeader | FrameRecord, int]:
+def parse_record(buf: bytes | memoryview, max_payload: int = DEFAULT_MAX_PAYLOAD
+                 ) -> tuple["StreamHeader | FrameRecord | DecodedRecord | LadderRecord | AudioRecord", int]:
     """Parse one record at the start of ``buf``; return (record, bytes consumed)."""
     kind, length, crc = parse_envelope_header(buf, max_payload)
     end = ENVELOPE_SIZE + length
@@ -394,6 +399,8 @@ def parse_record(buf: bytes | memoryview, max_payload: int = DEFAULT_MAX_PAYLOAD
         return parse_decoded_payload(payload), end
     if kind == KIND_LADDER:
         return parse_ladder_payload(payload), end
+    if kind == KIND_AUDIO:
+        return parse_audio_payload(payload), end
     return parse_frame_payload(payload), end
 
 
@@ -548,16 +555,84 @@ def verify_frame(data: bytes, max_payload: int = DEFAULT_MAX_PAYLOAD) -> "FrameR
 _TIMESTAMP = struct.Struct("<d")
 
 
+# ---- audio (docs/FORMAT.md section 5.4) ----------------------------------------------------
+AUDIO_FIXED = struct.Struct("<IIdHHI")  # packet index, flags, capture timestamp, channels, reserved, samples
+AUDIO_FIXED_SIZE = AUDIO_FIXED.size  # 24
+AUDIO_SAMPLE_RATE = 48000  # Opus always decodes at 48 kHz; ``samples`` counts at this rate
+MAX_AUDIO_CHANNELS = 2
+MAX_AUDIO_SAMPLES = 5760  # 120 ms, Opus's longest packet
+MAX_AUDIO_PACKET = 8 * 1275  # RFC 6716: at most 1275 bytes per Opus frame, 48 frames of 2.5 ms at most 120 ms
+
+
+@dataclass
+class AudioRecord:
+    """One Opus packet (RFC 6716, as an Ogg page or WebCodecs' EncodedAudioChunk carries it)
+    whose first sample was captured at ``timestamp``: the same clock, in the same seconds, as
+    frame records' capture timestamps, so a viewer plays the sample captured with a frame
+    when it shows that frame. ``samples`` is the packet's duration at 48 kHz (per channel)."""
+
+    packet_index: int
+    timestamp: float
+    channels: int
+    samples: int
+    packet: bytes
+
+    @property
+    def duration(self) -> float:
+        return self.samples / AUDIO_SAMPLE_RATE
+
+    def to_bytes(self) -> bytes:
+        check_audio_fields(self.packet_index, self.timestamp, self.channels, self.samples, len(self.packet))
+        fixed = AUDIO_FIXED.pack(self.packet_index, 0, float(self.timestamp), self.channels, 0, self.samples)
+        return envelope(KIND_AUDIO, fixed + self.packet)
+
+
+def check_audio_fields(index: int, ts: float, channels: int, samples: int, packet_len: int) -> None:
+    """The limits of section 5.4 (MalformedRecord naming the field)."""
+    if not math.isfinite(ts):
+        raise MalformedRecord(f"audio packet {index}: timestamp {ts} is not finite")
+    if not 1 <= channels <= MAX_AUDIO_CHANNELS:
+        raise MalformedRecord(f"audio packet {index}: {channels} channels, outside 1..{MAX_AUDIO_CHANNELS}")
+    if not 1 <= samples <= MAX_AUDIO_SAMPLES:
+        raise MalformedRecord(f"audio packet {index}: {samples} samples, outside 1..{MAX_AUDIO_SAMPLES} (120 ms)")
+    if not 1 <= packet_len <= MAX_AUDIO_PACKET:
+        raise MalformedRecord(f"audio packet {index}: {packet_len} bytes of Opus, outside 1..{MAX_AUDIO_PACKET}")
+
+
+def parse_audio_payload(payload: bytes) -> AudioRecord:
+    if len(payload) < AUDIO_FIXED_SIZE:
+        raise MalformedRecord(f"audio payload of {len(payload)} bytes is shorter than its fixed part ({AUDIO_FIXED_SIZE})")
+    index, flags, ts, channels, reserved, samples = AUDIO_FIXED.unpack_from(payload, 0)
+    if flags or reserved:
+        raise MalformedRecord(f"audio packet {index}: flags 0x{flags:x} and reserved {reserved} must be 0")
+    check_audio_fields(index, ts, channels, samples, len(payload) - AUDIO_FIXED_SIZE)
+    return AudioRecord(index, ts, channels, samples, payload[AUDIO_FIXED_SIZE:])
+
+
+def shift_timestamp(data: bytes, delta: float) -> bytes:
+    """An audio (or frame) record with ``delta`` seconds added to its capture timestamp, CRC
+    redone: a player that re-stamps frames to the send time moves their audio by the same
+    amount, so the two stay on one clock."""
+    if len(data) < ENVELOPE_SIZE + 16:
+        raise TruncatedRecord("shift_timestamp: not a complete record")
+    (ts,) = _TIMESTAMP.unpack_from(data, ENVELOPE_SIZE + 8)
+    return _restamp(data, ts + delta, verify=True, kinds=(KIND_FRAME, KIND_LADDER, KIND_AUDIO))
+
+
 def retimestamp(data: bytes, ts: float, verify: bool = True) -> bytes:
     """The frame (or ladder) record ``data`` with its capture timestamp set to ``ts`` (CRC redone);
     everything else byte for byte the same. Replaying a recording "live" uses the send time.
     ``verify`` (default): the record's own CRC is checked first (CorruptRecord), so damaged
     bytes never leave with a fresh, valid checksum."""
+    return _restamp(data, ts, verify, (KIND_FRAME, KIND_LADDER))
+
+
+def _restamp(data: bytes, ts: float, verify: bool, kinds: tuple[int, ...]) -> bytes:
     if len(data) < ENVELOPE_SIZE:
         raise TruncatedRecord("retimestamp: not a complete frame record")
     magic, kind, version, reserved, length, crc = ENVELOPE.unpack_from(data, 0)
-    if magic != MAGIC or kind not in (KIND_FRAME, KIND_LADDER) or len(data) != ENVELOPE_SIZE + length \
-            or length < FRAME_FIXED_SIZE:
+    fixed = AUDIO_FIXED_SIZE if kind == KIND_AUDIO else FRAME_FIXED_SIZE
+    if magic != MAGIC or kind not in kinds or len(data) != ENVELOPE_SIZE + length or length < fixed:
         raise MalformedRecord("retimestamp: not a complete frame record")
     payload = bytearray(memoryview(data)[ENVELOPE_SIZE:])
     if verify and zlib.crc32(payload) != crc:
@@ -576,7 +651,7 @@ class RecordMeta:
     what routing and queueing need (duck-types FrameRecord's ``frame_index``, ``keyframe``,
     ``timestamp`` and ``n_views``). A header record has no frame fields (None / False)."""
 
-    kind: int  # KIND_HEADER, KIND_FRAME, KIND_DECODED or KIND_LADDER
+    kind: int  # KIND_HEADER, KIND_FRAME, KIND_DECODED, KIND_LADDER or KIND_AUDIO
     length: int  # payload bytes the envelope declares
     frame_index: int | None = None
     keyframe: bool = False
@@ -587,6 +662,16 @@ class RecordMeta:
     def is_header(self) -> bool:
         return self.kind == KIND_HEADER
 
+    @property
+    def is_audio(self) -> bool:
+        """An audio packet (``frame_index`` is then its packet index, ``n_views`` its
+        channel count): what a picture-only consumer skips."""
+        return self.kind == KIND_AUDIO
+
+    @property
+    def is_frame(self) -> bool:
+        return self.kind in FRAME_KINDS
+
 
 def peek(data: bytes | memoryview) -> RecordMeta:
     """The kind and frame head of the record at the start of ``data``, read from its fixed
@@ -596,9 +681,9 @@ def peek(data: bytes | memoryview) -> RecordMeta:
     kind, _, length, _ = _envelope_fields(data)
     if kind == KIND_HEADER:
         return RecordMeta(kind, length)
-    if kind not in (KIND_FRAME, KIND_DECODED, KIND_LADDER):
+    if kind not in FRAME_KINDS and kind != KIND_AUDIO:
         raise MalformedRecord(f"unknown record kind 0x{kind:02x}")
-    if len(data) < ENVELOPE_SIZE + _FRAME_HEAD.size:
+    if len(data) < ENVELOPE_SIZE + _FRAME_HEAD.size:  # (an audio record's head has the same layout)
         raise TruncatedRecord(f"frame record of {len(data)} bytes ends inside its fixed part")
     index, flags, ts, views = _FRAME_HEAD.unpack_from(data, ENVELOPE_SIZE)
     return RecordMeta(kind, length, index, bool(flags & FLAG_KEYFRAME), ts, views)
@@ -608,8 +693,9 @@ def frame_prefix(data: bytes) -> bytes:
     """A frame record's payload up to the access-unit lengths (fixed part and cameras):
     the bytes every rendition of one frame shares (docs/FORMAT.md 6.1)."""
     meta = peek(data)
-    if meta.is_header:
-        raise MalformedRecord("expected a frame record, got a stream header")
+    if not meta.is_frame:
+        raise MalformedRecord("expected a frame record, got a stream header" if meta.is_header
+                              else "expected a frame record, got an audio record")
     end = ENVELOPE_SIZE + FRAME_FIXED_SIZE + CAMERA_SIZE * meta.n_views
     if len(data) < end:
         raise TruncatedRecord(f"frame {meta.frame_index}: record ends before its {meta.n_views} cameras")

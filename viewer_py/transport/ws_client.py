@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from typing import AsyncIterator, Callable, Iterator
 from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
 
-from ..format.records import DEFAULT_MAX_PAYLOAD, ENVELOPE_SIZE, KIND_HEADER, RecordError, RecordMeta, peek
+from ..format.records import DEFAULT_MAX_PAYLOAD, ENVELOPE_SIZE, KIND_AUDIO, KIND_HEADER, RecordError, RecordMeta, peek
 
 DEFAULT_MAX_QUEUE = 90
 
@@ -82,10 +82,12 @@ class RecordQueue:
         self.stats.bytes += len(data)
         if kind == KIND_HEADER:
             self.q.append(data)
+        elif kind == KIND_AUDIO:
+            self.q.append(data)  # sound is never skipped with the picture (docs/AUDIO.md); it is small
         elif self.waiting_for_keyframe and not is_keyframe_record(data):
             self.stats.dropped += 1
-        elif sum(1 for d in self.q if record_kind(d) != KIND_HEADER) >= self.maxsize:
-            headers = [d for d in self.q if record_kind(d) == KIND_HEADER]
+        elif sum(1 for d in self.q if record_kind(d) not in (KIND_HEADER, KIND_AUDIO)) >= self.maxsize:
+            headers = [d for d in self.q if record_kind(d) in (KIND_HEADER, KIND_AUDIO)]  # (and the sound)
             self.stats.dropped += len(self.q) - len(headers)
             self.q.clear()
             self.q.extend(headers)

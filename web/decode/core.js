@@ -199,6 +199,11 @@ export class StreamDecoderCore {
       return;
     }
     if (record.kind === "header") return this.onHeader(record.header);
+    if (record.kind === "audio") {
+      // sound is not the picture decoder's: the page's audio player takes it (web/app/audio.js)
+      this.stats.audioRecords = (this.stats.audioRecords || 0) + 1;
+      return;
+    }
     if (!this.header) {
       this.stats.skippedUntilKey++;
       return; // frames before any header cannot be interpreted

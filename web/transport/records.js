@@ -22,6 +22,12 @@ export const FORMAT_VERSION = 1;
 export const KIND_HEADER = 0x48;
 export const KIND_FRAME = 0x46;
 export const KIND_DECODED = 0x44;
+export const KIND_AUDIO = 0x41; // one Opus packet on the frames' capture clock (docs/FORMAT.md 5.4)
+export const AUDIO_FIXED_SIZE = 24;
+export const AUDIO_SAMPLE_RATE = 48000;
+export const MAX_AUDIO_CHANNELS = 2;
+export const MAX_AUDIO_SAMPLES = 5760;
+export const MAX_AUDIO_PACKET = 8 * 1275;
 export const ENVELOPE_SIZE = 16;
 export const FRAME_FIXED_SIZE = 52;
 export const FLAG_KEYFRAME = 1;
@@ -124,7 +130,7 @@ export function parseEnvelopeHeader(buf, maxPayload = DEFAULT_MAX_PAYLOAD) {
   if (version !== FORMAT_VERSION) {
     throw new UnsupportedVersion(`record format version ${version}; this reader knows ${FORMAT_VERSION} (reload the page or upgrade tele360)`);
   }
-  if (kind !== KIND_HEADER && kind !== KIND_FRAME && kind !== KIND_DECODED) {
+  if (kind !== KIND_HEADER && kind !== KIND_FRAME && kind !== KIND_DECODED && kind !== KIND_AUDIO) {
     throw new MalformedRecord(`unknown record kind 0x${hex2(kind)}`);
   }
   if (reserved !== 0) throw new MalformedRecord(`reserved envelope field is ${reserved}, expected 0`);
@@ -288,6 +294,28 @@ function parseFramePayload(p) {
   };
 }
 
+/** An audio record's payload (docs/FORMAT.md 5.4): {kind: "audio", packetIndex, timestamp
+ * (capture clock, seconds, as frames'), channels, samples (at 48 kHz), packet (Opus bytes)}. */
+function parseAudioPayload(p) {
+  if (p.length < AUDIO_FIXED_SIZE) {
+    throw new MalformedRecord(`audio payload of ${p.length} bytes is shorter than its fixed part (${AUDIO_FIXED_SIZE})`);
+  }
+  const dv = view(p);
+  const packetIndex = dv.getUint32(0, true);
+  const flags = dv.getUint32(4, true);
+  const timestamp = dv.getFloat64(8, true);
+  const channels = dv.getUint16(16, true);
+  const reserved = dv.getUint16(18, true);
+  const samples = dv.getUint32(20, true);
+  const n = p.length - AUDIO_FIXED_SIZE;
+  if (flags || reserved) throw new MalformedRecord(`audio packet ${packetIndex}: flags 0x${flags.toString(16)} and reserved ${reserved} must be 0`);
+  if (!Number.isFinite(timestamp)) throw new MalformedRecord(`audio packet ${packetIndex}: timestamp ${timestamp} is not finite`);
+  if (channels < 1 || channels > MAX_AUDIO_CHANNELS) throw new MalformedRecord(`audio packet ${packetIndex}: ${channels} channels, outside 1..${MAX_AUDIO_CHANNELS}`);
+  if (samples < 1 || samples > MAX_AUDIO_SAMPLES) throw new MalformedRecord(`audio packet ${packetIndex}: ${samples} samples, outside 1..${MAX_AUDIO_SAMPLES} (120 ms)`);
+  if (n < 1 || n > MAX_AUDIO_PACKET) throw new MalformedRecord(`audio packet ${packetIndex}: ${n} bytes of Opus, outside 1..${MAX_AUDIO_PACKET}`);
+  return { kind: "audio", packetIndex, timestamp, channels, samples, packet: p.subarray(AUDIO_FIXED_SIZE) };
+}
+
 function parseDecodedPayload(p) {
   const pre = parseFramePrefix(p);
   const dv = view(p);
@@ -402,7 +430,8 @@ export async function inflateDecoded(rec, maxBody = MAX_DECODED_BODY) {
  * Parse one record at the start of `buf`. Returns {record, consumed}.
  * record.kind: "header" ({header}), "frame" ({frameIndex, keyframe, timestamp, nViews, ranges
  * Float32Array(8), cameras Float32Array(9N), msb, lsb Uint8Array views into buf}) or
- * "decoded" (the same metadata plus {count, compression, maskBits, planes, needsInflate}).
+ * "decoded" (the same metadata plus {count, compression, maskBits, planes, needsInflate}) or
+ * "audio" ({packetIndex, timestamp, channels, samples, packet}; a picture decoder skips it).
  */
 export function parseRecord(buf, { maxPayload = DEFAULT_MAX_PAYLOAD } = {}) {
   const u8 = asBytes(buf);
@@ -427,6 +456,8 @@ export function parseRecord(buf, { maxPayload = DEFAULT_MAX_PAYLOAD } = {}) {
     record = { kind: "header", header: checkHeader(d) };
   } else if (kind === KIND_DECODED) {
     record = parseDecodedPayload(payload);
+  } else if (kind === KIND_AUDIO) {
+    record = parseAudioPayload(payload);
   } else {
     record = parseFramePayload(payload);
   }
