@@ -23,6 +23,11 @@ Rules (design notes section 6):
   frames in other codecs are Streams of their own in ``primary.alternates`` (codec ->
   Stream, same id), fed by the same source. A viewer subscribes to one rendition:
   ``primary.rendition(codec)``.
+- Audio (docs/FORMAT.md 5.4, docs/AUDIO.md) has a path of its own beside the frames: each
+  viewer's ``audio`` queue, sent before any queued frame (after a pending header), never
+  emptied by an overflow, a skip to a keyframe or a rung switch (only a new stream header
+  clears it), bounded by ``AUDIO_QUEUE_PACKETS``; the stream keeps its last
+  ``AUDIO_JOIN_S`` of audio for late joiners, who start their sound at once.
 """
 from __future__ import annotations
 
@@ -36,18 +41,21 @@ from typing import Callable, Protocol
 import numpy as np
 
 from viewer_py.format.ladder import LadderError, rung_header, rungs_of
-from viewer_py.format.records import KIND_LADDER, FrameRecord, RecordError, StreamHeader, peek, split_ladder
+from viewer_py.format.records import (KIND_LADDER, FrameRecord, RecordError, RecordMeta, StreamHeader, peek,
+                                     split_ladder)
 
 from .adaptation import RungController
 
 DEFAULT_QUEUE_FRAMES = 90  # 3 s at 30 fps: longer than a GOP, so a joiner's replay fits
 DEFAULT_GOP_CACHE_BYTES = 64 * 1024 * 1024
 LATENCY_WINDOW = 2000
+AUDIO_QUEUE_PACKETS = 500  # 10 s of 20 ms packets: a viewer further behind loses its oldest sound
+AUDIO_JOIN_S = 1.0  # the audio a late joiner is sent at once (it plays what is not already past)
 
 
 @dataclass
 class Item:
-    kind: str  # "header" | "frame"
+    kind: str  # "header" | "frame" | "audio"
     data: bytes  # what a viewer of rung 0 (or of a stream without a ladder) is sent
     frame_index: int = -1
     keyframe: bool = False
@@ -93,6 +101,8 @@ class Viewer:
         self.controller = controller
         self.rung = controller.rung if controller is not None else 0
         self.queue: collections.deque[Item] = collections.deque()
+        self.audio: collections.deque[Item] = collections.deque(maxlen=AUDIO_QUEUE_PACKETS)  # the audio path
+        self.audio_sent = 0
         self.waiting_for_keyframe = False
         self.dropped = 0
         self.overflows = 0  # times the queue overflowed (each one a skip to the next keyframe)
@@ -119,10 +129,15 @@ class Viewer:
     def offer(self, item: Item) -> None:
         if self.closed:
             return
+        if item.kind == "audio":
+            self.audio.append(item)  # (whatever happens to the frames: skips, rung switches)
+            self._event.set()
+            return
         if item.kind == "header":
             # A new header resets the viewer's decoder: frames queued before it are useless.
             self.dropped += self._frames_queued()
             self.queue.clear()
+            self.audio.clear()
             self._clamp_rung()
             self.queue.append(self.stream.header_for(self.rung))
             self.waiting_for_keyframe = True
@@ -170,14 +185,20 @@ class Viewer:
         self.rung = min(self.rung, n - 1)
 
     async def get(self) -> Item:
-        while not self.queue:
+        """The next item to send: a pending header first, then audio before frames (sound is
+        small and must not wait behind a keyframe), then frames."""
+        while not self.queue and not self.audio:
             if self.closed:
                 raise ConnectionAbortedError("viewer closed")
             self._event.clear()
             await self._event.wait()
+        if self.audio and not (self.queue and self.queue[0].kind == "header"):
+            return self.audio.popleft()
         return self.queue.popleft()
 
     def mark_sent(self, item: Item) -> None:
+        if item.kind == "audio":
+            self.audio_sent += 1
         self.sent += 1
         self.bytes_sent += len(item.data)
         if item.kind == "frame" and item.ingest_ns >= self.joined_ns:
@@ -194,6 +215,7 @@ class Viewer:
             "overflows": self.overflows, "queue_delay_ms": round(self.queue_delay_ns() / 1e6, 1),
             "sent": self.sent, "bytes_sent": self.bytes_sent, "waiting_for_keyframe": self.waiting_for_keyframe,
             "rung": self.rung, "rung_switches": self.rung_switches,
+            "audio_sent": self.audio_sent, "audio_queued": len(self.audio),
         }
         if self.controller is not None:
             d["adaptation"] = self.controller.stats()
@@ -242,6 +264,9 @@ class Stream:
         self.listeners: list = []  # callables(item) run on publish (recorders, decoders)
         self.controls = None  # a playback controller for recording-backed streams (or None)
         self.alternates: dict[str, "Stream"] = {}  # other renditions (codec -> Stream), on the primary only
+        self.audio_recent: collections.deque[Item] = collections.deque(maxlen=AUDIO_QUEUE_PACKETS)  # for joiners
+        self.audio_in = 0
+        self.last_audio_index: int | None = None
         self.set_header(header)
 
     # ---- producer side ----------------------------------------------------------------
@@ -261,6 +286,8 @@ class Stream:
         self.gop = []
         self.gop_bytes = 0
         self.last_frame_index = None
+        self.audio_recent.clear()
+        self.last_audio_index = None
         for v in list(self.viewers):
             v.offer(self.header_item)
         for fn in self.listeners:
@@ -345,6 +372,23 @@ class Stream:
             fn(item)
         return item
 
+    def publish_audio(self, data: bytes, meta: RecordMeta) -> Item:
+        """Fan one audio record out on every viewer's audio path (docs/AUDIO.md). Never
+        blocks, never waits for a keyframe."""
+        item = Item("audio", data, meta.frame_index, False, meta.timestamp, time.monotonic_ns())
+        self.audio_in += 1
+        self.last_audio_index = meta.frame_index
+        self.bytes_in += len(data)
+        recent = self.audio_recent
+        recent.append(item)
+        while recent and recent[0].capture_ts < item.capture_ts - AUDIO_JOIN_S:
+            recent.popleft()
+        for v in list(self.viewers):
+            v.offer(item)
+        for fn in self.listeners:
+            fn(item)
+        return item
+
     def _split_rungs(self, item: Item) -> None:
         """A ladder record: every rung's frame record, checked against the header's ladder."""
         data = item.data
@@ -394,6 +438,8 @@ class Stream:
             v.offer(item)
         if not self.gop:
             v.waiting_for_keyframe = True
+        for item in self.audio_recent:  # and its sound at once (what is past, it drops)
+            v.offer(item)
         self.viewers.add(v)
         return v
 
@@ -420,6 +466,7 @@ class Stream:
             "tile": [self.header.tile_width, self.header.tile_height], "fps": self.header.fps,
             "profile": self.header.profile, "ingest_fps": round(fps, 2), "bitrate_bps": round(bps),
             "frames_in": self.frames_in, "bytes_in": self.bytes_in, "last_frame_index": self.last_frame_index,
+            "audio_in": self.audio_in,
             "gop_cached": len(self.gop), "gop_bytes": self.gop_bytes, "gop_overflows": self.gop_overflows,
             "viewers": [v.stats() for v in self.viewers],
             "server_latency_ms": None if lat is None else {

@@ -45,7 +45,7 @@ import time
 
 from viewer_py.codec.decoder import StreamDecoder
 from viewer_py.decode.reassemble import planes_to_decoded_record
-from viewer_py.format.records import DecodedRecord, FrameRecord, StreamHeader, parse_record
+from viewer_py.format.records import DecodedRecord, FrameRecord, StreamHeader, parse_record, peek
 
 from .hub import DecoderRegistry, Hub, Item, Stream, Viewer
 
@@ -146,6 +146,9 @@ class ServerDecoder:
     def _on_source_item(self, item: Item) -> None:
         """Source stream listener: runs on the event loop at every publish; never blocks."""
         if self._stopped:
+            return
+        if item.kind == "audio":  # decoded viewers get the sound as it is (nothing to decode)
+            self.fanout.publish_audio(item.data, peek(item.data))
             return
         with self._cond:
             if item.kind == "header":

@@ -89,6 +89,8 @@ class _StreamTap:
         if item.kind == "header":
             self.chan.header_changed(item.data)
             return
+        if item.kind == "audio":  # not relayed to edges yet (docs/AUDIO.md "Not done")
+            return
         gop = self.stream.gop
         self.chan.frame(item, decodable=item.keyframe or bool(gop and gop[-1] is item))
 

@@ -40,7 +40,8 @@ import logging
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
-from viewer_py.format.records import FrameRecord, LadderRecord, RecordError, StreamHeader, parse_record
+from viewer_py.format.records import (AudioRecord, FrameRecord, LadderRecord, RecordError, StreamHeader, parse_record,
+                                     peek)
 
 from ..config import ServerConfig, origin_allowed, valid_name
 from ..deps import StateDep
@@ -137,6 +138,13 @@ async def ingest(ws: WebSocket, stream_id: str, state: StateDep, codec: str | No
                 if recording and recorder is None and hub.get(stream_id) is stream:
                     recorder = StreamRecorder(stream, cfg.recordings_dir, limit)
                     recorders.add(recorder)
+                continue
+            if isinstance(rec, AudioRecord):
+                if stream is None:
+                    await refuse_record(ValueError("the first record must be a stream header"), rec.packet_index)
+                    continue
+                stream.publish_audio(data, peek(data))
+                session["records"] += 1
                 continue
             if not isinstance(rec, (FrameRecord, LadderRecord)):
                 await refuse_record(ValueError("producers send frame (or ladder) records, not server-decoded records"),

@@ -12,6 +12,10 @@ Conventions:
 - **Seek** restarts from the keyframe at or before the requested frame: the records from
   that keyframe up to the frame are published at once (the decoder needs them), then
   playback continues (or stays paused there).
+- **Audio** (docs/AUDIO.md): the audio records stored before frame ``p`` are published with
+  it, their timestamps moved by as much as the frame's (so both stay on one clock): pause
+  stops both, a seek resumes the sound at the frame shown (the audio of the GOP's earlier
+  frames, published only for the decoder, is not sent), a loop starts it over.
 - **Per-viewer cursors**: ``player.fork()`` is a player of the same file, sharing its
   readers, feeding a private stream; the shared player's ``sessions`` (server/playback.py)
   holds them. A cursor caches no GOP, and reads only while it has viewers, only the
@@ -30,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from viewer_py.format.recording import RecordingError, RecordingReader
-from viewer_py.format.records import RecordError, RecordMeta, peek, retimestamp, verify_frame
+from viewer_py.format.records import RecordError, RecordMeta, peek, retimestamp, shift_timestamp, verify_frame
 from viewer_py.format.renditions import check_aligned, rendition_files, rendition_path
 
 from ..background import spawn
@@ -215,8 +219,9 @@ class RecordingPlayer:
         if target - key + 1 > self.stream.queue_frames:
             target = key
         self._restart()
-        for entry in await self._read(range(key, target + 1)):
-            self._publish(entry)
+        entries = await self._read(range(key, target + 1))
+        for entry in entries:
+            self._publish(entry, audio=entry is entries[-1])  # (sound from the frame shown on)
         self.pos = target + 1
 
     def state(self) -> dict:
@@ -242,27 +247,35 @@ class RecordingPlayer:
 
     # ---- playing ----------------------------------------------------------------------
     def _load(self, positions, wanted: set[int] | None = None
-              ) -> list[tuple[int, list[tuple[bytes | None, RecordMeta | Exception | None]]]]:
+              ) -> list[tuple[int, list[tuple[bytes | None, RecordMeta | Exception | None]], list[list[bytes]]]]:
         """Worker thread: read, verify and re-stamp the records at ``positions``, in every
         rendition (or those in ``wanted``, output indices; one timestamp for all renditions
         of a frame): (position, [(data, meta), (None, error) when damaged, or (None, None)
-        when not wanted, per output])."""
+        when not wanted, per output], [the audio records stored before it, re-stamped by
+        as much as the frame, per output])."""
         out = []
         now = time.time()
         for p in positions:
-            recs = []
+            recs, audios = [], []
             for i, (_, reader, _) in enumerate(self.outputs):
+                audio: list[bytes] = []
+                audios.append(audio)
                 if wanted is not None and i not in wanted:
                     recs.append((None, None))
                     continue
                 try:
                     raw = reader.raw_at(p)
-                    verify_frame(raw, reader.max_payload)
+                    rec = verify_frame(raw, reader.max_payload)
                     data = retimestamp(raw, now, verify=False)  # (verify_frame checked the CRC)
                     recs.append((data, peek(data)))
+                    for a in reader.audio_before(p):
+                        try:
+                            audio.append(shift_timestamp(a, now - rec.timestamp))
+                        except RecordError:  # a damaged packet: a 20 ms hole, not a stop
+                            pass
                 except (RecordError, OSError) as e:
                     recs.append((None, e))
-            out.append((p, recs))
+            out.append((p, recs, audios))
         return out
 
     async def _read(self, positions):
@@ -286,14 +299,17 @@ class RecordingPlayer:
         for stream, _, _ in self.outputs:
             stream.restart_sequence()
 
-    def _publish(self, entry) -> Item | None:
-        """Publish one loaded position in every rendition read; the first item published
-        (None when every record read was damaged)."""
-        position, recs = entry
+    def _publish(self, entry, audio: bool = True) -> Item | None:
+        """Publish one loaded position in every rendition read, its audio first (``audio``);
+        the first item published (None when every record read was damaged)."""
+        position, recs, audios = entry
         first = None
-        for (stream, reader, path), (data, meta) in zip(self.outputs, recs):
+        for (stream, reader, path), (data, meta), sound in zip(self.outputs, recs, audios):
             if data is None and meta is None:
                 continue  # not read (no viewer of that rendition)
+            if audio:
+                for a in sound:
+                    stream.publish_audio(a, peek(a))
             if data is not None:
                 try:
                     try:

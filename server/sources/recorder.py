@@ -130,6 +130,10 @@ class StreamRecorder:
                 self._close_writer()
                 self.last_index = None
                 return
+            if item.kind == "audio":  # between the frames, where it came (docs/FORMAT.md 6)
+                if self.writer is not None:
+                    self.writer.append(item.data)
+                return
             if self.last_index is not None and item.frame_index <= self.last_index:
                 self._close_writer()  # frame numbers started over: a new sequence, a new file
             if self.writer is None:
