@@ -1,5 +1,6 @@
 """Audio (docs/FORMAT.md 5.4, docs/AUDIO.md): audio records on the frames' clock, in the
 stream and in recordings, skipped by whatever plays only the picture."""
+import asyncio
 import dataclasses
 import json
 import os
@@ -139,3 +140,188 @@ def test_the_browser_parser_reads_audio_records():
     got = json.loads(out)
     assert got == {"kind": "audio", "packetIndex": 3, "timestamp": 1.25, "channels": 1, "samples": 960, "n": 50,
                    "first": 1, "refused": "MalformedRecord"}
+
+
+# ---- the hub: audio has a path of its own ------------------------------------------------------
+def audio_bytes(i: int, ts: float) -> bytes:
+    return AudioRecord(i, ts, 1, 960, b"\xfc" + bytes([i % 256]) * 20).to_bytes()
+
+
+def drain(viewer) -> list:
+    out = []
+    while viewer.queue or viewer.audio:
+        out.append(asyncio.run(viewer.get()))
+    return out
+
+
+def test_a_skipping_viewer_keeps_its_audio_and_a_late_joiner_gets_sound_at_once():
+    from server.hub import Stream
+    from tests.support.servers import fake_frame, fake_header
+
+    s = Stream("a", fake_header(gop=10), "ingest", queue_frames=5)
+    v = s.subscribe(maxsize=5)
+    t = 100.0
+    for i in range(30):  # nobody reads: the queue overflows and the viewer skips to keyframes
+        data = fake_frame(i, gop=10)
+        s.publish(data, peek(data))
+        a = audio_bytes(i, t + i / 30)
+        s.publish_audio(a, peek(a))
+    assert v.overflows >= 1 and v.dropped > 0
+    items = drain(v)
+    sound = [x for x in items if x.kind == "audio"]
+    assert [x.frame_index for x in sound] == list(range(30))  # every packet, in order, none dropped
+    assert items[0].kind == "header" and items[1].kind == "audio"  # the header first, then sound before frames
+    late = s.subscribe()
+    got = drain(late)
+    late_sound = [x.capture_ts for x in got if x.kind == "audio"]
+    assert late_sound and late_sound[-1] == t + 29 / 30 and late_sound[-1] - late_sound[0] <= 1.0  # the last second
+    assert got[0].kind == "header"
+
+
+def test_audio_survives_a_rung_switch_and_a_latency_skip():
+    """A ladder viewer stepping down a rung at a keyframe and a viewer over its latency
+    budget lose frames (or change rung), never sound."""
+    from server.adaptation import RungController
+    from server.hub import Stream
+    from tests.test_adaptation import ladder_header, ladder_record
+
+    class StepDown(RungController):
+        def decide(self, now):
+            self.rung = 2
+            return 2
+
+    s = Stream("b", ladder_header(3), "ingest")
+    switcher = s.subscribe(controller=StepDown(3, lambda: [0.0] * 3, start_rung=0))
+    late = s.subscribe(budget_s=0.0)  # every frame finds the oldest queued one late: skip, skip, skip
+    for i in range(12):
+        data = ladder_record(i)
+        s.publish(data, parse_record(data)[0])
+        a = audio_bytes(i, 1000.0 + i / 30)
+        s.publish_audio(a, peek(a))
+    assert switcher.rung == 2 and switcher.rung_switches == 1 and late.overflows > 0
+    for v in (switcher, late):
+        assert [x.frame_index for x in drain(v) if x.kind == "audio"] == list(range(12))
+
+
+# ---- the command line: encode / push --audio ----------------------------------------------------
+def write_wav(path, seconds: float, rate: int = 44100, channels: int = 2):
+    import wave
+
+    t = np.arange(int(seconds * rate)) / rate
+    x = (0.3 * np.sin(2 * np.pi * 330 * t) * 32767).astype(np.int16)
+    with wave.open(str(path), "wb") as w:
+        w.setnchannels(channels)
+        w.setsampwidth(2)
+        w.setframerate(rate)
+        w.writeframes(np.repeat(x[:, None], channels, 1).tobytes())
+    return path
+
+
+def write_flac(path, seconds: float, rate: int = 22050):
+    import av
+
+    with av.open(str(path), "w") as out:
+        s = out.add_stream("flac", rate=rate, layout="mono")
+        t = np.arange(int(seconds * rate)) / rate
+        pcm = (0.3 * np.sin(2 * np.pi * 220 * t) * 32767).astype(np.int16)[None]
+        f = av.AudioFrame.from_ndarray(pcm, format="s16", layout="mono")
+        f.sample_rate = rate
+        for p in s.encode(f):
+            out.mux(p)
+        for p in s.encode(None):
+            out.mux(p)
+    return path
+
+
+def test_encode_audio_longer_shorter_and_not_audio(tmp_path):
+    from tests.support.cli import cli
+
+    long_wav = write_wav(tmp_path / "long.wav", 1.0)
+    r = cli("encode", "synth:tiny:6", "-o", str(tmp_path / "a.t360"), "--audio", str(long_wav), "--no-progress")
+    assert "longer than the 0.20 s of frames: trimmed to 0.20 s" in r.stderr
+    s = json.loads(cli("inspect", str(tmp_path / "a.t360"), "--json").stdout)
+    assert s["frames"] == 6 and s["audio"]["packets"] >= 10 and s["audio"]["kbit_per_s"] <= 64
+    assert s["header"]["extra"]["audio"]["codec"] == "opus"
+    with RecordingReader(tmp_path / "a.t360") as rd:
+        assert rd.index_report.rebuilds == 0 and rd.report.clean and len(rd) == 6
+    short = write_flac(tmp_path / "short.flac", 0.05)  # FLAC at 22.05 kHz mono: resampled
+    r = cli("encode", "synth:tiny:6", "-o", str(tmp_path / "b.t360"), "--audio", str(short), "--no-progress")
+    assert "shorter than the 0.20 s of frames: padded with 0.15 s of silence" in r.stderr
+    (tmp_path / "text.wav").write_text("not a sound at all\n" * 20)
+    r = cli("encode", "synth:tiny:6", "-o", str(tmp_path / "c.t360"), "--audio", str(tmp_path / "text.wav"),
+            "--no-progress", check=False)
+    assert r.returncode == 1 and "text.wav: not an audio file" in r.stderr
+    assert not (tmp_path / "c.t360").exists()  # refused before any encoding
+    r = cli("encode", "synth:tiny:6", "-o", str(tmp_path / "d.t360"), "--audio", str(long_wav),
+            "--audio-bitrate", "96000", "--no-progress", check=False)
+    assert r.returncode == 2 and "64 kbit/s" in r.stderr
+
+
+def test_push_audio_is_recorded_and_played_back_in_step_with_the_frames(server, tmp_path):
+    """push --audio --record: the server fans the sound out and records it between the
+    frames; playing that recording back sends every frame's sound with it, re-stamped by as
+    much as the frame (one clock)."""
+    import sys
+
+    from tests.support.servers import ROOT, TOKEN, kind, open_viewer, recv_until_quiet, write_tiny_recording
+    from tests.support.waiting import wait_for
+
+    srv = server()
+    rec = write_tiny_recording(tmp_path / "clip.t360", frames=20, gop=10)
+    wav = write_wav(tmp_path / "voice.wav", 20 / 30)
+    r = subprocess.run([sys.executable, "-m", "tele360", "push", str(rec), f"{srv.ws}/ingest/pushed", "--token", TOKEN,
+                        "--audio", str(wav), "--record"], cwd=ROOT, capture_output=True, text=True,
+                       timeout=60, env={"PATH": "/usr/bin:/bin", "PYTHONPATH": str(ROOT)})
+    assert r.returncode == 0 and "0 refused" in r.stdout, r.stdout + r.stderr
+    st = srv.get("/api/streams/pushed/stats")[1]
+    assert st["frames_in"] == 20 and st["audio_in"] >= 30
+    wait_for(lambda: srv.get("/api/recordings")[1] and not srv.app.state.server.recorders, what="the recording")
+    name = srv.get("/api/recordings")[1][0]["name"]
+    with RecordingReader(tmp_path / "recordings" / f"{name}.t360") as rd:
+        stored = [parse_record(a)[0] for p in range(len(rd) + 1) for a in rd.audio_before(p)]
+        frame_ts = [rd[i].timestamp for i in range(len(rd))]
+        assert len(rd) == 20 and rd.report.clean and rd.header.extra["audio"]["codec"] == "opus"
+    assert len(stored) >= 30 and stored[0].timestamp - frame_ts[0] < 0.01  # (the priming starts 6.5 ms early)
+    assert srv.post(f"/api/recordings/{name}/open", {})[0] == 200
+    v = open_viewer(f"{srv.ws}/ws/{name}")
+    got = [parse_record(m)[0] for m in recv_until_quiet(v, quiet=1.0, limit=200)]
+    v.close()
+    sound = [g for g in got if isinstance(g, AudioRecord)]
+    assert sound and kind(got[0].to_bytes()) == "H"
+    # each packet comes just before the frame it was stored before, and keeps its distance to
+    # that frame's timestamp (to SteadyShift's 40 ms)
+    by_index = {a.packet_index: a for a in stored}
+    pending, checked = [], 0
+    for g in got[1:]:
+        if isinstance(g, AudioRecord):
+            pending.append(g)
+            continue
+        for a in pending:
+            want = by_index[a.packet_index].timestamp - frame_ts[g.frame_index]
+            assert abs((a.timestamp - g.timestamp) - want) <= 0.045, (a.packet_index, g.frame_index)
+            checked += 1
+        pending = []
+    assert checked >= 20
+
+
+# ---- the demo's soundtrack --------------------------------------------------------------------
+def test_demo_recording_clicks_at_the_footfall_frames(tmp_path):
+    """The demo's sound is tied to its motion: decoded from the cached demo recording, every
+    click starts within 1 ms of the capture time of the frame where a foot lands (frame
+    18 k at 30 fps), i.e. on the frame-record clock, not just the audio's own."""
+    from server.config import ServerConfig
+    from server.sources.demo import ensure_demo_recording
+    from viewer_py.synth.soundtrack import FOOTFALL_PERIOD, click_onsets
+
+    cfg = ServerConfig(data_dir=tmp_path, demo=True, demo_profile="tiny", demo_frames=40, demo_codec="vp9",
+                       demo_rungs=[], progress=False)
+    path, _ = ensure_demo_recording(cfg)
+    with RecordingReader(path) as r:
+        assert r.header.extra["audio"]["codec"] == "opus" and r.report.clean and r.index_report.rebuilds == 0
+        frame_ts = np.array([r[i].timestamp for i in range(len(r))])
+        tl = decode_to_timeline(r.iter_audio(), start=frame_ts[0])
+    landings = [round(k * FOOTFALL_PERIOD * 30) for k in range(3)]  # frames 0, 18, 36
+    onsets = click_onsets(tl.pcm) / 48000 + tl.start
+    assert len(onsets) == 3
+    assert np.abs(onsets - frame_ts[landings]).max() < 0.001, (onsets, frame_ts[landings])
+    assert abs(tl.seconds - 40 / 30) < 0.03

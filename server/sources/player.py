@@ -13,7 +13,8 @@ Conventions:
   that keyframe up to the frame are published at once (the decoder needs them), then
   playback continues (or stays paused there).
 - **Audio** (docs/AUDIO.md): the audio records stored before frame ``p`` are published with
-  it, their timestamps moved by as much as the frame's (so both stay on one clock): pause
+  it, their timestamps moved by as much as the frame's (one offset, moved only when the frames'
+  send times drift by more than 40 ms: ``SteadyShift``; so both stay on one clock): pause
   stops both, a seek resumes the sound at the frame shown (the audio of the GOP's earlier
   frames, published only for the decoder, is not sent), a loop starts it over.
 - **Per-viewer cursors**: ``player.fork()`` is a player of the same file, sharing its
@@ -33,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from viewer_py.codec.audio import SteadyShift
 from viewer_py.format.recording import RecordingError, RecordingReader
 from viewer_py.format.records import RecordError, RecordMeta, peek, retimestamp, shift_timestamp, verify_frame
 from viewer_py.format.renditions import check_aligned, rendition_files, rendition_path
@@ -132,6 +134,8 @@ class RecordingPlayer:
         self._task: asyncio.Task | None = None
         self._stopped = False
         self._log = LogLimiter(log)
+        # per output: the audio's offset, moved only when the frames' re-stamping drifts (codec/audio.py)
+        self._audio_shift = [SteadyShift() for _ in self.outputs]
         self._load_index()
 
     def _load_index(self) -> None:
@@ -268,9 +272,10 @@ class RecordingPlayer:
                     rec = verify_frame(raw, reader.max_payload)
                     data = retimestamp(raw, now, verify=False)  # (verify_frame checked the CRC)
                     recs.append((data, peek(data)))
+                    shift = self._audio_shift[i](now, rec.timestamp)
                     for a in reader.audio_before(p):
                         try:
-                            audio.append(shift_timestamp(a, now - rec.timestamp))
+                            audio.append(shift_timestamp(a, shift))
                         except RecordError:  # a damaged packet: a 20 ms hole, not a stop
                             pass
                 except (RecordError, OSError) as e:

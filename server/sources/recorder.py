@@ -4,6 +4,7 @@ through ``RecordingWriter`` (one write + flush per record, fsync at keyframes in
 from __future__ import annotations
 
 import logging
+import collections
 import os
 import queue
 import threading
@@ -22,6 +23,8 @@ def recording_name(stream_id: str) -> str:
     stamp = time.strftime("%Y%m%d-%H%M%S")
     return f"{stream_id[:40]}-{stamp}"
 
+
+AUDIO_BEFORE_KEY = 50  # audio packets kept while waiting for a file's first keyframe (1 s)
 
 class Syncer:
     """fsync off the event loop: one thread per recorder, syncing a dup of the file's
@@ -92,6 +95,9 @@ class StreamRecorder:
         self.frames = 0
         self.errors = 0
         self.closed = False
+        # audio that came before the first keyframe of a file: the sound of that keyframe
+        # arrives just before it (docs/FORMAT.md 6), so it is written when the file opens
+        self._early_audio: collections.deque = collections.deque(maxlen=AUDIO_BEFORE_KEY)
         self._sync = Syncer(stream.id)
         self._fd: int | None = None  # dup of the open file's descriptor, for the Syncer
         stream.listeners.append(self)
@@ -133,6 +139,8 @@ class StreamRecorder:
             if item.kind == "audio":  # between the frames, where it came (docs/FORMAT.md 6)
                 if self.writer is not None:
                     self.writer.append(item.data)
+                else:
+                    self._early_audio.append(item)
                 return
             if self.last_index is not None and item.frame_index <= self.last_index:
                 self._close_writer()  # frame numbers started over: a new sequence, a new file
@@ -140,6 +148,10 @@ class StreamRecorder:
                 if not item.keyframe:
                     return
                 self._open()
+                for a in self._early_audio:  # (the sound from one frame period before the keyframe on)
+                    if a.capture_ts >= item.capture_ts - 1.0 / self.stream.header.fps:
+                        self.writer.append(a.data)
+                self._early_audio.clear()
             self.writer.append(item.record_bytes)  # a ladder record keeps the MSB once
             if item.keyframe:
                 self._sync.sync(self._fd)

@@ -255,3 +255,84 @@ class AudioInterleaver:
     def rest(self) -> list[AudioRecord]:
         out, self._i = self._pending[self._i:], len(self._pending)
         return out
+
+
+def add_audio(path: str | Path, pcm: np.ndarray, bitrate: int = DEFAULT_AUDIO_BITRATE,
+              name: str = "the audio") -> dict:
+    """Rewrite the recording ``path`` with ``pcm`` (48 kHz) as its sound track: the header
+    gains ``extra.audio``, audio records go between the frames (AudioInterleaver) and any
+    audio it held is replaced. The sound starts with the first frame: sample ``s`` is
+    captured at ``t_0 + s / 48000``, ``t_0`` the first frame's timestamp; frames whose
+    timestamps do not advance (maps saved without one) are re-stamped ``t_0 + i / fps`` so
+    picture and sound share a clock. The PCM is fitted to the frames' length first
+    (:func:`fit_audio`). Returns {"packets", "seconds", "note", "kbit_per_s"}."""
+    import os
+
+    from ..format.recording import RecordingReader, RecordingWriter, index_path
+    from ..format.records import retimestamp
+
+    path = Path(path)
+    with RecordingReader(path) as r:
+        n, fps = len(r), float(r.header.fps)
+        if n == 0:
+            raise AudioError(f"{path}: no frames to put sound beside")
+        header = r.header
+        ts = [float(r[i].timestamp) for i in range(n)]
+        advancing = all(b > a for a, b in zip(ts, ts[1:]))
+        t0 = ts[0]
+        if not advancing:
+            ts = [t0 + i / fps for i in range(n)]
+        pcm, note = fit_audio(pcm, n / fps, name)
+        records = encode_pcm(pcm, start=t0, bitrate=bitrate)
+        channels = records[0].channels if records else 1
+        header = type(header).from_json({**header.to_json(), "extra": {
+            **(header.extra or {}), "audio": audio_header_extra(channels, bitrate)}})
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.audio.tmp")
+        for q in (tmp, index_path(tmp)):
+            q.unlink(missing_ok=True)
+        audio = AudioInterleaver(records, fps)
+        try:
+            with RecordingWriter(tmp, header, fsync_keyframes=False) as w:
+                for i in range(n):
+                    for a in audio.before_frame(ts[i]):
+                        w.append(a)
+                    raw = r.raw_at(i)
+                    w.append(raw if advancing else retimestamp(raw, ts[i]))
+                for a in audio.rest():
+                    w.append(a)
+        except BaseException:
+            for q in (tmp, index_path(tmp)):
+                q.unlink(missing_ok=True)
+            raise
+    os.replace(index_path(tmp), index_path(path))
+    os.replace(tmp, path)
+    bits = 8 * sum(len(a.to_bytes()) for a in records)
+    return {"packets": len(records), "seconds": len(pcm) / AUDIO_SAMPLE_RATE, "note": note,
+            "kbit_per_s": bits / max(n / fps, 1e-9) / 1000, "restamped": not advancing}
+
+
+RESYNC_S = 0.04  # a re-stamping source that drifts further than this from its audio moves the audio
+
+
+class SteadyShift:
+    """The offset a re-stamping source (a recording replayed live: frames get their send
+    time) adds to the audio's timestamps. Frames are re-stamped with the send time, which
+    jitters by a few ms; shifting each frame's audio by that frame's own offset would jitter
+    the packets against each other (overlaps and holes in the sound). This keeps one offset
+    and moves it only when the frames drift further than ``RESYNC_S`` from it (a stall, a
+    loop, a seek), so the sound stays continuous and within ``RESYNC_S`` of the picture."""
+
+    def __init__(self, tolerance: float = RESYNC_S):
+        self.tolerance = tolerance
+        self.offset: float | None = None
+        self.resyncs = 0
+
+    def __call__(self, new_ts: float, stored_ts: float) -> float:
+        d = new_ts - stored_ts
+        if self.offset is None or abs(d - self.offset) > self.tolerance:
+            self.offset = d
+            self.resyncs += 1
+        return self.offset
+
+    def reset(self) -> None:
+        self.offset = None

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ..cli import EXIT_FILE, CLIError, UsageError, input_file, output_path
+from .audio_opts import add_audio_arguments, apply_audio, load_audio_option
 from ..codec.defaults import DEFAULT_QP
 
 
@@ -53,6 +54,7 @@ def register(sub) -> None:
     p.add_argument("--no-padding", dest="padding", action="store_false",
                    help="leave empty LSB pixels 0 instead of filling them smoothly (to measure padding)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    add_audio_arguments(p)
     p.set_defaults(handler=cmd_encode)
 
     p = sub.add_parser("decode", help="decode a recording back into Gaussian maps",
@@ -209,6 +211,7 @@ def cmd_encode(args) -> int:
     if args.rungs is not None and args.bitrate:
         raise UsageError("--rungs encodes each rung at a constant LSB QP; leave out --bitrate")
     out = output_path(args.output, force=args.force)
+    pcm = load_audio_option(args)  # (before the long encode: a file that is not audio fails now)
     files = [out] + [rendition_path(out, c) for c in codecs[1:]]
     for f in files[1:]:
         output_path(f, force=args.force, what="rendition")
@@ -235,6 +238,7 @@ def cmd_encode(args) -> int:
         print(f"{f}: {stats['frames']} frames, {header.codec} via {header.encoder}{ladder}, {size / 1e6:.2f} MB, "
               f"{8 * size / secs / 1e6:.2f} Mbit/s at {header.fps:g} fps, encoded at {stats['fps']:.1f} fps"
               + (f", {stats['forced_keyframes']} extra keyframes for range changes" if stats["forced_keyframes"] else ""))
+    apply_audio(args, pcm, files, "encode")
     return 0
 
 
@@ -292,6 +296,7 @@ def recording_summary(path) -> dict:
             frames.append(f)
         lens = np.array(sizes, dtype=np.int64).reshape(-1, 1 + len(rungs))
         report = r.report
+        audio = [(a.timestamp, a.duration, len(a.to_bytes())) for a in r.iter_audio()]
     n = len(frames)
     dur = n / h.fps if n else 0.0
 
@@ -309,6 +314,11 @@ def recording_summary(path) -> dict:
         "mbit_per_s": {"msb": rate(lens[:, 0].sum()), "lsb": rate(lens[:, 1].sum())},
         "damaged_records": damaged, "torn_tail_bytes": report.torn_tail_bytes, "frame_list": frames,
     }
+    if audio:  # (docs/FORMAT.md 5.4: the records' bytes, envelope included, over the frames' duration)
+        out["audio"] = {"packets": len(audio), "seconds": round(sum(d for _, d, _ in audio), 3),
+                        "first_timestamp": audio[0][0], "bytes": sum(b for _, _, b in audio),
+                        "kbit_per_s": round(8 * sum(b for _, _, b in audio) / dur / 1000, 1) if dur else 0.0,
+                        "extra": (h.extra or {}).get("audio")}
     if "ladder" in (h.extra or {}):
         # "bytes"/"mbit_per_s" above are rung 0's; a viewer of rung r gets the MSB and LSB r
         out["ladder"] = [{**entry, "rung": i, "lsb_bytes": int(lens[:, 1 + i].sum()),
@@ -335,6 +345,9 @@ def cmd_inspect(args) -> int:
     print(f"  {s['frames']} frames ({s['duration_s']} s), {len(s['keyframes'])} keyframes at {s['keyframes'][:12]}"
           + (" ..." if len(s["keyframes"]) > 12 else ""))
     b, bpf, mbps = s["bytes"], s["bits_per_frame"], s["mbit_per_s"]
+    if "audio" in s:
+        a = s["audio"]
+        print(f"  audio: Opus, {a['packets']} packets, {a['seconds']} s, {a['kbit_per_s']} kbit/s with records")
     print(f"  MSB: {b['msb']} bytes, {bpf['msb']:.0f} bits/frame, {mbps['msb']:.3f} Mbit/s"
           + (" (once, shared by every rung)" if ladder else ""))
     if ladder:

@@ -2,8 +2,11 @@
 scenes and 4D sequences in, recording frames out (viewer_py/interop.py, docs/VIEWER.md)."""
 from __future__ import annotations
 
+from pathlib import Path
+
 from ..cli import input_file, output_path
 from ..codec.defaults import DEFAULT_QP
+from .audio_opts import add_audio_arguments, apply_audio, load_audio_option
 
 UP_CHOICES = ["x", "y", "z", "-x", "-y", "-z"]
 
@@ -27,6 +30,7 @@ def _import_args(p, what: str, up_help: str) -> None:
                         "regions anchored to the same pixels (fewer bits for static content, more for motion); "
                         "frame: each frame laid out alone; auto (default): frame for one file, sequence for several")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+    add_audio_arguments(p)
 
 
 def register(sub) -> None:
@@ -80,6 +84,7 @@ def cmd_import(args) -> int:
     from ..interop import ALL_FORMATS, import_scenes
 
     output_path(args.output, can_force=False)
+    pcm = load_audio_option(args)
     s = import_scenes(args.inputs, args.output, formats=args.formats or ALL_FORMATS, views=args.views,
                       size=args.size, frames=args.frames, fps=args.fps, up=args.up, codec=args.codec,
                       qp=args.qp, gop=args.gop, layout=args.layout, progress=not args.no_progress,
@@ -90,6 +95,7 @@ def cmd_import(args) -> int:
           f"{s['codec']} via {s['encoder']} QP {s['qp']}{' (lossless)' if s['qp'] == 0 else ''}, "
           f"{s['bytes'] / 1e6:.2f} MB, {s['mbit_per_s']:.2f} Mbit/s at {args.fps:g} fps, "
           f"orbit target ({', '.join(f'{v:.4g}' for v in s['target'])})")
+    apply_audio(args, pcm, [Path(args.output)], args.source)
     return 0
 
 

@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 from ..cli import input_file
+from .audio_opts import add_audio_arguments, load_audio_option
 
 
 def register(sub) -> None:
@@ -30,6 +31,7 @@ def register(sub) -> None:
                    help="keep the recorded capture timestamps (default: rewrite them to the send time)")
     q.add_argument("--record", action="store_true", help="ask the server to record this stream (?record=1)")
     q.add_argument("--frames", type=int, default=None, help="stop after this many frames")
+    add_audio_arguments(q, "the stream (instead of the recording's own)")
     q.set_defaults(handler=cmd_push)
 
 
@@ -59,7 +61,10 @@ async def push_renditions(args) -> int:
 
 
 async def push(args) -> int:
+    from ..codec.audio import (DEFAULT_AUDIO_BITRATE, AudioInterleaver, SteadyShift, audio_header_extra, encode_pcm,
+                               fit_audio)
     from ..format.recording import RecordingReader
+    from ..format.records import StreamHeader, peek, shift_timestamp
     from ..transport.producer import Producer, retimestamp
 
     token = args.token or os.environ.get("TELE360_INGEST_TOKEN")
@@ -70,10 +75,27 @@ async def push(args) -> int:
         print(f"tele360 push: server refused {where}: {err.get('error')}", file=sys.stderr, flush=True)
 
 
+    pcm = load_audio_option(args)
     with RecordingReader(input_file(args.recording)) as reader:
         if len(reader) == 0:
             raise ValueError(f"{args.recording}: no frame records to send")
         fps = args.fps or reader.header.fps
+        header = reader.header
+        sound = None  # --audio: the packets of one pass over the frames, timestamps from 0
+        muted = args.fast or abs(fps - reader.header.fps) > 1e-6
+        if muted and (pcm is not None or "audio" in (header.extra or {})):
+            print(f"tele360 push: sending at {'max' if args.fast else f'{fps:g}'} fps, not the recording's "
+                  f"{reader.header.fps:g}: the sound is left out (it plays only at the recording's rate)",
+                  file=sys.stderr, flush=True)
+            pcm = None
+        if pcm is not None:
+            pcm, note = fit_audio(pcm, len(reader) / reader.header.fps, f"the audio ({args.audio.name})")
+            if note:
+                print(f"tele360 push: {note}", file=sys.stderr, flush=True)
+            bitrate = args.audio_bitrate or DEFAULT_AUDIO_BITRATE
+            sound = encode_pcm(pcm, 0.0, bitrate)
+            header = StreamHeader.from_json({**header.to_json(), "extra": {
+                **(header.extra or {}), "audio": audio_header_extra(1, bitrate)}})
         period = 0.0 if args.fast else 1.0 / fps
         producer = Producer(args.url, token, on_error=show, record=args.record)
         await producer.connect()  # a ProducerError is reported by viewer_py/cli.py (exit code 4)
@@ -86,13 +108,25 @@ async def push(args) -> int:
         next_t = t0
         try:
             while True:
-                await producer.send_header(reader.header)
+                await producer.send_header(header)
+                interleave = AudioInterleaver(sound, reader.header.fps) if sound is not None else None
+                shift = SteadyShift()  # (one offset for the sound of a pass: no jitter between packets)
                 for i in range(len(reader)):
                     if args.frames is not None and sent >= args.frames:
                         break
-                    data = reader.raw_at(i)
-                    if not args.keep_timestamps:
-                        data = retimestamp(data, time.time())
+                    raw = reader.raw_at(i)
+                    stored_ts = peek(raw).timestamp
+                    now = stored_ts if args.keep_timestamps else time.time()
+                    data = raw if args.keep_timestamps else retimestamp(raw, now)
+                    # its sound first, moved to the frame's (new) time: one clock for both
+                    if interleave is not None:
+                        rel = i / reader.header.fps
+                        for a in interleave.before_frame(rel):
+                            await producer.send_audio(shift_timestamp(a.to_bytes(), shift(now, rel)))
+                    elif not muted:
+                        for a in reader.audio_before(i):
+                            await producer.send_audio(a if args.keep_timestamps else
+                                                      shift_timestamp(a, shift(now, stored_ts)))
                     await producer.send_record(data)
                     sent += 1
                     if period:

@@ -11,6 +11,13 @@ header declares the rungs, and each ladder record carries the MSB access unit on
 rung's LSB access unit, so the uplink per frame is MSB + the rungs' LSBs + a fixed part of
 16 + 52 + 36 x views + 8 + 4 x rungs bytes; the server cuts it into each rung's frame records.
 
+Sound goes beside the frames (docs/AUDIO.md): :meth:`Producer.send_audio` takes Opus packets
+as audio records (or their bytes), :meth:`Producer.send_pcm` takes float32 PCM at 48 kHz and
+encodes it (libopus, 20 ms packets); either way the timestamps are capture times on the
+frames' clock, so the sample captured with a frame carries that frame's timestamp. Declare
+the sound in the header (``extra.audio``, :func:`~viewer_py.codec.audio.audio_header_extra`)
+so viewers can prepare their decoder.
+
 Records are sent one per binary message. The server answers a refused record with a JSON
 text message ``{"error": ..., "kind": ..., "frame": ...}`` and keeps the connection; the
 producer collects them in :attr:`Producer.errors` and calls ``on_error`` (default: log a
@@ -30,7 +37,7 @@ import websockets
 from websockets.asyncio.client import ClientConnection, connect
 
 from ..format.records import (  # noqa: F401  (retimestamp: re-exported for older callers)
-    DEFAULT_MAX_PAYLOAD, ENVELOPE_SIZE, FrameRecord, LadderRecord, StreamHeader, retimestamp,
+    DEFAULT_MAX_PAYLOAD, ENVELOPE_SIZE, AudioRecord, FrameRecord, LadderRecord, StreamHeader, retimestamp,
 )
 
 log = logging.getLogger(__name__)
@@ -73,6 +80,8 @@ class Producer:
         self.bytes_sent = 0
         self.ws: ClientConnection | None = None
         self._reader: asyncio.Task | None = None
+        self._opus = None  # send_pcm's encoder, made at its first call
+        self.audio_sent = 0
 
     async def connect(self) -> "Producer":
         headers = {"Authorization": f"Bearer {self.token}"} if self.token else {}
@@ -121,6 +130,39 @@ class Producer:
     async def send_record(self, record: FrameRecord | LadderRecord | bytes) -> None:
         """One frame: a frame record, or a ladder record of a ladder stream (object or bytes)."""
         await self._send(record.to_bytes() if isinstance(record, (FrameRecord, LadderRecord)) else bytes(record))
+
+    async def send_audio(self, record: AudioRecord | bytes) -> None:
+        """One Opus packet as an audio record (object or bytes; docs/FORMAT.md 5.4)."""
+        await self._send(record.to_bytes() if isinstance(record, AudioRecord) else bytes(record))
+        self.audio_sent += 1
+
+    async def send_pcm(self, pcm, timestamp: float | None = None, bitrate: int | None = None) -> int:
+        """Float32 PCM at 48 kHz ((samples,) or (samples, channels), channels 1 or 2), encoded
+        to Opus and sent as it fills 20 ms packets. ``timestamp``: the capture time of the
+        first sample of the first call (the frames' clock; later calls continue from it).
+        Returns the packets sent. :meth:`flush_pcm` sends what is left."""
+        import numpy as np
+
+        from ..codec.audio import DEFAULT_AUDIO_BITRATE, OpusEncoder
+
+        pcm = np.asarray(pcm, np.float32)
+        if self._opus is None:
+            if timestamp is None:
+                raise ValueError("send_pcm: the first call needs the capture timestamp of its first sample")
+            self._opus = OpusEncoder(timestamp, 1 if pcm.ndim == 1 else pcm.shape[1], bitrate or DEFAULT_AUDIO_BITRATE)
+        recs = self._opus.encode(pcm)
+        for r in recs:
+            await self.send_audio(r)
+        return len(recs)
+
+    async def flush_pcm(self) -> int:
+        """The rest of :meth:`send_pcm`'s sound (padded to a whole packet)."""
+        if self._opus is None:
+            return 0
+        recs = self._opus.flush()
+        for r in recs:
+            await self.send_audio(r)
+        return len(recs)
 
     async def wait_closed(self, timeout: float | None = None) -> tuple[int | None, str]:
         """Wait until the server closes the connection; (code, reason)."""
