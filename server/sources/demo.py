@@ -19,7 +19,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from viewer_py.format.recording import RecordingError, RecordingReader, RecordingWriter, index_path
-from viewer_py.format.records import FORMAT_VERSION, StreamHeader
+from viewer_py.format.records import FORMAT_VERSION, StreamHeader, peek
 from viewer_py.format.renditions import rendition_path
 
 from ..config import ServerConfig
@@ -31,12 +31,14 @@ log = logging.getLogger("tele360.server")
 
 
 def demo_cache_key(config: ServerConfig) -> tuple[str, dict]:
-    from viewer_py.synth import performer
+    from viewer_py.codec import audio
+    from viewer_py.synth import performer, soundtrack
     from viewer_py.synth.profiles import get_profile
 
     prof = get_profile(config.demo_profile)
     try:
-        perf_src = hashlib.sha256(Path(performer.__file__).read_bytes()).hexdigest()[:16]
+        perf_src = hashlib.sha256(b"".join(Path(m.__file__).read_bytes()
+                                           for m in (performer, soundtrack, audio))).hexdigest()[:16]
     except OSError:
         perf_src = "unknown"
     ladder = config.demo_ladder
@@ -103,8 +105,10 @@ def ensure_demo_recording(config: ServerConfig, on_progress=None, cancel: thread
     The encode goes to temporary names and is renamed into place only when complete
     (renditions and indexes first, the primary file last), so a killed encode never leaves
     a broken cache entry."""
+    from viewer_py.codec.audio import AudioInterleaver, audio_header_extra, encode_pcm
     from viewer_py.codec.renditions import RenditionEncoder
     from viewer_py.synth.performer import SyntheticPerformer
+    from viewer_py.synth.soundtrack import soundtrack
 
     if cancel is not None and cancel.is_set():  # the server stopped before the encode began
         raise EncodeCancelled("demo encode cancelled before it started")
@@ -137,16 +141,25 @@ def ensure_demo_recording(config: ServerConfig, on_progress=None, cancel: thread
     rate = {"rungs": ladder} if len(ladder) > 1 else {"qp": ladder[0]}
     enc = RenditionEncoder(prof.views, prof.width, prof.height, prof.fps, codecs=codecs, gop=config.demo_gop,
                            profile=config.demo_profile, **rate)
+    # the soundtrack (clicks at the footfalls, a tone after the arm; docs/AUDIO.md): encoded
+    # once (~0.1 s for the 3 s loop), stored before the frames it goes with in every rendition
+    sound = encode_pcm(soundtrack(n, prof.fps), start=0.0)  # (frame i is captured at i / fps)
+    headers = {c: StreamHeader.from_json({**h.to_json(), "extra": {**h.extra, "audio": audio_header_extra()}})
+               for c, h in enc.headers.items()}
     if on_headers:
-        on_headers(list(enc.headers.values()))  # viewers can pick a rendition while this runs
-    writers = [RecordingWriter(t, enc.headers[c], fsync_keyframes=False) for t, c in zip(tmps, codecs)]
+        on_headers(list(headers.values()))  # viewers can pick a rendition while this runs
+    writers = [RecordingWriter(t, headers[c], fsync_keyframes=False) for t, c in zip(tmps, codecs)]
+    interleave = [AudioInterleaver(sound, prof.fps) for _ in writers]
     last_logged = -1
     try:
         for i in range(n):
             if cancel is not None and cancel.is_set():
                 raise EncodeCancelled(f"demo encode cancelled after {i} of {n} frames")
-            for w, recs in zip(writers, enc.encode(performer.frame(i)).values()):
+            maps = performer.frame(i)
+            for w, a, recs in zip(writers, interleave, enc.encode(maps).values()):
                 for rec in recs:
+                    for packet in a.before_frame(peek(rec).timestamp):
+                        w.append(packet)
                     w.append(rec)
             if bar is not None:
                 bar.update(1)
@@ -158,9 +171,13 @@ def ensure_demo_recording(config: ServerConfig, on_progress=None, cancel: thread
                 log.info("demo encode progress", extra={"kv": {
                     "frames_done": i + 1, "frames": n, "percent": pct,
                     "elapsed_s": round(time.perf_counter() - t0, 1)}})
-        for w, recs in zip(writers, enc.flush().values()):
+        for w, a, recs in zip(writers, interleave, enc.flush().values()):
             for rec in recs:
+                for packet in a.before_frame(peek(rec).timestamp):
+                    w.append(packet)
                 w.append(rec)
+            for packet in a.rest():
+                w.append(packet)
         for w in writers:
             w.close()
     except BaseException:
