@@ -305,18 +305,13 @@ def test_push_audio_is_recorded_and_played_back_in_step_with_the_frames(server, 
 
 
 # ---- the demo's soundtrack --------------------------------------------------------------------
-def test_demo_recording_clicks_at_the_footfall_frames(tmp_path):
+def test_demo_recording_clicks_at_the_footfall_frames(demo_rec):
     """The demo's sound is tied to its motion: decoded from the cached demo recording, every
     click starts within 1 ms of the capture time of the frame where a foot lands (frame
     18 k at 30 fps), i.e. on the frame-record clock, not just the audio's own."""
-    from server.config import ServerConfig
-    from server.sources.demo import ensure_demo_recording
     from viewer_py.synth.soundtrack import FOOTFALL_PERIOD, click_onsets
 
-    cfg = ServerConfig(data_dir=tmp_path, demo=True, demo_profile="tiny", demo_frames=40, demo_codec="vp9",
-                       demo_rungs=[], progress=False)
-    path, _ = ensure_demo_recording(cfg)
-    with RecordingReader(path) as r:
+    with RecordingReader(demo_rec) as r:
         assert r.header.extra["audio"]["codec"] == "opus" and r.report.clean and r.index_report.rebuilds == 0
         frame_ts = np.array([r[i].timestamp for i in range(len(r))])
         tl = decode_to_timeline(r.iter_audio(), start=frame_ts[0])
@@ -325,3 +320,99 @@ def test_demo_recording_clicks_at_the_footfall_frames(tmp_path):
     assert len(onsets) == 3
     assert np.abs(onsets - frame_ts[landings]).max() < 0.001, (onsets, frame_ts[landings])
     assert abs(tl.seconds - 40 / 30) < 0.03
+
+
+# ---- Python: render / export-mp4 carry the sound ----------------------------------------------
+def ffprobe_streams(path) -> dict:
+    out = subprocess.run(["ffprobe", "-v", "error", "-show_entries", "stream=codec_type,codec_name,start_time,duration",
+                          "-of", "json", str(path)], capture_output=True, text=True, timeout=30, check=True).stdout
+    return {s["codec_type"]: s for s in json.loads(out)["streams"]}
+
+
+def mp4_sound_and_frame_times(path):
+    """(decoded PCM of the MP4's audio from time 0, the video frames' presentation times)."""
+    import av
+
+    with av.open(str(path)) as c:
+        vts = [float(f.pts * f.time_base) for f in c.decode(c.streams.video[0])]
+    with av.open(str(path)) as c:
+        chunks, first = [], None
+        for f in c.decode(c.streams.audio[0]):
+            first = float(f.pts * f.time_base) if first is None else first
+            chunks.append(f.to_ndarray().reshape(-1))
+    pcm = np.concatenate(chunks)
+    assert abs(first) < 1e-6  # (the priming is skipped by the decoder: the sound starts at 0)
+    return pcm, np.array(vts)
+
+
+@pytest.fixture(scope="module")
+def demo_rec(tmp_path_factory):
+    from server.config import ServerConfig
+    from server.sources.demo import ensure_demo_recording
+
+    cfg = ServerConfig(data_dir=tmp_path_factory.mktemp("demo"), demo=True, demo_profile="tiny", demo_frames=40,
+                       demo_codec="vp9", demo_rungs=[], progress=False)
+    return ensure_demo_recording(cfg)[0]
+
+
+@pytest.mark.skipif(shutil.which("ffprobe") is None, reason="ffprobe not installed")
+def test_render_and_export_mp4_carry_the_sound_in_sync(demo_rec, tmp_path):
+    from tests.support.cli import cli
+    from viewer_py.synth.soundtrack import click_onsets
+
+    out = tmp_path / "r.mp4"
+    cli("render", str(demo_rec), "-o", str(out), "--size", "32x32", "--no-progress")
+    st = ffprobe_streams(out)
+    assert st["video"]["codec_name"] == "h264" and st["audio"]["codec_name"] == "opus"
+    assert float(st["audio"]["start_time"]) == float(st["video"]["start_time"]) == 0.0
+    assert abs(float(st["audio"]["duration"]) - float(st["video"]["duration"])) <= 0.021
+    pcm, vts = mp4_sound_and_frame_times(out)
+    onsets = click_onsets(pcm) / 48000
+    landing_frames = [0, 18, 36]  # a foot lands every 0.6 s: frames 18 k at 30 fps
+    assert len(onsets) == 3
+    offsets = onsets - vts[landing_frames]  # > 0: the sound after its frame
+    assert np.abs(offsets).max() < 0.005, offsets
+    # export-mp4: the recorded Opus packets beside the MSB picture, both from 0, same length
+    cli("export-mp4", str(demo_rec), "-o", str(tmp_path / "ex"))
+    st = ffprobe_streams(tmp_path / "ex" / "msb.mp4")
+    assert st["audio"]["codec_name"] == "opus" and float(st["audio"]["start_time"]) == 0.0
+    assert abs(float(st["audio"]["duration"]) - float(st["video"]["duration"])) <= 0.021
+    pcm, vts = mp4_sound_and_frame_times(tmp_path / "ex" / "msb.mp4")
+    assert np.abs(click_onsets(pcm) / 48000 - vts[landing_frames]).max() < 0.005
+    cli("import-mp4", str(tmp_path / "ex"), "-o", str(tmp_path / "back.t360"))
+    with RecordingReader(demo_rec) as a, RecordingReader(tmp_path / "back.t360") as b:
+        assert [(x.timestamp, x.packet) for x in a.iter_audio()] == [(x.timestamp, x.packet) for x in b.iter_audio()]
+        assert b.index_report.rebuilds == 0 and len(b) == len(a)
+
+
+def test_the_live_client_decodes_the_sound_in_step_with_the_frames(demo_rec, server, tmp_path):
+    """A Python viewer of the demo recording played by the server: its decoded sound has a
+    click within 45 ms of the capture (send) time of each footfall frame it received."""
+    from viewer_py.synth.soundtrack import click_onsets
+    from viewer_py.transport.live import open_live
+
+    srv = server()
+    (tmp_path / "recordings").mkdir(exist_ok=True)
+    shutil.copy(demo_rec, tmp_path / "recordings" / "demo_clip.t360")
+    assert srv.post("/api/recordings/demo_clip/open", {})[0] == 200
+    with open_live(f"{srv.ws}/ws/demo_clip", timeout=30) as live:
+        frames = []
+        while len(frames) < 80:  # two passes of the 40-frame loop
+            f = live.next_frame(30)
+            frames.append((f.frame_index, f.record.timestamp))
+        # the first footfall frame of a whole pass, then the sound of that pass
+        start = next(k for k, (i, _) in enumerate(frames) if i == 0 and k > 0)
+        t0 = frames[start][1]
+        shown = {i: ts for i, ts in frames[start:start + 40]}
+        tl = wait_for_sound(live, t0, 40 / 30)
+    onsets = click_onsets(tl.pcm) / 48000 + tl.start
+    want = np.array([shown[i] for i in (0, 18, 36) if i in shown])
+    assert len(onsets) == len(want) >= 2
+    assert np.abs(onsets - want).max() <= 0.045, onsets - want
+
+
+def wait_for_sound(live, start: float, seconds: float, timeout: float = 10.0):
+    from tests.support.waiting import wait_for
+
+    return wait_for(lambda: (lambda tl: tl if tl is not None and tl.pcm.any() else None)(live.audio(start, seconds)),
+                    timeout=timeout, what="the sound of the pass")

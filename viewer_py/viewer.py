@@ -122,6 +122,28 @@ class RecordingSource(Source):
 
         return gen()
 
+    def audio(self, first: int, last: int):
+        """The sound of frames ``first`` .. ``last`` (frame indices) decoded: a
+        :class:`~viewer_py.codec.audio.Timeline` from frame ``first``'s capture time, as long
+        as those frames (at the header's fps), or None when the recording has no audio."""
+        from .codec.audio import decode_to_timeline
+        from .format.recording import RecordingReader
+        from .format.records import parse_record
+
+        with RecordingReader(self.path) as r:
+            pos = [i for i, f in enumerate(self.frame_indices) if first <= f <= last]
+            if not pos:
+                return None
+            stop = pos[-1] + 1 if pos[-1] < len(r) - 1 else len(r) + 1  # (the tail belongs to the last frame)
+            records = [parse_record(a)[0] for p in range(pos[0], stop) for a in r.audio_before(p)]
+            if not records:
+                return None
+            t0 = r[pos[0]].timestamp
+        tl = decode_to_timeline(records, start=t0, channels=records[0].channels)
+        n = int(round(len(pos) / self.header.fps * 48000))
+        tl.pcm = tl.pcm[:n] if len(tl.pcm) >= n else np.pad(tl.pcm, ((0, n - len(tl.pcm)), (0, 0)))
+        return tl
+
     def frame(self, index: int | None = None, timeout: float = 30.0) -> DecodedFrame:
         from .decode.frames import decode_frame
 
@@ -192,6 +214,11 @@ class LiveSource(Source):
                 raise SourceError(f"{self.name}: the stream ended before frame {index}") from None
             if index is None or f.frame_index == index:
                 return f
+
+    def audio(self, start: float, seconds: float):
+        """The sound received so far from capture time ``start`` for ``seconds``, decoded (a
+        Timeline; None when the stream sent none)."""
+        return self._live.audio(start, seconds)
 
     def close(self) -> None:
         self._live.close()

@@ -64,6 +64,8 @@ def register(sub) -> None:
                         "live streams: 10); the sequence loops as needed")
     p.add_argument("--background", default="0,0,0", help="R,G,B in 0..1 (or 0..255), or black/white/gray (default black)")
     p.add_argument("--crf", type=int, default=18, help="x264 constant rate factor (default 18)")
+    p.add_argument("--no-audio", action="store_true",
+                   help="leave the stream's sound out (by default the MP4 carries it as an Opus track)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     add_rung_argument(p)
     _quilt_args(p)
@@ -267,12 +269,18 @@ def cmd_render(args) -> int:
             quilt = quilt_layout(*args.quilt, (w, h))
         renderer = get_renderer(quilt.tile_width, quilt.tile_height, bg) if quilt else get_renderer(w, h, bg)
         tmp = out.with_name(out.name + ".tmp.mp4")
+        audio_note = ""
         container = av.open(str(tmp), mode="w", format="mp4")
         try:
             stream = container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1001))
             stream.width, stream.height, stream.pix_fmt = w, h, "yuv420p"
             stream.options = {"crf": str(args.crf), "preset": "medium"}
+            if player is not None and not args.no_audio:  # a recording's sound, under the same clock
+                sound = _recording_sound(src, seq, n_out / fps)
+                if sound is not None:
+                    audio_note = _mux_sound(container, sound)
             t0 = time.perf_counter()
+            rendered_ts: list[float] = []
             for k in tqdm(range(n_out), desc="rendering", unit="frame", disable=args.no_progress):
                 t = k / fps
                 if player is not None:
@@ -284,6 +292,8 @@ def cmd_render(args) -> int:
                         frame = next(live_frames)
                     except StopIteration:
                         break
+                if player is None:
+                    rendered_ts.append(frame.record.timestamp)
                 cam = bound.camera_at(t, k, w, h) if path is not None else (
                     rotate_about_vertical(start, target, speed * t) if speed else start)
                 if quilt:
@@ -295,11 +305,38 @@ def cmd_render(args) -> int:
                     container.mux(pkt)
             for pkt in stream.encode(None):
                 container.mux(pkt)
+            if player is None and not args.no_audio and rendered_ts:  # a live stream's sound, as it came
+                sound = src.audio(rendered_ts[0], n_out / fps)
+                if sound is not None:
+                    audio_note = _mux_sound(container, sound.pcm)
         finally:
             container.close()
         tmp.replace(out)
     finally:
         src.close()
     secs = time.perf_counter() - t0
-    print(f"{out}: {n_out} frames, {w}x{h} at {fps:g} fps ({n_out / fps:.2f} s), rendered in {secs:.1f} s")
+    print(f"{out}: {n_out} frames, {w}x{h} at {fps:g} fps ({n_out / fps:.2f} s), rendered in {secs:.1f} s"
+          + audio_note)
     return 0
+
+
+def _recording_sound(src, seq: list[int], seconds: float):
+    """The PCM under a render of the recording frames ``seq`` for ``seconds`` (looped as the
+    picture loops: output time t shows frame seq[floor(t * fps) mod len]), or None."""
+    tl = src.audio(seq[0], seq[-1])
+    if tl is None or len(tl.pcm) == 0:
+        return None
+    n = int(round(seconds * 48000))
+    reps = -(-n // len(tl.pcm))
+    return np.tile(tl.pcm, (reps, 1))[:n]
+
+
+def _mux_sound(container, pcm) -> str:
+    """``pcm`` (48 kHz) as the MP4's Opus track from video time 0; the note for the summary."""
+    from ..codec.audio import MAX_AUDIO_BITRATE, OpusEncoder
+    from ..codec.mp4 import add_opus_track, mux_audio
+
+    enc = OpusEncoder(0.0, pcm.shape[1], MAX_AUDIO_BITRATE)
+    records = enc.encode(pcm) + enc.flush()
+    mux_audio(container, add_opus_track(container, pcm.shape[1]), records, 0.0)
+    return f", with its sound ({len(pcm) / 48000:.2f} s of Opus)"

@@ -44,12 +44,16 @@ from dataclasses import dataclass
 from typing import AsyncIterator, Iterator
 from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
 
+import numpy as np
+
 from ..codec.decoder import DecodeError, StreamDecoder
 from ..decode.reassemble import DecodedFrame, reassemble, reassemble_decoded
-from ..format.records import DecodedRecord, FrameRecord, RecordError, StreamHeader, parse_record
+from ..format.records import AudioRecord, DecodedRecord, FrameRecord, RecordError, StreamHeader, parse_record
 from .live_stats import REPORT_INTERVAL_S, LiveStats, LiveTiming
 from .reconnect import BACKOFF, OFFER_STATUS_CODES, RAISE_AT_ONCE, close_action, retry_delay
 from .ws_client import ClientStats, _ThreadedIterator, ws_records
+
+MAX_AUDIO_KEPT = 30000  # audio packets a live client keeps (10 minutes of 20 ms)
 
 log = logging.getLogger(__name__)
 
@@ -132,9 +136,14 @@ class FrameDecoder:
         self.decoder: StreamDecoder | None = None
         self.frames = 0
         self.errors = 0
+        # the sound as it came (docs/AUDIO.md): decoded on demand (LiveStream.audio)
+        self.audio: collections.deque[AudioRecord] = collections.deque(maxlen=MAX_AUDIO_KEPT)
 
     def push(self, data: bytes) -> list[DecodedFrame]:
         rec, _ = parse_record(data)
+        if isinstance(rec, AudioRecord):
+            self.audio.append(rec)
+            return []
         if isinstance(rec, StreamHeader):
             out = self._flush()
             self.header = rec
@@ -194,6 +203,19 @@ class LiveStream:
         self._count = 0
         self._pending: collections.deque[tuple[DecodedFrame, float]] = collections.deque()  # (frame, decoded at)
         self._it = _ThreadedIterator(self._records, None)  # (last: it starts the connection)
+
+    def audio(self, start: float, seconds: float):
+        """The sound received so far, decoded (PyAV's Opus decoder) from capture time
+        ``start`` for ``seconds`` (silence where none came), or None when the stream sent none."""
+        from ..codec.audio import decode_to_timeline
+
+        recs = [r for r in list(self.dec.audio) if start - 0.12 <= r.timestamp < start + seconds]
+        if not recs:
+            return None
+        tl = decode_to_timeline(recs, start=start, channels=recs[0].channels)
+        n = int(round(seconds * 48000))
+        tl.pcm = tl.pcm[:n] if len(tl.pcm) >= n else np.pad(tl.pcm, ((0, n - len(tl.pcm)), (0, 0)))
+        return tl
 
     def report(self) -> dict:
         """The viewer report sent to the server every ``report_interval`` s (live_stats.py)."""
