@@ -8,13 +8,15 @@ Conventions:
   frame index a viewer sees is always the frame of the file being shown (the playback UI
   can display it and seek to it); it starts over at each loop and after a seek.
 - **Capture timestamps are rewritten to the send time** (``time.time()``, wall clock), so a
-  viewer's "now - capture timestamp" is the real server-to-glass latency.
+  viewer's "now - capture timestamp" is the real server-to-glass latency: the stored
+  timestamp plus one offset (send time - stored time) that moves only when the sends drift
+  from it by more than 40 ms (a stall, a loop, a seek, a pause; ``SteadyShift``), so that the
+  frames and their sound, re-stamped with the same offset, keep their exact distance.
 - **Seek** restarts from the keyframe at or before the requested frame: the records from
   that keyframe up to the frame are published at once (the decoder needs them), then
   playback continues (or stays paused there).
 - **Audio** (docs/AUDIO.md): the audio records stored before frame ``p`` are published with
-  it, their timestamps moved by as much as the frame's (one offset, moved only when the frames'
-  send times drift by more than 40 ms: ``SteadyShift``; so both stay on one clock): pause
+  it, their timestamps moved by as much as the frame's (so both stay on one clock): pause
   stops both, a seek resumes the sound at the frame shown (the audio of the GOP's earlier
   frames, published only for the decoder, is not sent), a loop starts it over.
 - **Per-viewer cursors**: ``player.fork()`` is a player of the same file, sharing its
@@ -134,8 +136,9 @@ class RecordingPlayer:
         self._task: asyncio.Task | None = None
         self._stopped = False
         self._log = LogLimiter(log)
-        # per output: the audio's offset, moved only when the frames' re-stamping drifts (codec/audio.py)
-        self._audio_shift = [SteadyShift() for _ in self.outputs]
+        # send time - stored time, the same for a frame and its sound, moved only when playback
+        # drifts from it by more than 40 ms (codec/audio.py)
+        self._shift = SteadyShift()
         self._load_index()
 
     def _load_index(self) -> None:
@@ -261,6 +264,7 @@ class RecordingPlayer:
         now = time.time()
         for p in positions:
             recs, audios = [], []
+            shift = None  # (one for every rendition of the frame: they share its stored timestamp)
             for i, (_, reader, _) in enumerate(self.outputs):
                 audio: list[bytes] = []
                 audios.append(audio)
@@ -270,9 +274,11 @@ class RecordingPlayer:
                 try:
                     raw = reader.raw_at(p)
                     rec = verify_frame(raw, reader.max_payload)
-                    data = retimestamp(raw, now, verify=False)  # (verify_frame checked the CRC)
+                    if shift is None:
+                        shift = self._shift(now, rec.timestamp)
+                    # (verify_frame checked the CRC)
+                    data = retimestamp(raw, rec.timestamp + shift, verify=False)
                     recs.append((data, peek(data)))
-                    shift = self._audio_shift[i](now, rec.timestamp)
                     for a in reader.audio_before(p):
                         try:
                             audio.append(shift_timestamp(a, shift))

@@ -46,7 +46,8 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 ARTIFACTS = REPO_ROOT / "artifacts"
 
 #: Flags passed to Chromium. The first five are the project's standard set (no network
-#: chatter, no QUIC); --enable-unsafe-webgpu exposes WebGPU on SwiftShader.
+#: chatter, no QUIC); --enable-unsafe-webgpu exposes WebGPU on SwiftShader; the autoplay
+#: policy lets a page's AudioContext run without a gesture.
 CHROMIUM_FLAGS = [
     "--no-sandbox",
     "--disable-background-networking",
@@ -54,6 +55,9 @@ CHROMIUM_FLAGS = [
     "--disable-sync",
     "--disable-quic",
     "--enable-unsafe-webgpu",
+    # the viewer's sound (web/app/audio.js): an AudioContext that runs without a click, so the
+    # media clock runs in tests (the page still starts muted)
+    "--autoplay-policy=no-user-gesture-required",
 ]
 
 #: A page with nothing on it, served from the static server's origin (secure context).

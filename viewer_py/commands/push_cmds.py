@@ -110,23 +110,24 @@ async def push(args) -> int:
             while True:
                 await producer.send_header(header)
                 interleave = AudioInterleaver(sound, reader.header.fps) if sound is not None else None
-                shift = SteadyShift()  # (one offset for the sound of a pass: no jitter between packets)
+                shift = SteadyShift()  # send time - stored time, for the frames and their sound
+                sound_shift = SteadyShift()  # --audio: send time - the sound's own timeline
                 for i in range(len(reader)):
                     if args.frames is not None and sent >= args.frames:
                         break
                     raw = reader.raw_at(i)
                     stored_ts = peek(raw).timestamp
-                    now = stored_ts if args.keep_timestamps else time.time()
+                    # the send time, as one steady offset for a frame and its sound (SteadyShift)
+                    now = stored_ts if args.keep_timestamps else stored_ts + shift(time.time(), stored_ts)
                     data = raw if args.keep_timestamps else retimestamp(raw, now)
                     # its sound first, moved to the frame's (new) time: one clock for both
                     if interleave is not None:
                         rel = i / reader.header.fps
                         for a in interleave.before_frame(rel):
-                            await producer.send_audio(shift_timestamp(a.to_bytes(), shift(now, rel)))
+                            await producer.send_audio(shift_timestamp(a.to_bytes(), sound_shift(now, rel)))
                     elif not muted:
                         for a in reader.audio_before(i):
-                            await producer.send_audio(a if args.keep_timestamps else
-                                                      shift_timestamp(a, shift(now, stored_ts)))
+                            await producer.send_audio(a if args.keep_timestamps else shift_timestamp(a, now - stored_ts))
                     await producer.send_record(data)
                     sent += 1
                     if period:

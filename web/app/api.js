@@ -33,6 +33,15 @@ export function pageApi(app) {
     saveSnapshot: () => app.saveSnapshot(),
     timeStages: (n) => app.gpu.enqueue(() => app.gpu.pipeline.timeStages(n)),
     transportStats: () => (app.session.transport ? { ...app.session.transport.stats } : null),
+    // the sound (web/app/audio.js) and A/V sync: clicks heard {captureTs, outAt}, frames
+    // presented {frameIndex, captureTs, presentedAt, heardAt} (performance.now() times)
+    audio: {
+      stats: () => app.audio.stats(),
+      events: () => app.audio.events.slice(),
+      presented: () => app.renderLoop.presented.slice(),
+      setMuted: (m) => app.audio.setMuted(m),
+      setVolume: (v) => app.audio.setVolume(v),
+    },
     // internals tests look at: orbitChains, the auto-orbit ticks pending (0 or 1), orbitTicks, those run
     debug: {
       get orbitChains() { return app.autoOrbit.chains; },

@@ -13,6 +13,7 @@ import { Messages, errText } from "./messages.js";
 import { StreamSession, chooseDecoding } from "./session.js";
 import { GpuSession } from "./gpu_session.js";
 import { RenderLoop } from "./render_loop.js";
+import { AudioPlayer } from "./audio.js";
 import { AutoOrbit } from "./auto_orbit.js";
 import { captureEyes, eyeAt, eyeViews, stereoMode } from "./stereo.js";
 import { computeStats, infoRows, statusLine } from "./overlay.js";
@@ -36,6 +37,7 @@ export class ViewerApp {
     const decoding = chooseDecoding(config);
     this.state = {
       stream: config.stream,
+      avOffsetMs: null, // picture presented minus its sound heard (render_loop.js), while the sound plays
       frameIndex: -1,
       framesShown: 0,
       framesReceived: 0,
@@ -122,8 +124,11 @@ export class ViewerApp {
         this.gpu.ensurePipeline(this.state.header);
       },
     });
+    // the stream's sound (web/app/audio.js): starts muted, its controls in the HUD
+    this.audio = new AudioPlayer({ messages: this.messages, parent: ui.hud, muted: true });
     this.session = new StreamSession({
       config, state: this.state, ui, messages: this.messages,
+      onAudio: (buf) => this.audio.push(buf instanceof Uint8Array ? buf : new Uint8Array(buf)),
       onRecord: (buf) => this.frameStats.onRecord(buf), // before the buffer moves to the worker
       onDecoderMessage: (m) => this.onDecoderMessage(m),
       onConnection: () => queueMicrotask(() => this.refreshStatus()),
@@ -579,5 +584,6 @@ export class ViewerApp {
     this.renderLoop.close();
     this.gpu.close();
     this.session.close();
+    this.audio.close();
   }
 }

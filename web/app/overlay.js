@@ -66,8 +66,14 @@ export function statusLine(state, st) {
   if (rung) parts.push(rung);
   const g = st.glassToGlass;
   if (g && g.p50 !== null) parts.push(`latency ${Math.round(g.p50)} ms (p95 ${Math.round(g.p95)})`);
+  if (state.avOffsetMs !== null && state.avOffsetMs !== undefined) parts.push(`A/V ${avText(state.avOffsetMs)}`);
   if (state.held) parts.push("held");
   return parts.join(" · ");
+}
+
+/** An A/V offset as the HUD shows it: "+12 ms" (picture after its sound), "-8 ms" (before). */
+export function avText(ms) {
+  return `${ms > 0 ? "+" : ""}${Math.round(ms)} ms`;
 }
 
 /** "live", "behind by N ms", or nothing (no frame yet, a paused or held picture). */

@@ -5,8 +5,20 @@
 // Frames that arrive faster than they are drawn replace each other (state.framesDropped);
 // fps counts the new frames actually presented (stats.js FpsMeter), and each presented frame
 // is a glass-to-glass latency sample (stats.js GlassToGlass).
+//
+// While the stream's sound plays (audio.js), a frame waits until the sound captured with
+// it is heard (app.audio.dueAt), so picture and sound of one instant come out together;
+// every presented frame is then an A/V offset sample (state.avOffsetMs: presented minus
+// heard; > 0 the picture late, the sound early).
 
 import { FpsMeter } from "./stats.js";
+
+const PRESENT_EARLY_MS = 8; // a frame waiting for its sound is released this much early at first (then: measured)
+const MAX_EARLY_MS = 250;
+const MAX_WAITING = 90; // frames held for the sound at most (3 s at 30 fps)
+const MAX_AV_SAMPLES = 600;
+const AV_WINDOW = 15; // frames whose median lateness at the gate decides whether the sound must wait
+const AV_RETARD_MS = 10; // frames reaching the gate later than this (median) delay the sound
 
 /** Call fn once at the next animation frame, or after fallbackMs where the page gets none (a
  * hidden or throttled tab still shows frames, just later): whichever comes first cancels the
@@ -44,13 +56,57 @@ export class RenderLoop {
     this.holdAt = null;
     this.fps = new FpsMeter();
     this.closed = false;
+    this.waiting = []; // [{frame, due}]: frames held until their sound is heard
+    this.waitTimer = 0;
+    this.presented = []; // {frameIndex, captureTs, presentedAt, heardAt}: the last MAX_AV_SAMPLES
+    this.earlyMs = PRESENT_EARLY_MS; // release -> on screen, measured (a frame is released that early)
+    this.lateness = []; // how late frames reached the gate, ms (<= 0: in time)
   }
 
   /** A complete frame out of the decoder. */
   push(frame) {
+    const audio = this.app.audio;
+    const due = audio ? audio.dueAt(frame.meta && frame.meta.timestamp) : null;
+    const now = performance.now();
+    if (due !== null) this.noteLateness(now + this.earlyMs - due);
+    if (due !== null && due > now + this.earlyMs && due < now + 2000 && this.waiting.length < MAX_WAITING) {
+      this.waiting.push({ frame, due });
+      this.armWaiting();
+      return;
+    }
+    this.show(frame);
+  }
+
+  /** Frames that reach the gate after their release time (decoding takes longer than the
+   * sound's lead): past AV_RETARD_MS (median of AV_WINDOW), the sound waits for them. */
+  noteLateness(ms) {
+    this.lateness.push(ms);
+    if (this.lateness.length < AV_WINDOW) return;
+    const sorted = this.lateness.slice().sort((a, b) => a - b);
+    this.lateness = [];
+    const median = sorted[sorted.length >> 1];
+    if (median > AV_RETARD_MS) this.app.audio.retard(median + AV_RETARD_MS);
+  }
+
+  show(frame) {
+    if (frame.meta) frame.meta.releasedAt = performance.now();
     if (this.latest) this.app.state.framesDropped++; // replaced before it was shown: dropped whole
     this.latest = frame;
     this.request();
+  }
+
+  /** Release the held frames whose sound is (nearly) heard: the newest of them is shown. */
+  armWaiting() {
+    if (this.waitTimer || !this.waiting.length) return;
+    const delay = Math.max(0, this.waiting[0].due - performance.now() - this.earlyMs);
+    this.waitTimer = setTimeout(() => {
+      this.waitTimer = 0;
+      const now = performance.now();
+      let due = null;
+      while (this.waiting.length && this.waiting[0].due <= now + this.earlyMs) due = this.waiting.shift();
+      if (due) this.show(due.frame);
+      this.armWaiting();
+    }, delay);
   }
 
   /** Draw again at the next animation frame (after the picture in flight, if any). */
@@ -136,7 +192,21 @@ export class RenderLoop {
         const at = t ?? performance.now();
         this.fps.onPresented(at);
         app.frameStats.onPresented(shown, at); // glass-to-glass latency
+        this.notePresented(shown, at);
       });
+    }
+  }
+
+  /** A/V sync: when the frame came on screen against when its sound is heard. */
+  notePresented(meta, at) {
+    const heard = this.app.audio ? this.app.audio.dueAt(meta.timestamp) : null;
+    this.presented.push({ frameIndex: meta.frameIndex, captureTs: meta.timestamp, presentedAt: at, heardAt: heard });
+    if (this.presented.length > MAX_AV_SAMPLES) this.presented.shift();
+    if (heard === null) return;
+    this.app.state.avOffsetMs = Math.round(at - heard);
+    if (Number.isFinite(meta.releasedAt)) {  // how long a released frame takes to the screen: release that early
+      const took = Math.min(MAX_EARLY_MS, Math.max(0, at - meta.releasedAt));
+      this.earlyMs += 0.1 * (took - this.earlyMs);
     }
   }
 
@@ -186,6 +256,7 @@ export class RenderLoop {
 
   close() {
     this.closed = true;
+    clearTimeout(this.waitTimer);
     if (this.cancelScheduled) this.cancelScheduled();
     this.cancelScheduled = null;
   }

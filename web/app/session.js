@@ -15,11 +15,18 @@ export function chooseDecoding(config) {
     : { mode: "webcodecs", reason: "" };
 }
 
+/** An audio record (kind 0x41, docs/FORMAT.md 5.4), by its envelope's kind byte. */
+export function isAudioRecord(buf) {
+  const u8 = buf instanceof Uint8Array ? buf : new Uint8Array(buf);
+  return u8.length > 4 && u8[4] === 0x41;
+}
+
 export class StreamSession {
   /** onRecord(buf): each record as it arrives (before it moves to the worker);
    * onDecoderMessage(m): web/decode's messages; onConnection(): the connection changed. */
-  constructor({ config, state, ui, messages, onRecord, onDecoderMessage, onConnection }) {
+  constructor({ config, state, ui, messages, onRecord, onDecoderMessage, onConnection, onAudio = null }) {
     this.config = config;
+    this.onAudio = onAudio; // audio records go here (web/app/audio.js), not to the picture decoder
     this.state = state;
     this.ui = ui;
     this.messages = messages;
@@ -44,7 +51,8 @@ export class StreamSession {
     const cfg = this.config;
     const onRecord = (buf) => {
       this.onRecord(buf);
-      this.decoder.push(buf);
+      if (this.onAudio && isAudioRecord(buf)) this.onAudio(buf);
+      else this.decoder.push(buf);
     };
     const onState = (s, info) => this.onTransportState(s, info);
     if (cfg.transport === "webrtc" && !cfg.webrtc_available) {
