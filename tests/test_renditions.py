@@ -14,7 +14,7 @@ from server.config import ServerConfig
 from server.sources import demo_cache_key
 from viewer_py.decode.frames import iter_recording
 from viewer_py.format.recording import RecordingReader
-from viewer_py.format.records import FrameRecord, StreamHeader
+from viewer_py.format.records import AudioRecord, FrameRecord, StreamHeader
 from viewer_py.format.renditions import check_aligned, header_renditions, rendition_files, rendition_path
 
 from tests.support.servers import ROOT, ServerThread, TOKEN, close_of, open_producer, open_viewer, parse, recv_n
@@ -202,8 +202,15 @@ def test_demo_has_hevc_and_vp9_renditions(tmp_path):
         _viewer_records(srv, "/ws/demo?codec=vp9", 1)  # waits while the demo encodes
         # the first start serves the best rung, then the ladder (its viewers reconnect once)
         wait_for(lambda: srv.app.state.server.sources["demo"].info.get("ladder") == "ready", timeout=60)
-        got = _viewer_records(srv, "/ws/demo?codec=vp9&rung=0", 3)  # (pinned: no rung switch headers)
-        assert got[0].codec == "vp9" and got[1].keyframe
+        v = open_viewer(f"{srv.ws}/ws/demo?codec=vp9&rung=0")  # (pinned: no rung switch headers)
+        try:
+            header = parse(v.recv(timeout=60))
+            first = parse(v.recv(timeout=60))
+            while isinstance(first, AudioRecord):  # (a joiner gets the last second of the demo's sound first)
+                first = parse(v.recv(timeout=60))
+        finally:
+            v.close()
+        assert header.codec == "vp9" and first.keyframe
         desc = srv.get("/api/streams/demo")[1]
         assert [r["codec"] for r in desc["renditions"]] == ["hevc", "vp9"]
         assert desc["startup"]["renditions"] == ["hevc", "vp9"]

@@ -12,7 +12,7 @@ import pytest
 from server.config import ConfigError, ServerConfig, origin_allowed
 from server.sources import demo_cache_key, ensure_demo_recording, recording_path
 from viewer_py.format.recording import RecordingReader
-from viewer_py.format.records import DecodedRecord, FrameRecord, StreamHeader, envelope, KIND_HEADER
+from viewer_py.format.records import AudioRecord, DecodedRecord, FrameRecord, StreamHeader, envelope, KIND_HEADER
 
 from tests.support.servers import (
     Collector, ROOT, ServerProcess, ServerThread, TOKEN, close_of, fake_frame, fake_header, frame_index, http_json,
@@ -450,10 +450,14 @@ def test_demo_source_serves_frames_and_caches(tmp_path):
         wait_for(lambda: srv.app.state.server.sources["demo"].info.get("ladder") == "ready", timeout=60)
         v.close()
         v = open_viewer(f"{srv.ws}/ws/demo?rung=0")  # (pinned: no rung switch headers in between)
-        got = recv_n(v, 1 + 14, timeout=30)
-        h = parse(got[0])
+        h = parse(v.recv(timeout=30))
         assert isinstance(h, StreamHeader) and h.profile == "tiny" and h.codec == "hevc" and h.views == 2
-        recs = [parse(m) for m in got[1:]]
+        assert h.extra["audio"]["codec"] == "opus"
+        recs = []  # the frames; the demo's sound (docs/AUDIO.md) comes beside them, a joiner's first
+        while len(recs) < 14:
+            r = parse(v.recv(timeout=30))
+            if not isinstance(r, AudioRecord):
+                recs.append(r)
         assert all(isinstance(r, FrameRecord) for r in recs) and recs[0].keyframe
         # capture timestamps are the send time (so viewer latency is meaningful)
         assert abs(recs[-1].timestamp - time.time()) < 2.0
