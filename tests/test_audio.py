@@ -183,7 +183,18 @@ def test_audio_survives_a_rung_switch_and_a_latency_skip():
     budget lose frames (or change rung), never sound."""
     from server.adaptation import RungController
     from server.hub import Stream
-    from tests.test_adaptation import ladder_header, ladder_record
+    from viewer_py.format.records import LadderRecord, StreamHeader
+    from tests.support.records import RANGES
+
+    def ladder_header(n):
+        return StreamHeader(codec="hevc", views=2, tile_width=64, tile_height=64, fps=30, gop=4,
+                            extra={"ladder": [{"lsb_qp": 24 + 8 * r} for r in range(n)]})
+
+    def ladder_record(i, n=3):
+        cams = np.zeros((2, 9), np.float32)
+        cams[:, 0] = 1
+        return LadderRecord(i, 1000.0 + i / 30, i % 4 == 0, RANGES, cams, b"M%d" % i,
+                            [b"L%d-%d" % (i, r) for r in range(n)]).to_bytes()
 
     class StepDown(RungController):
         def decide(self, now):
