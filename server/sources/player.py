@@ -8,10 +8,17 @@ Conventions:
   frame index a viewer sees is always the frame of the file being shown (the playback UI
   can display it and seek to it); it starts over at each loop and after a seek.
 - **Capture timestamps are rewritten to the send time** (``time.time()``, wall clock), so a
-  viewer's "now - capture timestamp" is the real server-to-glass latency.
+  viewer's "now - capture timestamp" is the real server-to-glass latency: the stored
+  timestamp plus one offset (send time - stored time) that moves only when the sends drift
+  from it by more than 40 ms (a stall, a loop, a seek, a pause; ``SteadyShift``), so that the
+  frames and their sound, re-stamped with the same offset, keep their exact distance.
 - **Seek** restarts from the keyframe at or before the requested frame: the records from
   that keyframe up to the frame are published at once (the decoder needs them), then
   playback continues (or stays paused there).
+- **Audio** (docs/AUDIO.md): the audio records stored before frame ``p`` are published with
+  it, their timestamps moved by as much as the frame's (so both stay on one clock): pause
+  stops both, a seek resumes the sound at the frame shown (the audio of the GOP's earlier
+  frames, published only for the decoder, is not sent), a loop starts it over.
 - **Per-viewer cursors**: ``player.fork()`` is a player of the same file, sharing its
   readers, feeding a private stream; the shared player's ``sessions`` (server/playback.py)
   holds them. A cursor caches no GOP, and reads only while it has viewers, only the
@@ -29,8 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
+from viewer_py.codec.audio import SteadyShift
 from viewer_py.format.recording import RecordingError, RecordingReader
-from viewer_py.format.records import RecordError, RecordMeta, peek, retimestamp, verify_frame
+from viewer_py.format.records import RecordError, RecordMeta, peek, retimestamp, shift_timestamp, verify_frame
 from viewer_py.format.renditions import check_aligned, rendition_files, rendition_path
 
 from ..background import spawn
@@ -131,6 +139,9 @@ class RecordingPlayer:
         self._task: asyncio.Task | None = None
         self._stopped = False
         self._log = LogLimiter(log)
+        # send time - stored time, the same for a frame and its sound, moved only when playback
+        # drifts from it by more than 40 ms (codec/audio.py)
+        self._shift = SteadyShift()
         self._load_index()
 
     def _load_index(self) -> None:
@@ -218,8 +229,9 @@ class RecordingPlayer:
         if target - key + 1 > self.stream.queue_frames:
             target = key
         self._restart()
-        for entry in await self._read(range(key, target + 1)):
-            self._publish(entry)
+        entries = await self._read(range(key, target + 1))
+        for entry in entries:
+            self._publish(entry, audio=entry is entries[-1])  # (sound from the frame shown on)
         self.pos = target + 1
 
     def state(self) -> dict:
@@ -245,27 +257,39 @@ class RecordingPlayer:
 
     # ---- playing ----------------------------------------------------------------------
     def _load(self, positions, wanted: set[int] | None = None
-              ) -> list[tuple[int, list[tuple[bytes | None, RecordMeta | Exception | None]]]]:
+              ) -> list[tuple[int, list[tuple[bytes | None, RecordMeta | Exception | None]], list[list[bytes]]]]:
         """Worker thread: read, verify and re-stamp the records at ``positions``, in every
         rendition (or those in ``wanted``, output indices; one timestamp for all renditions
         of a frame): (position, [(data, meta), (None, error) when damaged, or (None, None)
-        when not wanted, per output])."""
+        when not wanted, per output], [the audio records stored before it, re-stamped by
+        as much as the frame, per output])."""
         out = []
         now = time.time()
         for p in positions:
-            recs = []
+            recs, audios = [], []
+            shift = None  # (one for every rendition of the frame: they share its stored timestamp)
             for i, (_, reader, _) in enumerate(self.outputs):
+                audio: list[bytes] = []
+                audios.append(audio)
                 if wanted is not None and i not in wanted:
                     recs.append((None, None))
                     continue
                 try:
                     raw = reader.raw_at(p)
-                    verify_frame(raw, reader.max_payload)
-                    data = retimestamp(raw, now, verify=False)  # (verify_frame checked the CRC)
+                    rec = verify_frame(raw, reader.max_payload)
+                    if shift is None:
+                        shift = self._shift(now, rec.timestamp)
+                    # (verify_frame checked the CRC)
+                    data = retimestamp(raw, rec.timestamp + shift, verify=False)
                     recs.append((data, peek(data)))
+                    for a in reader.audio_before(p):
+                        try:
+                            audio.append(shift_timestamp(a, shift))
+                        except RecordError:  # a damaged packet: a 20 ms hole, not a stop
+                            pass
                 except (RecordError, OSError) as e:
                     recs.append((None, e))
-            out.append((p, recs))
+            out.append((p, recs, audios))
         return out
 
     async def _read(self, positions):
@@ -289,14 +313,17 @@ class RecordingPlayer:
         for stream, _, _ in self.outputs:
             stream.restart_sequence()
 
-    def _publish(self, entry) -> Item | None:
-        """Publish one loaded position in every rendition read; the first item published
-        (None when every record read was damaged)."""
-        position, recs = entry
+    def _publish(self, entry, audio: bool = True) -> Item | None:
+        """Publish one loaded position in every rendition read, its audio first (``audio``);
+        the first item published (None when every record read was damaged)."""
+        position, recs, audios = entry
         first = None
-        for (stream, reader, path), (data, meta) in zip(self.outputs, recs):
+        for (stream, reader, path), (data, meta), sound in zip(self.outputs, recs, audios):
             if data is None and meta is None:
                 continue  # not read (no viewer of that rendition)
+            if audio:
+                for a in sound:
+                    stream.publish_audio(a, peek(a))
             if data is not None:
                 try:
                     try:

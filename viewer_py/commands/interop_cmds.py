@@ -2,9 +2,12 @@
 scenes and 4D sequences in, recording frames out (viewer_py/interop.py, docs/VIEWER.md)."""
 from __future__ import annotations
 
+from pathlib import Path
+
 from ..cli import input_file, output_path
 from ..codec.defaults import DEFAULT_QP
 from .format_cmds import rungs_type
+from .audio_opts import add_audio_arguments, apply_audio, load_audio_option
 
 UP_CHOICES = ["x", "y", "z", "-x", "-y", "-z"]
 
@@ -30,6 +33,7 @@ def _import_args(p, what: str, up_help: str) -> None:
                         "regions anchored to the same pixels (fewer bits for static content, more for motion); "
                         "frame: each frame laid out alone; auto (default): frame for one file, sequence for several")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+    add_audio_arguments(p)
 
 
 def register(sub) -> None:
@@ -83,6 +87,7 @@ def cmd_import(args) -> int:
     from ..interop import ALL_FORMATS, import_scenes
 
     output_path(args.output, can_force=False)
+    pcm = load_audio_option(args)
     s = import_scenes(args.inputs, args.output, formats=args.formats or ALL_FORMATS, views=args.views,
                       size=args.size, frames=args.frames, fps=args.fps, up=args.up, codec=args.codec,
                       qp=args.qp, gop=args.gop, layout=args.layout, progress=not args.no_progress,
@@ -94,6 +99,7 @@ def cmd_import(args) -> int:
           f"{f' (rung 0 of a ladder of {n} rungs)' if (n := s['rungs']) else ''}, "
           f"{s['bytes'] / 1e6:.2f} MB, {s['mbit_per_s']:.2f} Mbit/s at {args.fps:g} fps, "
           f"orbit target ({', '.join(f'{v:.4g}' for v in s['target'])})")
+    apply_audio(args, pcm, [Path(args.output)], args.source)
     return 0
 
 

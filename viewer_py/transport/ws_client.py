@@ -64,6 +64,12 @@ def _peek(data: bytes) -> RecordMeta | None:
         return None
 
 
+def _is_picture(meta: RecordMeta | None) -> bool:
+    """A frame record: what the queue's bounds count and skips drop (headers, sound and
+    non-records always stay)."""
+    return meta is not None and meta.is_frame
+
+
 class RecordQueue:
     """A record queue bounded like the hub's viewer queues (module doc): by ``budget_s`` of
     queued media time (None or 0: no time bound) and by ``maxsize`` frames; past either, skip
@@ -83,8 +89,10 @@ class RecordQueue:
         meta = _peek(data)
         self.stats.records += 1
         self.stats.bytes += len(data)
-        if meta is None or meta.is_header:
-            self._append(data, meta)  # headers (and non-records, for the parser to report) always pass
+        if meta is None or meta.is_header or meta.is_audio:
+            # headers (and non-records, for the parser to report) always pass; so does the
+            # sound, never skipped with the picture (docs/AUDIO.md), and small
+            self._append(data, meta)
         elif self.waiting_for_keyframe and not meta.keyframe:
             self.stats.dropped += 1
         else:
@@ -110,12 +118,12 @@ class RecordQueue:
         self._meta.append(meta)
 
     def _frames(self) -> int:
-        return sum(1 for m in self._meta if m is not None and not m.is_header)
+        return sum(1 for m in self._meta if _is_picture(m))
 
     def media_time_s(self) -> float:
         """Capture time of the newest queued frame minus the oldest's (0 for one frame or none;
         a producer's restarted clock, going back, counts as nothing)."""
-        ts = [m.timestamp for m in self._meta if m is not None and not m.is_header]
+        ts = [m.timestamp for m in self._meta if _is_picture(m)]
         return max(0.0, ts[-1] - ts[0]) if len(ts) > 1 else 0.0
 
     def _late(self) -> bool:
@@ -123,12 +131,12 @@ class RecordQueue:
 
     def _skip(self, late: bool) -> None:
         """Drop every frame before the newest queued keyframe (all of them if no keyframe but
-        the oldest frame is queued: then wait for the next); headers stay, in order."""
-        frames = [i for i, m in enumerate(self._meta) if m is not None and not m.is_header]
+        the oldest frame is queued: then wait for the next); headers and sound stay, in order."""
+        frames = [i for i, m in enumerate(self._meta) if _is_picture(m)]
         keys = [i for i in frames[1:] if self._meta[i].keyframe]
         cut = keys[-1] if keys else len(self.q)
         kept = [(d, m) for i, (d, m) in enumerate(zip(self.q, self._meta))
-                if i >= cut or m is None or m.is_header]
+                if i >= cut or not _is_picture(m)]
         self.stats.dropped += len(self.q) - len(kept)
         self.stats.skips += 1
         self.stats.late_skips += int(late)

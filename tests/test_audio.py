@@ -1,0 +1,429 @@
+"""Audio (docs/FORMAT.md 5.4, docs/AUDIO.md): audio records on the frames' clock, in the
+stream and in recordings, skipped by whatever plays only the picture."""
+import asyncio
+import dataclasses
+import json
+import os
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from tests.support.records import frame, header
+from viewer_py.codec.audio import AudioInterleaver, decode_to_timeline, encode_pcm
+from viewer_py.format.recording import RecordingReader, RecordingWriter, index_path
+from viewer_py.format.records import (
+    AUDIO_FIXED, KIND_AUDIO, AudioRecord, MalformedRecord, envelope, parse_record, peek, shift_timestamp,
+)
+
+FPS = 10.0
+
+
+def tone(seconds: float, hz: float = 440.0, click_at: float | None = None) -> np.ndarray:
+    t = np.arange(int(seconds * 48000)) / 48000
+    pcm = (0.2 * np.sin(2 * np.pi * hz * t)).astype(np.float32)[:, None]
+    if click_at is not None:
+        i = int(click_at * 48000)
+        pcm[i:i + 48] = 0.9
+    return pcm
+
+
+def test_audio_record_round_trip_and_peek():
+    rec = AudioRecord(7, 12.5, 1, 960, b"\xfc" + b"x" * 40)
+    data = rec.to_bytes()
+    back, used = parse_record(data)
+    assert used == len(data) and back == rec and back.duration == 0.02
+    meta = peek(data)
+    assert meta.kind == KIND_AUDIO and meta.is_audio and not meta.is_frame and not meta.keyframe
+    assert (meta.frame_index, meta.timestamp, meta.n_views) == (7, 12.5, 1)
+    moved, _ = parse_record(shift_timestamp(data, 2.0))
+    assert moved.timestamp == 14.5 and moved.packet == rec.packet
+
+
+@pytest.mark.parametrize("fields, match", [
+    ((1, 0.0, 0, 960, b"x"), "channels"),
+    ((1, 0.0, 3, 960, b"x"), "channels"),
+    ((1, 0.0, 1, 0, b"x"), "samples"),
+    ((1, 0.0, 1, 6000, b"x"), "samples"),
+    ((1, 0.0, 1, 960, b""), "bytes of Opus"),
+    ((1, float("nan"), 1, 960, b"x"), "not finite"),
+])
+def test_malformed_audio_records_are_refused(fields, match):
+    with pytest.raises(MalformedRecord, match=match):
+        AudioRecord(*fields).to_bytes()
+
+
+def test_opus_packets_keep_their_capture_times():
+    """A click at 0.5 s of input decodes at 0.5 s of the timeline (the encoder's priming
+    included in the first packet's timestamp), and the rate stays within 64 kbit/s."""
+    recs = encode_pcm(tone(1.0, click_at=0.5), start=100.0)
+    assert recs[0].timestamp < 100.0 < recs[1].timestamp  # the first packet starts with the priming
+    tl = decode_to_timeline(recs, start=100.0)
+    at = np.argmax(np.abs(tl.pcm[:, 0])) / 48000
+    assert abs(at - 0.5) < 0.003, at
+    wire_bits = 8 * sum(len(r.to_bytes()) for r in recs)
+    assert wire_bits / 1.0 <= 64000
+
+
+def write_with_audio(path, n=10, gop=4):
+    audio = AudioInterleaver(encode_pcm(tone(n / FPS), start=0.0), FPS)
+    with RecordingWriter(path, header()) as w:
+        for i in range(n):
+            for a in audio.before_frame(i / FPS):
+                w.append(a)
+            w.append(dataclasses.replace(frame(i, key=i % gop == 0), timestamp=i / FPS))
+        for a in audio.rest():
+            w.append(a)
+    return path
+
+
+def test_recording_with_audio_keeps_its_index_and_plays_the_frames_as_before(tmp_path):
+    p = write_with_audio(tmp_path / "a.t360")
+    for attempt in ("index file", "rebuilt"):
+        with RecordingReader(p) as r:
+            assert r.index_report.rebuilds == (0 if attempt == "index file" else 1)
+            assert len(r) == 10 and r.report.clean and list(r.frame_indices) == list(range(10))
+            assert list(r.positions_after_gaps) == []  # audio between rows is no gap
+            assert [r[i].frame_index for i in range(10)] == list(range(10))
+            before = [[parse_record(a)[0] for a in r.audio_before(i)] for i in range(11)]
+            # the audio stored before frame i covers [t_i, t_i + 1/fps)
+            for i in range(10):
+                assert before[i] and all(a.timestamp < (i + 1) / FPS for a in before[i])
+                assert all(a.timestamp >= (i - 0.5) / FPS for a in before[i][1:])
+            got = list(r.iter_audio())
+            assert [a.packet_index for a in got] == list(range(len(got))) and got[-1].timestamp >= 0.95
+        os.remove(index_path(p))
+
+
+def test_a_damaged_audio_record_costs_only_itself(tmp_path):
+    p = write_with_audio(tmp_path / "a.t360")
+    with RecordingReader(p) as r:
+        a, _ = r._gap_before(3)
+        n_before = len(r.audio_before(3))
+    with open(p, "r+b") as f:
+        f.seek(a + 30)  # inside the first audio record's payload before frame 3
+        b = f.read(1)
+        f.seek(a + 30)
+        f.write(bytes([b[0] ^ 0xFF]))
+    os.remove(index_path(p))
+    with RecordingReader(p) as r:
+        assert len(r) == 10 and len(r.report.damaged) == 1
+        assert len(r.audio_before(3)) == n_before - 1
+        assert list(r.positions_after_gaps) == [3]  # (damaged bytes before frame 3: resume at a keyframe)
+
+
+def test_old_recordings_have_no_audio(tmp_path):
+    p = tmp_path / "old.t360"
+    with RecordingWriter(p, header()) as w:
+        for i in range(5):
+            w.append(frame(i, key=i == 0))
+    with RecordingReader(p) as r:
+        assert [r.audio_before(i) for i in range(6)] == [[]] * 6 and list(r.iter_audio()) == []
+
+
+@pytest.mark.skipif(shutil.which("node") is None, reason="node not installed")
+def test_the_browser_parser_reads_audio_records():
+    rec = AudioRecord(3, 1.25, 1, 960, bytes(range(50)))
+    bad = envelope(KIND_AUDIO, AUDIO_FIXED.pack(3, 0, 1.25, 0, 0, 960) + b"x")  # 0 channels, a sound CRC
+    script = """
+    import { parseRecord } from "./web/transport/records.js";
+    const hex = (s) => Uint8Array.from(s.match(/../g), (h) => parseInt(h, 16));
+    const { record } = parseRecord(hex(process.argv[1]));
+    let refused = "";
+    try { parseRecord(hex(process.argv[2])); } catch (e) { refused = e.name; }
+    console.log(JSON.stringify({ kind: record.kind, packetIndex: record.packetIndex, timestamp: record.timestamp,
+      channels: record.channels, samples: record.samples, n: record.packet.length, first: record.packet[1], refused }));
+    """
+    out = subprocess.run(["node", "--input-type=module", "-e", script, rec.to_bytes().hex(), bad.hex()],
+                         capture_output=True, text=True, timeout=30, cwd=os.getcwd(), check=True).stdout
+    got = json.loads(out)
+    assert got == {"kind": "audio", "packetIndex": 3, "timestamp": 1.25, "channels": 1, "samples": 960, "n": 50,
+                   "first": 1, "refused": "MalformedRecord"}
+
+
+# ---- the hub: audio has a path of its own ------------------------------------------------------
+def audio_bytes(i: int, ts: float) -> bytes:
+    return AudioRecord(i, ts, 1, 960, b"\xfc" + bytes([i % 256]) * 20).to_bytes()
+
+
+def drain(viewer) -> list:
+    out = []
+    while viewer.queue or viewer.audio:
+        out.append(asyncio.run(viewer.get()))
+    return out
+
+
+def test_a_skipping_viewer_keeps_its_audio_and_a_late_joiner_gets_sound_at_once():
+    from server.hub import Stream
+    from tests.support.servers import fake_frame, fake_header
+
+    s = Stream("a", fake_header(gop=10), "ingest", queue_frames=5)
+    v = s.subscribe(maxsize=5)
+    t = 100.0
+    for i in range(30):  # nobody reads: the queue overflows and the viewer skips to keyframes
+        data = fake_frame(i, gop=10)
+        s.publish(data, peek(data))
+        a = audio_bytes(i, t + i / 30)
+        s.publish_audio(a, peek(a))
+    assert v.overflows >= 1 and v.dropped > 0
+    items = drain(v)
+    sound = [x for x in items if x.kind == "audio"]
+    assert [x.frame_index for x in sound] == list(range(30))  # every packet, in order, none dropped
+    assert items[0].kind == "header" and items[1].kind == "audio"  # the header first, then sound before frames
+    late = s.subscribe()
+    got = drain(late)
+    late_sound = [x.capture_ts for x in got if x.kind == "audio"]
+    assert late_sound and late_sound[-1] == t + 29 / 30 and late_sound[-1] - late_sound[0] <= 1.0  # the last second
+    assert got[0].kind == "header"
+
+
+def test_audio_survives_a_rung_switch_and_a_latency_skip():
+    """A ladder viewer stepping down a rung at a keyframe and a viewer over its latency
+    budget lose frames (or change rung), never sound."""
+    from server.adaptation import RungController
+    from server.hub import Stream
+    from viewer_py.format.records import LadderRecord, StreamHeader
+    from tests.support.records import RANGES
+
+    def ladder_header(n):
+        return StreamHeader(codec="hevc", views=2, tile_width=64, tile_height=64, fps=30, gop=4,
+                            extra={"ladder": [{"lsb_qp": 24 + 8 * r} for r in range(n)]})
+
+    def ladder_record(i, n=3):
+        cams = np.zeros((2, 9), np.float32)
+        cams[:, 0] = 1
+        return LadderRecord(i, 1000.0 + i / 30, i % 4 == 0, RANGES, cams, b"M%d" % i,
+                            [b"L%d-%d" % (i, r) for r in range(n)]).to_bytes()
+
+    class StepDown(RungController):
+        def decide(self, now, queue_delay_s=None):
+            self.rung = 2
+            return 2
+
+    s = Stream("b", ladder_header(3), "ingest")
+    switcher = s.subscribe(controller=StepDown(3, lambda: [0.0] * 3, start_rung=0))
+    late = s.subscribe(budget_s=0.0)  # every frame finds the oldest queued one late: skip, skip, skip
+    for i in range(12):
+        data = ladder_record(i)
+        s.publish(data, parse_record(data)[0])
+        a = audio_bytes(i, 1000.0 + i / 30)
+        s.publish_audio(a, peek(a))
+    assert switcher.rung == 2 and switcher.rung_switches == 1 and late.overflows > 0
+    for v in (switcher, late):
+        assert [x.frame_index for x in drain(v) if x.kind == "audio"] == list(range(12))
+
+
+# ---- the command line: encode / push --audio ----------------------------------------------------
+def write_wav(path, seconds: float, rate: int = 44100, channels: int = 2):
+    import wave
+
+    t = np.arange(int(seconds * rate)) / rate
+    x = (0.3 * np.sin(2 * np.pi * 330 * t) * 32767).astype(np.int16)
+    with wave.open(str(path), "wb") as w:
+        w.setnchannels(channels)
+        w.setsampwidth(2)
+        w.setframerate(rate)
+        w.writeframes(np.repeat(x[:, None], channels, 1).tobytes())
+    return path
+
+
+def write_flac(path, seconds: float, rate: int = 22050):
+    import av
+
+    with av.open(str(path), "w") as out:
+        s = out.add_stream("flac", rate=rate, layout="mono")
+        t = np.arange(int(seconds * rate)) / rate
+        pcm = (0.3 * np.sin(2 * np.pi * 220 * t) * 32767).astype(np.int16)[None]
+        f = av.AudioFrame.from_ndarray(pcm, format="s16", layout="mono")
+        f.sample_rate = rate
+        for p in s.encode(f):
+            out.mux(p)
+        for p in s.encode(None):
+            out.mux(p)
+    return path
+
+
+def test_encode_audio_longer_shorter_and_not_audio(tmp_path):
+    from tests.support.cli import cli
+
+    long_wav = write_wav(tmp_path / "long.wav", 1.0)
+    r = cli("encode", "synth:tiny:6", "-o", str(tmp_path / "a.t360"), "--audio", str(long_wav), "--no-progress")
+    assert "longer than the 0.20 s of frames: trimmed to 0.20 s" in r.stderr
+    s = json.loads(cli("inspect", str(tmp_path / "a.t360"), "--json").stdout)
+    assert s["frames"] == 6 and s["audio"]["packets"] >= 10 and s["audio"]["kbit_per_s"] <= 64
+    assert s["header"]["extra"]["audio"]["codec"] == "opus"
+    with RecordingReader(tmp_path / "a.t360") as rd:
+        assert rd.index_report.rebuilds == 0 and rd.report.clean and len(rd) == 6
+    short = write_flac(tmp_path / "short.flac", 0.05)  # FLAC at 22.05 kHz mono: resampled
+    r = cli("encode", "synth:tiny:6", "-o", str(tmp_path / "b.t360"), "--audio", str(short), "--no-progress")
+    assert "shorter than the 0.20 s of frames: padded with 0.15 s of silence" in r.stderr
+    (tmp_path / "text.wav").write_text("not a sound at all\n" * 20)
+    r = cli("encode", "synth:tiny:6", "-o", str(tmp_path / "c.t360"), "--audio", str(tmp_path / "text.wav"),
+            "--no-progress", check=False)
+    assert r.returncode == 1 and "text.wav: not an audio file" in r.stderr
+    assert not (tmp_path / "c.t360").exists()  # refused before any encoding
+    r = cli("encode", "synth:tiny:6", "-o", str(tmp_path / "d.t360"), "--audio", str(long_wav),
+            "--audio-bitrate", "96000", "--no-progress", check=False)
+    assert r.returncode == 2 and "64 kbit/s" in r.stderr
+
+
+def test_push_audio_is_recorded_and_played_back_in_step_with_the_frames(server, tmp_path):
+    """push --audio --record: the server fans the sound out and records it between the
+    frames; playing that recording back sends every frame's sound with it, re-stamped by as
+    much as the frame (one clock)."""
+    import sys
+
+    from tests.support.servers import ROOT, TOKEN, kind, open_viewer, recv_until_quiet, write_tiny_recording
+    from tests.support.waiting import wait_for
+
+    srv = server()
+    rec = write_tiny_recording(tmp_path / "clip.t360", frames=20, gop=10)
+    wav = write_wav(tmp_path / "voice.wav", 20 / 30)
+    r = subprocess.run([sys.executable, "-m", "tele360", "push", str(rec), f"{srv.ws}/ingest/pushed", "--token", TOKEN,
+                        "--audio", str(wav), "--record"], cwd=ROOT, capture_output=True, text=True,
+                       timeout=60, env={"PATH": "/usr/bin:/bin", "PYTHONPATH": str(ROOT)})
+    assert r.returncode == 0 and "0 refused" in r.stdout, r.stdout + r.stderr
+    st = srv.get("/api/streams/pushed/stats")[1]
+    assert st["frames_in"] == 20 and st["audio_in"] >= 30
+    wait_for(lambda: srv.get("/api/recordings")[1] and not srv.app.state.server.recorders, what="the recording")
+    name = srv.get("/api/recordings")[1][0]["name"]
+    with RecordingReader(tmp_path / "recordings" / f"{name}.t360") as rd:
+        stored = [parse_record(a)[0] for p in range(len(rd) + 1) for a in rd.audio_before(p)]
+        frame_ts = [rd[i].timestamp for i in range(len(rd))]
+        assert len(rd) == 20 and rd.report.clean and rd.header.extra["audio"]["codec"] == "opus"
+    assert len(stored) >= 30 and stored[0].timestamp - frame_ts[0] < 0.01  # (the priming starts 6.5 ms early)
+    assert srv.post(f"/api/recordings/{name}/open", {})[0] == 200
+    v = open_viewer(f"{srv.ws}/ws/{name}")
+    got = [parse_record(m)[0] for m in recv_until_quiet(v, quiet=1.0, limit=200)]
+    v.close()
+    sound = [g for g in got if isinstance(g, AudioRecord)]
+    assert sound and kind(got[0].to_bytes()) == "H"
+    # each packet comes just before the frame it was stored before, and keeps its distance to
+    # that frame's timestamp (to SteadyShift's 40 ms)
+    by_index = {a.packet_index: a for a in stored}
+    pending, checked = [], 0
+    for g in got[1:]:
+        if isinstance(g, AudioRecord):
+            pending.append(g)
+            continue
+        for a in pending:
+            want = by_index[a.packet_index].timestamp - frame_ts[g.frame_index]
+            assert abs((a.timestamp - g.timestamp) - want) <= 0.045, (a.packet_index, g.frame_index)
+            checked += 1
+        pending = []
+    assert checked >= 20
+
+
+# ---- the demo's soundtrack --------------------------------------------------------------------
+def test_demo_recording_clicks_at_the_footfall_frames(demo_rec):
+    """The demo's sound is tied to its motion: decoded from the cached demo recording, every
+    click starts within 1 ms of the capture time of the frame where a foot lands (frame
+    18 k at 30 fps), i.e. on the frame-record clock, not just the audio's own."""
+    from viewer_py.synth.soundtrack import FOOTFALL_PERIOD, click_onsets
+
+    with RecordingReader(demo_rec) as r:
+        assert r.header.extra["audio"]["codec"] == "opus" and r.report.clean and r.index_report.rebuilds == 0
+        frame_ts = np.array([r[i].timestamp for i in range(len(r))])
+        tl = decode_to_timeline(r.iter_audio(), start=frame_ts[0])
+    landings = [round(k * FOOTFALL_PERIOD * 30) for k in range(3)]  # frames 0, 18, 36
+    onsets = click_onsets(tl.pcm) / 48000 + tl.start
+    assert len(onsets) == 3
+    assert np.abs(onsets - frame_ts[landings]).max() < 0.001, (onsets, frame_ts[landings])
+    assert abs(tl.seconds - 40 / 30) < 0.03
+
+
+# ---- Python: render / export-mp4 carry the sound ----------------------------------------------
+def ffprobe_streams(path) -> dict:
+    out = subprocess.run(["ffprobe", "-v", "error", "-show_entries", "stream=codec_type,codec_name,start_time,duration",
+                          "-of", "json", str(path)], capture_output=True, text=True, timeout=30, check=True).stdout
+    return {s["codec_type"]: s for s in json.loads(out)["streams"]}
+
+
+def mp4_sound_and_frame_times(path):
+    """(decoded PCM of the MP4's audio from time 0, the video frames' presentation times)."""
+    import av
+
+    with av.open(str(path)) as c:
+        vts = [float(f.pts * f.time_base) for f in c.decode(c.streams.video[0])]
+    with av.open(str(path)) as c:
+        chunks, first = [], None
+        for f in c.decode(c.streams.audio[0]):
+            first = float(f.pts * f.time_base) if first is None else first
+            chunks.append(f.to_ndarray().reshape(-1))
+    pcm = np.concatenate(chunks)
+    assert abs(first) < 1e-6  # (the priming is skipped by the decoder: the sound starts at 0)
+    return pcm, np.array(vts)
+
+
+@pytest.fixture(scope="module")
+def demo_rec(tmp_path_factory):
+    from server.config import ServerConfig
+    from server.sources.demo import ensure_demo_recording
+
+    cfg = ServerConfig(data_dir=tmp_path_factory.mktemp("demo"), demo=True, demo_profile="tiny", demo_frames=40,
+                       demo_codec="vp9", demo_rungs=[], progress=False)
+    return ensure_demo_recording(cfg)[0]
+
+
+@pytest.mark.skipif(shutil.which("ffprobe") is None, reason="ffprobe not installed")
+def test_render_and_export_mp4_carry_the_sound_in_sync(demo_rec, tmp_path):
+    from tests.support.cli import cli
+    from viewer_py.synth.soundtrack import click_onsets
+
+    out = tmp_path / "r.mp4"
+    cli("render", str(demo_rec), "-o", str(out), "--size", "32x32", "--no-progress")
+    st = ffprobe_streams(out)
+    assert st["video"]["codec_name"] == "h264" and st["audio"]["codec_name"] == "opus"
+    assert float(st["audio"]["start_time"]) == float(st["video"]["start_time"]) == 0.0
+    assert abs(float(st["audio"]["duration"]) - float(st["video"]["duration"])) <= 0.021
+    pcm, vts = mp4_sound_and_frame_times(out)
+    onsets = click_onsets(pcm) / 48000
+    landing_frames = [0, 18, 36]  # a foot lands every 0.6 s: frames 18 k at 30 fps
+    assert len(onsets) == 3
+    offsets = onsets - vts[landing_frames]  # > 0: the sound after its frame
+    assert np.abs(offsets).max() < 0.005, offsets
+    # export-mp4: the recorded Opus packets beside the MSB picture, both from 0, same length
+    cli("export-mp4", str(demo_rec), "-o", str(tmp_path / "ex"))
+    st = ffprobe_streams(tmp_path / "ex" / "msb.mp4")
+    assert st["audio"]["codec_name"] == "opus" and float(st["audio"]["start_time"]) == 0.0
+    assert abs(float(st["audio"]["duration"]) - float(st["video"]["duration"])) <= 0.021
+    pcm, vts = mp4_sound_and_frame_times(tmp_path / "ex" / "msb.mp4")
+    assert np.abs(click_onsets(pcm) / 48000 - vts[landing_frames]).max() < 0.005
+    cli("import-mp4", str(tmp_path / "ex"), "-o", str(tmp_path / "back.t360"))
+    with RecordingReader(demo_rec) as a, RecordingReader(tmp_path / "back.t360") as b:
+        assert [(x.timestamp, x.packet) for x in a.iter_audio()] == [(x.timestamp, x.packet) for x in b.iter_audio()]
+        assert b.index_report.rebuilds == 0 and len(b) == len(a)
+
+
+def test_the_live_client_decodes_the_sound_in_step_with_the_frames(demo_rec, server, tmp_path):
+    """A Python viewer of the demo recording played by the server: its decoded sound has a
+    click within 45 ms of the capture (send) time of each footfall frame it received."""
+    from viewer_py.synth.soundtrack import click_onsets
+    from viewer_py.transport.live import open_live
+
+    srv = server()
+    (tmp_path / "recordings").mkdir(exist_ok=True)
+    shutil.copy(demo_rec, tmp_path / "recordings" / "demo_clip.t360")
+    assert srv.post("/api/recordings/demo_clip/open", {})[0] == 200
+    with open_live(f"{srv.ws}/ws/demo_clip", timeout=30) as live:
+        frames = []
+        while len(frames) < 80:  # two passes of the 40-frame loop
+            f = live.next_frame(30)
+            frames.append((f.frame_index, f.record.timestamp))
+        # the first footfall frame of a whole pass, then the sound of that pass
+        start = next(k for k, (i, _) in enumerate(frames) if i == 0 and k > 0)
+        t0 = frames[start][1]
+        shown = {i: ts for i, ts in frames[start:start + 40]}
+        tl = wait_for_sound(live, t0, 40 / 30)
+    onsets = click_onsets(tl.pcm) / 48000 + tl.start
+    want = np.array([shown[i] for i in (0, 18, 36) if i in shown])
+    assert len(onsets) == len(want) >= 2
+    assert np.abs(onsets - want).max() <= 0.045, onsets - want
+
+
+def wait_for_sound(live, start: float, seconds: float, timeout: float = 10.0):
+    from tests.support.waiting import wait_for
+
+    return wait_for(lambda: (lambda tl: tl if tl is not None and tl.pcm.any() else None)(live.audio(start, seconds)),
+                    timeout=timeout, what="the sound of the pass")
