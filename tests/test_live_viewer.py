@@ -156,8 +156,9 @@ def _frame(i: int, key: bool, ts: float) -> bytes:
 def test_the_client_queue_holds_at_most_the_latency_budget_of_media_keeping_headers():
     """30 frames/s, keyframes every 10 frames, nothing taken out: past 300 ms of queued media
     the queue skips to the newest keyframe it holds (its header kept), or, holding none but
-    the oldest frame, drops the frames and waits for the next keyframe."""
-    from viewer_py.format.records import StreamHeader, peek
+    the oldest frame, drops the frames and waits for the next keyframe. The sound beside
+    the frames (docs/AUDIO.md) is never skipped and does not count as media time."""
+    from viewer_py.format.records import AudioRecord, StreamHeader, peek
     from viewer_py.transport.ws_client import RecordQueue
 
     header = StreamHeader(codec="vp9", views=1, tile_width=8, tile_height=8, fps=30.0, gop=10).to_bytes()
@@ -167,8 +168,11 @@ def test_the_client_queue_holds_at_most_the_latency_budget_of_media_keeping_head
         if i == 20:
             q.put(header)  # a rung switch: the new rung's header, then its keyframe
         q.put(_frame(i, i % 10 == 0, 100 + i / 30))
+        q.put(AudioRecord(i, 100 + i / 30, 1, 960, b"\xfc" + bytes([i]) * 20).to_bytes())
         assert q.media_time_s() <= 0.3 + 1e-9
     kept = [peek(d) for d in q.q]
+    assert [m.frame_index for m in kept if m.is_audio] == list(range(25)), "sound was skipped with the picture"
+    kept = [m for m in kept if not m.is_audio]
     # at frame 10 (past 300 ms since frame 0) it skipped to keyframe 10; at frame 19 it held no
     # newer keyframe: frames dropped, waiting; keyframe 20 (after its header) and on
     assert [m.frame_index for m in kept if not m.is_header] == [20, 21, 22, 23, 24]
