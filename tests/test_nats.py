@@ -149,6 +149,36 @@ def test_edges_relay_byte_identical_records_and_late_join_starts_at_keyframe(nat
     for ws in (prod, at_origin, v2):
         ws.close()
     records_over_a_megabyte(origin, e2)
+    sound_reaches_the_edges(origin, e1)
+
+
+def sound_reaches_the_edges(origin, edge):
+    """Audio records (docs/AUDIO.md) cross NATS on their own subject: an edge viewer gets
+    every one, byte for byte and in order, also those sent before any keyframe (the sound
+    never waits for one), and a viewer joining later gets the last second of it at once."""
+    from viewer_py.format.records import AudioRecord
+
+    header = fake_header()
+    prod = open_producer(f"{origin.ws}/ingest/snd", token=None)
+    prod.send(header.to_bytes())
+    wait_for(lambda: stream_listed(edge, "snd"), what="stream listed")
+    v = open_viewer(f"{edge.ws}/ws/snd")
+    wait_for(lambda: feed_live(edge, "snd"), what="the edge's feed (it subscribes on its first viewer)")
+    t0 = time.time()
+    sound = [AudioRecord(i, t0 + i * 0.02, 1, 960, b"\xfc" + bytes([i]) * 30).to_bytes() for i in range(20)]
+    for a in sound[:10]:  # before the first frame
+        prod.send(a)
+    prod.send(fake_frame(0))
+    for a in sound[10:]:
+        prod.send(a)
+    got = recv_n(v, 1 + 1 + len(sound), timeout=60)
+    assert got[0] == header.to_bytes()
+    assert [m for m in got if kind(m) == "A"] == sound, "the edge's viewer did not get the sound as sent"
+    late = open_viewer(f"{edge.ws}/ws/snd")  # the stream's last second of sound, at once
+    first = recv_n(late, 2 + len(sound), timeout=60)
+    assert [m for m in first if kind(m) == "A"] == sound
+    for ws in (prod, v, late):
+        ws.close()
 
 
 def records_over_a_megabyte(origin, edge):

@@ -143,6 +143,13 @@ class Feed:
                     if isinstance(rec, StreamHeader):
                         self.target.set_header(rec)
                 return
+            if part == "a":  # the sound: on the viewers' audio path, whatever the frames do
+                meta = peek(data)
+                if not meta.is_audio:
+                    raise ValueError(f"a record of kind 0x{meta.kind:02x} on the audio subject")
+                self.target.publish_audio(data, meta)
+                self.applied += 1
+                return
             self._publish(data, headers)
         except Exception as e:  # noqa: BLE001 - one bad message must not stop the feed
             self.errors += 1

@@ -6,6 +6,7 @@ Subjects (one hierarchy per stream; ``KIND`` is ``s`` for the records producers 
     t360.KIND.STREAM.h    the stream header (also re-sent before every keyframe)
     t360.KIND.STREAM.k    keyframe records
     t360.KIND.STREAM.p    the other frame records
+    t360.KIND.STREAM.a    audio records (docs/AUDIO.md; ``s`` only)
     t360.ctl.decode.STREAM  an edge with decoded viewers asks the origin to decode (core NATS)
 
 One record is one NATS message, byte for byte (no split and reassembly): the shipped

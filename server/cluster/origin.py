@@ -3,14 +3,16 @@
 Each stream gets a hub listener (like a recorder) that queues its records for one sender
 task, which publishes them in order: the header on ``t360.s.ID.h`` (again before every
 keyframe, so a late-joining edge finds a keyframe right after the last header message),
-keyframes on ``.k``, other frames on ``.p``. The listener never blocks the hub.
+keyframes on ``.k``, other frames on ``.p``, the sound (audio records, docs/AUDIO.md) on
+``.a``. The listener never blocks the hub.
 
 Only decodable frames are published: after a restart of the frame sequence (a producer
 reconnect, a recording loop or seek) the hub drops the P-frames before the next keyframe
 for its own viewers, and so does the origin (a frame the hub did not put into its GOP is
 one whose reference viewers may lack). When the send queue overflows or NATS refuses a
 publish, the origin also skips to the next keyframe: edges never get a P-frame whose
-reference was not published.
+reference was not published. Audio records need no reference: they are never held back for
+a keyframe (one that does not fit the send queue is dropped alone).
 
 Server-side decoding runs here, once per stream for the whole cluster: while some edge
 asks for it (``t360.ctl.decode.ID``, repeated every few seconds by edges with decoded
@@ -73,6 +75,9 @@ class _Channel:
                 self.owner.enqueue(self, "h", self.header, item.ingest_ns)
         self.owner.enqueue(self, "k" if item.keyframe else "p", item.record_bytes, item.ingest_ns)
 
+    def audio(self, item) -> None:
+        self.owner.enqueue(self, "a", item.data, item.ingest_ns)
+
 
 class _StreamTap:
     """The hub listener of one origin stream."""
@@ -89,7 +94,8 @@ class _StreamTap:
         if item.kind == "header":
             self.chan.header_changed(item.data)
             return
-        if item.kind == "audio":  # not relayed to edges yet (docs/AUDIO.md "Not done")
+        if item.kind == "audio":  # (beside the frames: no keyframe wait, docs/AUDIO.md)
+            self.chan.audio(item)
             return
         gop = self.stream.gop
         self.chan.frame(item, decodable=item.keyframe or bool(gop and gop[-1] is item))
@@ -215,7 +221,8 @@ class OriginPublisher:
     def enqueue(self, chan: _Channel, part: str, data: bytes, ingest_ns: int) -> None:
         if part != "h" and self._queued_bytes + len(data) > SEND_QUEUE_BYTES:
             self.dropped += 1
-            chan.need_key = True  # edges must not get a P-frame without its reference
+            if part != "a":
+                chan.need_key = True  # edges must not get a P-frame without its reference
             return
         wall_ns = time.time_ns() - (time.monotonic_ns() - ingest_ns) if ingest_ns else 0
         self._queue.append((chan, part, data, wall_ns))
