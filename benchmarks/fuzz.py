@@ -299,8 +299,8 @@ def play_file(path: Path) -> tuple[str, int, list[int], int]:
         return "refused", 0, [], 0
     try:
         entries = player._load(range(len(player.reader)))
-        damaged = sum(1 for _, recs in entries for data, _ in recs if data is None)
-        played = [meta.frame_index for _, recs in entries for data, meta in recs if data is not None]
+        damaged = sum(1 for _, recs, _ in entries for data, _ in recs if data is None)
+        played = [meta.frame_index for _, recs, _ in entries for data, meta in recs if data is not None]
         return "played", damaged, played, len(player.reader.report.damaged)
     finally:
         player._close(player.readers)

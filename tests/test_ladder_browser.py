@@ -224,9 +224,10 @@ def test_viewer_climbs_to_rung_0_and_shows_rung_0s_own_stream(browser, ladder_se
         p.wait_for_function("() => window.tele360?.state?.framesShown > 0", timeout=90000)
         out = run_js(p, JS_HOLD_FIRST_AT_RUNG_0, {"timeoutMs": 90000})
         sw = out["rungSwitch"]
-        # it decoded rung 1 first (the controller starts a viewer at the lowest rung, 2, and
-        # climbs one rung per keyframe), then rung 0 from a keyframe
-        assert sw is not None and sw["to"] == 0 and sw["from"] == 1 and sw["keyframe"], out
+        # it decoded a lower rung first (the controller starts a viewer at the lowest rung, 2,
+        # and climbs to the best rung the link carries: one step or two), then rung 0 from a
+        # keyframe
+        assert sw is not None and sw["to"] == 0 and sw["from"] in (1, 2) and sw["keyframe"], out
         k, f = sw["frameIndex"], out["frameIndex"]
         assert k <= f < k + GOP, f"held frame {f} is not in the GOP of the switch at {k}: {out['seen']}"
         assert out["rungs"] == RUNGS and out["rungSwitches"] >= 1
@@ -245,8 +246,8 @@ def test_viewer_climbs_to_rung_0_and_shows_rung_0s_own_stream(browser, ladder_se
             raise AssertionError(f"frame {f}: colour codes differ from rung 0's own stream; "
                                  f"{_which_picture(ladder, out, k, f)}; seen {out['seen']}")
         np.testing.assert_array_equal(_arr(out["opacities"], np.uint8), w.codes.opacity)
-        low = next(iter_recording(ladder, start_frame=k, stop_frame=f, rung=1))
-        assert not low.codes.equals(w.codes)  # (rung 1's picture would not have passed)
+        low = next(iter_recording(ladder, start_frame=k, stop_frame=f, rung=sw["from"]))
+        assert not low.codes.equals(w.codes)  # (the old rung's picture would not have passed)
         p.evaluate("window.tele360.release()")
         # the live figures: state and HUD (refreshed every 500 ms), once it shows frames again
         p.wait_for_function("""() => { const s = window.tele360.state; const hud = document.querySelector('#tele360-status');

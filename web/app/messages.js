@@ -26,7 +26,7 @@ export const STATIC_TITLES = {
   truncated: "The recording file is cut short",
   damaged: "The recording file is damaged",
   mismatch: "The manifest does not match the recording",
-  "no-rendition": "This recording cannot be shown in this browser",
+  "no-decodable-rendition": "This recording cannot be shown in this browser", // (not 4406 "no-rendition": a live stream's ?codec=/?rung=)
 };
 
 export function errText(e) {
