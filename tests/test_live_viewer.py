@@ -155,8 +155,10 @@ def _frame(i: int, key: bool, ts: float) -> bytes:
 
 def test_the_client_queue_holds_at_most_the_latency_budget_of_media_keeping_headers():
     """30 frames/s, keyframes every 10 frames, nothing taken out: past 300 ms of queued media
-    the queue skips to the newest keyframe it holds (its header kept), or, holding none but
-    the oldest frame, drops the frames and waits for the next keyframe. The sound beside
+    the queue skips to the newest keyframe it holds (its header kept) once it holds one after
+    the oldest frame; a joiner's replayed GOP (longer than the budget, all at once) is kept
+    whole. The memory bound, holding no newer keyframe, drops the frames and waits for the
+    next one. The sound beside
     the frames (docs/AUDIO.md) is never skipped and does not count as media time."""
     from viewer_py.format.records import AudioRecord, StreamHeader, peek
     from viewer_py.transport.ws_client import RecordQueue
@@ -173,11 +175,22 @@ def test_the_client_queue_holds_at_most_the_latency_budget_of_media_keeping_head
     kept = [peek(d) for d in q.q]
     assert [m.frame_index for m in kept if m.is_audio] == list(range(25)), "sound was skipped with the picture"
     kept = [m for m in kept if not m.is_audio]
-    # at frame 10 (past 300 ms since frame 0) it skipped to keyframe 10; at frame 19 it held no
-    # newer keyframe: frames dropped, waiting; keyframe 20 (after its header) and on
+    # at frame 10 (past 300 ms since frame 0) it skipped to keyframe 10; at frame 20 (after
+    # its header) to keyframe 20
     assert [m.frame_index for m in kept if not m.is_header] == [20, 21, 22, 23, 24]
     assert sum(m.is_header for m in kept) == 2, "a stream header was dropped"
     assert (q.stats.skips, q.stats.late_skips, q.stats.dropped) == (2, 2, 20)
+    # a joiner's replay: the header and a GOP of 15 frames (0.47 s of media) at once
+    q = RecordQueue(maxsize=90, budget_s=0.3)
+    q.put(header)
+    for i in range(15):
+        q.put(_frame(i, i == 0, 100 + i / 30))
+    assert len(q.q) == 16 and q.stats.dropped == 0, "the replayed GOP was dropped"
+    # the memory bound without a newer keyframe: the frames go, the next keyframe is waited for
+    q = RecordQueue(maxsize=5, budget_s=0)
+    for i in range(8):
+        q.put(_frame(i, i == 0, 100 + i / 30))
+    assert q.waiting_for_keyframe and len(q.q) == 0 and q.stats.dropped == 8
     # 0 (or None): the memory bound alone
     q = RecordQueue(maxsize=90, budget_s=0)
     for i in range(25):

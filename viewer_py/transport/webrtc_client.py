@@ -30,7 +30,7 @@ from ..format.chunks import (  # noqa: F401  (the chunk format lives in viewer_p
     CHUNK_HEADER, CHUNK_HEADER_SIZE, DEFAULT_CHUNK_BYTES, MAX_CHUNK_COUNT, ChunkAssembler, ChunkError, chunk_record,
 )
 from .ice_policy import client_hosts, gathering_on, is_loopback, rtc_configuration
-from .ws_client import DEFAULT_LATENCY_BUDGET_S, DEFAULT_MAX_QUEUE, ClientStats, RecordQueue, _ThreadedIterator
+from .ws_client import DEFAULT_MAX_QUEUE, ClientStats, RecordQueue, _ThreadedIterator
 
 # aioice logs every ICE check at INFO; keep that out of our logs unless someone asked for it.
 if logging.getLogger("aioice").level == logging.NOTSET:
@@ -98,14 +98,15 @@ async def connect(base_url: str, stream: str, *, decoded: bool = False, timeout:
 
 
 async def webrtc_records(base_url: str, stream: str, *, decoded: bool = False, timeout: float = 15.0,
-                         max_queue: int = DEFAULT_MAX_QUEUE, latency_budget_s: float | None = DEFAULT_LATENCY_BUDGET_S,
+                         max_queue: int = DEFAULT_MAX_QUEUE, latency_budget_s: float | None = None,
                          stats: ClientStats | None = None,
                          hosts: "str | Iterable[str] | None" = None, codec: str | None = None,
                          rung: int | None = None) -> AsyncIterator[bytes]:
     """Whole records from the server's data channel (of the ``codec`` rendition, None: the
     primary; of ``rung``, None: the server picks), until the connection ends. (No viewer
     reports: the server does not read the data channel.) ``max_queue``, ``latency_budget_s``:
-    the queue's bounds (viewer_py/transport/ws_client.py)."""
+    the queue's bounds (viewer_py/transport/ws_client.py; no time bound by default, as
+    ws_records)."""
     stats = stats or ClientStats()
     rq = RecordQueue(max_queue, stats, latency_budget_s)
     asm = ChunkAssembler()

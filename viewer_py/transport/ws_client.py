@@ -14,11 +14,15 @@ reads to choose its rung (server/routers/ws.py).
 
 A consumer slower than the stream (a decoder that cannot keep up) neither grows memory nor
 falls behind without bound: the queue is bounded, as the server's hub bounds each viewer's
-(docs/NETWORK.md "Bounded latency"), by **time**: ``latency_budget_s`` (default 0.3 s) of
+(docs/NETWORK.md "Bounded latency"), by **time**: ``latency_budget_s`` (the live viewer's
+default 0.3 s; the raw record iterators have none unless asked) of
 queued media (the capture-time span from the oldest queued frame to the newest), and by
-``max_queue`` frames as a memory bound. Past either, the client skips to the newest keyframe
-it holds (or, holding none, drops the queued frames and waits for the next one: a P-frame
-without its reference is garbage); stream headers are never dropped. ``ClientStats.dropped``
+``max_queue`` frames as a memory bound. Past the time bound the client skips to the newest
+keyframe it holds, once it holds one after the oldest frame (so latency stays within the
+budget plus one GOP, and a joiner's replayed GOP, which arrives at once, is kept); past the
+memory bound it skips, or, holding no newer keyframe, drops the queued frames and waits for
+the next one (a P-frame without its reference is garbage). Stream headers and sound are
+never dropped. ``ClientStats.dropped``
 counts the frames skipped, ``skips`` the times it skipped (``late_skips`` of them for the
 budget).
 """
@@ -98,9 +102,10 @@ class RecordQueue:
         else:
             self.waiting_for_keyframe = False
             self._append(data, meta)
-            late = self._late()
-            if late or self._frames() > self.maxsize:
-                self._skip(late)
+            if self._frames() > self.maxsize:
+                self._skip(self._late())
+            elif self._late() and self._newer_keyframe():
+                self._skip(True)
         self._event.set()
 
     def popleft(self) -> bytes:
@@ -128,6 +133,14 @@ class RecordQueue:
 
     def _late(self) -> bool:
         return self.budget_s is not None and self.media_time_s() > self.budget_s
+
+    def _newer_keyframe(self) -> bool:
+        """A keyframe is queued after the oldest queued frame: skipping to it loses frames but
+        keeps a decodable picture (without one, the time bound waits: dropping the frames would
+        only show nothing until the next keyframe, which a skip then reaches anyway; a joiner's
+        replayed GOP arrives at once and must not be dropped for its span)."""
+        frames = [m for m in self._meta if _is_picture(m)]
+        return any(m.keyframe for m in frames[1:])
 
     def _skip(self, late: bool) -> None:
         """Drop every frame before the newest queued keyframe (all of them if no keyframe but
@@ -178,13 +191,14 @@ async def _send_reports(ws, report: Callable[[], dict | None], interval: float, 
 
 
 async def ws_records(url: str, *, decoded: bool | None = None, max_queue: int = DEFAULT_MAX_QUEUE,
-                     latency_budget_s: float | None = DEFAULT_LATENCY_BUDGET_S, open_timeout: float = 10.0, stats: ClientStats | None = None,
+                     latency_budget_s: float | None = None, open_timeout: float = 10.0, stats: ClientStats | None = None,
                      max_message: int = DEFAULT_MAX_PAYLOAD + ENVELOPE_SIZE,
                      report: Callable[[], dict | None] | None = None, report_interval: float = 1.0,
                      **connect_kwargs) -> AsyncIterator[bytes]:
     """Records of one WebSocket connection, until the server closes it (no reconnecting
-    here: see viewer_py/transport/live.py); ``max_queue``, ``latency_budget_s`` (None or 0:
-    no time bound) and ``report``: see the module doc. Raises OSError /
+    here: see viewer_py/transport/live.py); ``max_queue``, ``latency_budget_s`` (None or 0,
+    the default here: no time bound, every record a slow consumer can hold in ``max_queue``;
+    the live viewer passes its budget) and ``report``: see the module doc. Raises OSError /
     websockets errors on failure."""
     import websockets
 

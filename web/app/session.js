@@ -81,8 +81,8 @@ export class StreamSession {
     if (!rendition) {
       const text = `This browser decodes none of the recording's renditions (${refused.join("; ")}), and a static host has no ` +
         "server to decode for it. Publish a VP9 rendition too (tele360 encode --codec hevc,vp9), or use a browser with a decoder.";
-      this.onTransportState("failed", { why: "no-rendition", url, reason: text, code: 0 });
-      console.error(`tele360: ${url}: no-rendition: ${text}`);
+      this.onTransportState("failed", { why: "no-decodable-rendition", url, reason: text, code: 0 });
+      console.error(`tele360: ${url}: no-decodable-rendition: ${text}`);
       return;
     }
     this.state.rendition = rendition.codec;
@@ -97,6 +97,7 @@ export class StreamSession {
     this.transport = new StaticRecording({
       manifestUrl: url, manifest, stream,
       onRecord: (buf) => { this.onRecord(buf); this.decoder.push(buf); },
+      onAudio: this.onAudio,
       onState: (s, info) => this.onTransportState(s, info),
       onPlayback: (st) => this.onPlayback(st),
       autoplay: cfg.autoplay !== false, loop: cfg.loop !== false, rate: cfg.rate ?? 1,
