@@ -14,7 +14,7 @@ from tests.support.published import encode_take, gop_of, publish, stream_of
 from viewer_py.cli import main as tele360_main
 from viewer_py.format.manifest import MANIFEST_VERSION, ManifestError, check_manifest
 from viewer_py.format.recording import RecordingReader
-from viewer_py.format.records import KIND_FRAME, iter_records, parse_record
+from viewer_py.format.records import KIND_AUDIO, KIND_FRAME, AudioRecord, iter_records, parse_record
 
 FRAMES, GOP = 12, 4
 
@@ -159,3 +159,29 @@ def test_check_manifest_names_what_is_wrong(published):
     short["frames"] = FRAMES + 1
     with pytest.raises(ManifestError, match="covers 12 frames"):
         check_manifest(short)
+
+
+def test_a_recording_with_sound_publishes_its_sound_with_its_frames(tmp_path):
+    """The audio records (docs/AUDIO.md) go into every published stream, each GOP's bytes
+    holding the sound of its frames (the records before each frame, and after the last):
+    the rows still tile the file, the packets are the source's, byte for byte."""
+    rec = encode_take(tmp_path / "snd.t360", frames=FRAMES, gop=GOP, sound=True)
+    m = publish(rec, tmp_path / "site")
+    with RecordingReader(rec) as r:
+        want = [a.to_bytes() for a in r.iter_audio()]
+    assert len(want) >= FRAMES / 15.0 / 0.02 - 1  # (20 ms packets over the frames' 0.8 s)
+    for s in m["streams"]:
+        assert s["audio"] and s["audio"]["codec"] == "opus" and s["audio"]["sample_rate"] == 48000
+        data = (tmp_path / "site" / s["url"]).read_bytes()
+        sound, frames = [], []
+        for row in s["keyframes"]:
+            recs = list(iter_records(data[row["offset"]:row["offset"] + row["length"]]))
+            kinds = [KIND_AUDIO if isinstance(x, AudioRecord) else KIND_FRAME for x in recs]
+            frames += [x.frame_index for x, k in zip(recs, kinds) if k == KIND_FRAME]
+            sound += [x.to_bytes() for x, k in zip(recs, kinds) if k == KIND_AUDIO]
+            first = next(x for x, k in zip(recs, kinds) if k == KIND_FRAME)
+            assert first.keyframe and first.frame_index == row["frame"]
+        assert frames == list(range(FRAMES)) and sound == want, s["url"]
+    # without sound the entry says so
+    assert all(s["audio"] is None for s in publish(encode_take(tmp_path / "quiet.t360", frames=4, gop=4),
+                                                   tmp_path / "quiet")["streams"])

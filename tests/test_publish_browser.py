@@ -41,6 +41,8 @@ def site(tmp_path_factory):
     raw = bytearray(f.read_bytes())
     raw[vp9["keyframes"][0]["offset"] + 200] ^= 0xFF  # inside the first GOP's keyframe record
     f.write_bytes(bytes(raw))
+    sound = encode_take(root / "snd.t360", frames=60, gop=10, sound=True)  # the demo's soundtrack (docs/AUDIO.md)
+    manifests["sound"] = publish(sound, root / "sound")
     other = dict(manifests["ranges"], fps=30.0)  # a manifest that belongs to another recording
     (root / "mismatch" / "manifest.json").write_text(json.dumps(other))
     return root, take, manifests
@@ -168,6 +170,40 @@ def test_nginx_plays_and_seeks_to_frame_80_for_one_gop_of_bytes(new_page, site, 
     run_js(page, "await window.tele360.playback('rate', 2); await window.tele360.playback('play');")
     page.wait_for_function("() => window.tele360.state.frameIndex < 20", timeout=60000)  # it looped
     assert page.evaluate("() => window.tele360.state.playback.rate") == 2
+    assert not [line for line in page.tele360_log if line.startswith("pageerror")], page.tele360_log
+
+
+AUDIO_STATE = """() => ({audio: window.tele360.audio.stats(), handed: window.tele360.app.session.transport.stats.audio,
+                          frame: window.tele360.state.frameIndex, shown: window.tele360.state.framesShown})"""
+
+
+def test_the_sound_plays_with_the_picture_and_goes_on_through_a_loop(new_page, site, nginx):
+    """A published recording with sound (60 frames at 15 fps, the demo's soundtrack): the
+    player hands each frame's audio records to the page's sound (WebCodecs Opus) while it
+    plays at rate 1; after the loop back to frame 0 (capture times go back 4 s) the sound
+    starts again at once; at rate 2 it is silent and no longer holds the picture."""
+    from viewer_py.format.recording import RecordingReader
+
+    root, _, manifests = site
+    page = open_page(new_page, f"{nginx.url}/sound/index.html")
+    wait_first_frame_or_message(page)
+    page.wait_for_function("() => window.tele360.audio.stats().running && window.tele360.audio.stats().decoded >= 20",
+                           timeout=60_000)
+    page.wait_for_function("() => window.tele360.state.frameIndex >= 45", timeout=60_000)
+    before = page.evaluate(AUDIO_STATE)
+    page.wait_for_function("() => window.tele360.state.frameIndex < 15", timeout=60_000)  # it looped
+    one_pass = sum(1 for _ in RecordingReader(root / "sound" / stream_of(manifests["sound"], "vp9")["url"]).iter_audio())
+    page.wait_for_function(f"() => window.tele360.audio.stats().decoded >= {one_pass} + 25 "
+                           "&& window.tele360.audio.stats().running", timeout=60_000)
+    after = page.evaluate(AUDIO_STATE)
+    assert after["audio"]["jumps"] > before["audio"]["jumps"], json.dumps([{k: v for k, v in x["audio"].items() if k != "gapLog"} | {"frame": x["frame"], "handed": x["handed"]} for x in (before, after)])  # re-anchored at the loop
+    assert after["audio"]["errors"] == 0 and after["audio"]["missing"] == 0, after
+    # rate 2: no sound handed out, and the clock lets go of the picture
+    run_js(page, "await window.tele360.playback('rate', 2);")
+    page.wait_for_function("() => !window.tele360.audio.stats().running", timeout=30_000)
+    quiet = page.evaluate(AUDIO_STATE)
+    page.wait_for_function(f"() => window.tele360.state.framesShown >= {quiet['shown']} + 20", timeout=60_000)
+    assert page.evaluate(AUDIO_STATE)["handed"] == quiet["handed"]
     assert not [line for line in page.tele360_log if line.startswith("pageerror")], page.tele360_log
 
 

@@ -9,11 +9,21 @@ from pathlib import Path
 from viewer_py.cli import main as tele360_main
 
 
-def encode_take(path: Path, frames: int = 90, gop: int = 10, codecs: str = "hevc,vp9", fps: float = 15.0) -> Path:
-    """``frames`` frames of the tiny performer (2 views of 64x64), keyframes every ``gop``."""
+def encode_take(path: Path, frames: int = 90, gop: int = 10, codecs: str = "hevc,vp9", fps: float = 15.0,
+                sound: bool = False) -> Path:
+    """``frames`` frames of the tiny performer (2 views of 64x64), keyframes every ``gop``;
+    ``sound``: with the demo's soundtrack (a click at each footfall, docs/AUDIO.md) in every
+    rendition."""
     rc = tele360_main(["encode", f"synth:tiny:{frames}", "-o", str(path), "--codec", codecs, "--gop", str(gop),
                        "--fps", str(fps), "--no-progress"])
     assert rc == 0, f"tele360 encode exited {rc}"
+    if sound:
+        from viewer_py.codec.audio import add_audio
+        from viewer_py.format.renditions import rendition_files
+        from viewer_py.synth.soundtrack import soundtrack
+
+        for f in rendition_files(path).values():
+            add_audio(f, soundtrack(frames, fps))
     return path
 
 

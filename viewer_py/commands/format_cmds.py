@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -39,7 +40,7 @@ def register(sub) -> None:
                         "a quarter of the Gaussians with their own MSB (e.g. 24,32,44,h38); viewers get the "
                         "rung their link carries (docs/FORMAT.md 5.3)")
     p.add_argument("--gop", type=int, default=30, help="frames per GOP; keyframes at the same frames in both streams (default 30)")
-    p.add_argument("--fps", type=float, default=None, help="frame rate (default: the profile's, or 30)")
+    p.add_argument("--fps", type=float, default=None, help="frame rate (default: the profile's, or 30; synth: the performer's capture timestamps follow it)")
     fold = p.add_mutually_exclusive_group()
     fold.add_argument("--fold", dest="fold", action="store_true", default=True, help="fold position low bytes (default)")
     fold.add_argument("--no-fold", dest="fold", action="store_false", help="plain split of position bytes")
@@ -163,8 +164,10 @@ def _codecs(text: str) -> list[str]:
         raise argparse.ArgumentTypeError(str(e)) from None
 
 
-def _frames_source(spec: str):
-    """(iterator of GaussianMaps, count or None, profile name, fps)."""
+def _frames_source(spec: str, fps: float | None = None):
+    """(iterator of GaussianMaps, count or None, profile name, fps). ``fps``: the rate asked
+    for (--fps): the synthetic performer's capture timestamps follow it (frame i at i / fps),
+    so that picture and a sound track laid on the frames' clock agree with the header's rate."""
     if spec.startswith("synth:"):
         from ..synth.performer import SyntheticPerformer
         from ..synth.profiles import get_profile
@@ -177,7 +180,8 @@ def _frames_source(spec: str):
             raise UsageError(f"bad maps {spec!r}: expected synth:PROFILE[:FRAMES] with FRAMES a number") from None
         perf = SyntheticPerformer(prof)
         name = parts[1] if len(parts) > 1 else "tiny"
-        return (perf.frame(i) for i in range(n)), n, name, float(prof.fps)
+        rate = float(fps or prof.fps)
+        return (dataclasses.replace(perf.frame(i), timestamp=i / rate) for i in range(n)), n, name, float(prof.fps)
     from ..format.maps import iter_maps_folder, list_maps_folder
 
     if not Path(spec).is_dir():
@@ -220,7 +224,7 @@ def cmd_encode(args) -> int:
         for f in files:
             f.unlink(missing_ok=True)
             index_path(f).unlink(missing_ok=True)
-    frames, total, profile, fps = _frames_source(args.maps)
+    frames, total, profile, fps = _frames_source(args.maps, args.fps)
     rate = dict(rungs=args.rungs) if args.rungs is not None else dict(
         qp=DEFAULT_QP if args.qp is None else args.qp, bitrate=args.bitrate)
     kw = dict(progress=not args.no_progress, total=total, gop=args.gop, fps=args.fps or fps,

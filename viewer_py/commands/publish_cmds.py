@@ -44,7 +44,7 @@ def register(sub) -> None:
 
 
 def _clean_copy(reader: RecordingReader, dest: Path, rung: int | None = None) -> None:
-    """``reader``'s records, each verified, into a fresh recording (a torn tail is left out;
+    """``reader``'s records, each verified, into a fresh recording (its sound too; a torn tail is left out;
     a damaged record is refused: a browser would stop at it). ``rung``: cut that rung's frame
     records out of a ladder recording's ladder records."""
     header = reader.header if rung is None else single_rung_header(reader.header, rung)
@@ -62,7 +62,11 @@ def _clean_copy(reader: RecordingReader, dest: Path, rung: int | None = None) ->
                 verify_frame(raw, reader.max_payload)
             except RecordError as e:
                 raise CLIError(f"{reader.path}: frame record {i} is damaged ({e}): repair the recording first") from None
+            for sound in reader.audio_before(i):  # (before its frame, where a player finds it)
+                w.append(sound)
             w.append(raw if rung is None else split_ladder(raw)[rung])
+        for sound in reader.audio_before(len(reader)):
+            w.append(sound)
 
 
 def _write_segments(out: Path, rel: str, entry: dict) -> None:

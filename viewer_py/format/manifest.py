@@ -4,8 +4,8 @@ What a player needs to play a recording from a static file host without a server
 
 It names, per playable stream (one per codec rendition and ladder rung), the recording file,
 the byte range of its stream header record and a keyframe table: for every GOP its first
-frame, its frame count and the byte range that holds its records (from its keyframe up to
-the next keyframe). A player fetches the header and the first GOP in one Range request (they
+frame, its frame count and the byte range that holds its records (from the end of the
+previous GOP to the end of its last frame: the audio records before its frames included). A player fetches the header and the first GOP in one Range request (they
 are contiguous), and any other GOP by its row, so a seek costs one request of one GOP.
 
 In the ``segments`` layout every GOP (and the header) is also a file of its own
@@ -31,20 +31,25 @@ class ManifestError(ValueError):
 
 
 def keyframe_table(reader: RecordingReader) -> list[dict]:
-    """One row per GOP of ``reader``'s recording: {frame, last_frame, frames, offset, length},
-    offset and length covering every record from the GOP's keyframe to the next keyframe."""
+    """One row per GOP of ``reader``'s recording: {frame, last_frame, frames, offset, length}.
+    The rows tile the file after the header: a GOP's bytes run from the end of the previous
+    GOP's last frame (the first: the header's end) to the end of its own last frame (the
+    last: the file's end), so they hold the audio records that go with its frames, which lie
+    before each frame (docs/FORMAT.md 5.4 and 6)."""
     idx = reader.index
     keys = [int(k) for k in reader.keyframe_positions]
     if not keys or keys[0] != 0:
         raise ManifestError(f"{reader.path}: the first frame record is not a keyframe (a player starts at one)")
+    size = Path(reader.path).stat().st_size
     rows = []
+    start = len(reader.header.to_bytes())
     for i, k in enumerate(keys):
         end_pos = keys[i + 1] if i + 1 < len(keys) else len(idx)
         last = idx[end_pos - 1]
-        offset = int(idx[k]["offset"])
+        end = int(last["offset"]) + int(last["length"]) if i + 1 < len(keys) else size
         rows.append({"frame": int(idx[k]["frame_index"]), "last_frame": int(last["frame_index"]),
-                     "frames": end_pos - k, "offset": offset,
-                     "length": int(last["offset"]) + int(last["length"]) - offset})
+                     "frames": end_pos - k, "offset": start, "length": end - start})
+        start = end
     return rows
 
 
@@ -54,6 +59,7 @@ def stream_entry(reader: RecordingReader, url: str, *, rung: int | None = None) 
     h = reader.header
     size = Path(reader.path).stat().st_size
     header_len = len(h.to_bytes())
+    audio = (h.extra or {}).get("audio")
     frames = len(reader)
     duration = frames / h.fps if h.fps > 0 else 0.0
     return {
@@ -62,6 +68,9 @@ def stream_entry(reader: RecordingReader, url: str, *, rung: int | None = None) 
         "bitrate_bps": round((size - header_len) * 8 / duration) if duration else 0,
         "header": {"offset": 0, "length": header_len},
         "keyframes": keyframe_table(reader),
+        # the sound's parameters (docs/FORMAT.md 5.4: codec, rate, channels) where the
+        # recording has audio records; None: none
+        "audio": dict(audio) if isinstance(audio, dict) else None,
     }
 
 

@@ -8,7 +8,10 @@
 //   context time ts + offset, offset chosen so that the packet starts LEAD_S from now: the
 //   lead absorbs network and decode jitter. A packet that would start in the past is
 //   late (a main-thread stall longer than the lead): it plays at once and the lead grows by
-//   its lateness (up to MAX_LEAD_S), a jitter buffer that learns the page's stalls.
+//   its lateness (up to MAX_LEAD_S), a jitter buffer that learns the page's stalls. One
+//   later than MAX_LEAD_S re-anchors (the source went back or resumed after a pause with its
+//   own timestamps), as does one far ahead (a seek, a re-stamped resume). The clock runs only
+//   while sound is scheduled (CLOCK_IDLE_S after the last packet ends, it stops holding frames).
 // - The picture's pace: where the picture comes out later than its sound (decoding and
 //   drawing take longer than LEAD_S: SwiftShader, a busy machine), the render loop asks the
 //   sound to wait for it (retard()): the clock moves back by that much, once, up to MAX_LEAD_S.
@@ -29,6 +32,15 @@ const ONSET_LEVEL = 0.45; // a click: the decoded sound rises above this after O
 const ONSET_QUIET_S = 0.2;
 const MAX_EVENTS = 600;
 export const MAX_LEAD_S = 1.0; // the sound waits for a slow picture at most this long
+// the sound sets the picture's clock only while it plays: this long after the last scheduled
+// packet ends (the source stopped sending sound: a static player at another rate, a producer
+// without it) frames are shown as they come again
+const CLOCK_IDLE_S = 0.3;
+// a packet further than this from where the previous one ended is a discontinuity (a loop, a
+// seek, packets lost): the decoder is reset there, since WebCodecs' AudioDecoder stamps its
+// output continuously from the first input after a reset, whatever the inputs' timestamps
+// (re-stamped sources stay within 40 ms, docs/AUDIO.md)
+const DISCONTINUITY_S = 0.045;
 
 /** Whether this browser can play the stream's sound: {ok, reason}. */
 export async function audioSupport(channels = 1) {
@@ -56,9 +68,11 @@ export class AudioPlayer {
     this.support = null; // null: not checked yet; then {ok, reason}
     this.offset = null; // context time = capture time + offset
     this.nextAt = null; // context time where the last scheduled packet ends
+    this.soundUntil = null; // the same, never reset by a re-anchor: whether sound plays now
     this.lastIndex = null; // the last packet index pushed (a jump: packets the stream lacked, st.missing)
+    this.nextInTs = null; // capture time where the last packet given to the decoder ends
     this.pending = []; // records that came while the support check ran
-    this.st = { packets: 0, missing: 0, decoded: 0, late: 0, anchors: 0, jumps: 0, gaps: 0, maxGapMs: 0, joined: 0, errors: 0, retards: 0 };
+    this.st = { packets: 0, missing: 0, decoded: 0, late: 0, anchors: 0, jumps: 0, gaps: 0, maxGapMs: 0, joined: 0, errors: 0, retards: 0, resets: 0 };
     this.gapLog = []; // the last holes in the scheduled sound: {at: performance.now(), ms}
     this.extraLead = 0; // seconds the sound waits for the picture (retard)
     this.events = []; // {captureTs, outAt}: clicks found in the decoded sound (performance.now() times)
@@ -173,6 +187,13 @@ export class AudioPlayer {
       if (this.ctx) this.open(); // (after a decoder error: a fresh one)
       else return;
     }
+    const dur = rec.samples / 48000;
+    if (this.nextInTs !== null && Math.abs(rec.timestamp - this.nextInTs) > DISCONTINUITY_S) {
+      this.st.resets++;
+      this.decoder.reset(); // (what it still held belongs to the old timeline)
+      this.decoder.configure({ codec: "opus", sampleRate: 48000, numberOfChannels: this.channels });
+    }
+    this.nextInTs = rec.timestamp + dur;
     // timestamps in microseconds of capture time: the output carries them back
     this.decoder.decode(new EncodedAudioChunk({
       type: "key", timestamp: Math.round(rec.timestamp * 1e6), duration: Math.round(rec.samples / 0.048), data: rec.packet,
@@ -204,6 +225,13 @@ export class AudioPlayer {
       this.anchor(ts, now);
     } // (a jump ahead: a seek, a resumed pause)
     let at = ts + this.offset;
+    if (at < now - MAX_LEAD_S) {
+      // later than any stall the lead absorbs: the source went back (a loop, a seek back) or
+      // resumed after a pause with its own timestamps (a static recording): start again here
+      this.st.jumps++;
+      this.anchor(ts, now);
+      at = ts + this.offset;
+    }
     let cause = "hole"; // a hole in what the stream carried (packets missing or stamped apart)
     if (at < now + 0.002) {
       // late: the page could not decode it in time (a main-thread stall longer than the
@@ -234,6 +262,7 @@ export class AudioPlayer {
     src.connect(this.gain);
     src.start(at);
     this.nextAt = at + buffer.duration;
+    this.soundUntil = this.nextAt;
     this.findClicks(buffer, at, ts);
   }
 
@@ -275,7 +304,8 @@ export class AudioPlayer {
   // ---- the media clock -------------------------------------------------------------------
   /** Whether the sound sets the clock now (it plays, or would if unmuted). */
   get clockRunning() {
-    return !!(this.ctx && this.ctx.state === "running" && this.offset !== null);
+    return !!(this.ctx && this.ctx.state === "running" && this.offset !== null && this.soundUntil !== null &&
+      this.ctx.currentTime <= this.soundUntil + CLOCK_IDLE_S);
   }
 
   /** performance.now() time at which context time `t` reaches the speaker. */

@@ -15,6 +15,11 @@
 // A seek fetches only the GOP holding the frame; playing keeps at most PREFETCH_GOPS GOPs
 // ahead of the play head and aborts (AbortController) fetches the play head left behind.
 //
+// Sound (docs/AUDIO.md): a GOP's bytes hold the audio records that go with its frames (each
+// lies before its frame); they are handed to onAudio just before their frame, while playing
+// at rate 1 only (stepping, seeking and other rates are silent: sound at another speed
+// would need resampling the source does not carry).
+//
 // onState(state, info) as the WebSocket's: "connecting", "open", "failed" {why, reason, url}
 // (why: "no-range" | "network" | "http" | "truncated" | "damaged" | "mismatch"); a failure
 // is also one console line naming the URL and the problem. onPlayback(st): the playback
@@ -27,6 +32,7 @@ export const MANIFEST_FORMAT = "tele360-manifest";
 export const MANIFEST_VERSION = 1;
 export const PREFETCH_GOPS = 2; // GOPs fetched ahead of the play head (bounded: memory, wasted bytes on a seek)
 export const MAX_RATE = 8;
+const CATCH_UP_MS = 1000; // a player with sound hands out the frames a page stall held back, up to this far
 
 export class StaticError extends Error {
   constructor(why, url, message) {
@@ -105,7 +111,7 @@ export function streamsOfRung(m, rung = 0) {
 }
 
 export class StaticRecording {
-  constructor({ manifestUrl, manifest, stream, onRecord, onState = () => {}, onPlayback = () => {}, fetchFn = fetch,
+  constructor({ manifestUrl, manifest, stream, onRecord, onAudio = null, onState = () => {}, onPlayback = () => {}, fetchFn = fetch,
     autoplay = true, loop = true, rate = 1, prefetchGops = PREFETCH_GOPS }) {
     this.kind = "static";
     this.manifest = manifest;
@@ -113,6 +119,7 @@ export class StaticRecording {
     this.url = new URL(stream.url, manifestUrl).href;
     this.base = manifestUrl;
     this.onRecord = onRecord;
+    this.onAudio = onAudio; // audio records (bytes), or null: the sound is left out
     this.onState = onState;
     this.onPlayback = onPlayback;
     this.fetchFn = fetchFn;
@@ -121,7 +128,7 @@ export class StaticRecording {
     this.rate = clampRate(rate);
     this.prefetchGops = Math.max(0, prefetchGops);
     this.rows = stream.keyframes;
-    this.gops = new Map(); // GOP number -> {promise, controller, records: [{frameIndex, keyframe, bytes}] | null}
+    this.gops = new Map(); // GOP number -> {promise, controller, records: [{frameIndex, keyframe, bytes, audio}] | null}
     this.gop = 0; // the play head: GOP and position in it of the NEXT frame to hand out
     this.pos = 0;
     this.lastIndex = null; // frame index of the last frame handed out
@@ -131,7 +138,7 @@ export class StaticRecording {
     this.closed = false;
     this.failed = null;
     this.seq = 0; // bumps on every seek: a feed of an older one stops
-    this.stats = { requests: 0, bytes: 0, aborted: 0, gopsFetched: 0, records: 0, seeks: 0 };
+    this.stats = { requests: 0, bytes: 0, aborted: 0, gopsFetched: 0, records: 0, seeks: 0, audio: 0 };
   }
 
   // ---- fetching --------------------------------------------------------------------------------
@@ -166,10 +173,12 @@ export class StaticRecording {
     return buf.length > length ? buf.subarray(0, length) : buf;
   }
 
-  /** Split `buf` (the bytes of GOP `g`) into its frame records, checked against its row. */
+  /** Split `buf` (the bytes of GOP `g`) into its frame records, checked against its row;
+   * each frame carries the audio records before it (`audio`), the last one those after it too. */
   gopRecords(g, buf, url) {
     const row = this.rows[g];
     const out = [];
+    let sound = [];
     let off = 0;
     while (off < buf.length) {
       let parsed;
@@ -179,10 +188,17 @@ export class StaticRecording {
         throw new StaticError("damaged", url, `the record at byte ${row.offset + off} (GOP of frame ${row.frame}) is damaged: ${e.message}`);
       }
       const rec = parsed.record;
+      if (rec.kind === "audio") {
+        sound.push(buf.slice(off, off + parsed.consumed));
+        off += parsed.consumed;
+        continue;
+      }
       if (rec.kind !== "frame") throw new StaticError("mismatch", url, `byte ${row.offset + off} holds a ${rec.kind} record, not a frame: the manifest does not match the recording (publish again)`);
-      out.push({ frameIndex: rec.frameIndex, keyframe: rec.keyframe, bytes: buf.slice(off, off + parsed.consumed) });
+      out.push({ frameIndex: rec.frameIndex, keyframe: rec.keyframe, bytes: buf.slice(off, off + parsed.consumed), audio: sound, after: [] });
+      sound = [];
       off += parsed.consumed;
     }
+    if (out.length) out[out.length - 1].after = sound; // (the sound after the recording's last frame)
     if (!out.length || !out[0].keyframe || out[0].frameIndex !== row.frame || out.length !== row.frames) {
       throw new StaticError("mismatch", url, `the bytes of the GOP of frame ${row.frame} hold ${out.length} records from frame ` +
         `${out.length ? out[0].frameIndex : "-"}${out.length && !out[0].keyframe ? " (not a keyframe)" : ""}, the manifest says ` +
@@ -292,7 +308,10 @@ export class StaticRecording {
     const rec = e.records[this.pos];
     this.stats.records++;
     this.lastIndex = rec.frameIndex;
+    const audible = this.audible();
+    if (audible) this.handAudio(rec.audio);
     this.onRecord(rec.bytes.buffer.slice(rec.bytes.byteOffset, rec.bytes.byteOffset + rec.bytes.byteLength));
+    if (audible) this.handAudio(rec.after);
     this.pos++;
     if (this.pos >= e.records.length) {
       this.pos = 0;
@@ -307,6 +326,18 @@ export class StaticRecording {
     return true;
   }
 
+  /** Whether the frames' sound is handed out now: playing at rate 1, with a sound track. */
+  audible() {
+    return !!(this.onAudio && this.stream.audio && this.state === "playing" && this.rate === 1);
+  }
+
+  handAudio(records) {
+    for (const a of records) {
+      this.stats.audio++;
+      this.onAudio(a.buffer.slice(a.byteOffset, a.byteOffset + a.byteLength));
+    }
+  }
+
   /** The first frame is on screen (the session says so): playing starts from here. */
   firstShown() {
     if (this.shown) return;
@@ -319,9 +350,13 @@ export class StaticRecording {
     clearTimeout(this.timer);
     if (this.closed || this.state !== "playing" || !this.shown) return;
     const ms = 1000 / (Math.max(1e-3, this.manifest.fps) * this.rate);
-    const due = (this.due ?? performance.now()) + ms;
-    this.due = Math.max(due, performance.now() - ms); // after a stall, do not race to catch up
-    this.timer = setTimeout(() => this.tick(), Math.max(0, this.due - performance.now()));
+    const now = performance.now();
+    const due = (this.due ?? now) + ms;
+    // After a stall of the page: a silent player does not race to catch up (it would only
+    // flash the frames it missed); one with sound keeps to the sound's real-time clock (the
+    // frames it missed go to the decoder at once), up to CATCH_UP_MS behind.
+    this.due = Math.max(due, now - (this.audible() ? CATCH_UP_MS : ms));
+    this.timer = setTimeout(() => this.tick(), Math.max(0, this.due - now));
   }
 
   async tick() {
