@@ -11,7 +11,8 @@ cd "$(dirname "$0")/.."
 bash scripts/install.sh --tests
 PY="${PYTHON:-python3}"
 # --durations=15: the slowest cases, so a slow machine (or a test grown slow) shows in the log
-common=(-q -p no:cacheprovider --durations=15)
+# -p no:benchmark: pytest-benchmark, where a machine has it, is not ours (and warns on every xdist worker)
+common=(-q -p no:cacheprovider -p no:benchmark --durations=15)
 if [ $# -gt 0 ]; then
   exec "$PY" -m pytest "${common[@]}" "$@"
 fi
