@@ -12,7 +12,6 @@
 """
 from __future__ import annotations
 
-import base64
 import json
 import struct
 import zlib
@@ -22,6 +21,7 @@ import numpy as np
 import pytest
 
 from tests.support.browser import JS_B64, b64, run_js
+from tests.support.readback import CODES_JS, assert_readback
 from tests.support.webcodecs import JS_DECODE
 from viewer_py.codec.decoder import StreamDecoder
 from viewer_py.decode.reassemble import planes_to_decoded_record
@@ -318,17 +318,9 @@ const shown = await t.waitForFrame(arg.frame, {hold: true, timeoutMs: 60000});
 const c = await t.readbackCodes();
 const mode = t.state.mode;
 t.release();
-const enc = (a) => { const u = new Uint8Array(a.buffer, a.byteOffset, a.byteLength); let s = '';
-  for (let i = 0; i < u.length; i += 0x8000) s += String.fromCharCode.apply(null, u.subarray(i, i + 0x8000));
-  return btoa(s); };
-return {shown, mode, count: c.count, positions: enc(c.positions), scales: enc(c.scales), rotations: enc(c.rotations),
-        colors: enc(c.colors), opacities: enc(c.opacities), views: enc(c.views), pixels: enc(c.pixels)};
+""" + CODES_JS + """
+return {shown, mode, ...codesOut(c)};
 """
-
-
-def _arr(s: str, dtype, cols=None):
-    a = np.frombuffer(base64.b64decode(s), dtype=dtype)
-    return a.reshape(-1, cols) if cols else a
 
 
 @pytest.mark.parametrize("codec,mode", [("vp9", "webcodecs"), ("hevc", "server-decoded")])
@@ -346,15 +338,9 @@ def test_viewer_gpu_codes_identical_to_viewer_py(browser, golden_server, codec, 
             out = run_js(page, JS_HOLD_AND_READ, {"frame": fi})
             assert out["mode"] == mode
             assert out["shown"]["frameIndex"] == fi
-            m = len(exp[f"f{i}_view"])
-            assert out["count"] == m, f"frame {fi}: {out['count']} Gaussians in the browser, {m} in viewer_py"
-            np.testing.assert_array_equal(_arr(out["views"], np.uint8), exp[f"f{i}_view"])
-            np.testing.assert_array_equal(_arr(out["pixels"], np.uint32), exp[f"f{i}_pixel"])
-            np.testing.assert_array_equal(_arr(out["positions"], np.uint16, 3), exp[f"f{i}_position"])
-            np.testing.assert_array_equal(_arr(out["scales"], np.uint8, 3), exp[f"f{i}_scale"])
-            np.testing.assert_array_equal(_arr(out["rotations"], np.uint8, 4), exp[f"f{i}_rotation"])
-            np.testing.assert_array_equal(_arr(out["colors"], np.uint8, 3), exp[f"f{i}_color"])
-            np.testing.assert_array_equal(_arr(out["opacities"], np.uint8), exp[f"f{i}_opacity"])
+            assert_readback(out, {k: exp[f"f{i}_{n}"] for k, n in (
+                ("views", "view"), ("pixels", "pixel"), ("positions", "position"), ("scales", "scale"),
+                ("rotations", "rotation"), ("colors", "color"), ("opacities", "opacity"))}, what=f"frame {fi}")
         assert not [line for line in page.tele360_log if line.startswith("pageerror")], page.tele360_log
     finally:
         page.context.close()

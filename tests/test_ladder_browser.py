@@ -15,7 +15,6 @@ with WebCodecs; tiny profile; a real VP9 ladder recording, tests/support/servers
 """
 from __future__ import annotations
 
-import base64
 import os
 import math
 import zlib
@@ -24,6 +23,7 @@ import numpy as np
 import pytest
 
 from tests.support.browser import JS_B64, b64, run_js
+from tests.support.readback import CODES_JS, assert_readback, expected_of, readback_arrays
 from tests.support.servers import ServerThread, make_config, write_ladder_recording
 from tests.support.waiting import wait_for
 from viewer_py.codec.decoder import StreamDecoder
@@ -180,20 +180,17 @@ for (;;) {
 }
 const c = await t.readbackCodes();
 const s = t.state;
-const enc = (a) => { const u = new Uint8Array(a.buffer, a.byteOffset, a.byteLength); let x = '';
-  for (let i = 0; i < u.length; i += 0x8000) x += String.fromCharCode.apply(null, u.subarray(i, i + 0x8000));
-  return btoa(x); };
+""" + CODES_JS + """
 return {seen, frameIndex: s.frameIndex, rung: s.rung, rungs: s.rungs, rungSwitch: s.rungSwitch,
-        rungSwitches: s.rungSwitches, count: c.count, positions: enc(c.positions), scales: enc(c.scales),
-        rotations: enc(c.rotations), colors: enc(c.colors), opacities: enc(c.opacities), views: enc(c.views),
-        pixels: enc(c.pixels)};
+        rungSwitches: s.rungSwitches, ...codesOut(c)};
 """
 
 
 def _which_picture(ladder, out, k: int, f: int) -> str:
     """For a failure's message: which decoded pictures the browser's colour and opacity codes
     equal (every rung, the frames around the held one, each decoded from its keyframe)."""
-    colors, opacities = _arr(out["colors"], np.uint8, 3), _arr(out["opacities"], np.uint8)
+    got = readback_arrays(out)
+    colors, opacities = got["colors"], got["opacities"]
     hits = []
     for rung in range(RUNGS):
         for w in iter_recording(ladder, start_frame=max(0, k - GOP), stop_frame=min(f + 3, 2 * GOP - 1), rung=rung):
@@ -206,11 +203,6 @@ def _which_picture(ladder, out, k: int, f: int) -> str:
     diff = np.flatnonzero((colors != want.codes.color).any(axis=1))
     return (f"they equal: {hits or 'no decoded picture'}; {len(diff)} of {len(colors)} Gaussians differ "
             f"(first {diff[:5].tolist()}, pixels {want.pixel[diff[:5]].tolist()})")
-
-
-def _arr(s: str, dtype, cols=None):
-    a = np.frombuffer(base64.b64decode(s), dtype=dtype)
-    return a.reshape(-1, cols) if cols else a
 
 
 @pytest.mark.skipif(os.environ.get("CI") == "true", reason=(
@@ -235,17 +227,8 @@ def test_viewer_climbs_to_rung_0_and_shows_rung_0s_own_stream(browser, ladder_se
         want = [w for w in iter_recording(ladder, start_frame=k, stop_frame=f, rung=0) if w.frame_index == f]
         assert len(want) == 1
         w = want[0]
-        assert out["count"] == len(w), f"frame {f}: {out['count']} Gaussians in the browser, {len(w)} in viewer_py"
-        np.testing.assert_array_equal(_arr(out["views"], np.uint8), w.view)
-        np.testing.assert_array_equal(_arr(out["pixels"], np.uint32), w.pixel)
-        np.testing.assert_array_equal(_arr(out["positions"], np.uint16, 3), w.codes.position)
-        np.testing.assert_array_equal(_arr(out["scales"], np.uint8, 3), w.codes.scale)
-        np.testing.assert_array_equal(_arr(out["rotations"], np.uint8, 4), w.codes.rotation)
-        colors = _arr(out["colors"], np.uint8, 3)
-        if not np.array_equal(colors, w.codes.color):
-            raise AssertionError(f"frame {f}: colour codes differ from rung 0's own stream; "
-                                 f"{_which_picture(ladder, out, k, f)}; seen {out['seen']}")
-        np.testing.assert_array_equal(_arr(out["opacities"], np.uint8), w.codes.opacity)
+        assert_readback(out, expected_of(w), what=f"frame {f} (rung 0 from keyframe {k})",
+                        explain=lambda name: f"{_which_picture(ladder, out, k, f)}; seen {out['seen']}")
         low = next(iter_recording(ladder, start_frame=k, stop_frame=f, rung=sw["from"]))
         assert not low.codes.equals(w.codes)  # (the old rung's picture would not have passed)
         p.evaluate("window.tele360.release()")

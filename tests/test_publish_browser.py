@@ -8,15 +8,14 @@ device, one of them cross-origin with CORS), and the errors people hit: no Range
 CORS refused, a truncated file, a damaged file, a manifest of another recording."""
 from __future__ import annotations
 
-import base64
 import json
 import shutil
 
-import numpy as np
 import pytest
 
 from tests.support.browser import run_js
 from tests.support.published import encode_take, gop_of, publish, stream_of
+from tests.support.readback import CODES_JS, assert_readback, expected_of
 from tests.support.static_hosts import Nginx, PythonHttpServer, wait_quiet
 from tests.support.viewer_page import FRAMES_TIMEOUT_MS, viewer_report
 from tests.support.waiting import wait_for
@@ -105,32 +104,16 @@ await t.playback('seek', arg.frame);
 const shown = await waiting;
 const c = await t.readbackCodes();
 t.release();
-const enc = (a) => { const u = new Uint8Array(a.buffer, a.byteOffset, a.byteLength); let s = '';
-  for (let i = 0; i < u.length; i += 0x8000) s += String.fromCharCode.apply(null, u.subarray(i, i + 0x8000));
-  return btoa(s); };
-return {shown, count: c.count, positions: enc(c.positions), scales: enc(c.scales), rotations: enc(c.rotations),
-        colors: enc(c.colors), opacities: enc(c.opacities), views: enc(c.views), pixels: enc(c.pixels)};
+""" + CODES_JS + """
+return {shown, ...codesOut(c)};
 """
-
-
-def _arr(s: str, dtype, cols=None):
-    a = np.frombuffer(base64.b64decode(s), dtype=dtype)
-    return a.reshape(-1, cols) if cols else a
 
 
 def assert_same_gaussians(out: dict, rec_path, frame: int):
     from viewer_py.decode.frames import decode_frame
 
-    fr = decode_frame(rec_path, frame)
     assert out["shown"]["frameIndex"] == frame
-    assert out["count"] == len(fr), f"{out['count']} Gaussians in the browser, {len(fr)} in viewer_py"
-    np.testing.assert_array_equal(_arr(out["views"], np.uint8), fr.view)
-    np.testing.assert_array_equal(_arr(out["pixels"], np.uint32), fr.pixel)
-    np.testing.assert_array_equal(_arr(out["positions"], np.uint16, 3), fr.codes.position)
-    np.testing.assert_array_equal(_arr(out["scales"], np.uint8, 3), fr.codes.scale)
-    np.testing.assert_array_equal(_arr(out["rotations"], np.uint8, 4), fr.codes.rotation)
-    np.testing.assert_array_equal(_arr(out["colors"], np.uint8, 3), fr.codes.color)
-    np.testing.assert_array_equal(_arr(out["opacities"], np.uint8), fr.codes.opacity)
+    assert_readback(out, expected_of(decode_frame(rec_path, frame)), what=f"frame {frame}")
 
 
 def recording_rows(rows):
