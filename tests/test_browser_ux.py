@@ -290,7 +290,9 @@ def test_playback_pause_seek_step_play(new_page, ux_server):
         page.wait_for_function(f"() => window.tele360.state.frameIndex === {target}", timeout=30000)
         page.wait_for_function(f"() => document.querySelector('#tele360-info dd[data-field=frame]').textContent.startsWith('{target} ')",
                                timeout=30000)
-        assert page.locator("#tele360-frame").inner_text().startswith(f"frame {target} ")
+        # (the HUD's frame line is refreshed on its own tick, after the info panel's)
+        page.wait_for_function(f"() => document.getElementById('tele360-frame').textContent.startsWith('frame {target} ')",
+                               timeout=30000)
         page.wait_for_function(f"() => document.getElementById('tele360-playback-label').textContent.startsWith('frame {target} ')",
                                timeout=30000)
         # step: the next frame, still paused

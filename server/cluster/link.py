@@ -57,6 +57,7 @@ JS_READY_S = 20.0  # a restarted cluster may take this long to elect its JetStre
 OUTAGE_REPORT_S = 10.0  # while NATS stays unreachable, a warning this often
 JS_RETRY_REPORT_S = 5.0  # a recovery still failing after this long says so (then every 20 s)
 ERR_STREAM_NOT_FOUND = 10059  # JetStream API error codes (nats-server)
+ERR_NO_PEERS = 10005  # "no suitable peers for placement": fewer nodes joined than the replicas asked (so far)
 JS_NOT_ENABLED = (10039, 10076)  # "jetstream not enabled for account", "jetstream not enabled"
 
 
@@ -201,7 +202,12 @@ class NatsLink:
                                        f"({type(e).__name__}): is the cluster up (a majority of its nodes)?") from None
                 await asyncio.sleep(0.5)
             except APIError as e:
-                raise ClusterError(f"NATS JetStream refused the {JS_STREAM} stream or buckets: {e}") from None
+                if e.err_code == ERR_NO_PEERS and time.monotonic() < deadline:
+                    await asyncio.sleep(0.5)  # a cluster starting: its nodes have not all joined yet
+                    continue
+                hint = (f": the stream asks for {self.replicas} replicas; a cluster of fewer JetStream nodes "
+                        "needs --nats-replicas N (1 on a lone node)") if e.err_code == ERR_NO_PEERS else ""
+                raise ClusterError(f"NATS JetStream refused the {JS_STREAM} stream or buckets: {e}{hint}") from None
 
     def recover(self, reason: str) -> None:
         """Set JetStream up again in the background (one recovery at a time)."""
