@@ -8,6 +8,11 @@ route is server/routers/webrtc.py; this module holds the peers.
 - :class:`Session` is one peer: when its data channel opens it opens a viewer through
   ``ViewingService.open_viewer`` (the same rules as a WebSocket viewer) and pumps records
   into the channel.
+- Sound (docs/AUDIO.md "WebRTC viewers"): for a stream with audio (``extra.audio``) whose
+  offer has an audio transceiver (recvonly), the answer carries a
+  :class:`server.rtc_audio.RecordsAudioTrack` fed from the viewer's audio path, and the
+  data channel carries no audio records (one sound, not two); an offer without one gets the
+  audio records on the data channel, as a WebSocket viewer does.
 - :class:`ChannelSender` hands a record's chunks to the channel only while its
   ``bufferedAmount`` stays under ``HIGH_WATER``; above it the sender waits for the
   ``bufferedamountlow`` event (``LOW_WATER``). Meanwhile the hub viewer's bounded queue does
@@ -36,6 +41,7 @@ from .config import ServerConfig
 from .hub import Stream
 from .limits import LogLimiter
 from .link_meter import SendTimingMeter
+from .rtc_audio import RecordsAudioTrack, offer_has_audio
 from .viewing import Reservation, ViewerRefused, ViewingService
 
 log = logging.getLogger("tele360.webrtc")
@@ -113,6 +119,8 @@ class Session:
         self.reservation = reservation  # the stream's place, held until the channel opens
         self.rung = rung  # ?rung= (None: the server picks, server/adaptation.py)
         self.viewer = None
+        self.audio_track: RecordsAudioTrack | None = None  # the sound as an RTP track (None: as records)
+        self.audio_records = 0  # audio records that went to the track instead of the channel
         self.sender: ChannelSender | None = None
         self.task: asyncio.Task | None = None
         self.created = time.time()
@@ -130,8 +138,14 @@ class Session:
                 # the viewer's reports come as text messages on the same channel (as on the WebSocket)
                 channel.on("message", lambda m: v.report_text(m[:4096]) if isinstance(m, str) else None)
                 meter = SendTimingMeter()  # (SCTP has no TCP_INFO: a send that waited for room measured the path)
+                track = self.audio_track
                 while True:
                     item = await v.viewer.get()
+                    if track is not None and item.kind == "audio":
+                        track.push(item.data)  # (decoded at once, paced by the track: never blocks)
+                        self.audio_records += 1
+                        v.sent(item)
+                        continue
                     t0 = time.perf_counter()
                     await self.sender.send(item.data)
                     send_s = time.perf_counter() - t0
@@ -161,9 +175,19 @@ class Session:
         if self.task is not None and self.task is not asyncio.current_task():
             self.task.cancel()  # (open_viewer's exit releases the viewer and its cursor)
         self.reservation.release()
+        if self.audio_track is not None:
+            self.audio_track.stop()  # (its recv wakes and ends: the sender's loop stops)
         with contextlib.suppress(Exception):
             await self.pc.close()
         self.manager.sessions.pop(self.id, None)
+
+    @property
+    def audio_path(self) -> str | None:
+        """How this peer gets the stream's sound: "webrtc-track", "records" (on the data
+        channel) or None (the stream has none)."""
+        if self.audio_track is not None:
+            return "webrtc-track"
+        return "records" if _has_audio(self.stream) else None
 
     def stats(self) -> dict:
         return {"id": self.id, "stream": self.stream_id, "decoded": self.decoded, "codec": self.codec,
@@ -171,6 +195,8 @@ class Session:
                 "records": self.sender.records if self.sender else 0,
                 "bytes": self.sender.bytes if self.sender else 0,
                 "backpressure_waits": self.sender.waits if self.sender else 0,
+                "audio_path": self.audio_path,
+                "audio_track": self.audio_track.stats() if self.audio_track else None,
                 "viewer": self.viewer.stats() if self.viewer else None}
 
 
@@ -248,6 +274,10 @@ class WebRTCManager:
 
         try:
             await pc.setRemoteDescription(RTCSessionDescription(sdp=sdp, type=type_))
+            if _has_audio(stream) and offer_has_audio(sdp):
+                channels = int((stream.header.extra or {})["audio"].get("channels") or 1)
+                session.audio_track = RecordsAudioTrack(channels)
+                pc.addTrack(session.audio_track)  # (into the offer's audio transceiver: sendonly in the answer)
             with gathering_on(self.hosts):  # aiortc gathers in setLocalDescription, on these addresses only
                 await pc.setLocalDescription(await pc.createAnswer())
         except Exception:
@@ -271,10 +301,15 @@ class WebRTCManager:
         return [s.stats() for s in self.sessions.values()]
 
 
+def _has_audio(stream: Stream) -> bool:
+    return isinstance((stream.header.extra or {}).get("audio"), dict)
+
+
 def check_offer_sdp(sdp: str) -> None:
     """Refuse, before aiortc sees it, an offer it would accept and then fail on in a task of
     its own (an AssertionError per connection, nothing to answer the client with): exactly
-    what a data-channel-only peer needs must be there. Raises ValueError saying what is not."""
+    what a data-channel peer needs must be there, and besides it at most one audio section
+    (the sound's track, docs/AUDIO.md). Raises ValueError saying what is not."""
     from aiortc.sdp import SessionDescription
 
     try:
@@ -282,8 +317,13 @@ def check_offer_sdp(sdp: str) -> None:
     except Exception as e:  # noqa: BLE001 - the parser raises whatever the text provokes
         raise ValueError(f"the SDP does not parse ({type(e).__name__}: {str(e)[:160]})") from None
     apps = [m for m in desc.media if m.kind == "application"]
-    if len(apps) != 1 or len(desc.media) != 1:
-        raise ValueError("the offer must hold exactly one media section, m=application (a data channel)")
+    audio = [m for m in desc.media if m.kind == "audio"]
+    if len(apps) != 1 or len(audio) > 1 or len(desc.media) != 1 + len(audio):
+        raise ValueError("the offer must hold one m=application section (a data channel) and at most one "
+                         "m=audio (the sound), nothing else")
+    if audio and (audio[0].dtls is None or not audio[0].dtls.fingerprints or audio[0].ice is None
+                  or not audio[0].ice.usernameFragment):
+        raise ValueError("the offer's m=audio section has no DTLS fingerprint or ICE credentials")
     m = apps[0]
     if "DTLS/SCTP" not in (m.profile or ""):
         raise ValueError(f"the data channel must use UDP/DTLS/SCTP, not {m.profile!r}")

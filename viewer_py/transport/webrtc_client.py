@@ -62,7 +62,8 @@ def _post_json(url: str, body: dict, timeout: float) -> dict:
 
 async def connect(base_url: str, stream: str, *, decoded: bool = False, timeout: float = 15.0,
                   label: str = "tele360", hosts: "str | Iterable[str] | None" = None,
-                  on_message=None, codec: str | None = None, rung: int | None = None) -> tuple[RTCPeerConnection, object]:
+                  on_message=None, codec: str | None = None, rung: int | None = None,
+                  on_track=None) -> tuple[RTCPeerConnection, object]:
     """Open a peer connection to ``base_url`` (``http://HOST:PORT``) for ``stream``; return
     (pc, channel) once the data channel is open. Raises TimeoutError / SignalingError.
     ``codec``: the stream's rendition in that codec (``POST /offer?codec=``; None: the
@@ -70,10 +71,16 @@ async def connect(base_url: str, stream: str, *, decoded: bool = False, timeout:
     that rung of a bitrate ladder (``?rung=``; 406 for one the stream lacks).
     ``hosts``: the local addresses ICE may use (see :func:`client_hosts`).
     ``on_message``: the channel's message handler, registered before the channel opens (the
-    server sends the header at once: a handler added after ``open`` can miss it)."""
+    server sends the header at once: a handler added after ``open`` can miss it).
+    ``on_track``: given, the offer has a recvonly audio transceiver and ``on_track(track)``
+    gets the stream's sound as an aiortc audio track (docs/AUDIO.md "WebRTC viewers"); the
+    data channel then carries no audio records. Without it the sound comes as records."""
     gather_on = client_hosts(base_url, hosts)
     pc = RTCPeerConnection(rtc_configuration())
     channel = pc.createDataChannel(label, ordered=True)
+    if on_track is not None:
+        pc.addTransceiver("audio", direction="recvonly")
+        pc.on("track", lambda track: on_track(track) if track.kind == "audio" else None)
     if on_message is not None:
         channel.on("message", on_message)
     opened = asyncio.Event()
