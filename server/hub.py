@@ -103,6 +103,7 @@ class Viewer:
         self.queue: collections.deque[Item] = collections.deque()
         self.audio: collections.deque[Item] = collections.deque(maxlen=AUDIO_QUEUE_PACKETS)  # the audio path
         self.audio_sent = 0
+        self.audio_path = "records"  # how its sound goes out; "webrtc-track": an RTP track (server/webrtc.py)
         self.waiting_for_keyframe = False
         self.dropped = 0
         self.overflows = 0  # times the queue overflowed (each one a skip to the next keyframe)
@@ -226,7 +227,7 @@ class Viewer:
             "overflows": self.overflows, "queue_delay_ms": round(self.queue_delay_ns() / 1e6, 1),
             "sent": self.sent, "bytes_sent": self.bytes_sent, "waiting_for_keyframe": self.waiting_for_keyframe,
             "rung": self.rung, "rung_switches": self.rung_switches,
-            "audio_sent": self.audio_sent, "audio_queued": len(self.audio),
+            "audio_sent": self.audio_sent, "audio_queued": len(self.audio), "audio_path": self.audio_path,
         }
         if self.controller is not None:
             d["adaptation"] = self.controller.stats()

@@ -139,6 +139,8 @@ class Session:
                 channel.on("message", lambda m: v.report_text(m[:4096]) if isinstance(m, str) else None)
                 meter = SendTimingMeter()  # (SCTP has no TCP_INFO: a send that waited for room measured the path)
                 track = self.audio_track
+                if track is not None:
+                    v.viewer.audio_path = "webrtc-track"
                 while True:
                     item = await v.viewer.get()
                     if track is not None and item.kind == "audio":

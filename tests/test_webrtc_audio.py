@@ -1,0 +1,256 @@
+"""The stream's sound as a WebRTC audio track (server/rtc_audio.py, docs/AUDIO.md "WebRTC
+viewers"): the track alone (its clock, holes, overlaps, steps back, the join, its bounds and
+its end), then a real server and a real aiortc client on 127.0.0.1: an offer with a recvonly
+audio transceiver gets the demo's clicks as RTP (every 0.6 s) and no audio records on the
+data channel; an offer without one gets the records. The browser's side is
+tests/test_webrtc_audio_browser.py."""
+from __future__ import annotations
+
+import asyncio
+import time
+from fractions import Fraction
+
+import numpy as np
+import pytest
+
+from tests.support.offers import run_async
+from tests.support.waiting import wait_for_async
+
+pytestmark = [pytest.mark.timeout(120)]
+
+RATE = 48000
+FOOTFALL_S = 0.6  # viewer_py/synth/soundtrack.py FOOTFALL_PERIOD
+
+
+def _records(seconds: float = 1.2, start: float = 100.0):
+    """The demo's soundtrack (a click every 0.6 s, from 0) as audio records' bytes."""
+    from viewer_py.codec.audio import encode_pcm
+    from viewer_py.synth.soundtrack import soundtrack
+
+    return [(r.timestamp, r.to_bytes()) for r in encode_pcm(soundtrack(int(seconds * 30), 30.0), start=start)]
+
+
+def _shift(data: bytes, delta: float) -> bytes:
+    from viewer_py.format.records import shift_timestamp
+
+    return shift_timestamp(data, delta)
+
+
+async def _read(track, n: int, timeout: float = 20.0) -> list[tuple[int, int, float]]:
+    """(pts, samples, loop time returned) of ``n`` frames."""
+    loop = asyncio.get_running_loop()
+    out = []
+    for _ in range(n):
+        f = await asyncio.wait_for(track.recv(), timeout)
+        assert f.format.name == "s16" and f.sample_rate == RATE and f.time_base == Fraction(1, RATE)
+        out.append((f.pts, f.samples, loop.time()))
+    return out
+
+
+# ---- the track alone ---------------------------------------------------------------------------
+def test_track_keeps_capture_time_holes_overlaps_and_paces_itself():
+    from server.rtc_audio import RecordsAudioTrack
+
+    recs = _records(0.6)  # 31 packets of 20 ms
+
+    async def go():
+        track = RecordsAudioTrack(1)
+        plan = []  # what is pushed, each at its capture time
+        for i, (ts, data) in enumerate(recs):
+            if 10 <= i < 15:
+                continue  # 5 packets missing: a 100 ms hole
+            if i >= 20:
+                data = _shift(data, -0.010)  # the stamps step 10 ms back: overlaps the packet before
+            plan.append(data)
+        back = _shift(recs[3][1], recs[-1][0] - recs[3][0] - 0.01 + 0.02 - 0.4)  # a step back of 0.4 s (a seek back)
+        plan.append(back)
+
+        async def feed():
+            for data in plan:
+                track.push(data)
+                await asyncio.sleep(0.02)
+
+        feeder = asyncio.ensure_future(feed())
+        got = await _read(track, len(plan))
+        await feeder
+        return track, got
+
+    track, got = run_async(go())
+    st = track.stats()
+    # (the overlap is mixed into the packet before where that one still waits, else cut)
+    assert st["packets"] == len(got) and st["holes"] == 1 and st["mixed"] + st["cut"] == 1 and st["rebased"] == 1, st
+    pts = [p for p, _, _ in got]
+    ends = [p + n for p, n, _ in got]
+    steps = [b - a for a, b in zip(ends, pts[1:])]
+    hole = steps.index(max(steps))
+    assert steps[hole] == 5 * 960, steps  # the hole stays a hole, to the sample
+    assert all(s == 0 for i, s in enumerate(steps) if i != hole), steps  # everything else back to back
+    # the overlapping packet lost its first 10 ms (to the one before): RTP time never goes back
+    assert [n for _, n, _ in got].count(960 - 480) == 1
+    # paced on the capture clock: frames come out at their time, the hole's time included
+    span = (got[-1][2] - got[0][2]) * 1000
+    want = (pts[-1] - pts[0]) / RATE * 1000
+    assert want * 0.8 - 60 <= span <= want + 400, (span, want)
+
+
+def test_track_joins_at_the_newest_sound_is_bounded_and_ends_when_stopped():
+    from aiortc.mediastreams import MediaStreamError
+
+    from server.rtc_audio import MAX_FRAMES, START_KEEP_S, RecordsAudioTrack
+
+    recs = _records(6.0)
+    assert len(recs) > MAX_FRAMES + 20
+
+    async def go():
+        track = RecordsAudioTrack(1)
+        for _, data in recs[:50]:  # a late joiner's second of sound, at once
+            track.push(data)
+        first = (await _read(track, 1))[0]
+        keep = int(START_KEEP_S * RATE)
+        newest = round((recs[49][0] - recs[0][0]) * RATE)
+        assert newest - keep - 960 <= first[0] <= newest, (first, newest)  # not a second behind
+        assert track.stats()["dropped"] >= 40
+        for _, data in recs[50:]:  # a sender that stopped reading: the queue stays bounded
+            track.push(data)
+        assert track.stats()["queued"] == MAX_FRAMES
+        track.stop()
+        track = RecordsAudioTrack(1)
+        waiting = asyncio.ensure_future(track.recv())  # waits for sound that does not come...
+        await asyncio.sleep(0.05)
+        assert not waiting.done()
+        track.stop()  # ... until the peer leaves
+        with pytest.raises(MediaStreamError):
+            await asyncio.wait_for(waiting, 5)
+        track.push(recs[0][1])  # (after the end: ignored)
+        assert track.stats()["queued"] == 0
+
+    run_async(go())
+
+
+def test_offer_check_takes_an_audio_section_and_refuses_a_video_one():
+    from aiortc import RTCPeerConnection
+
+    from server.rtc_audio import offer_has_audio
+    from server.webrtc import check_offer_sdp
+    from viewer_py.transport.ice_policy import gathering_on, rtc_configuration
+
+    async def offer(*kinds):
+        pc = RTCPeerConnection(rtc_configuration())
+        pc.createDataChannel("tele360")
+        for k in kinds:
+            pc.addTransceiver(k, direction="recvonly")
+        with gathering_on(["127.0.0.1"]):
+            await pc.setLocalDescription(await pc.createOffer())
+        sdp = pc.localDescription.sdp
+        await pc.close()
+        return sdp
+
+    plain, audio, video = (run_async(offer(*k)) for k in ((), ("audio",), ("audio", "video")))
+    check_offer_sdp(plain)
+    check_offer_sdp(audio)
+    assert not offer_has_audio(plain) and offer_has_audio(audio)
+    with pytest.raises(ValueError, match="at most one m=audio"):
+        check_offer_sdp(video)
+
+
+# ---- a real server and a real aiortc client ---------------------------------------------------
+@pytest.fixture(scope="module")
+def demo_server(tmp_path_factory):
+    from server.config import ServerConfig
+    from tests.support.servers import ServerThread
+
+    # one rung, VP9, 36 frames: a foot lands at frames 0 and 18 of each 1.2 s loop
+    srv = ServerThread(ServerConfig(progress=False, demo=True, demo_profile="tiny", demo_frames=36, demo_gop=6,
+                                    demo_codec="vp9", demo_rungs=[],
+                                    data_dir=tmp_path_factory.mktemp("rtcaudio"))).start()
+    yield srv
+    srv.stop()
+
+
+async def _watch(srv, with_track: bool, seconds: float):
+    """Watch the demo over WebRTC for ``seconds`` of sound (of records, or of the track):
+    ({record kind: count} on the data channel, the track's frames [(pts, mono int16)], the
+    hub viewer's stats)."""
+    from viewer_py.format.chunks import ChunkAssembler
+    from viewer_py.format.records import peek
+    from viewer_py.transport.webrtc_client import connect
+
+    kinds: dict[int, int] = {}
+    asm = ChunkAssembler()
+    frames: list[tuple[int, np.ndarray]] = []
+    readers = []
+
+    def on_message(m):
+        r = asm.push(m)
+        if r is not None:
+            k = peek(r).kind
+            kinds[k] = kinds.get(k, 0) + 1
+
+    async def read(track):
+        while True:
+            f = await track.recv()
+            frames.append((f.pts, f.to_ndarray().reshape(-1, len(f.layout.channels))[:, 0].copy()))
+
+    def on_track(track):
+        readers.append(asyncio.ensure_future(read(track)))
+
+    pc, _ = await connect(srv.http, "demo", on_message=on_message, on_track=on_track if with_track else None,
+                          timeout=30)
+    try:
+        n = int(seconds / 0.02)
+        if with_track:
+            await wait_for_async(lambda: len(frames) >= n, timeout=60, what=f"{n} frames of the audio track")
+        else:
+            await wait_for_async(lambda: kinds.get(0x41, 0) >= n, timeout=60, what=f"{n} audio records")
+        stream = srv.app.state.server.hub.get("demo")
+        viewers = [v.stats() for v in stream.viewers if v.transport == "webrtc"]
+    finally:
+        await pc.close()
+        for t in readers:
+            t.cancel()
+    return kinds, frames, viewers
+
+
+def _clicks(frames) -> np.ndarray:
+    """Click onsets (seconds on the track's RTP clock) in the received frames."""
+    from viewer_py.synth.soundtrack import click_onsets
+
+    p0 = frames[0][0]
+    x = np.zeros(frames[-1][0] - p0 + len(frames[-1][1]), np.float32)
+    for p, a in frames:
+        x[p - p0:p - p0 + len(a)] = a / 32768.0
+    # (twice through Opus, the clicks' peaks are 0.35-0.6 over a tone of 0.09)
+    return click_onsets(x[:, None], threshold=0.25) / RATE, float(np.sqrt(np.mean(x ** 2)))
+
+
+def test_webrtc_viewer_with_an_audio_transceiver_gets_the_clicks_as_an_rtp_track(demo_server):
+    kinds, frames, viewers = run_async(_watch(demo_server, True, 3.2), timeout=90)
+    assert kinds.get(0x46, 0) > 10, kinds  # the picture on the data channel...
+    assert kinds.get(0x41, 0) == 0, kinds  # ... and no audio records beside the track: one sound
+    onsets, rms = _clicks(frames)
+    assert rms > 0.03, rms  # not silence (the tone alone is ~0.06 rms)
+    gaps = np.diff(onsets)
+    assert len(gaps) >= 3 and np.all(np.abs(gaps - FOOTFALL_S) < 0.015), gaps  # a footfall every 0.6 s
+    assert [v["audio_path"] for v in viewers] == ["webrtc-track"], viewers
+    assert viewers[0]["audio_sent"] > 100
+
+
+def test_webrtc_viewer_without_one_gets_the_audio_records(demo_server):
+    kinds, frames, viewers = run_async(_watch(demo_server, False, 2.2), timeout=90)  # (1 s of it: the join's)
+    assert kinds.get(0x41, 0) >= 110 and kinds.get(0x46, 0) > 5 and not frames, kinds
+    assert [v["audio_path"] for v in viewers] == ["records"], viewers
+
+
+def test_the_track_ends_with_its_peer(demo_server):
+    """A peer that leaves takes its track and its hub viewer with it."""
+    mgr = demo_server.app.state.server.webrtc
+
+    async def go():
+        await _watch(demo_server, True, 0.2)
+        await wait_for_async(lambda: not mgr.sessions, timeout=20, what="the session closed")
+
+    t0 = time.monotonic()
+    run_async(go(), timeout=60)
+    stream = demo_server.app.state.server.hub.get("demo")
+    assert not [v for v in stream.viewers if v.transport == "webrtc"]
+    assert time.monotonic() - t0 < 40
