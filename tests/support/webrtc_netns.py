@@ -34,9 +34,10 @@ def _sh(cmd):
 
 
 @contextlib.contextmanager
-def chromium_in_netns(browser: Browser, tmp_path_factory, recordings):
+def chromium_in_netns(browser: Browser, tmp_path_factory, recordings, **config):
     """Yield (a Browser whose Chromium runs in the namespace, the server's origin) for a
-    server playing ``recordings``. Skips where namespaces cannot be made (not root, no `ip`)."""
+    server playing ``recordings`` (``config``: more ServerConfig fields, e.g. ``demo=True``).
+    Skips where namespaces cannot be made (not root, no `ip`)."""
     import uvicorn
 
     from server.app import create_app
@@ -70,8 +71,8 @@ def chromium_in_netns(browser: Browser, tmp_path_factory, recordings):
         wait_for(lambda: all(" state UP " in _sh(c).stdout for c in (f"ip -o link show dev {host_if}",
                                                                      f"{in_ns} ip -o link show dev {ns_if}")),
                  timeout=30, what="both ends of the veth pair up", interval=0.05)
-        cfg = ServerConfig(demo=False, recordings=list(recordings), data_dir=tmp_path_factory.mktemp("rtc"),
-                           progress=False, host=host_ip)
+        cfg = ServerConfig(**{"demo": False, "recordings": list(recordings), "data_dir": tmp_path_factory.mktemp("rtc"),
+                              "progress": False, "host": host_ip, **config})
         cfg.webrtc_hosts = host_ip  # read by server/webrtc.py: ICE only on the veth address
         port = free_port()
         server = uvicorn.Server(uvicorn.Config(create_app(cfg), host=host_ip, port=port, log_level="warning",

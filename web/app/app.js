@@ -38,6 +38,7 @@ export class ViewerApp {
     this.state = {
       stream: config.stream,
       avOffsetMs: null, // picture presented minus its sound heard (render_loop.js), while the sound plays
+      audioPath: null, // how the sound comes (audio.js): "records", "webrtc-track" (an RTP track), null: none yet
       frameIndex: -1,
       framesShown: 0,
       framesReceived: 0,
@@ -130,6 +131,10 @@ export class ViewerApp {
     this.session = new StreamSession({
       config, state: this.state, ui, messages: this.messages,
       onAudio: (buf) => this.audio.push(buf instanceof Uint8Array ? buf : new Uint8Array(buf)),
+      onAudioTrack: (track) => {
+        this.audio.attachTrack(track);
+        this.state.audioPath = this.audio.path;
+      },
       onRecord: (buf) => this.frameStats.onRecord(buf), // before the buffer moves to the worker
       onDecoderMessage: (m) => this.onDecoderMessage(m),
       onConnection: () => queueMicrotask(() => this.refreshStatus()),
@@ -325,6 +330,7 @@ export class ViewerApp {
     s.behindMs = st.behindMs;
     s.live = st.live;
     s.framesLate = st.glassToGlass.late;
+    s.audioPath = this.audio.path;
     if (this.reporter) s.reportsSent = this.reporter.sent;
     this.ui.setStatus(statusLine(this.state, st));
     if (this.state.info) this.ui.setInfo(infoRows(st));

@@ -20,6 +20,11 @@
 //   suspended until a gesture, the picture is not held for the sound.
 // - Where WebCodecs has no AudioDecoder (or no Opus), a notice says so once and the picture
 //   plays alone.
+// - Over WebRTC the sound may come as an RTP audio track instead (attachTrack, docs/AUDIO.md
+//   "WebRTC viewers"): WebRTC's own jitter buffer plays it, through the same gain (mute and
+//   volume), and stats().path says "webrtc-track" (else "records"). It sets no media clock:
+//   the picture is then shown as it is decoded, not held for its sound. Its clicks are
+//   found by an AudioWorklet (click_worklet.js), on the context's clock.
 
 import { parseRecord } from "../transport/records.js";
 
@@ -28,6 +33,7 @@ export const JOIN_S = 0.005; // holes and overlaps smaller than this are closed
 const ONSET_LEVEL = 0.45; // a click: the decoded sound rises above this after ONSET_QUIET_S of quiet
 const ONSET_QUIET_S = 0.2;
 const MAX_EVENTS = 600;
+const TRACK_ONSET_LEVEL = 0.25; // (the track is Opus twice over: its clicks peak at 0.35-0.6 over a tone of 0.1)
 export const MAX_LEAD_S = 1.0; // the sound waits for a slow picture at most this long
 
 /** Whether this browser can play the stream's sound: {ok, reason}. */
@@ -63,6 +69,9 @@ export class AudioPlayer {
     this.extraLead = 0; // seconds the sound waits for the picture (retard)
     this.events = []; // {captureTs, outAt}: clicks found in the decoded sound (performance.now() times)
     this.quietSince = -Infinity;
+    this.path = null; // how the sound comes: "records" | "webrtc-track" (null: none yet)
+    this.track = null; // the WebRTC audio track, its source node, its media element, its click finder
+    this.trackNodes = null;
     this.controls = parent ? this.makeControls(parent) : null;
   }
 
@@ -126,6 +135,7 @@ export class AudioPlayer {
       return;
     }
     this.st.packets++;
+    if (this.path === null) this.path = "records";
     if (this.lastIndex !== null && rec.packetIndex !== this.lastIndex + 1 && rec.packetIndex !== 0) {
       this.st.missing += Math.max(0, rec.packetIndex - this.lastIndex - 1);
     }
@@ -151,11 +161,17 @@ export class AudioPlayer {
     if (this.support.ok) this.decode(rec);
   }
 
-  open() {
+  /** The context and its gain (mute, volume): the records' and the track's output. */
+  ensureContext() {
+    if (this.ctx) return;
     this.ctx = new AudioContext({ sampleRate: 48000, latencyHint: "interactive" });
     this.gain = this.ctx.createGain();
     this.gain.connect(this.ctx.destination);
     this.applyGain();
+  }
+
+  open() {
+    this.ensureContext();
     this.decoder = new AudioDecoder({
       output: (data) => this.onDecoded(data),
       error: (e) => {
@@ -272,6 +288,59 @@ export class AudioPlayer {
     }
   }
 
+  // ---- the sound as a WebRTC track ----------------------------------------------------------
+  /** A remote audio track (web/transport/webrtc.js onTrack): played through the gain; a new
+   * one (a reconnect) replaces the last. */
+  attachTrack(track) {
+    if (typeof AudioContext === "undefined") {
+      if (this.messages) this.messages.notice("audio-missing", "The stream has sound, but this browser has no Web Audio: the picture plays without it.");
+      return;
+    }
+    this.detachTrack();
+    this.ensureContext();
+    this.path = "webrtc-track";
+    this.track = track;
+    const stream = new MediaStream([track]);
+    // Chromium sends a remote WebRTC stream into Web Audio only while a media element plays
+    // it too: a muted one (the sound itself goes through the gain)
+    const el = document.createElement("audio");
+    el.muted = true;
+    el.srcObject = stream;
+    el.play().catch(() => {});
+    const source = this.ctx.createMediaStreamSource(stream);
+    source.connect(this.gain);
+    const nodes = { el, source, finder: null };
+    this.trackNodes = nodes;
+    this.st.tracks = (this.st.tracks || 0) + 1;
+    track.addEventListener("ended", () => { if (this.track === track) this.st.trackEnded = true; });
+    if (this.controls) this.controls.box.hidden = false;
+    if (this.ctx.audioWorklet) {
+      this.ctx.audioWorklet.addModule(new URL("./click_worklet.js", import.meta.url)).then(() => {
+        if (this.trackNodes !== nodes) return;
+        const finder = new AudioWorkletNode(this.ctx, "tele360-click-finder", {
+          numberOfInputs: 1, numberOfOutputs: 0, processorOptions: { level: TRACK_ONSET_LEVEL, quietS: ONSET_QUIET_S } });
+        finder.port.onmessage = (ev) => {
+          const { frame, level } = ev.data;
+          this.events.push({ captureTs: null, outAt: this.perfTimeOf(frame / this.ctx.sampleRate), level });
+          if (this.events.length > MAX_EVENTS) this.events.shift();
+        };
+        source.connect(finder);
+        nodes.finder = finder;
+      }).catch((e) => console.warn("tele360: no click finder for the audio track:", e && e.message ? e.message : e));
+    }
+  }
+
+  detachTrack() {
+    const n = this.trackNodes;
+    if (!n) return;
+    try { n.source.disconnect(); } catch (_) { /* gone */ }
+    if (n.finder) { try { n.finder.disconnect(); n.finder.port.onmessage = null; } catch (_) { /* gone */ } }
+    n.el.pause();
+    n.el.srcObject = null;
+    this.trackNodes = null;
+    this.track = null;
+  }
+
   // ---- the media clock -------------------------------------------------------------------
   /** Whether the sound sets the clock now (it plays, or would if unmuted). */
   get clockRunning() {
@@ -296,13 +365,15 @@ export class AudioPlayer {
   }
 
   stats() {
-    return { ...this.st, muted: this.muted, volume: this.volume, running: this.clockRunning,
+    return { ...this.st, path: this.path, track: this.track ? this.track.readyState : null,
+      muted: this.muted, volume: this.volume, running: this.clockRunning,
       state: this.ctx ? this.ctx.state : null, leadMs: Math.round((LEAD_S + this.extraLead) * 1000),
       gapLog: this.gapLog.slice(),
       support: this.support && this.support !== "checking" ? this.support : null };
   }
 
   close() {
+    this.detachTrack();
     if (this.decoder && this.decoder.state !== "closed") this.decoder.close();
     if (this.ctx) this.ctx.close().catch(() => {});
   }

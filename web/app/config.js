@@ -87,6 +87,8 @@ export function readConfig(element = null) {
     webrtc_available: !!offer.url || cfg.webrtc_offer !== null,
     offerRefused: offer.error,
     transport: (p.get("transport") || cfg.transport || "ws").toLowerCase() === "webrtc" ? "webrtc" : "ws",
+    // over WebRTC the sound comes as an RTP track, or with "records" as audio records on the data channel
+    webrtcAudio: (p.get("webrtc_audio") || cfg.webrtc_audio || "track") === "records" ? "records" : "track",
     decoded: truthy(p.get("decoded")) || cfg.decoded === true,
     worker: p.get("worker") === null ? cfg.worker !== false : truthy(p.get("worker")),
     camera: p.get("camera") || cfg.camera || null,

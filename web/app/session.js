@@ -33,9 +33,10 @@ export function isAudioRecord(buf) {
 export class StreamSession {
   /** onRecord(buf): each record as it arrives (before it moves to the worker);
    * onDecoderMessage(m): web/decode's messages; onConnection(): the connection changed. */
-  constructor({ config, state, ui, messages, onRecord, onDecoderMessage, onConnection, onPlayback = () => {}, onAudio = null }) {
+  constructor({ config, state, ui, messages, onRecord, onDecoderMessage, onConnection, onPlayback = () => {}, onAudio = null, onAudioTrack = null }) {
     this.config = config;
     this.onAudio = onAudio; // audio records go here (web/app/audio.js), not to the picture decoder
+    this.onAudioTrack = onAudioTrack; // a WebRTC audio track (the sound over RTP) goes here
     this.state = state;
     this.ui = ui;
     this.messages = messages;
@@ -121,7 +122,9 @@ export class StreamSession {
     }
     const decoded = this.state.mode === "server-decoded";
     if (cfg.transport === "webrtc") {
-      return new WebRTCTransport({ offerUrl: cfg.webrtc_offer, stream: cfg.stream, codec: this.state.rendition, decoded, onRecord, onState });
+      // the sound as an RTP track unless ?webrtc_audio=records (docs/AUDIO.md "WebRTC viewers")
+      const onTrack = this.onAudioTrack && cfg.webrtcAudio !== "records" ? this.onAudioTrack : null;
+      return new WebRTCTransport({ offerUrl: cfg.webrtc_offer, stream: cfg.stream, codec: this.state.rendition, decoded, onRecord, onState, onTrack });
     }
     // on an edge server the page lists the other edges: the transport fails over along them
     return new WsTransport({ url: wsUrl(decoded ? cfg.ws_decoded : cfg.ws), onRecord, onState, alternates: cfg.edges || [] });

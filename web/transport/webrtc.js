@@ -16,7 +16,12 @@
 // a chunk of another record before the current one is complete discards the partial record
 // (a whole record is lost, never half of one), and a record whose start was missed is skipped.
 //
-//   const t = new WebRTCTransport({offerUrl, stream, codec, decoded, onRecord, onState});
+// The stream's sound (docs/AUDIO.md "WebRTC viewers"): with `onTrack` the offer also has a
+// recvonly audio transceiver; the server then sends the sound as an RTP track (aiortc's
+// Opus), handed to onTrack(track), and no audio records on the channel. Without it (or from
+// a server that adds no track) the sound comes as audio records through onRecord.
+//
+//   const t = new WebRTCTransport({offerUrl, stream, codec, decoded, onRecord, onState, onTrack});
 //   t.start(); t.setDecoded(true) /* reconnects */; t.close();
 // The channel also carries the viewer's reports (web/app/report.js) to the server, as text messages.
 // onState receives the same states as WsTransport ("connecting", "open", "retrying",
@@ -124,13 +129,14 @@ function waitIceComplete(pc, timeoutMs) {
 }
 
 export class WebRTCTransport {
-  constructor({ offerUrl = "/offer", stream, codec = null, decoded = false, onRecord, onState = () => {}, backoff = {} }) {
+  constructor({ offerUrl = "/offer", stream, codec = null, decoded = false, onRecord, onState = () => {}, onTrack = null, backoff = {} }) {
     this.kind = "webrtc";
     this.offerUrl = codec ? withCodec(offerUrl, codec) : offerUrl; // a rendition (null: the primary)
     this.stream = stream;
     this.decoded = decoded;
     this.onRecord = onRecord;
     this.onState = onState;
+    this.onTrack = onTrack; // the sound as an RTP track (null: no audio transceiver, the sound as records)
     this.backoff = { ...BACKOFF, ...backoff }; // reconnect.js BACKOFF, entries replaced
     this.pc = null;
     this.channel = null;
@@ -139,7 +145,7 @@ export class WebRTCTransport {
     this.timer = null;
     this.closed = false;
     this.generation = 0;
-    this.stats = { messages: 0, bytes: 0, records: 0, discarded: 0, chunkErrors: 0, connects: 0 };
+    this.stats = { messages: 0, bytes: 0, records: 0, discarded: 0, chunkErrors: 0, connects: 0, audioTracks: 0 };
   }
 
   start() {
@@ -213,6 +219,14 @@ export class WebRTCTransport {
     const pc = new RTCPeerConnection({ iceServers: [] });
     const channel = pc.createDataChannel("tele360", { ordered: true });
     channel.binaryType = "arraybuffer";
+    if (this.onTrack) {
+      pc.addTransceiver("audio", { direction: "recvonly" });
+      pc.ontrack = (ev) => {
+        if (gen !== this.generation || ev.track.kind !== "audio") return;
+        this.stats.audioTracks++;
+        this.onTrack(ev.track);
+      };
+    }
     this.pc = pc;
     this.channel = channel;
     this.assembler = new ChunkAssembler();
