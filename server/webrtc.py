@@ -277,8 +277,8 @@ class WebRTCManager:
         try:
             await pc.setRemoteDescription(RTCSessionDescription(sdp=sdp, type=type_))
             if _has_audio(stream) and offer_has_audio(sdp):
-                channels = int((stream.header.extra or {})["audio"].get("channels") or 1)
-                session.audio_track = RecordsAudioTrack(channels)
+                audio = (stream.header.extra or {})["audio"]
+                session.audio_track = RecordsAudioTrack(int(audio.get("channels") or 1), int(audio.get("bitrate") or 0))
                 pc.addTrack(session.audio_track)  # (into the offer's audio transceiver: sendonly in the answer)
             with gathering_on(self.hosts):  # aiortc gathers in setLocalDescription, on these addresses only
                 await pc.setLocalDescription(await pc.createAnswer())

@@ -7,6 +7,7 @@ tests/test_webrtc_audio_browser.py."""
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import time
 from fractions import Fraction
 
@@ -23,47 +24,58 @@ FOOTFALL_S = 0.6  # viewer_py/synth/soundtrack.py FOOTFALL_PERIOD
 
 
 def _records(seconds: float = 1.2, start: float = 100.0):
-    """The demo's soundtrack (a click every 0.6 s, from 0) as audio records' bytes."""
+    """The demo's soundtrack (a click every 0.6 s, from 0) as audio records."""
     from viewer_py.codec.audio import encode_pcm
     from viewer_py.synth.soundtrack import soundtrack
 
-    return [(r.timestamp, r.to_bytes()) for r in encode_pcm(soundtrack(int(seconds * 30), 30.0), start=start)]
+    return encode_pcm(soundtrack(int(round(seconds * 30)), 30.0), start=start)
 
 
-def _shift(data: bytes, delta: float) -> bytes:
-    from viewer_py.format.records import shift_timestamp
-
-    return shift_timestamp(data, delta)
+def _shift(rec, delta: float) -> bytes:
+    return dataclasses.replace(rec, timestamp=rec.timestamp + delta).to_bytes()
 
 
-async def _read(track, n: int, timeout: float = 20.0) -> list[tuple[int, int, float]]:
-    """(pts, samples, loop time returned) of ``n`` frames."""
+async def _read(track, n: int, timeout: float = 20.0) -> list[tuple[int, bytes, float]]:
+    """(pts, Opus packet, loop time returned) of ``n`` packets."""
+    import av
+
     loop = asyncio.get_running_loop()
     out = []
     for _ in range(n):
-        f = await asyncio.wait_for(track.recv(), timeout)
-        assert f.format.name == "s16" and f.sample_rate == RATE and f.time_base == Fraction(1, RATE)
-        out.append((f.pts, f.samples, loop.time()))
+        p = await asyncio.wait_for(track.recv(), timeout)
+        assert isinstance(p, av.Packet) and p.time_base == Fraction(1, RATE)
+        out.append((p.pts, bytes(p), loop.time()))
     return out
 
 
-# ---- the track alone ---------------------------------------------------------------------------
-def test_track_keeps_capture_time_holes_overlaps_and_paces_itself():
-    from server.rtc_audio import RecordsAudioTrack
+def _decode(packets) -> np.ndarray:
+    """The packets decoded, each at its pts (the RTP timestamp aiortc gives it), from pts 0."""
+    from viewer_py.codec.audio import OpusDecoder
+    from viewer_py.format.records import AudioRecord
 
-    recs = _records(0.6)  # 31 packets of 20 ms
+    dec = OpusDecoder(1)
+    x = np.zeros(max(p for p, _, _ in packets) + 2 * 960, np.float32)
+    for pts, data, _ in packets:
+        _, pcm = dec.decode(AudioRecord(0, 0.0, 1, 960, data))
+        lo = max(pts, 0)
+        x[lo:pts + len(pcm)] = pcm[lo - pts:, 0]
+    return x
+
+
+# ---- the track alone ---------------------------------------------------------------------------
+def test_track_keeps_every_sample_at_its_capture_time_and_paces_itself():
+    """Fed at the capture pace with a hole, a 10 ms step back (an overlap) and a 0.4 s step
+    back (a seek): the clicks come out at their capture times, to the millisecond, the hole
+    stays a hole, RTP time never goes back, and packets come out at their time."""
+    from server.rtc_audio import RecordsAudioTrack
+    from viewer_py.synth.soundtrack import click_onsets
+
+    recs = _records(1.2)  # 61 packets; clicks at 0 and 0.6 s
+    plan = [(_shift(r, -0.010) if i >= 20 else r.to_bytes()) for i, r in enumerate(recs) if not 10 <= i < 15]
+    plan.append(_shift(recs[3], recs[-1].timestamp - recs[3].timestamp - 0.01 + 0.02 - 0.4))  # a seek back
 
     async def go():
-        track = RecordsAudioTrack(1)
-        plan = []  # what is pushed, each at its capture time
-        for i, (ts, data) in enumerate(recs):
-            if 10 <= i < 15:
-                continue  # 5 packets missing: a 100 ms hole
-            if i >= 20:
-                data = _shift(data, -0.010)  # the stamps step 10 ms back: overlaps the packet before
-            plan.append(data)
-        back = _shift(recs[3][1], recs[-1][0] - recs[3][0] - 0.01 + 0.02 - 0.4)  # a step back of 0.4 s (a seek back)
-        plan.append(back)
+        track = RecordsAudioTrack(1, 32000)
 
         async def feed():
             for data in plan:
@@ -71,48 +83,49 @@ def test_track_keeps_capture_time_holes_overlaps_and_paces_itself():
                 await asyncio.sleep(0.02)
 
         feeder = asyncio.ensure_future(feed())
-        got = await _read(track, len(plan))
+        got = await _read(track, len(plan) + 2)  # (+2: a packet of silence on each side of the hole)
         await feeder
         return track, got
 
     track, got = run_async(go())
     st = track.stats()
-    # (the overlap is mixed into the packet before where that one still waits, else cut)
-    assert st["packets"] == len(got) and st["holes"] == 1 and st["mixed"] + st["cut"] == 1 and st["rebased"] == 1, st
+    assert st["holes"] == 1 and st["overlaps"] == 1 and st["rebased"] == 1 and st["cut_samples"] == 0, st
     pts = [p for p, _, _ in got]
-    ends = [p + n for p, n, _ in got]
-    steps = [b - a for a, b in zip(ends, pts[1:])]
-    hole = steps.index(max(steps))
-    assert steps[hole] == 5 * 960, steps  # the hole stays a hole, to the sample
-    assert all(s == 0 for i, s in enumerate(steps) if i != hole), steps  # everything else back to back
-    # the overlapping packet lost its first 10 ms (to the one before): RTP time never goes back
-    assert [n for _, n, _ in got].count(960 - 480) == 1
-    # paced on the capture clock: frames come out at their time, the hole's time included
+    steps = [b - a for a, b in zip(pts, pts[1:])]
+    assert sorted(set(steps)) == [960, 4 * 960] and steps.count(4 * 960) == 1, steps  # one jump: the hole
+    x = _decode(got)
+    pre = round((recs[0].timestamp - 100.0) * -RATE)  # (pts 0 is the first packet's first decoded sample)
+    want = np.array([pre, pre + round(0.590 * RATE)])  # the second click 10 ms early, as stamped
+    onsets = click_onsets(x[:, None], threshold=0.3)[:2]
+    assert np.all(np.abs(onsets - want) <= 0.002 * RATE), (onsets, want)
+    hole = slice(int((0.2 + 0.03) * RATE) + pre, int(0.3 * RATE) + pre - 960)
+    assert np.abs(x[hole]).max() == 0.0  # nothing in the hole (RTP time jumps over it)
+    # paced on the capture clock: packets come out at their time, the hole's time included
     span = (got[-1][2] - got[0][2]) * 1000
-    want = (pts[-1] - pts[0]) / RATE * 1000
-    assert want * 0.8 - 60 <= span <= want + 400, (span, want)
+    want_ms = (pts[-1] - pts[0]) / RATE * 1000
+    assert want_ms * 0.8 - 60 <= span <= want_ms + 400, (span, want_ms)
+    assert 6000 <= st["bytes_out"] * 8 / (len(got) * 0.02) <= 48000  # the stream's bit rate, not aiortc's 96 kbit/s
 
 
 def test_track_joins_at_the_newest_sound_is_bounded_and_ends_when_stopped():
     from aiortc.mediastreams import MediaStreamError
 
-    from server.rtc_audio import MAX_FRAMES, START_KEEP_S, RecordsAudioTrack
+    from server.rtc_audio import MAX_SLOTS, START_KEEP_S, RecordsAudioTrack
 
     recs = _records(6.0)
-    assert len(recs) > MAX_FRAMES + 20
+    assert len(recs) > MAX_SLOTS + 20
 
     async def go():
         track = RecordsAudioTrack(1)
-        for _, data in recs[:50]:  # a late joiner's second of sound, at once
-            track.push(data)
+        for r in recs[:50]:  # a late joiner's second of sound, at once
+            track.push(r.to_bytes())
         first = (await _read(track, 1))[0]
-        keep = int(START_KEEP_S * RATE)
-        newest = round((recs[49][0] - recs[0][0]) * RATE)
-        assert newest - keep - 960 <= first[0] <= newest, (first, newest)  # not a second behind
+        newest = round((recs[49].timestamp - recs[0].timestamp) * RATE)
+        assert newest - START_KEEP_S * RATE - 2 * 960 <= first[0] <= newest, (first[0], newest)  # not a second behind
         assert track.stats()["dropped"] >= 40
-        for _, data in recs[50:]:  # a sender that stopped reading: the queue stays bounded
-            track.push(data)
-        assert track.stats()["queued"] == MAX_FRAMES
+        for r in recs[50:]:  # a sender that stopped reading: what waits stays bounded
+            track.push(r.to_bytes())
+        assert track.stats()["queued"] == MAX_SLOTS
         track.stop()
         track = RecordsAudioTrack(1)
         waiting = asyncio.ensure_future(track.recv())  # waits for sound that does not come...
@@ -121,7 +134,7 @@ def test_track_joins_at_the_newest_sound_is_bounded_and_ends_when_stopped():
         track.stop()  # ... until the peer leaves
         with pytest.raises(MediaStreamError):
             await asyncio.wait_for(waiting, 5)
-        track.push(recs[0][1])  # (after the end: ignored)
+        track.push(recs[0].to_bytes())  # (after the end: ignored)
         assert track.stats()["queued"] == 0
 
     run_async(go())
