@@ -22,9 +22,11 @@ offer has an audio transceiver gets this track and no audio records on its data 
   sent is cut (counted).
 - **Pace.** aiortc's sender sends whatever ``recv`` returns at once, so ``recv`` releases
   each slot at its own time: ``anchor + pts / 48000`` on the event loop's clock, the anchor
-  ``START_DELAY_S`` after the first sound came (a slot is complete once the packets covering
-  it are in). A slot past its time goes at once (the browser's jitter buffer takes up the
-  burst); one more than ``MAX_AHEAD_S`` early (the source jumped: a pause resumed, a seek
+  ``START_DELAY_S`` after the first sound came. A slot is complete once the packets covering
+  it are in: sound that comes for a slot already sent (cut) makes the rest wait that much
+  longer, up to ``MAX_DELAY_S`` (a jitter buffer that learns the source's lateness, as the
+  browser's records path does). A slot past its time goes at once (the browser's jitter
+  buffer takes up the burst); one more than ``MAX_AHEAD_S`` early (the source jumped: a pause resumed, a seek
   forward) re-anchors. At the start (and at a re-anchor) only the newest ``START_KEEP_S`` of
   what waits is kept: a late joiner's second of sound (hub ``AUDIO_JOIN_S``) would otherwise
   put the track a second behind the picture for good.
@@ -49,7 +51,8 @@ SLOT = PACKET_SAMPLES  # 20 ms: one Opus packet per slot
 MAX_SLOTS = 250  # 5 s waiting for the sender: a stalled sender loses its oldest sound
 JOIN_SAMPLES = 240  # 5 ms: closer than this to where the sound ended is back to back (as web/app/audio.js)
 STEP_BACK_SAMPLES = 9600  # 0.2 s: starting further back than this is a step back (seek, restart), not jitter
-START_DELAY_S = 0.04  # the first slot goes this long after the first sound came (two packets' worth)
+START_DELAY_S = 0.01  # the first slot goes this long after the first sound came
+MAX_DELAY_S = 0.2  # sound that comes for a slot already sent delays the rest by its lateness, up to this
 MAX_AHEAD_S = 0.5  # a slot due further ahead than this means the source jumped: re-anchor
 START_KEEP_S = 0.1  # what is kept of the waiting sound when the track (re)starts its clock
 
@@ -74,6 +77,7 @@ class RecordsAudioTrack(MediaStreamTrack):
         self._end: int | None = None  # pts where the sound pushed so far ends
         self._sent = -1  # the last slot sent (sound for it or before it comes too late)
         self._anchor: float | None = None  # loop time at which pts 0 is due
+        self._delay = START_DELAY_S  # how long after it came the sound goes out (grows with lateness)
         self.st = {"packets": 0, "slots_out": 0, "packets_out": 0, "bytes_out": 0, "dropped": 0, "bad": 0,
                    "decode_errors": 0, "holes": 0, "overlaps": 0, "rebased": 0, "cut_samples": 0, "anchors": 0,
                    "late": 0}
@@ -140,7 +144,8 @@ class RecordsAudioTrack(MediaStreamTrack):
         while k * SLOT < stop:
             lo, hi = max(k * SLOT, pts), min((k + 1) * SLOT, stop)
             if k <= self._sent:
-                self.st["cut_samples"] += hi - lo  # (that slot went out already)
+                self.st["cut_samples"] += hi - lo  # (that slot went out already: later slots wait longer)
+                self._wait_longer((self._sent - k + 1) * SLOT / AUDIO_SAMPLE_RATE)
             else:
                 slot = self._slots.get(k)
                 if slot is None:
@@ -150,6 +155,12 @@ class RecordsAudioTrack(MediaStreamTrack):
                     slot = self._slots[k] = np.zeros((SLOT, self.channels), np.float32)
                 slot[lo - k * SLOT:hi - k * SLOT] += pcm[lo - pts:hi - pts]
             k += 1
+
+    def _wait_longer(self, s: float) -> None:
+        grow = min(s, MAX_DELAY_S - self._delay)
+        if grow > 0 and self._anchor is not None:
+            self._delay += grow
+            self._anchor += grow
 
     # ---- out -----------------------------------------------------------------------------------
     async def recv(self):
@@ -169,7 +180,7 @@ class RecordsAudioTrack(MediaStreamTrack):
                 self._restart(now)
             k = min(self._slots)
             due = self._anchor + k * SLOT / AUDIO_SAMPLE_RATE
-            if due - now > MAX_AHEAD_S + START_DELAY_S:
+            if due - now > MAX_AHEAD_S + self._delay:
                 self._restart(now)
                 continue
             if due > now:
@@ -216,7 +227,7 @@ class RecordsAudioTrack(MediaStreamTrack):
         for k in [k for k in slots if k < keep_from]:
             del slots[k]
             self.st["dropped"] += 1
-        self._anchor = now + START_DELAY_S - min(slots) * SLOT / AUDIO_SAMPLE_RATE
+        self._anchor = now + self._delay - min(slots) * SLOT / AUDIO_SAMPLE_RATE
         self.st["anchors"] += 1
 
     def stop(self) -> None:
@@ -227,6 +238,7 @@ class RecordsAudioTrack(MediaStreamTrack):
 
     def stats(self) -> dict:
         return {**self.st, "queued": len(self._slots), "channels": self.channels, "bitrate": self.bitrate,
+                "delay_ms": round(self._delay * 1000, 1),
                 "state": self.readyState}
 
 

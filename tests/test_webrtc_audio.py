@@ -140,6 +140,25 @@ def test_track_joins_at_the_newest_sound_is_bounded_and_ends_when_stopped():
     run_async(go())
 
 
+def test_sound_that_comes_too_late_for_its_slot_makes_the_rest_wait_longer():
+    from server.rtc_audio import START_DELAY_S, RecordsAudioTrack
+
+    recs = _records(0.2)
+
+    async def go():
+        track = RecordsAudioTrack(1)
+        track.push(recs[0].to_bytes())  # slot 0
+        track.push(_shift(recs[1], 0.010))  # 10 ms later than back to back: the rest of slot 1 and half of slot 2
+        got = await _read(track, 2)
+        assert [p for p, _, _ in got] == [-312, 960 - 312]  # (libopus's look-ahead: the first packet starts 312 samples early)
+        await _read(track, 1)  # slot 2 goes, half of it still to come...
+        track.push(_shift(recs[2], 0.010))  # ... too late: cut, and the track waits 20 ms longer from now on
+        return track.stats()
+
+    st = run_async(go())
+    assert st["cut_samples"] == 480 and st["delay_ms"] == round((START_DELAY_S + 0.02) * 1000, 1), st
+
+
 def test_offer_check_takes_an_audio_section_and_refuses_a_video_one():
     from aiortc import RTCPeerConnection
 
