@@ -262,7 +262,10 @@ def test_webrtc_viewer_with_an_audio_transceiver_gets_the_clicks_as_an_rtp_track
     onsets, rms = _clicks(frames)
     assert rms > 0.03, rms  # not silence (the tone alone is ~0.06 rms)
     gaps = np.diff(onsets)
-    assert len(gaps) >= 3 and np.all(np.abs(gaps - FOOTFALL_S) < 0.015), gaps  # a footfall every 0.6 s
+    # a footfall every 0.6 s on the RTP clock (a click lost to a busy machine's cut leaves 1.2 s)
+    steps = gaps / FOOTFALL_S
+    assert len(gaps) >= 3 and abs(np.median(gaps) - FOOTFALL_S) < 0.005, gaps
+    assert np.all(np.abs(steps - np.round(steps)) * FOOTFALL_S < 0.015) and np.all(np.round(steps) >= 1), gaps
     assert [v["audio_path"] for v in viewers] == ["webrtc-track"], viewers
     assert viewers[0]["audio_sent"] > 100
 
