@@ -1,7 +1,8 @@
 """Static file hosts for a published folder (docs/PUBLISH.md): a real nginx (Debian's
 package; Range and caching headers on, its access log counting the bytes of every answer)
 and ``python -m http.server`` (no Range support: it answers 200 with the whole file), each a
-subprocess on a free loopback port, stopped by ``close()``."""
+subprocess on a free port of 127.0.0.1 (or of ``bind``: e.g. a ShapedLink's ``server_addr``,
+which a client behind the link can reach and loopback it cannot), stopped by ``close()``."""
 from __future__ import annotations
 
 import os
@@ -34,7 +35,7 @@ http {{
   uwsgi_temp_path {tmp}/uwsgi; scgi_temp_path {tmp}/scgi;
   sendfile on;
   server {{
-    listen 127.0.0.1:{port};
+    listen {bind}:{port};
     root {root};
     etag on;
     add_header Cache-Control "public, max-age=3600";
@@ -53,10 +54,11 @@ def nginx_path() -> str | None:
 class _Host:
     proc: subprocess.Popen
     port: int
+    bind: str = "127.0.0.1"
 
     @property
     def url(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
+        return f"http://{self.bind}:{self.port}"
 
     def _wait_up(self, what: str) -> None:
         def up():
@@ -85,18 +87,18 @@ class _Host:
 
 
 class Nginx(_Host):
-    """nginx serving ``root`` on 127.0.0.1 (``cors``: answer every origin)."""
+    """nginx serving ``root`` on ``bind`` (``cors``: answer every origin)."""
 
-    def __init__(self, root: Path, cors: bool = False):
+    def __init__(self, root: Path, cors: bool = False, bind: str = "127.0.0.1"):
         exe = nginx_path()
         if exe is None:
             raise AssertionError("nginx is not installed: scripts/install.sh --tests installs it (apt-get install nginx)")
         self.tmp = Path(tempfile.mkdtemp(prefix="t360-nginx-"))
-        self.port = free_port()
+        self.bind, self.port = bind, free_port()
         conf = self.tmp / "nginx.conf"
         # started as root, nginx's workers drop to nobody, who cannot read pytest's private tmp dirs
         user = "user root;" if os.geteuid() == 0 else ""
-        conf.write_text(NGINX_CONF.format(user=user, tmp=self.tmp, port=self.port, root=Path(root).resolve(), cors=CORS if cors else ""))
+        conf.write_text(NGINX_CONF.format(user=user, tmp=self.tmp, bind=bind, port=self.port, root=Path(root).resolve(), cors=CORS if cors else ""))
         self.proc = subprocess.Popen([exe, "-c", str(conf), "-p", str(self.tmp), "-e", str(self.tmp / "error.log")],
                                      stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         self._wait_up("nginx")
@@ -130,9 +132,9 @@ class Nginx(_Host):
 class PythonHttpServer(_Host):
     """``python -m http.server`` serving ``root`` (it ignores Range headers)."""
 
-    def __init__(self, root: Path):
-        self.port = free_port()
-        self.proc = subprocess.Popen([sys.executable, "-m", "http.server", str(self.port), "--bind", "127.0.0.1",
+    def __init__(self, root: Path, bind: str = "127.0.0.1"):
+        self.bind, self.port = bind, free_port()
+        self.proc = subprocess.Popen([sys.executable, "-m", "http.server", str(self.port), "--bind", bind,
                                       "--directory", str(root)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         self._wait_up("python -m http.server")
 
