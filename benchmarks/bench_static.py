@@ -275,7 +275,7 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=180)
     ap.add_argument("--gop", type=int, default=15)
     ap.add_argument("--fps", type=float, default=15.0)
-    ap.add_argument("--seeks", type=int, default=8)
+    ap.add_argument("--seeks", type=int, default=16)
     ap.add_argument("--play-s", type=float, default=10.0)
     args = ap.parse_args()
     links = [x.strip() for x in args.links.split(",") if x.strip()]
