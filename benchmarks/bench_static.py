@@ -220,6 +220,9 @@ def model_for(profile, r: dict) -> dict:
     ff = r["first_frame"]
     fetched = [s for s in r["seeks"] if s["requests"]]
     seek = [1000 * (s["requests"] * rtt + s["bytes"] * 8 / rate) for s in fetched]
+    # a seek's request on a connection whose window is back at 10 segments (Linux restarts
+    # slow start after an idle RTO, and a seek may take any of the browser's 6 connections)
+    seek_tcp = [1000 * (rtt * (1 + slow_start_rounds(s["bytes"])) + s["bytes"] * 8 / rate) for s in fetched]
     # the same with TCP's costs: a round trip per new connection the request opened (the
     # browser's connectStart..End) and slow start from the initial window of 10 segments
     # (the first frame's connections are new or carried only small modules)
@@ -231,6 +234,7 @@ def model_for(profile, r: dict) -> dict:
             "first_frame_data_ms_tcp": round(1000 * tcp),
             "first_frame_data_ms_measured": ff["page"]["data_ms"],
             "seek_network_ms_p50": pct(seek, 50), "seek_network_ms_p95": pct(seek, 95),
+            "seek_network_ms_p50_tcp_cold": pct(seek_tcp, 50),
             "seek_network_ms_p50_measured": r["seek_network_ms_p50"],
             "seek_network_ms_p95_measured": r["seek_network_ms_p95"]}
 
@@ -277,7 +281,16 @@ def main() -> int:
     ap.add_argument("--fps", type=float, default=15.0)
     ap.add_argument("--seeks", type=int, default=16)
     ap.add_argument("--play-s", type=float, default=10.0)
+    ap.add_argument("--remodel", type=Path, metavar="JSON",
+                    help="recompute the model's figures of a results file's links from its measured runs, and exit")
     args = ap.parse_args()
+    if args.remodel:
+        out = json.loads(args.remodel.read_text())
+        for name, res in out.get("links", {}).items():
+            res["model"] = {lay: model_for(PROFILES[name], r) for lay, r in res["layouts"].items()}
+        args.remodel.write_text(json.dumps(out, indent=1) + "\n")
+        print(json.dumps({n: r["model"] for n, r in out.get("links", {}).items()}, indent=1))
+        return 0
     links = [x.strip() for x in args.links.split(",") if x.strip()]
     args.layouts = [x.strip() for x in args.layouts.split(",") if x.strip()]
     bad = [x for x in links if x not in PROFILES or PROFILES[x].schedule]
