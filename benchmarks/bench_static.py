@@ -181,6 +181,8 @@ def first_frame_timing(page, layout: str) -> dict:
             # a new TCP connection's handshake (0: a kept-alive one), per request
             "connect_ms": [round(e["connectMs"]) for e in [man] + recs],
             "first_byte_ms": [round(e["responseStart"] - e["start"]) for e in [man] + recs],
+            # from asking for the manifest to the first GOP's last byte (the manifest's check and
+            # the codec's choice, WebCodecs isConfigSupported, come between the two requests)
             "data_ms": round(data_end - man["start"]), "manifest_ms": round(man["end"] - man["start"]),
             "gop_ms": round(data_end - min(e["start"] for e in recs)),
             "after_data_ms": round(first_ms - data_end)}
@@ -232,7 +234,8 @@ def model_for(profile, r: dict) -> dict:
     tcp = sum(rtt * (1 + c + slow_start_rounds(b)) + b * 8 / rate for b, c in zip(crit_rows, conns))
     return {"first_frame_data_ms": round(1000 * (ff["critical_round_trips"] * rtt + ff["critical_bytes"] * 8 / rate)),
             "first_frame_data_ms_tcp": round(1000 * tcp),
-            "first_frame_data_ms_measured": ff["page"]["data_ms"],
+            # the two requests' own times (data_ms adds the page's work between them)
+            "first_frame_data_ms_measured": ff["page"]["manifest_ms"] + ff["page"]["gop_ms"],
             "seek_network_ms_p50": pct(seek, 50), "seek_network_ms_p95": pct(seek, 95),
             "seek_network_ms_p50_tcp_cold": pct(seek_tcp, 50),
             "seek_network_ms_p50_measured": r["seek_network_ms_p50"],
