@@ -337,7 +337,7 @@ def main() -> int:
                               "gop_bytes_mean": round(sum(r["length"] for r in vp9["keyframes"]) / len(vp9["keyframes"]))},
                 "files_to_upload": files})
     if result:
-        out.update({"machine": machine(note="loopback nginx; round trips counted, not shaped",
+        out.update({"machine": machine(note="nginx; loopback (round trips counted) and the links under links (shaped)",
                                        load_start=load_start, load_end=load_end),
                     "layouts": result, "over_links": over_links(result, manifests["ranges"])})
     if per_link:
