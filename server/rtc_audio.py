@@ -63,7 +63,10 @@ class RecordsAudioTrack(MediaStreamTrack):
 
     kind = "audio"
 
-    def __init__(self, channels: int = 1, bitrate: int = DEFAULT_AUDIO_BITRATE, max_slots: int = MAX_SLOTS):
+    def __init__(self, channels: int = 1, bitrate: int = DEFAULT_AUDIO_BITRATE, max_slots: int = MAX_SLOTS,
+                 start_delay_s: float = START_DELAY_S):
+        """``start_delay_s``: the jitter buffer's first size (it grows with lateness, up to
+        MAX_DELAY_S)."""
         super().__init__()
         self.channels = channels if channels in (1, 2) else 1
         self.bitrate = int(min(max(int(bitrate or DEFAULT_AUDIO_BITRATE), 6000), MAX_AUDIO_BITRATE))
@@ -77,7 +80,7 @@ class RecordsAudioTrack(MediaStreamTrack):
         self._end: int | None = None  # pts where the sound pushed so far ends
         self._sent = -1  # the last slot sent (sound for it or before it comes too late)
         self._anchor: float | None = None  # loop time at which pts 0 is due
-        self._delay = START_DELAY_S  # how long after it came the sound goes out (grows with lateness)
+        self._delay = min(max(start_delay_s, 0.0), MAX_DELAY_S)  # how long after it came the sound goes out (grows with lateness)
         self.st = {"packets": 0, "slots_out": 0, "packets_out": 0, "bytes_out": 0, "dropped": 0, "bad": 0,
                    "decode_errors": 0, "holes": 0, "overlaps": 0, "rebased": 0, "cut_samples": 0, "anchors": 0,
                    "late": 0}

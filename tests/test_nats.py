@@ -152,18 +152,25 @@ def test_edges_relay_byte_identical_records_and_late_join_starts_at_keyframe(nat
     sound_reaches_the_edges(origin, e1)
 
 
+def stream_at_edge(origin, edge, sid: str):
+    """A producer of stream ``sid`` at the origin (its header sent) and a viewer of it at the
+    edge, once the edge's feed is live: (header, producer, viewer)."""
+    header = fake_header()
+    prod = open_producer(f"{origin.ws}/ingest/{sid}", token=None)
+    prod.send(header.to_bytes())
+    wait_for(lambda: stream_listed(edge, sid), what="stream listed")
+    v = open_viewer(f"{edge.ws}/ws/{sid}")
+    wait_for(lambda: feed_live(edge, sid), what="the edge's feed (it subscribes on its first viewer)")
+    return header, prod, v
+
+
 def sound_reaches_the_edges(origin, edge):
     """Audio records (docs/AUDIO.md) cross NATS on their own subject: an edge viewer gets
     every one, byte for byte and in order, also those sent before any keyframe (the sound
     never waits for one), and a viewer joining later gets the last second of it at once."""
     from viewer_py.format.records import AudioRecord
 
-    header = fake_header()
-    prod = open_producer(f"{origin.ws}/ingest/snd", token=None)
-    prod.send(header.to_bytes())
-    wait_for(lambda: stream_listed(edge, "snd"), what="stream listed")
-    v = open_viewer(f"{edge.ws}/ws/snd")
-    wait_for(lambda: feed_live(edge, "snd"), what="the edge's feed (it subscribes on its first viewer)")
+    header, prod, v = stream_at_edge(origin, edge, "snd")
     t0 = time.time()
     sound = [AudioRecord(i, t0 + i * 0.02, 1, 960, b"\xfc" + bytes([i]) * 30).to_bytes() for i in range(20)]
     for a in sound[:10]:  # before the first frame
@@ -184,12 +191,7 @@ def sound_reaches_the_edges(origin, edge):
 def records_over_a_megabyte(origin, edge):
     """One record = one NATS message: the shipped config's 8 MB max_payload carries records
     over NATS's 1 MB default; the origin refuses at ingest what NATS could not carry."""
-    header = fake_header()
-    prod = open_producer(f"{origin.ws}/ingest/big", token=None)
-    prod.send(header.to_bytes())
-    wait_for(lambda: stream_listed(edge, "big"), what="stream listed")
-    v = open_viewer(f"{edge.ws}/ws/big")
-    wait_for(lambda: feed_live(edge, "big"), what="the edge's feed (it subscribes on its first viewer)")
+    header, prod, v = stream_at_edge(origin, edge, "big")
     big = [fake_frame(0, au_bytes=900_000), fake_frame(1, au_bytes=700_000)]  # 1.8 and 1.4 MB
     for r in big:
         prod.send(r)

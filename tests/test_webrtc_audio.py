@@ -75,12 +75,16 @@ def test_track_keeps_every_sample_at_its_capture_time_and_paces_itself():
     plan.append(_shift(recs[3], recs[-1].timestamp - recs[3].timestamp - 0.01 + 0.02 - 0.4))  # a seek back
 
     async def go():
-        track = RecordsAudioTrack(1, 32000)
+        # a jitter buffer of 0.15 s: a busy machine wakes the feeder late by tens of ms, and sound
+        # too late for its slot is cut (that case has its own test below); this one is about time
+        track = RecordsAudioTrack(1, 32000, start_delay_s=0.15)
 
-        async def feed():
-            for data in plan:
+        async def feed():  # at the capture pace, on an absolute schedule (no drift)
+            loop = asyncio.get_running_loop()
+            start = loop.time()
+            for i, data in enumerate(plan):
                 track.push(data)
-                await asyncio.sleep(0.02)
+                await asyncio.sleep(max(0.0, start + 0.02 * (i + 1) - loop.time()))
 
         feeder = asyncio.ensure_future(feed())
         got = await _read(track, len(plan) + 2)  # (+2: a packet of silence on each side of the hole)
