@@ -215,11 +215,15 @@ def test_audio_survives_a_rung_switch_and_a_latency_skip():
 
 
 # ---- the command line: encode / push --audio ----------------------------------------------------
-def write_wav(path, seconds: float, rate: int = 44100, channels: int = 2):
+def write_wav(path, seconds: float, rate: int = 44100, channels: int = 2, click_at: float | None = None):
+    """A 16-bit WAV (Python's wave module) of a 330 Hz tone, with a 1 ms click at ``click_at`` s."""
     import wave
 
     t = np.arange(int(seconds * rate)) / rate
     x = (0.3 * np.sin(2 * np.pi * 330 * t) * 32767).astype(np.int16)
+    if click_at is not None:
+        i = int(round(click_at * rate))
+        x[i:i + max(1, rate // 1000)] = int(0.9 * 32767)
     with wave.open(str(path), "wb") as w:
         w.setnchannels(channels)
         w.setsampwidth(2)
@@ -268,6 +272,141 @@ def test_encode_audio_longer_shorter_and_not_audio(tmp_path):
     assert r.returncode == 2 and "64 kbit/s" in r.stderr
 
 
+# ---- audio files in: load_audio, Ogg/Opus, import-ply --audio ---------------------------------
+def first_click(pcm: np.ndarray, level: float = 0.6) -> float:
+    """Seconds (at 48 kHz) of the first sample louder than ``level``: the click's onset (the
+    tones these tests put under their clicks stay below it, a stereo one downmixed too)."""
+    from viewer_py.synth.soundtrack import click_onsets
+
+    onsets = click_onsets(pcm, threshold=level)
+    assert len(onsets) == 1, onsets
+    return onsets[0] / 48000
+
+
+@pytest.mark.parametrize("rate", [500, 999, 768001])
+def test_a_sample_rate_that_cannot_be_resampled_is_refused_naming_the_rate(tmp_path, rate):
+    """A real WAV outside 1 kHz..768 kHz is refused before decoding, with one AudioError
+    naming the file, its rate and the range taken (FFmpeg would resample 500 Hz: the limit
+    is load_audio's own, so the message is the only place a user learns it)."""
+    from viewer_py.codec.audio import AudioError, load_audio
+
+    wav = write_wav(tmp_path / f"r{rate}.wav", 0.2, rate=rate, channels=1)
+    with pytest.raises(AudioError) as e:
+        load_audio(wav)
+    assert str(e.value) == f"{wav}: sample rate {rate} Hz cannot be resampled to 48 kHz (1 kHz..768 kHz)"
+
+
+def test_a_loud_stereo_file_is_mixed_to_mono_without_clipping(tmp_path):
+    """A full-scale stereo file (both channels alike at 0.95) comes out at its own level, not
+    above full scale: the mono mix is the channels' mean (FFmpeg's float downmix summed them
+    at 0.707 each, 1.34 here, which clips wherever it is played)."""
+    import wave
+
+    from viewer_py.codec.audio import load_audio
+
+    rate = 48000
+    t = np.arange(rate // 2) / rate
+    x = (0.95 * np.sin(2 * np.pi * 440 * t) * 32767).astype(np.int16)
+    path = tmp_path / "loud.wav"
+    with wave.open(str(path), "wb") as w:
+        w.setnchannels(2)
+        w.setsampwidth(2)
+        w.setframerate(rate)
+        w.writeframes(np.repeat(x[:, None], 2, 1).tobytes())
+    pcm, meta = load_audio(path)
+    assert meta["source_channels"] == 2 and pcm.shape[1] == 1
+    peak = float(np.abs(pcm).max())
+    assert 0.93 <= peak <= 0.96, peak
+
+
+@pytest.mark.parametrize("rate, channels", [(1000, 1), (11025, 1), (44100, 2), (768000, 1)])
+def test_an_odd_sample_rate_comes_out_at_48_khz_with_its_length_and_timing(tmp_path, rate, channels):
+    """Both ends of the range and rates that do not divide 48 kHz: the PCM is 48 kHz mono, as
+    long as the file (to 1 ms; 11025 Hz loses 2 samples to rounding) and its click is still
+    at 0.3 s (the resampler adds no delay)."""
+    from viewer_py.codec.audio import load_audio
+
+    wav = write_wav(tmp_path / "odd.wav", 0.5, rate=rate, channels=channels, click_at=0.3)
+    pcm, info = load_audio(wav)
+    assert pcm.dtype == np.float32 and pcm.shape[1] == 1
+    assert (info["source_rate"], info["source_channels"], info["codec"]) == (rate, channels, "pcm_s16le")
+    assert info["seconds"] == len(pcm) / 48000 and abs(info["seconds"] - 0.5) <= 0.001, info
+    assert abs(first_click(pcm) - 0.3) <= 0.0005
+
+
+def write_ogg_opus(path, pcm: np.ndarray, bitrate: int = 64000):
+    """``pcm`` (float32 mono at 48 kHz) as an Ogg/Opus file, with PyAV's libopus encoder."""
+    import av
+
+    with av.open(str(path), "w", format="ogg") as out:
+        s = out.add_stream("libopus", rate=48000, layout="mono")
+        s.bit_rate = bitrate
+        for k in range(0, len(pcm), 960):
+            f = av.AudioFrame.from_ndarray(np.ascontiguousarray(pcm[k:k + 960, 0][None]), format="flt", layout="mono")
+            f.sample_rate, f.pts = 48000, k
+            for p in s.encode(f):
+                out.mux(p)
+        for p in s.encode(None):
+            out.mux(p)
+    return path
+
+
+def test_an_ogg_opus_file_loads_with_its_priming_skipped(tmp_path):
+    """Ogg/Opus in: libopus starts 312 samples (6.5 ms) early and Ogg records that pre-skip
+    in its OpusHead; FFmpeg's decoder drops them and the last page's granule position trims
+    the padding. So the file decodes to exactly its input (measured: 1.000 s, the click at
+    0.6000 s, the tone in phase); the 1 ms tolerance still catches an unskipped priming."""
+    from viewer_py.codec.audio import load_audio
+
+    sent = tone(1.0, hz=440.0, click_at=0.6)
+    pcm, info = load_audio(write_ogg_opus(tmp_path / "in.opus", sent))
+    assert (info["codec"], info["source_rate"], info["source_channels"]) == ("opus", 48000, 1)
+    assert abs(info["seconds"] - 1.0) <= 0.001, info
+    assert abs(first_click(pcm) - 0.6) <= 0.001
+    half = slice(0, 24000)  # the tone before the click: 440 Hz, in phase with what was encoded
+    spectrum = np.abs(np.fft.rfft(pcm[half, 0]))
+    assert abs(np.argmax(spectrum) * 48000 / 24000 - 440) <= 2
+    assert np.corrcoef(pcm[half, 0], sent[half, 0])[0, 1] > 0.95  # (6.5 ms late would be 0.6)
+
+
+def test_import_ply_audio_fills_the_sequence_and_clicks_on_its_frame(tmp_path):
+    """import-ply --audio on a folder of five PLY frames at 10 fps: a 0.8 s WAV (44.1 kHz
+    stereo) is trimmed to the frames' 0.5 s, saying so; the recording keeps its index, every
+    frame has its sound stored before it, and the click at 0.3 s of the file decodes at the
+    capture time of frame 3."""
+    from tests.support.cli import cli
+    from viewer_py.format.gaussians import Gaussians
+    from viewer_py.format.ply import write_ply
+    from viewer_py.synth.performer import SyntheticPerformer
+
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    perf = SyntheticPerformer("tiny")
+    for k in range(5):
+        write_ply(frames / f"frame_{k}.ply", Gaussians.from_maps(perf.frame(k)))
+    wav = write_wav(tmp_path / "take.wav", 0.8, click_at=0.3)
+    rec = tmp_path / "seq.t360"
+    r = cli("import-ply", str(frames), "-o", str(rec), "--fps", "10", "--gop", "5", "--views", "2", "--no-progress",
+            "--audio", str(wav))
+    assert "5 files as 5 frames" in r.stdout and f"{rec}: audio 0.50 s, Opus 26 packets" in r.stdout, r.stdout
+    assert ("tele360 import-ply: the audio (take.wav) is 0.80 s, longer than the 0.50 s of frames: "
+            "trimmed to 0.50 s") in r.stderr, r.stderr
+    with RecordingReader(rec) as rd:
+        assert len(rd) == 5 and rd.report.clean and rd.index_report.rebuilds == 0
+        assert rd.header.extra["audio"] == {"codec": "opus", "sample_rate": 48000, "channels": 1, "bitrate": 32000}
+        frame_ts = np.array([rd[i].timestamp for i in range(5)])
+        before = [[parse_record(a)[0] for a in rd.audio_before(i)] for i in range(6)]
+        sound = list(rd.iter_audio())
+    assert np.allclose(frame_ts, np.arange(5) / 10)
+    assert all(before[i] and all(a.timestamp < (i + 1) / 10 for a in before[i]) for i in range(5))
+    assert [a.packet_index for a in sound] == list(range(26)) == [a.packet_index for b in before for a in b]
+    # the sound covers the frames: from the first one's capture (the priming 6.5 ms before it)
+    # to 1/fps after the last
+    assert -0.01 < sound[0].timestamp - frame_ts[0] < 0 and sound[-1].timestamp + 0.02 >= frame_ts[-1] + 0.1
+    tl = decode_to_timeline(sound, start=frame_ts[0])
+    assert tl.seconds >= 0.5 and abs(first_click(tl.pcm) - frame_ts[3]) <= 0.002
+
+
 def test_push_audio_is_recorded_and_played_back_in_step_with_the_frames(server, tmp_path):
     """push --audio --record: the server fans the sound out and records it between the
     frames; playing that recording back sends every frame's sound with it, re-stamped by as
@@ -313,6 +452,56 @@ def test_push_audio_is_recorded_and_played_back_in_step_with_the_frames(server, 
             checked += 1
         pending = []
     assert checked >= 20
+
+
+
+# ---- the producer SDK: send_pcm ----------------------------------------------------------------
+def test_send_pcm_is_recorded_where_it_was_captured(server, tmp_path):
+    """Producer.send_pcm beside the frames (1/30 s of PCM before each, the first call stamped
+    with frame 0's capture time): the server records every packet it encoded, and the
+    recording decodes to the PCM sent, its click at the capture time it had (to 3 ms, well
+    inside one 20 ms packet)."""
+    from tests.support.servers import TOKEN, tiny_sequence
+    from tests.support.waiting import wait_for
+    from viewer_py.codec.audio import audio_header_extra
+    from viewer_py.format.records import StreamHeader, retimestamp
+    from viewer_py.transport.producer import Producer
+
+    srv = server()
+    h, raws = tiny_sequence(20, 10)
+    h = StreamHeader.from_json({**h.to_json(), "extra": {**(h.extra or {}), "audio": audio_header_extra()}})
+    t0, per_frame = 1000.0, 1600  # 30 fps: 1600 samples at 48 kHz per frame
+    sent = tone(20 / 30, click_at=0.41)  # the click during frame 12
+
+    async def push() -> tuple[Producer, int]:
+        async with Producer(f"{srv.ws}/ingest/voice", TOKEN, record=True) as p:
+            with pytest.raises(ValueError, match="capture timestamp of its first sample"):
+                await p.send_pcm(sent[:per_frame])  # (no timestamp on the first call: refused, nothing sent)
+            await p.send_header(h)
+            packets = 0
+            for i, raw in enumerate(raws):
+                packets += await p.send_pcm(sent[i * per_frame:(i + 1) * per_frame, 0],
+                                            timestamp=t0 if i == 0 else None)
+                await p.send_record(retimestamp(raw, t0 + i / 30))
+            packets += await p.flush_pcm()
+            await asyncio.sleep(0.2)  # (refusals, if any, arrive)
+        return p, packets
+
+    p, packets = asyncio.run(push())
+    assert p.errors == [] and p.audio_sent == packets == 35  # 20/30 s in 20 ms packets, and the encoder's delay
+    wait_for(lambda: srv.get("/api/recordings")[1] and not srv.app.state.server.recorders, what="the recording")
+    assert srv.get("/api/streams/voice/stats")[1]["audio_in"] == packets
+    name = srv.get("/api/recordings")[1][0]["name"]
+    with RecordingReader(tmp_path / "recordings" / f"{name}.t360") as rd:
+        assert len(rd) == 20 and rd.report.clean and rd.header.extra["audio"]["codec"] == "opus"
+        frame_ts = np.array([rd[i].timestamp for i in range(len(rd))])
+        stored = list(rd.iter_audio())
+    assert np.allclose(frame_ts, t0 + np.arange(20) / 30)
+    assert [a.packet_index for a in stored] == list(range(packets))
+    tl = decode_to_timeline(stored, start=t0)
+    assert abs(tl.start + first_click(tl.pcm) - (t0 + 0.41)) <= 0.003
+    n = min(len(tl.pcm), len(sent))
+    assert np.corrcoef(tl.pcm[:n, 0], sent[:n, 0])[0, 1] > 0.95  # the tone too, in place (not shifted)
 
 
 # ---- the demo's soundtrack --------------------------------------------------------------------

@@ -31,6 +31,7 @@ from viewer_py.format.quantize import Codes, Ranges, compute_ranges, dequantize,
 from viewer_py.format.records import FrameRecord, StreamHeader
 from viewer_py.render.camera import Camera
 from viewer_py.render.projection import depth_keys, draw_keys, project, sort_back_to_front
+from viewer_py.render.reference import psnr  # (uint8 captures first: peak 255)
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(300)]
 
@@ -131,11 +132,6 @@ def assert_codes_equal(out, view, pixel, codes: Codes, count=None):
     assert np.array_equal(np.array(out["rotations"], np.uint8).reshape(-1, 4), codes.rotation[:m])
     assert np.array_equal(np.array(out["colors"], np.uint8).reshape(-1, 3), codes.color[:m])
     assert np.array_equal(np.array(out["opacities"], np.uint8), codes.opacity[:m])
-
-
-def psnr(a, b):
-    mse = np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2)
-    return float("inf") if mse == 0 else 10 * math.log10(255.0 ** 2 / mse)
 
 
 # ---- environment ---------------------------------------------------------------------------

@@ -59,7 +59,10 @@ def load_audio(path: str | Path, channels: int = 1) -> tuple[np.ndarray, dict]:
             raise AudioError(f"{path}: sample rate {rate} Hz cannot be resampled to 48 kHz (1 kHz..768 kHz)")
         layout = "mono" if channels == 1 else "stereo"
         try:
-            resampler = av.AudioResampler(format="flt", layout=layout, rate=AUDIO_SAMPLE_RATE)
+            # s32, not flt: for integer output FFmpeg normalises its downmix matrix (stereo to
+            # mono is 0.5 (L + R)); for float it does not (0.707 (L + R)), and a loud stereo
+            # file came out above full scale and clipped wherever it is played
+            resampler = av.AudioResampler(format="s32", layout=layout, rate=AUDIO_SAMPLE_RATE)
             chunks = []
             for frame in container.decode(stream):
                 for out in resampler.resample(frame):
@@ -68,7 +71,7 @@ def load_audio(path: str | Path, channels: int = 1) -> tuple[np.ndarray, dict]:
                 chunks.append(out.to_ndarray().reshape(-1, channels))
         except av.FFmpegError as e:
             raise AudioError(f"{path}: cannot decode or resample its audio ({rate} Hz) to 48 kHz: {e}") from None
-    pcm = np.concatenate(chunks).astype(np.float32) if chunks else np.zeros((0, channels), np.float32)
+    pcm = (np.concatenate(chunks) / 2.0**31).astype(np.float32) if chunks else np.zeros((0, channels), np.float32)
     if len(pcm) == 0:
         raise AudioError(f"{path}: the audio stream holds no samples")
     return pcm, {"source_rate": int(rate), "source_channels": int(stream.codec_context.channels or 0),
