@@ -11,6 +11,7 @@ import pytest
 from server.adaptation import RungController
 from server.hub import Stream
 from viewer_py.format.ladder import rung_header
+from tests.support.records import ladder_header, ladder_record
 from viewer_py.format.records import LadderRecord, Ranges, StreamHeader, parse_record, split_ladder
 
 RATES = [45e6, 30e6, 20e6, 11e6]  # bit/s of a 4-rung ladder, best first
@@ -104,19 +105,6 @@ def test_a_viewer_that_cannot_decode_in_real_time_gets_a_lower_rung():
 
 
 # ---- the hub's ladder viewers ---------------------------------------------------------------
-def ladder_header(n_rungs=3) -> StreamHeader:
-    return StreamHeader(codec="hevc", views=2, tile_width=64, tile_height=64, fps=30, gop=4,
-                        extra={"ladder": [{"lsb_qp": 24 + 8 * r} for r in range(n_rungs)]})
-
-
-def ladder_record(i: int, n_rungs=3, gop=4) -> bytes:
-    cams = np.zeros((2, 9), np.float32)
-    cams[:, 0] = 1
-    rng = Ranges(np.zeros(3, np.float32), np.ones(3, np.float32), -5.0, 0.0)
-    return LadderRecord(i, 1000.0 + i / 30, i % gop == 0, rng, cams, b"M%d" % i,
-                        [b"L%d-rung%d" % (i, r) for r in range(n_rungs)]).to_bytes()
-
-
 def publish(stream, data):
     rec, _ = parse_record(data)
     return stream.publish(data, rec)
@@ -318,3 +306,28 @@ def test_an_overflow_after_the_sends_stalled_goes_to_the_rung_the_stall_fits():
         c.on_sample(t, delivery_bps=100e6, app_limited=False, queue_delay_s=0.0, drained_bytes=int(sent))
     c.on_overflow(t + 0.4)
     assert c.rung == len(rates) - 1, c.stats()["recent_switches"]
+
+
+def test_a_probe_that_makes_a_queue_stand_fails_before_the_queue_reaches_the_overuse_mark():
+    """A rung 2.5% over the link (rung 0's 7.9 Mbit/s on 7.7 of TCP): its queue grows 25 ms
+    a second and its samples straddle its rate (a token bucket lets bursts through above the
+    rate), so the capacity filter never reads it low. The probe fails at the step-up mark
+    (20% of the budget), not at the overuse mark (50%), and backs off."""
+    rates = [7.9e6, 5.7e6, 1.9e6]
+    c = RungController(3, lambda: rates, budget_s=0.3, fps=FPS, start_rung=1)
+    t, dt = 0.0, 1 / FPS
+    while c.rung == 1 and t < 10:  # app-limited at rung 1: no bottleneck measured, so a probe
+        c.on_sample(t, delivery_bps=5.7e6, app_limited=True, queue_delay_s=0.005)
+        c.decide(t)
+        t += dt
+    assert c.rung == 0 and c.switches[-1].why == "up", list(c.switches)
+    probe_at, k = t, 0
+    while c.rung == 0 and t < probe_at + 10:
+        queue = 0.025 * (t - probe_at)
+        c.on_sample(t, delivery_bps=8.2e6 if k % 10 == 0 else 7.7e6, app_limited=False, queue_delay_s=queue)
+        c.decide(t, queue)
+        t, k = t + dt, k + 1
+    assert c.rung == 1, list(c.switches)
+    assert t - probe_at < 0.3 * 0.5 / 0.025 - 2, (t - probe_at, list(c.switches))  # well before the overuse mark (6 s)
+    assert "queue stand" in c.switches[-1].why, list(c.switches)
+    assert c._probe_wait.get(0, 0) >= 2.0  # the next probe of rung 0 waits

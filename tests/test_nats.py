@@ -150,6 +150,7 @@ def test_edges_relay_byte_identical_records_and_late_join_starts_at_keyframe(nat
         ws.close()
     records_over_a_megabyte(origin, e2)
     sound_reaches_the_edges(origin, e1)
+    a_ladder_adapts_at_the_edge(origin, e2)
 
 
 def stream_at_edge(origin, edge, sid: str):
@@ -186,6 +187,38 @@ def sound_reaches_the_edges(origin, edge):
     assert [m for m in first if kind(m) == "A"] == sound
     for ws in (prod, v, late):
         ws.close()
+
+
+def a_ladder_adapts_at_the_edge(origin, edge):
+    """A ladder stream crosses NATS as ladder records (its MSB once) and the edge picks each
+    of its viewers' rung itself (docs/SCALING.md "Ladders at the edge"): a viewer pinned with
+    ?rung=1 gets exactly rung 1's frames after rung 1's header, an unpinned one starts at the
+    lowest rung under the edge's own controller, and the edge's stats show both."""
+    from tests.support.records import ladder_header, ladder_record
+    from viewer_py.format.records import parse_record
+
+    header = ladder_header()
+    prod = open_producer(f"{origin.ws}/ingest/lad", token=None)
+    prod.send(header.to_bytes())
+    wait_for(lambda: stream_listed(edge, "lad"), what="the ladder stream listed at the edge")
+    pinned = open_viewer(f"{edge.ws}/ws/lad?rung=1")
+    wait_for(lambda: feed_live(edge, "lad"), what="the edge's feed of the ladder stream")
+    auto = open_viewer(f"{edge.ws}/ws/lad")
+    wait_for(lambda: len(http_json(f"{edge.http}/api/streams/lad/stats")[1]["viewers"]) == 2,
+             what="both viewers at the edge")
+    for i in range(9):
+        prod.send(ladder_record(i))
+    got = [parse_record(m)[0] for m in recv_n(pinned, 1 + 9, timeout=60)]
+    assert got[0].extra["rung"] == 1 and got[0].extra["ladder"] == header.extra["ladder"], got[0].extra
+    assert [f.frame_index for f in got[1:]] == list(range(9))
+    assert all(f.lsb == b"L%d-rung1" % f.frame_index and f.msb == b"M%d" % f.frame_index for f in got[1:])
+    first = [parse_record(m)[0] for m in recv_n(auto, 2, timeout=60)]
+    assert first[0].extra["rung"] == 2 and first[1].lsb == b"L0-rung2", (first[0].extra, first[1].lsb)
+    st, stats = http_json(f"{edge.http}/api/streams/lad/stats")
+    pins = sorted((v["rung"], v["adaptation"]["pinned"]) for v in stats["viewers"])
+    assert pins == [(1, 1), (2, None)], pins
+    for c in (pinned, auto, prod):
+        c.close()
 
 
 def records_over_a_megabyte(origin, edge):

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from viewer_py.format.quantize import Ranges
-from viewer_py.format.records import FrameRecord, StreamHeader
+from viewer_py.format.records import FrameRecord, LadderRecord, StreamHeader
 
 #: tests/golden: the golden recordings (tiny_hevc.t360, tiny_vp9.t360, ...) and their expected planes.
 GOLDEN = Path(__file__).resolve().parents[1] / "golden"
@@ -28,6 +28,22 @@ def frame(i=5, key=True, msb=b"\x00\x00\x01msb", lsb=b"lsb-bytes") -> FrameRecor
     """A frame record of two views with the given (not decodable) access units."""
     cams = np.arange(18, dtype=np.float32).reshape(2, 9)
     return FrameRecord(i, 1234.5 + i, key, RANGES, cams, msb, lsb)
+
+
+def ladder_header(n_rungs=3) -> StreamHeader:
+    """A ladder stream's header: 2 HEVC views of 64x64, GOP 4, ``n_rungs`` LSB rungs."""
+    return StreamHeader(codec="hevc", views=2, tile_width=64, tile_height=64, fps=30, gop=4,
+                        extra={"ladder": [{"lsb_qp": 24 + 8 * r} for r in range(n_rungs)]})
+
+
+def ladder_record(i: int, n_rungs=3, gop=4) -> bytes:
+    """Ladder record ``i``: MSB ``M{i}``, rung r's LSB ``L{i}-rung{r}`` (not decodable: the
+    bytes say which rung a viewer got)."""
+    cams = np.zeros((2, 9), np.float32)
+    cams[:, 0] = 1
+    rng = Ranges(np.zeros(3, np.float32), np.ones(3, np.float32), -5.0, 0.0)
+    return LadderRecord(i, 1000.0 + i / 30, i % gop == 0, rng, cams, b"M%d" % i,
+                        [b"L%d-rung%d" % (i, r) for r in range(n_rungs)]).to_bytes()
 
 
 def damage(path, position: int, where: str) -> int:
