@@ -44,6 +44,12 @@ What was taken from where:
   stays is overuse;
 - a viewer's first step up waits ``UP_HOLD_S`` after its first sample (the joiner's replayed
   GOP is still draining then: its first keyframe is no evidence of a fast link);
+- **a probe fails on a standing queue**: within ``FAILED_PROBE_S`` of a step up, a standing
+  queue delay above ``DELAY_LOW`` x the budget (the mark that already forbids a step up)
+  steps back down at once. A rung a few per cent over the link builds its queue slowly, and
+  its delivery-rate samples straddle the rung's rate (a token bucket lets bursts through
+  above the rate), so neither the overuse mark nor the capacity filter said so for seconds;
+  GCC likewise reads overuse from the delay's trend, not only its size;
 - **hysteresis**: a probe that fails (down again within ``FAILED_PROBE_S``) doubles the
   wait before the next probe of that rung (up to ``MAX_PROBE_WAIT_S``), so a steady link
   settles instead of oscillating.
@@ -217,12 +223,18 @@ class RungController:
         delay = max(self.delay_s, queue_delay_s or 0.0)
         if delay > DELAY_OVERUSE * self.budget_s:
             self._down(now, max(self.rung + 1, self._fitting(now=now)), f"queue delay {delay * 1e3:.0f} ms")
+        elif self._just_up(now) and self.delay_s > DELAY_LOW * self.budget_s:
+            self._down(now, self.rung + 1, f"the step up made a queue stand ({self.delay_s * 1e3:.0f} ms)")
         elif self._estimate_known(now) and capacity is not None and capacity < rates[self.rung] \
                 and self._fitting(capacity) > self.rung:
             self._down(now, self._fitting(capacity), f"capacity {capacity / 1e6:.1f} Mbit/s")
         elif self.rung > 0 and (up := self._up_target(now, rates)) is not None:
             self._set(now, up, "up")
         return self.rung
+
+    def _just_up(self, now: float) -> bool:
+        """Whether the rung now was reached by a step up less than FAILED_PROBE_S ago."""
+        return self._last_up is not None and self._last_up[1] == self.rung and now - self._last_up[0] < FAILED_PROBE_S
 
     def _estimate_known(self, now: float) -> bool:
         return self.estimate_bps is not None and now - self.estimate_at <= PROBE_STALE_S

@@ -67,6 +67,16 @@ class Served:
     def rungs(self) -> list[int]:
         return [v["rung"] for v in self.poller.last()]
 
+    def reached(self, rung: int, since_monotonic: float) -> bool:
+        """Whether the viewer is at ``rung`` or was switched to it since ``since_monotonic``
+        (the server runs in this process: one monotonic clock). A poll can miss a short stay
+        (a busy machine's stall may step the viewer down again within a second); the
+        server's switch history does not."""
+        if self.rungs() == [rung]:
+            return True
+        return any(s["to_rung"] == rung and s["t"] >= since_monotonic for v in self.poller.last()
+                   for s in (v.get("adaptation") or {}).get("recent_switches", []))
+
     def why(self) -> list:
         """The server's side, for a failure's message: each viewer's switches and estimates."""
         seen = next((vs for _, vs in reversed(self.poller.samples) if vs), [])  # (the last with viewers)
@@ -156,10 +166,11 @@ def test_step_down_after_the_drop_and_back_to_the_top_after_the_recovery(ladder,
     at_lowest = time.time()
     wait_for(lambda: time.time() - at_lowest > 3 and served.rungs() == [LOWEST], timeout=6, interval=0.1,
              what="the viewer 3 s at the half-resolution rung")
-    recover = time.time()
+    recover, recover_mono = time.time(), time.monotonic()
     link.set_rate(20)
     try:  # (one probe per rung from the half-resolution one: up to 4 steps)
-        wait_for(lambda: served.rungs() == [0], timeout=15, interval=0.1, what="the viewer back at the top rung")
+        wait_for(lambda: served.reached(0, recover_mono), timeout=15, interval=0.1,
+                 what="the viewer back at the top rung")
     except AssertionError as e:
         raise AssertionError(f"{e}; the server's side: {served.why()}") from None
     run = collect(proc, 20, stop=True)
