@@ -6,8 +6,10 @@ connection: what the last send says about the path to the viewer.
   queue standing in the network), and the bytes still unsent in the socket.
 - :class:`SendTimingMeter`, where the kernel's view is not available (WebRTC data channels,
   or a server run without our uvicorn protocol): a send that had to wait for room (the
-  transport's flow control, the channel's buffered amount) measured the path, at
-  bytes / time waited; a send that did not wait only says the path kept up.
+  transport's flow control, the channel's buffered amount) measured the path, at the bytes
+  that went on meanwhile / time waited (a data channel's: what its buffer drained, given
+  its level before the send; else the send's own bytes); a send that did not wait only
+  says the path kept up.
 """
 from __future__ import annotations
 
@@ -37,9 +39,15 @@ class LinkSample:
 
 
 class SendTimingMeter:
-    def sample(self, nbytes: int, send_s: float, backlog_bytes: int = 0) -> LinkSample:
+    def sample(self, nbytes: int, send_s: float, backlog_bytes: int = 0,
+               backlog_before: int | None = None) -> LinkSample:
+        """``backlog_bytes``: what the sender still holds after the send; ``backlog_before``:
+        before it (None: unknown). A data channel's send waits until its buffer drained from
+        the high to the low water mark, far more than the record: those bytes are the sample."""
         if send_s > BLOCKED_S and nbytes > 0:
-            return LinkSample(8.0 * nbytes / send_s, False, None, backlog_bytes)
+            went = nbytes if backlog_before is None else backlog_before + nbytes - backlog_bytes
+            if went > 0:
+                return LinkSample(8.0 * went / send_s, False, None, backlog_bytes)
         return LinkSample(None, True, None, backlog_bytes)
 
 

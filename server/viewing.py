@@ -96,7 +96,9 @@ class Viewing:
         if c is not None and link is not None:
             now = time.monotonic()
             delay = self.viewer.queue_delay_ns() / 1e9
-            path_bps = c.capacity_bps or c.estimate_bps
+            # (no path estimate yet -- a WebRTC viewer's sends rarely wait: the rate its
+            # backlog has been draining at, else that backlog would count for nothing)
+            path_bps = c.capacity_bps or c.estimate_bps or c.drain_bps
             if link.backlog_bytes and path_bps:
                 delay += 8 * link.backlog_bytes / path_bps  # what waits below us, at the path's rate
             # ... and in the network: after a sudden drop the bottleneck's buffer and the

@@ -46,8 +46,12 @@ from .viewing import Reservation, ViewerRefused, ViewingService
 
 log = logging.getLogger("tele360.webrtc")
 
-HIGH_WATER = 1 << 20  # stop handing chunks to the channel above 1 MiB buffered
-LOW_WATER = 256 << 10  # resume below 256 KiB
+# Stop handing chunks to the channel above 128 KiB buffered (as TCP_NOTSENT_LOWAT bounds a
+# WebSocket viewer's unsent bytes, server/config.py): what waits beyond it waits in the
+# viewer's queue, where the latency budget drops it (skip to a keyframe) and the rung
+# controller sees it. (1 MiB was seconds of a slow link, out of both's sight.)
+HIGH_WATER = 128 << 10
+LOW_WATER = 32 << 10  # resume below 32 KiB
 
 
 class OfferRefused(Exception):
@@ -148,10 +152,10 @@ class Session:
                         self.audio_records += 1
                         v.sent(item)
                         continue
-                    t0 = time.perf_counter()
+                    t0, before = time.perf_counter(), channel.bufferedAmount
                     await self.sender.send(item.data)
                     send_s = time.perf_counter() - t0
-                    v.sent(item, send_s, meter.sample(len(item.data), send_s, channel.bufferedAmount))
+                    v.sent(item, send_s, meter.sample(len(item.data), send_s, channel.bufferedAmount, before))
         except ViewerRefused as e:
             log.warning("webrtc session %s: %s", self.id, e)
         except (ConnectionAbortedError, InvalidStateError, ConnectionError):

@@ -184,3 +184,26 @@ def test_step_down_after_the_drop_and_back_to_the_top_after_the_recovery(ladder,
     # the half-resolution rung carried the drop: its frames came at most of the frame rate
     low = [x for x in frames if at_lowest + 1 <= x[0] < recover and x[3] == LOWEST]
     assert len(low) >= 15 * (recover - at_lowest - 1), (len(low), recover - at_lowest, served.why())
+
+
+def test_lte_a_webrtc_viewer_gets_a_low_rung_with_latency_bounded(ladder, lab):
+    """The per-viewer rung policy holds for a WebRTC viewer (aiortc data channel: SCTP over
+    UDP, no TCP_INFO, so the server's link samples come from its send timing) as for the
+    WebSocket one on the same lte link: a low rung, latency bounded, chosen by a controller of
+    its own that switched."""
+    link, served = lab("lte", ladder)
+    # ICE on the link's server end only (server/webrtc.py; its address exists once the link does)
+    served.srv.app.state.server.webrtc.hosts = [link.server_addr]
+    run = collect(start_viewer(link, served.url, 10, webrtc=True), 45)
+    assert "frames" in run, run
+    f = figures(run)
+    seen = next((vs for _, vs in reversed(served.poller.samples) if vs), [])  # (the last with viewers)
+    why = (f, served.why(), [{k: v.get(k) for k in ("transport", "rung", "rung_switches", "overflows", "dropped")}
+                             for v in seen])
+    print("webrtc lte:", {k: f.get(k) for k in ("fps", "latency_ms", "top_rung_share", "rung_share", "rung_at_end",
+                                                "delivered_mbit", "stalls", "skipped")}, why[1:])
+    assert f["rung_at_end"] != 0 and f["top_rung_share"] < 0.3, why
+    assert f["latency_ms"]["p95"] < 1000 and f["fps"] >= 15, why
+    assert [v["transport"] for v in seen] == ["webrtc"], why
+    ad = seen[0].get("adaptation") or {}
+    assert ad.get("pinned") is None and ad.get("switches", 0) >= 1, why  # (its own controller, and it acted)

@@ -5,6 +5,7 @@ Run it inside a ShapedLink's client namespace (tests/support/netlab.py ``run_in_
 
     python -m tests.support.netviewer ws://SERVER:PORT/ws/STREAM --seconds 60           # receive only
     python -m tests.support.netviewer ws://SERVER:PORT/ws/STREAM --seconds 60 --decode  # the real viewer
+    python -m tests.support.netviewer ws://SERVER:PORT/ws/STREAM --seconds 60 --webrtc --hosts CLIENT_ADDR
 
 - **receive only**: a WebSocket that reads every record and decodes nothing (cheap: many of
   them fit on one machine). It sends no viewer report, so the server's rung choice sees only
@@ -13,6 +14,11 @@ Run it inside a ShapedLink's client namespace (tests/support/netlab.py ``run_in_
   (PyAV) into Gaussians and sends the viewer report every second, as the browser does (the
   server steps a viewer that decodes under 80 % of the frame rate down a rung). A frame
   "arrives" when it came out of the decoder.
+- ``--webrtc``: receive only, as the first, but over the server's WebRTC data channel
+  (viewer_py/transport/webrtc_client.py, aiortc; ``POST /offer`` to the URL's server, for its
+  stream and ``?rung=``). ICE gathers on ``--hosts`` only (start_viewer gives the link's
+  client address); the server must gather on its ``server_addr``. A frame "arrives" when its
+  record is whole.
 
 It prints one JSON object (at the end, or at SIGTERM): ``frames``, one ``[arrival, capture, frame_index, rung, bytes,
 keyframe]`` per frame in arrival order (wall-clock seconds, ``time.time()``: the namespaces
@@ -23,6 +29,8 @@ send time, so arrival - capture is the glass-to-glass latency), and ``started`` 
 from __future__ import annotations
 
 import argparse
+import asyncio
+import contextlib
 import json
 import os
 import signal
@@ -32,6 +40,7 @@ import threading
 import time
 import urllib.request
 from pathlib import Path
+from urllib.parse import parse_qs, urlsplit
 
 from viewer_py.transport.live_stats import percentile  # (the clients' own definition)
 
@@ -75,6 +84,72 @@ def receive(url: str, seconds: float, timeout: float = 15.0) -> dict:
     return {"mode": "receive", "started": started, "ended": time.time(), "frames": frames}
 
 
+def receive_webrtc(base_url: str, stream: str, seconds: float, timeout: float = 15.0, *,
+                   hosts: str | None = None, rung: int | None = None) -> dict:
+    """As :func:`receive`, over the WebRTC data channel of the server at ``base_url``
+    (``http://HOST:PORT``) for ``stream``: every whole record for ``seconds`` (or until STOP),
+    no decoding, no reports. ``hosts``: where ICE gathers (viewer_py/transport/ice_policy.py);
+    ``rung``: pin a rung (``?rung=``). A TimeoutError after ``timeout`` s without a record (the
+    connection's own, naming the ICE state, if the data channel does not open)."""
+    return asyncio.run(_receive_webrtc(base_url, stream, seconds, timeout, hosts, rung))
+
+
+async def _receive_webrtc(base_url: str, stream: str, seconds: float, timeout: float, hosts, rung) -> dict:
+    from viewer_py.format.records import parse_record, peek
+    from viewer_py.transport.webrtc_client import webrtc_records
+    from viewer_py.transport.ws_client import ClientStats
+
+    frames: list[list] = []
+    stats = ClientStats()
+    state = {"rung": None, "last": time.monotonic(), "records": 0}
+
+    async def consume() -> None:
+        async for data in webrtc_records(base_url, stream, timeout=timeout, hosts=hosts, rung=rung, stats=stats):
+            now = time.time()
+            state["last"] = time.monotonic()
+            state["records"] += 1
+            meta = peek(data)
+            if meta.is_header:
+                state["rung"] = (parse_record(data)[0].extra or {}).get("rung")
+                continue
+            frames.append([now, meta.timestamp, meta.frame_index, state["rung"], len(data), meta.keyframe])
+
+    started = time.time()
+    end = time.monotonic() + seconds
+    task = asyncio.create_task(consume())
+    try:
+        while (left := end - time.monotonic()) > 0 and not STOP.is_set():
+            await asyncio.wait({task}, timeout=min(left, POLL_S))
+            if task.done():
+                task.result()  # (the connection's error, if it failed)
+                break  # (the server ended the connection)
+            # before the first record the connection's own timeout (with the ICE state) comes first
+            grace = timeout + (0 if state["records"] else 5.0)
+            if time.monotonic() - state["last"] > grace:
+                raise TimeoutError(f"{base_url} ({stream}, WebRTC): no record for {grace:g} s")
+    finally:
+        if not task.done():
+            task.cancel()  # (the records' iterator closes the peer connection)
+            await asyncio.wait({task}, timeout=5)
+        with contextlib.suppress(asyncio.CancelledError):
+            if task.done() and not task.cancelled():
+                task.exception()  # (retrieved: no "never retrieved" warning after an error above)
+    return {"mode": "receive-webrtc", "started": started, "ended": time.time(), "frames": frames,
+            "client_dropped": stats.dropped}
+
+
+def webrtc_target(url: str) -> tuple[str, str, int | None]:
+    """``ws://HOST:PORT/ws/STREAM[?rung=N]`` (a WebSocket viewer's URL) -> the WebRTC
+    viewer's (``http://HOST:PORT``, STREAM, the pinned rung or None)."""
+    u = urlsplit(url)
+    parts = [x for x in u.path.split("/") if x]
+    if len(parts) != 2 or parts[0] != "ws":
+        raise ValueError(f"not a viewer URL ws://HOST:PORT/ws/STREAM: {url!r}")
+    scheme = "https" if u.scheme in ("wss", "https") else "http"
+    rung = parse_qs(u.query).get("rung", [None])[0]
+    return f"{scheme}://{u.netloc}", parts[1], None if rung in (None, "") else int(rung)
+
+
 def decode(url: str, seconds: float, timeout: float = 15.0) -> dict:
     """The live viewer's decoded frames of ``url`` for ``seconds`` (or until STOP; reports
     sent as usual)."""
@@ -104,12 +179,23 @@ def decode(url: str, seconds: float, timeout: float = 15.0) -> dict:
 
 
 # ---- running them behind a link ---------------------------------------------------------------
-def start_viewer(link, url: str, seconds: float, *, decode: bool = False, timeout: float = 15.0):
-    """This module as a process in ``link``'s client namespace (a Popen; killed with the link)."""
+def start_viewer(link, url: str, seconds: float, *, decode: bool = False, webrtc: bool = False,
+                 timeout: float = 15.0):
+    """This module as a process in ``link``'s client namespace (a Popen; killed with the link).
+    ``webrtc``: the WebRTC receiver of ``url``'s stream, ICE on the link's client address
+    (the server's must be its ``server_addr``: server/webrtc.py ``WebRTCManager.hosts``)."""
+    if decode and webrtc:
+        raise ValueError("a viewer decodes (WebSocket) or receives over WebRTC, not both")
     root = Path(__file__).resolve().parents[2]
     cmd = [sys.executable, "-m", "tests.support.netviewer", url, "--seconds", str(seconds), "--timeout", str(timeout)]
-    return link.run_in_client(cmd + (["--decode"] if decode else []), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                              text=True, cwd=root, env={**os.environ, "PYTHONPATH": str(root)})
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    if decode:
+        cmd.append("--decode")
+    if webrtc:
+        cmd += ["--webrtc", "--hosts", link.client_addr]
+        # (the offer is an HTTP POST: no proxy of the environment is reachable from the namespace)
+        env = {k: v for k, v in env.items() if k.lower() not in ("http_proxy", "https_proxy", "all_proxy")}
+    return link.run_in_client(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=root, env=env)
 
 
 def collect(proc, timeout: float, *, stop: bool = False) -> dict:
@@ -233,10 +319,19 @@ def main(argv=None) -> int:
     p.add_argument("url")
     p.add_argument("--seconds", type=float, required=True)
     p.add_argument("--decode", action="store_true", help="decode every frame (the SDK's live viewer) and send reports")
+    p.add_argument("--webrtc", action="store_true",
+                   help="receive over WebRTC (the data channel) instead: the URL names the server, stream and ?rung=")
+    p.add_argument("--hosts", default=None, help="--webrtc: the addresses ICE gathers on (comma-separated)")
     p.add_argument("--timeout", type=float, default=15.0, help="give up after this long without a record")
     a = p.parse_args(argv)
+    if a.decode and a.webrtc:
+        p.error("--decode and --webrtc exclude each other")
     signal.signal(signal.SIGTERM, lambda *_: STOP.set())
-    run = (decode if a.decode else receive)(a.url, a.seconds, a.timeout)
+    if a.webrtc:
+        base, stream, rung = webrtc_target(a.url)
+        run = receive_webrtc(base, stream, a.seconds, a.timeout, hosts=a.hosts, rung=rung)
+    else:
+        run = (decode if a.decode else receive)(a.url, a.seconds, a.timeout)
     json.dump(run, sys.stdout, separators=(",", ":"))
     sys.stdout.write("\n")
     return 0
