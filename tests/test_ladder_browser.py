@@ -15,7 +15,6 @@ with WebCodecs; tiny profile; a real VP9 ladder recording, tests/support/servers
 """
 from __future__ import annotations
 
-import os
 import math
 import zlib
 
@@ -205,10 +204,6 @@ def _which_picture(ladder, out, k: int, f: int) -> str:
             f"(first {diff[:5].tolist()}, pixels {want.pixel[diff[:5]].tolist()})")
 
 
-@pytest.mark.skipif(os.environ.get("CI") == "true", reason=(
-    "intermittent (about 1 run in 6 under load): the held first rung-0 picture's colour codes "
-    "differ from viewer_py's rung 0 while its positions, scales and rotations match; open, "
-    "see the closing note of issue 20; runs outside CI"))
 def test_viewer_climbs_to_rung_0_and_shows_rung_0s_own_stream(browser, ladder_server, ladder):  # noqa: F811
     p = new_page(browser)
     try:
