@@ -232,20 +232,31 @@ def write_wav(path, seconds: float, rate: int = 44100, channels: int = 2, click_
     return path
 
 
-def write_flac(path, seconds: float, rate: int = 22050):
+def write_audio_file(path, pcm: np.ndarray, rate: int, codec: str, *, container: str | None = None,
+                     bitrate: int | None = None, block: int = 960):
+    """``pcm`` (float32 mono, samples x 1, at ``rate``) as an audio file through PyAV's
+    ``codec`` encoder, in blocks of ``block`` samples."""
     import av
 
-    with av.open(str(path), "w") as out:
-        s = out.add_stream("flac", rate=rate, layout="mono")
-        t = np.arange(int(seconds * rate)) / rate
-        pcm = (0.3 * np.sin(2 * np.pi * 220 * t) * 32767).astype(np.int16)[None]
-        f = av.AudioFrame.from_ndarray(pcm, format="s16", layout="mono")
-        f.sample_rate = rate
-        for p in s.encode(f):
-            out.mux(p)
+    with av.open(str(path), "w", format=container) as out:
+        s = out.add_stream(codec, rate=rate, layout="mono")
+        if bitrate is not None:
+            s.bit_rate = bitrate
+        fmt = "s16" if codec == "flac" else "flt"
+        data = (pcm[:, 0] * 32767).astype(np.int16) if fmt == "s16" else pcm[:, 0].astype(np.float32)
+        for k in range(0, len(data), block):
+            f = av.AudioFrame.from_ndarray(np.ascontiguousarray(data[k:k + block][None]), format=fmt, layout="mono")
+            f.sample_rate, f.pts = rate, k
+            for p in s.encode(f):
+                out.mux(p)
         for p in s.encode(None):
             out.mux(p)
     return path
+
+
+def write_flac(path, seconds: float, rate: int = 22050):
+    t = np.arange(int(seconds * rate)) / rate
+    return write_audio_file(path, (0.3 * np.sin(2 * np.pi * 220 * t))[:, None], rate, "flac", block=4096)
 
 
 def test_encode_audio_longer_shorter_and_not_audio(tmp_path):
@@ -336,19 +347,7 @@ def test_an_odd_sample_rate_comes_out_at_48_khz_with_its_length_and_timing(tmp_p
 
 def write_ogg_opus(path, pcm: np.ndarray, bitrate: int = 64000):
     """``pcm`` (float32 mono at 48 kHz) as an Ogg/Opus file, with PyAV's libopus encoder."""
-    import av
-
-    with av.open(str(path), "w", format="ogg") as out:
-        s = out.add_stream("libopus", rate=48000, layout="mono")
-        s.bit_rate = bitrate
-        for k in range(0, len(pcm), 960):
-            f = av.AudioFrame.from_ndarray(np.ascontiguousarray(pcm[k:k + 960, 0][None]), format="flt", layout="mono")
-            f.sample_rate, f.pts = 48000, k
-            for p in s.encode(f):
-                out.mux(p)
-        for p in s.encode(None):
-            out.mux(p)
-    return path
+    return write_audio_file(path, pcm, 48000, "libopus", container="ogg", bitrate=bitrate)
 
 
 def test_an_ogg_opus_file_loads_with_its_priming_skipped(tmp_path):
