@@ -77,6 +77,12 @@ def test_demo_page_shows_performer_and_keeps_receiving(browser, new_page, tmp_pa
         counter = page.locator("#tele360-frame")
         assert int(counter.get_attribute("data-frames-shown")) >= s2["framesShown"] - 2
         assert counter.inner_text().startswith("frame ")
+        # the page is one user of <tele360-player> (web/player.js, its `page` mode): the same
+        # state and API as window.tele360, its own GPU device, the page's keys and URL
+        player = page.evaluate("""(() => { const el = document.querySelector('tele360-player[page]');
+            return el && {sameState: el.state === window.tele360.state, sameApi: el.api === window.tele360,
+                          embedded: !!el.app.config.embedded, stream: el.app.config.stream}; })()""")
+        assert player == {"sameState": True, "sameApi": True, "embedded": False, "stream": "demo"}, player
         assert s2["gaussians"] > 100 and s2["transport"] == "ws"
         assert message(page)["hidden"], message(page)
         assert "WebSocket open" in page.locator("#tele360-status").inner_text()

@@ -1,5 +1,6 @@
 // Tele360 browser viewer: entry point, loaded by server/templates/viewer.html
-// (/static/web/main.js). Plain ES modules, no build step.
+// (/static/web/main.js). Plain ES modules, no build step. The viewer itself is the
+// <tele360-player> element (web/player.js), here in its `page` mode.
 //
 // Modules:
 //   web/transport/records.js   record parser (mirrors viewer_py/format/records.py)
@@ -49,32 +50,6 @@
 //   timeStages(n), transportStats(), pipeline, app
 //   debug            {orbitChains (auto-orbit ticks pending: 0 or 1), orbitTicks (run so far)}
 
-import { ViewerApp } from "./app/app.js";
-import { pageApi } from "./app/api.js";
-import { readConfig } from "./app/config.js";
-import { ViewerUI } from "./app/ui.js";
-
-function loadStyle() {
-  if (document.querySelector("link[data-tele360-style]")) return;
-  const link = document.createElement("link");
-  link.rel = "stylesheet";
-  link.href = new URL("./style.css", import.meta.url).toString();
-  link.dataset.tele360Style = "";
-  document.head.appendChild(link);
-}
-
-async function main() {
-  loadStyle();
-  const config = readConfig();
-  const ui = new ViewerUI(document.getElementById("tele360"));
-  const app = new ViewerApp(config, ui);
-  window.tele360 = pageApi(app);
-  try {
-    await app.start();
-  } catch (e) {
-    app.fatal("error", "The viewer failed to start", e && e.message ? e.message : String(e));
-  }
-}
-
-if (document.readyState === "loading") document.addEventListener("DOMContentLoaded", main, { once: true });
-else main();
+// The page is one user of <tele360-player> (web/player.js): server/templates/viewer.html
+// holds <tele360-player id="tele360" page controls>, which reads this page's settings.
+import "./player.js";

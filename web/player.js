@@ -14,6 +14,12 @@
 //   background   #rrggbb or r,g,b
 //   rate         playback rate (1 = the recording's fps)
 //   poster       an image shown until the first frame is drawn
+//   page         the element is the page's own viewer (the server's /view/ID page,
+//                server/templates/viewer.html): its settings are the page's (the template's
+//                config, data-stream, the URL's parameters: web/app/config.js readConfig), it
+//                keeps the URL in step with the camera and takes keys from the whole window,
+//                as a page that is nothing but the viewer should; src and the attributes above
+//                but controls are not read
 //
 // By default the element fills its container (web/style.css, at zero specificity: any rule of
 // the page wins). Several players on one page share one GPU device (web/gpu/device.js sharedDevice). Each
@@ -54,7 +60,7 @@ export class Tele360Player extends HTMLElement {
   playback(action, value) { return this.app.playbackAction(action, value); }
 
   connectedCallback() {
-    if (!this.app && this.getAttribute("src")) this.open();
+    if (!this.app && (this.getAttribute("src") || this.hasAttribute("page"))) this.open();
   }
 
   disconnectedCallback() {
@@ -70,6 +76,7 @@ export class Tele360Player extends HTMLElement {
 
   /** The element's settings as a viewer config (web/app/config.js readConfig). */
   config() {
+    if (this.hasAttribute("page")) return readConfig();
     const has = (a) => this.hasAttribute(a);
     const src = new URL(this.getAttribute("src"), document.baseURI).href;
     return readConfig({
