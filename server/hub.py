@@ -151,11 +151,8 @@ class Viewer:
         late = self.budget_ns is not None and self.queue_delay_ns(now_ns) > self.budget_ns
         if late or self._frames_queued() >= self.maxsize:
             # Overflow: drop what is queued (keeping pending headers) and wait for a keyframe.
-            headers = [i for i in self.queue if i.kind == "header"]
-            self.dropped += len(self.queue) - len(headers) + (0 if item.keyframe else 1)
+            self.dropped += self._drop_queued_frames() + (0 if item.keyframe else 1)
             self.overflows += 1
-            self.queue.clear()
-            self.queue.extend(headers)
             if self.controller is not None:
                 self.controller.on_overflow(now_ns / 1e9)
             self.waiting_for_keyframe = not item.keyframe
@@ -167,6 +164,15 @@ class Viewer:
             self._switch_rung(now_ns / 1e9)
         self.queue.append(item.variant(self.rung))
         self._event.set()
+
+    def _drop_queued_frames(self) -> int:
+        """Empty the queue but for its pending headers (a decoder needs them before the next
+        keyframe); how many records were dropped."""
+        headers = [i for i in self.queue if i.kind == "header"]
+        n = len(self.queue) - len(headers)
+        self.queue.clear()
+        self.queue.extend(headers)
+        return n
 
     def _switch_rung(self, now: float) -> None:
         """At a keyframe: move to the rung the controller wants, after that rung's header. The
@@ -181,10 +187,7 @@ class Viewer:
         want = min(self.controller.decide(now, queue_delay_s=delay_ns / 1e9), self.stream.n_rungs - 1)
         if want != self.rung:
             if want > self.rung and self.budget_ns is not None and delay_ns > self.budget_ns // 2:
-                headers = [i for i in self.queue if i.kind == "header"]
-                self.dropped += len(self.queue) - len(headers)
-                self.queue.clear()
-                self.queue.extend(headers)
+                self.dropped += self._drop_queued_frames()
             self.rung = want
             self.rung_switches += 1
             self.queue.append(self.stream.header_for(want))
@@ -278,7 +281,6 @@ class Stream:
         self.alternates: dict[str, "Stream"] = {}  # other renditions (codec -> Stream), on the primary only
         self.audio_recent: collections.deque[Item] = collections.deque(maxlen=AUDIO_QUEUE_PACKETS)  # for joiners
         self.audio_in = 0
-        self.last_audio_index: int | None = None
         self.set_header(header)
 
     # ---- producer side ----------------------------------------------------------------
@@ -299,7 +301,6 @@ class Stream:
         self.gop_bytes = 0
         self.last_frame_index = None
         self.audio_recent.clear()
-        self.last_audio_index = None
         for v in list(self.viewers):
             v.offer(self.header_item)
         for fn in self.listeners:
@@ -389,7 +390,6 @@ class Stream:
         blocks, never waits for a keyframe."""
         item = Item("audio", data, meta.frame_index, False, meta.timestamp, time.monotonic_ns())
         self.audio_in += 1
-        self.last_audio_index = meta.frame_index
         self.bytes_in += len(data)
         recent = self.audio_recent
         recent.append(item)

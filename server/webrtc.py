@@ -124,7 +124,6 @@ class Session:
         self.rung = rung  # ?rung= (None: the server picks, server/adaptation.py)
         self.viewer = None
         self.audio_track: RecordsAudioTrack | None = None  # the sound as an RTP track (None: as records)
-        self.audio_records = 0  # audio records that went to the track instead of the channel
         self.sender: ChannelSender | None = None
         self.task: asyncio.Task | None = None
         self.created = time.time()
@@ -149,7 +148,6 @@ class Session:
                     item = await v.viewer.get()
                     if track is not None and item.kind == "audio":
                         track.push(item.data)  # (decoded at once, paced by the track: never blocks)
-                        self.audio_records += 1
                         v.sent(item)
                         continue
                     t0, before = time.perf_counter(), channel.bufferedAmount

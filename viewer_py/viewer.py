@@ -126,7 +126,7 @@ class RecordingSource(Source):
         """The sound of frames ``first`` .. ``last`` (frame indices) decoded: a
         :class:`~viewer_py.codec.audio.Timeline` from frame ``first``'s capture time, as long
         as those frames (at the header's fps), or None when the recording has no audio."""
-        from .codec.audio import decode_to_timeline
+        from .codec.audio import decode_to_timeline, fit_audio
         from .format.recording import RecordingReader
         from .format.records import parse_record
 
@@ -140,8 +140,7 @@ class RecordingSource(Source):
                 return None
             t0 = r[pos[0]].timestamp
         tl = decode_to_timeline(records, start=t0, channels=records[0].channels)
-        n = int(round(len(pos) / self.header.fps * 48000))
-        tl.pcm = tl.pcm[:n] if len(tl.pcm) >= n else np.pad(tl.pcm, ((0, n - len(tl.pcm)), (0, 0)))
+        tl.pcm = fit_audio(tl.pcm, len(pos) / self.header.fps)[0]
         return tl
 
     def frame(self, index: int | None = None, timeout: float = 30.0) -> DecodedFrame:

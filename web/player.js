@@ -32,6 +32,7 @@
 import { ViewerApp } from "./app/app.js";
 import { pageApi } from "./app/api.js";
 import { readConfig } from "./app/config.js";
+import { errText } from "./app/messages.js";
 import { ViewerUI } from "./app/ui.js";
 
 const STYLE = new URL("./style.css", import.meta.url).toString();
@@ -106,7 +107,7 @@ export class Tele360Player extends HTMLElement {
     this.app = app;
     this.api = pageApi(app);
     if (!window.tele360 || window.tele360 instanceof Element) window.tele360 = this.api;
-    app.start().then(() => this.watchVisibility(), (e) => app.fatal("error", "The player failed to start", e && e.message ? e.message : String(e)));
+    app.start().then(() => this.watchVisibility(), (e) => app.fatal("error", "The player failed to start", errText(e)));
     // the poster goes once a frame is on screen
     app.renderLoop.waitForFrame(null, { timeoutMs: 3600_000 }).then(() => root.querySelector(".tele360-poster")?.remove(), () => {});
   }

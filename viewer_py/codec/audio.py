@@ -120,7 +120,6 @@ class OpusEncoder:
         self._buf = np.zeros((0, channels), np.float32)
         self._pts = 0  # samples given to the encoder
         self.packets = 0
-        self.bytes = 0
 
     def encode(self, pcm: np.ndarray) -> list[AudioRecord]:
         pcm = np.asarray(pcm, np.float32).reshape(-1, self.channels)
@@ -158,7 +157,6 @@ class OpusEncoder:
             out.append(AudioRecord(self.packets, self.start + p.pts / AUDIO_SAMPLE_RATE, self.channels,
                                    int(p.duration or PACKET_SAMPLES), data))
             self.packets += 1
-            self.bytes += len(data)
         return out
 
 
@@ -328,14 +326,9 @@ class SteadyShift:
     def __init__(self, tolerance: float = RESYNC_S):
         self.tolerance = tolerance
         self.offset: float | None = None
-        self.resyncs = 0
 
     def __call__(self, new_ts: float, stored_ts: float) -> float:
         d = new_ts - stored_ts
         if self.offset is None or abs(d - self.offset) > self.tolerance:
             self.offset = d
-            self.resyncs += 1
         return self.offset
-
-    def reset(self) -> None:
-        self.offset = None

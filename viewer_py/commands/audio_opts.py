@@ -47,4 +47,3 @@ def apply_audio(args, pcm, files, command: str) -> None:
               + (" (frames re-stamped at the header's fps: they had no advancing timestamps)" if r["restamped"] else ""))
         if r["note"]:
             print(f"tele360 {command}: {r['note']}", file=sys.stderr)
-            r["note"] = None

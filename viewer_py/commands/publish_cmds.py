@@ -14,7 +14,7 @@ from ..assets import shaders_dir, web_dir
 from ..cli import CLIError, UsageError, input_file, output_path
 from ..format.ladder import rungs_of, single_rung_header
 from ..format.manifest import LAYOUTS, build_manifest, check_manifest, stream_entry
-from ..format.recording import RecordingError, RecordingReader, RecordingWriter
+from ..format.recording import RecordingError, RecordingReader, RecordingWriter, index_path
 from ..format.records import RecordError, split_ladder, verify_frame
 from ..format.renditions import check_aligned, rendition_files
 from ..render.cameras_spec import CameraSpecError, parse_camera_spec
@@ -53,7 +53,7 @@ def _clean_copy(reader: RecordingReader, dest: Path, rung: int | None = None) ->
             f"rows {reader.index_report.damaged_rows[:3]}"
         raise CLIError(f"{reader.path} has damaged records ({where}): a player would stop there; "
                        "repair it first (tele360 inspect lists them)")
-    for old in (dest, Path(str(dest) + ".idx")):  # --force: a writer would append to an old file
+    for old in (dest, index_path(dest)):  # --force: a writer would append to an old file
         old.unlink(missing_ok=True)
     with RecordingWriter(dest, header, fsync_keyframes=False) as w:
         for i in range(len(reader)):

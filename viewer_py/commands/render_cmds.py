@@ -280,7 +280,7 @@ def cmd_render(args) -> int:
                 if sound is not None:
                     audio_note = _mux_sound(container, sound)
             t0 = time.perf_counter()
-            rendered_ts: list[float] = []
+            first_ts: float | None = None  # a live stream's first rendered frame: where its sound starts
             for k in tqdm(range(n_out), desc="rendering", unit="frame", disable=args.no_progress):
                 t = k / fps
                 if player is not None:
@@ -292,8 +292,8 @@ def cmd_render(args) -> int:
                         frame = next(live_frames)
                     except StopIteration:
                         break
-                if player is None:
-                    rendered_ts.append(frame.record.timestamp)
+                if player is None and first_ts is None:
+                    first_ts = frame.record.timestamp
                 cam = bound.camera_at(t, k, w, h) if path is not None else (
                     rotate_about_vertical(start, target, speed * t) if speed else start)
                 if quilt:
@@ -305,8 +305,8 @@ def cmd_render(args) -> int:
                     container.mux(pkt)
             for pkt in stream.encode(None):
                 container.mux(pkt)
-            if player is None and not args.no_audio and rendered_ts:  # a live stream's sound, as it came
-                sound = src.audio(rendered_ts[0], n_out / fps)
+            if player is None and not args.no_audio and first_ts is not None:  # a live stream's sound, as it came
+                sound = src.audio(first_ts, n_out / fps)
                 if sound is not None:
                     audio_note = _mux_sound(container, sound.pcm)
         finally:
@@ -333,10 +333,10 @@ def _recording_sound(src, seq: list[int], seconds: float):
 
 def _mux_sound(container, pcm) -> str:
     """``pcm`` (48 kHz) as the MP4's Opus track from video time 0; the note for the summary."""
-    from ..codec.audio import MAX_AUDIO_BITRATE, OpusEncoder
+    from ..codec.audio import MAX_AUDIO_BITRATE, encode_pcm
     from ..codec.mp4 import add_opus_track, mux_audio
+    from ..format.records import AUDIO_SAMPLE_RATE
 
-    enc = OpusEncoder(0.0, pcm.shape[1], MAX_AUDIO_BITRATE)
-    records = enc.encode(pcm) + enc.flush()
+    records = encode_pcm(pcm, 0.0, MAX_AUDIO_BITRATE)
     mux_audio(container, add_opus_track(container, pcm.shape[1]), records, 0.0)
-    return f", with its sound ({len(pcm) / 48000:.2f} s of Opus)"
+    return f", with its sound ({len(pcm) / AUDIO_SAMPLE_RATE:.2f} s of Opus)"

@@ -44,7 +44,6 @@ from dataclasses import dataclass
 from typing import AsyncIterator, Iterator
 from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
 
-import numpy as np
 
 from ..codec.decoder import DecodeError, StreamDecoder
 from ..decode.reassemble import DecodedFrame, reassemble, reassemble_decoded
@@ -213,14 +212,13 @@ class LiveStream:
     def audio(self, start: float, seconds: float):
         """The sound received so far, decoded (PyAV's Opus decoder) from capture time
         ``start`` for ``seconds`` (silence where none came), or None when the stream sent none."""
-        from ..codec.audio import decode_to_timeline
+        from ..codec.audio import decode_to_timeline, fit_audio
 
         recs = [r for r in list(self.dec.audio) if start - 0.12 <= r.timestamp < start + seconds]
         if not recs:
             return None
         tl = decode_to_timeline(recs, start=start, channels=recs[0].channels)
-        n = int(round(seconds * 48000))
-        tl.pcm = tl.pcm[:n] if len(tl.pcm) >= n else np.pad(tl.pcm, ((0, n - len(tl.pcm)), (0, 0)))
+        tl.pcm = fit_audio(tl.pcm, seconds)[0]
         return tl
 
     def report(self) -> dict:

@@ -138,11 +138,14 @@ export class ViewerApp {
       onRecord: (buf) => this.frameStats.onRecord(buf), // before the buffer moves to the worker
       onDecoderMessage: (m) => this.onDecoderMessage(m),
       onConnection: () => queueMicrotask(() => this.refreshStatus()),
-      onPlayback: (st) => {
-        this.state.playback = st;
-        this.ui.setPlayback(st, this.state.frameIndex, this.seekDragging);
-      },
+      onPlayback: (st) => this.onPlaybackState(st),
     });
+  }
+
+  /** A playback session's state (the server's, or a published recording's player). */
+  onPlaybackState(st) {
+    this.state.playback = st;
+    this.ui.setPlayback(st, this.state.frameIndex, this.seekDragging);
   }
 
   // ---- start-up ------------------------------------------------------------------------
@@ -560,10 +563,7 @@ export class ViewerApp {
     if (!c.control || c.controls === false) return;
     this.playback = new PlaybackClient(c.control, {
       initial: c.playback || null,
-      onState: (st) => {
-        this.state.playback = st;
-        this.ui.setPlayback(st, this.state.frameIndex, this.seekDragging);
-      },
+      onState: (st) => this.onPlaybackState(st),
       onError: (msg) => this.notice("playback", msg),
     });
     if (c.playback) {

@@ -30,6 +30,7 @@
 //   found by an AudioWorklet (click_worklet.js), on the context's clock.
 
 import { parseRecord } from "../transport/records.js";
+import { errText } from "./messages.js";
 
 export const LEAD_S = 0.2; // playout delay of the sound (and, while it plays, of the picture): main-thread stalls under it cost no sound
 export const JOIN_S = 0.005; // holes and overlaps smaller than this are closed
@@ -56,7 +57,7 @@ export async function audioSupport(channels = 1) {
     const r = await AudioDecoder.isConfigSupported({ codec: "opus", sampleRate: 48000, numberOfChannels: channels });
     return r.supported ? { ok: true, reason: "" } : { ok: false, reason: "its WebCodecs AudioDecoder has no Opus" };
   } catch (e) {
-    return { ok: false, reason: `its AudioDecoder refused Opus (${e && e.message ? e.message : e})` };
+    return { ok: false, reason: `its AudioDecoder refused Opus (${errText(e)})` };
   }
 }
 
@@ -190,7 +191,7 @@ export class AudioPlayer {
       output: (data) => this.onDecoded(data),
       error: (e) => {
         this.st.errors++;
-        console.warn("tele360: audio decoder error:", e && e.message ? e.message : e);
+        console.warn("tele360: audio decoder error:", errText(e));
         this.decoder = null;
       },
     });
@@ -355,7 +356,7 @@ export class AudioPlayer {
         };
         source.connect(finder);
         nodes.finder = finder;
-      }).catch((e) => console.warn("tele360: no click finder for the audio track:", e && e.message ? e.message : e));
+      }).catch((e) => console.warn("tele360: no click finder for the audio track:", errText(e)));
     }
   }
 
